@@ -1,0 +1,47 @@
+"""Zenoh configuration from the few options tubecast exposes (CLI, env, or keywords)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where ``tubecast serve`` listens, and where clients connect, by default."""
+
+
+def zenoh_config(
+    *,
+    mode: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config: str | Path | zenoh.Config | None = None,
+    multicast_scouting: bool = False,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """Build a ``zenoh.Config``.
+
+    A JSON5 file (or a ready ``Config``) is the base, so TLS, authentication and
+    ACL sections pass through untouched; the keyword options override it.
+    Multicast scouting is off unless asked for: tubecast talks to explicit
+    endpoints, which keeps tests and deployments on the addresses they name.
+    """
+    if isinstance(config, zenoh.Config):
+        conf = config
+    elif config is not None:
+        conf = zenoh.Config.from_file(str(config))
+    else:
+        conf = zenoh.Config()
+    if mode is not None:
+        conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    for key, value in (extra or {}).items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf

@@ -1,0 +1,84 @@
+"""Encoding of wire models: msgpack (default) or JSON, chosen by zenoh encoding string."""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Final, TypeVar
+
+import msgpack
+from pydantic import BaseModel, ValidationError
+
+from .errors import InvalidRequest, TooLarge
+
+MSGPACK: Final = "application/msgpack"
+JSON: Final = "application/json"
+MAX_PAYLOAD_BYTES: Final = 4 * 1024 * 1024
+"""Largest payload the service decodes; bigger ones are ``too_large``."""
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def media_type(encoding: object | None) -> str:
+    """Normalise a zenoh ``Encoding`` (or string, or None) to ``MSGPACK`` or ``JSON``.
+
+    Anything that is not JSON is treated as msgpack, the protocol default.
+    """
+    text = "" if encoding is None else str(encoding)
+    return JSON if text.split(";")[0].strip() in (JSON, "text/json") else MSGPACK
+
+
+def dumps(data: Any, encoding: str = MSGPACK) -> bytes:
+    """Serialise plain data (dicts, lists, numbers, strings)."""
+    if encoding == JSON:
+        return json.dumps(data, separators=(",", ":"), allow_nan=False).encode()
+    return msgpack.packb(data, use_bin_type=True)
+
+
+def loads(payload: bytes, encoding: str = MSGPACK) -> Any:
+    """Parse bytes into plain data; every failure is ``InvalidRequest`` or ``TooLarge``."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise TooLarge(
+            f"payload of {len(payload)} bytes exceeds the cap of {MAX_PAYLOAD_BYTES} bytes",
+            details={"bytes": len(payload), "cap": MAX_PAYLOAD_BYTES},
+        )
+    try:
+        if encoding == JSON:
+            return json.loads(payload)
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as e:
+        kind = "JSON" if encoding == JSON else "msgpack"
+        raise InvalidRequest(f"payload is not valid {kind}: {e}") from None
+
+
+def encode(model: BaseModel, encoding: str = MSGPACK) -> bytes:
+    """Serialise a wire model (``None`` fields are dropped)."""
+    return dumps(model.model_dump(mode="json", exclude_none=True), encoding)
+
+
+def validate(model: type[M], data: Any) -> M:
+    """Validate plain data as ``model``; failures name the field: ``InvalidRequest``."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise InvalidRequest(describe(e, model.__name__), details={"errors": _errors(e)}) from None
+
+
+def decode(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
+    """Parse and validate ``payload`` as ``model``."""
+    return validate(model, loads(payload, encoding))
+
+
+def describe(error: ValidationError, title: str) -> str:
+    """One line per failure: ``field.path: reason``."""
+    parts = [f"{_loc(e['loc']) or '(root)'}: {e['msg']}" for e in error.errors()[:8]]
+    more = error.error_count() - len(parts)
+    tail = f" (+{more} more)" if more > 0 else ""
+    return f"invalid {title}: " + "; ".join(parts) + tail
+
+
+def _loc(loc: tuple[Any, ...]) -> str:
+    return ".".join(str(p) for p in loc)
+
+
+def _errors(error: ValidationError) -> list[dict[str, str]]:
+    return [{"field": _loc(e["loc"]), "reason": e["msg"]} for e in error.errors()[:32]]

@@ -1,0 +1,129 @@
+"""Error codes of the wire protocol and the exceptions built from them.
+
+Exception hierarchy::
+
+    TubecastError                 (any failure; ``.code`` is a wire code)
+    ├── InvalidRequest            invalid_request      – the message is malformed or out of range
+    ├── UnknownObstacle           unknown_obstacle     – a named obstacle is not tracked
+    ├── InsufficientData          insufficient_data    – too little data to predict
+    ├── TooLarge                  too_large            – payload or list over the documented caps
+    ├── UnsupportedVersion        unsupported_version  – wrong protocol version chunk
+    ├── Overloaded                overloaded           – the service sheds load; retry later
+    ├── Internal                  internal             – a bug in the service
+    └── TransportError            (client side only, never sent on the wire)
+        ├── Timeout               no reply before the deadline
+        └── NoReplica             no service answered (empty reply list)
+
+The service raises these and maps them onto ``Error`` replies; the client
+raises them again from the replies it receives, so the same ``except`` works
+in process and over zenoh.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Final
+
+INVALID_REQUEST: Final = "invalid_request"
+"""The request could not be decoded or failed validation; not retryable."""
+UNKNOWN_OBSTACLE: Final = "unknown_obstacle"
+"""An obstacle named by the request is not tracked. Never reported as safe."""
+INSUFFICIENT_DATA: Final = "insufficient_data"
+"""The obstacle is known but its window holds no usable observation."""
+TOO_LARGE: Final = "too_large"
+"""The payload or one of its lists exceeds a documented cap."""
+UNSUPPORTED_VERSION: Final = "unsupported_version"
+"""The key expression names a protocol version this service does not speak."""
+OVERLOADED: Final = "overloaded"
+"""The service is saturated; retry later or on another replica."""
+INTERNAL: Final = "internal"
+"""Unexpected failure inside the service; a bug worth reporting."""
+
+ERROR_CODES: Final = (
+    INVALID_REQUEST,
+    UNKNOWN_OBSTACLE,
+    INSUFFICIENT_DATA,
+    TOO_LARGE,
+    UNSUPPORTED_VERSION,
+    OVERLOADED,
+    INTERNAL,
+)
+"""Every code an ``Error`` reply may carry."""
+
+RETRYABLE_CODES: Final = frozenset({OVERLOADED})
+"""Codes a client may retry (on the same or another replica)."""
+
+
+class TubecastError(Exception):
+    """Base of every tubecast failure; ``code`` is one of :data:`ERROR_CODES`."""
+
+    code: ClassVar[str] = INTERNAL
+
+    def __init__(self, message: str, *, details: dict[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details = details
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.message!r})"
+
+
+class InvalidRequest(TubecastError):
+    code = INVALID_REQUEST
+
+
+class UnknownObstacle(TubecastError):
+    code = UNKNOWN_OBSTACLE
+
+
+class InsufficientData(TubecastError):
+    code = INSUFFICIENT_DATA
+
+
+class TooLarge(TubecastError):
+    code = TOO_LARGE
+
+
+class UnsupportedVersion(TubecastError):
+    code = UNSUPPORTED_VERSION
+
+
+class Overloaded(TubecastError):
+    code = OVERLOADED
+
+
+class Internal(TubecastError):
+    code = INTERNAL
+
+
+class TransportError(TubecastError):
+    """The client could not get an answer; nothing was decided. Retryable."""
+
+    code = INTERNAL
+
+
+class Timeout(TransportError):
+    """No reply arrived before the client's deadline."""
+
+
+class NoReplica(TransportError):
+    """The query matched no service, or every service dropped it."""
+
+
+_BY_CODE: dict[str, type[TubecastError]] = {
+    cls.code: cls
+    for cls in (
+        InvalidRequest,
+        UnknownObstacle,
+        InsufficientData,
+        TooLarge,
+        UnsupportedVersion,
+        Overloaded,
+        Internal,
+    )
+}
+
+
+def exception_for(code: str, message: str, details: dict[str, Any] | None = None) -> TubecastError:
+    """Build the exception that matches a wire ``code`` (unknown codes map to ``Internal``)."""
+    cls = _BY_CODE.get(code, Internal)
+    return cls(message, details=details)

@@ -1,0 +1,116 @@
+"""Key expressions of the wire protocol (SPEC §4), built and parsed in one place."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Final
+
+VERSION: Final = "@v1"
+"""Protocol version chunk, verbatim in every key."""
+DEFAULT_NAMESPACE: Final = "tubecast"
+
+OBSTACLE_ID_PATTERN: Final = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+"""Obstacle ids: no ``*``, ``$``, ``/`` or ``?``, so they cannot inject key-expression syntax."""
+_OBSTACLE_ID = re.compile(OBSTACLE_ID_PATTERN)
+_NAMESPACE = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
+
+
+def is_obstacle_id(value: str) -> bool:
+    """True when ``value`` is a valid obstacle id (and therefore a safe key chunk)."""
+    return bool(_OBSTACLE_ID.match(value)) and ".." not in value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key expression of one namespace.
+
+    >>> Keys("tubecast").tube("car-7")
+    'tubecast/@v1/obstacles/car-7/tube'
+    """
+
+    namespace: str = DEFAULT_NAMESPACE
+
+    def __post_init__(self) -> None:
+        if not _NAMESPACE.match(self.namespace):
+            raise ValueError(
+                f"expected a namespace of plain key chunks separated by '/', got {self.namespace!r}"
+            )
+
+    @property
+    def root(self) -> str:
+        return f"{self.namespace}/{VERSION}"
+
+    def _obstacle(self, obstacle: str, leaf: str) -> str:
+        if not is_obstacle_id(obstacle):
+            raise ValueError(
+                f"expected an obstacle id matching {OBSTACLE_ID_PATTERN}, got {obstacle!r}"
+            )
+        return f"{self.root}/obstacles/{obstacle}/{leaf}"
+
+    def observation(self, obstacle: str) -> str:
+        return self._obstacle(obstacle, "observation")
+
+    def intention(self, obstacle: str) -> str:
+        return self._obstacle(obstacle, "intention")
+
+    def tube(self, obstacle: str) -> str:
+        return self._obstacle(obstacle, "tube")
+
+    @property
+    def all_observations(self) -> str:
+        return f"{self.root}/obstacles/*/observation"
+
+    @property
+    def all_intentions(self) -> str:
+        return f"{self.root}/obstacles/*/intention"
+
+    @property
+    def all_tubes(self) -> str:
+        return f"{self.root}/obstacles/*/tube"
+
+    @property
+    def ingest(self) -> str:
+        return f"{self.root}/ingest"
+
+    @property
+    def check(self) -> str:
+        return f"{self.root}/check"
+
+    @property
+    def status(self) -> str:
+        return f"{self.root}/status"
+
+    @property
+    def state(self) -> str:
+        return f"{self.root}/state"
+
+    @property
+    def all_replicas(self) -> str:
+        return f"{self.root}/replicas/*"
+
+    def replica(self, zid: str) -> str:
+        return f"{self.root}/replicas/{zid}"
+
+    def replica_check(self, zid: str) -> str:
+        return f"{self.root}/replicas/{zid}/check"
+
+    def parse_obstacle(self, key: str) -> tuple[str, str]:
+        """Split ``ns/@v1/obstacles/{id}/{leaf}`` into ``(id, leaf)``.
+
+        Raises ``ValueError`` when the key is not an obstacle key of this namespace.
+        """
+        prefix = f"{self.root}/obstacles/"
+        if not key.startswith(prefix):
+            raise ValueError(f"expected a key under {prefix!r}, got {key!r}")
+        parts = key[len(prefix) :].split("/")
+        if len(parts) != 2 or not is_obstacle_id(parts[0]):
+            raise ValueError(f"expected {prefix}<id>/<leaf>, got {key!r}")
+        return parts[0], parts[1]
+
+    def parse_replica(self, key: str) -> str:
+        """The zenoh id in ``ns/@v1/replicas/{zid}`` (or a key below it)."""
+        prefix = f"{self.root}/replicas/"
+        if not key.startswith(prefix):
+            raise ValueError(f"expected a key under {prefix!r}, got {key!r}")
+        return key[len(prefix) :].split("/")[0]

@@ -1,0 +1,431 @@
+"""Pydantic v2 wire models of SPEC §4.
+
+Every model shares :class:`WireModel`'s config: finite floats only, unknown
+fields ignored (forward compatibility), and attribute docstrings as field
+descriptions (they appear in the JSON Schemas). Units: metres, seconds,
+metres per second; variances in their squares. Times are absolute (for
+example Unix seconds); the service rebases them internally.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Final, Literal
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeFloat,
+    PositiveFloat,
+    StringConstraints,
+    model_validator,
+)
+
+from .keys import OBSTACLE_ID_PATTERN, is_obstacle_id
+
+MAX_TRAJECTORIES: Final = 64
+"""Candidate trajectories in one ``CheckRequest``."""
+MAX_PIECES: Final = 1024
+"""Polynomial pieces (or waypoints − 1) in one trajectory."""
+MAX_DEGREE: Final = 7
+"""Highest polynomial degree of a trajectory piece."""
+MAX_OBSTACLES_PER_CHECK: Final = 4096
+"""Obstacles named in one ``CheckRequest``."""
+MAX_INGEST_ITEMS: Final = 10_000
+"""Observations plus intentions in one ``IngestRequest`` or observation put."""
+
+Point = tuple[float, float]
+"""``[x, y]`` in metres (or metres per second for velocities)."""
+Variance = tuple[NonNegativeFloat, NonNegativeFloat]
+"""Per-axis variances ``[σ²_x, σ²_y]``, non-negative."""
+PositiveVariance = tuple[PositiveFloat, PositiveFloat]
+"""Per-axis variances ``[σ²_x, σ²_y]``, strictly positive."""
+Interval = tuple[float, float]
+"""Closed time interval ``[t_start, t_end]``, absolute seconds."""
+
+
+def _check_id(value: str) -> str:
+    if not is_obstacle_id(value):
+        raise ValueError(f"expected an obstacle id matching {OBSTACLE_ID_PATTERN} without '..'")
+    return value
+
+
+ObstacleId = Annotated[
+    str,
+    StringConstraints(pattern=OBSTACLE_ID_PATTERN),
+    AfterValidator(_check_id),
+    Field(description="Obstacle id: letters, digits, '_', '.', '-'; at most 64 characters."),
+]
+
+
+class WireModel(BaseModel):
+    """Base of every message: one config for the whole protocol."""
+
+    model_config = ConfigDict(
+        allow_inf_nan=False,
+        extra="ignore",
+        use_attribute_docstrings=True,
+        populate_by_name=True,
+        frozen=False,
+    )
+
+
+# --- obstacle data -----------------------------------------------------------
+
+
+class Observation(WireModel):
+    """One measurement of an obstacle's position and velocity."""
+
+    obstacle: ObstacleId | None = None
+    """Obstacle id; may be omitted when the key expression names it."""
+    t: float
+    """Measurement time, absolute seconds."""
+    position: Point
+    """Measured position ``[x, y]``, m."""
+    velocity: Point
+    """Measured velocity ``[vx, vy]``, m/s."""
+    position_variance: Variance | None = None
+    """Measurement noise variance of the position per axis, m²; service default when omitted."""
+    velocity_variance: Variance | None = None
+    """Measurement noise variance of the velocity per axis, (m/s)²; service default when omitted."""
+
+
+class Intention(WireModel):
+    """A Gaussian belief about where the obstacle will be at a future time ``t``."""
+
+    obstacle: ObstacleId | None = None
+    """Obstacle id; may be omitted when the key expression names it."""
+    t: float
+    """Time of the intended state, absolute seconds; must be after the newest observation."""
+    position: Point
+    """Mean intended position ``[x, y]``, m."""
+    velocity: Point
+    """Mean intended velocity ``[vx, vy]``, m/s."""
+    position_variance: PositiveVariance
+    """Variance of the intended position per axis, m²."""
+    velocity_variance: PositiveVariance
+    """Variance of the intended velocity per axis, (m/s)²."""
+
+
+class IngestRequest(WireModel):
+    """Acknowledged write of observations and intentions; each item names its obstacle."""
+
+    observations: list[Observation] = Field(default_factory=list, max_length=MAX_INGEST_ITEMS)
+    """Observations to add, in any obstacle order; times per obstacle must increase."""
+    intentions: list[Intention] = Field(default_factory=list, max_length=MAX_INGEST_ITEMS)
+    """Intentions to set (each replaces its obstacle's previous intention)."""
+
+
+class Rejection(WireModel):
+    """Why one item of an ``IngestRequest`` was not accepted."""
+
+    index: int
+    """Position of the item in its list."""
+    item: Literal["observations", "intentions"] = "observations"
+    """Which list ``index`` refers to."""
+    code: str
+    """Error code (see ``Error``)."""
+    message: str
+    """Human-readable reason, naming the field."""
+
+
+class IngestReply(WireModel):
+    """Outcome of an ``IngestRequest``: accepted items are stored, rejected ones are not."""
+
+    accepted: int
+    """Number of items stored."""
+    rejected: list[Rejection] = Field(default_factory=list)
+    """Items not stored, with their reasons."""
+
+
+# --- tubes --------------------------------------------------------------------
+
+
+class Tube(WireModel):
+    """The predicted tube of one obstacle as exact piecewise polynomials.
+
+    Polynomials use ``scipy.interpolate.PPoly``'s layout: ``c[j][i]``
+    multiplies ``(t - breakpoints[i]) ** (k - j)`` on piece ``i``; ``k = 3``
+    for means (4 rows) and ``k = 6`` for variances (7 rows).
+    """
+
+    obstacle: ObstacleId
+    """Obstacle id."""
+    version: int
+    """Increases with every accepted update of this obstacle."""
+    as_of: float
+    """Time of the newest observation ``t_b``, absolute seconds."""
+    window: int
+    """Number of observations the tube conditions on."""
+    intention_time: float | None = None
+    """Time ``t_I`` of the intention used, or null when none is."""
+    kappa: float
+    """Band half-width in standard deviations (the tube is ``μ ± κσ``)."""
+    breakpoints: list[float]
+    """Piece boundaries, m + 1 increasing absolute times; the first is ``t_a``."""
+    mean_x: list[list[float]]
+    """Mean of x, 4 × m coefficients, m."""
+    mean_y: list[list[float]]
+    """Mean of y, 4 × m coefficients, m."""
+    var_x: list[list[float]]
+    """Variance of x, 7 × m coefficients, m²."""
+    var_y: list[list[float]]
+    """Variance of y, 7 × m coefficients, m²."""
+
+    @model_validator(mode="after")
+    def _shapes(self) -> Tube:
+        m = len(self.breakpoints) - 1
+        if m < 1:
+            raise ValueError("expected at least 2 breakpoints")
+        _check_increasing(self.breakpoints, "breakpoints")
+        for name, rows in (("mean_x", 4), ("mean_y", 4), ("var_x", 7), ("var_y", 7)):
+            c = getattr(self, name)
+            if len(c) != rows or any(len(r) != m for r in c):
+                raise ValueError(f"expected {name} of shape ({rows}, {m})")
+        return self
+
+
+# --- trajectories -------------------------------------------------------------
+
+
+def _check_increasing(values: list[float], name: str) -> None:
+    for i in range(1, len(values)):
+        if not values[i] > values[i - 1]:
+            raise ValueError(
+                f"expected strictly increasing {name}, got {values[i - 1]!r} then {values[i]!r} "
+                f"at index {i}"
+            )
+
+
+class PPolyTrajectory(WireModel):
+    """A trajectory as piecewise polynomials in ``PPoly`` layout (degree ≤ 7)."""
+
+    kind: Literal["ppoly"] = "ppoly"
+    """Discriminator."""
+    name: str | None = Field(default=None, max_length=128)
+    """Label echoed in the result; the index is used when omitted."""
+    breakpoints: list[float] = Field(min_length=2, max_length=MAX_PIECES + 1)
+    """m + 1 increasing absolute times."""
+    x: list[list[float]] = Field(min_length=1, max_length=MAX_DEGREE + 1)
+    """x coefficients, (k + 1) × m, highest power first, m."""
+    y: list[list[float]] = Field(min_length=1, max_length=MAX_DEGREE + 1)
+    """y coefficients, (k + 1) × m, highest power first, m."""
+
+    @model_validator(mode="after")
+    def _shapes(self) -> PPolyTrajectory:
+        _check_increasing(self.breakpoints, "breakpoints")
+        m = len(self.breakpoints) - 1
+        for axis in ("x", "y"):
+            c = getattr(self, axis)
+            bad = [j for j, row in enumerate(c) if len(row) != m]
+            if bad:
+                raise ValueError(
+                    f"expected every row of {axis} to have {m} coefficients (one per piece), "
+                    f"row {bad[0]} has {len(c[bad[0]])}"
+                )
+        return self
+
+
+class BernsteinTrajectory(WireModel):
+    """A Bézier curve on ``[t0, t1]``: ``ψ(t) = Σ_i P_i b_{i,n}((t − t0)/(t1 − t0))``."""
+
+    kind: Literal["bernstein"] = "bernstein"
+    """Discriminator."""
+    name: str | None = Field(default=None, max_length=128)
+    """Label echoed in the result; the index is used when omitted."""
+    t0: float
+    """Start time, absolute seconds."""
+    t1: float
+    """End time, absolute seconds; after ``t0``."""
+    control_points: list[Point] = Field(min_length=1, max_length=MAX_DEGREE + 1)
+    """n + 1 control points ``[x, y]`` (degree n ≤ 7), m."""
+
+    @model_validator(mode="after")
+    def _span(self) -> BernsteinTrajectory:
+        if not self.t1 > self.t0:
+            raise ValueError(f"expected t1 > t0, got t0={self.t0!r}, t1={self.t1!r}")
+        return self
+
+
+class WaypointsTrajectory(WireModel):
+    """Timed waypoints: linear between them, or cubic Hermite when velocities are given."""
+
+    kind: Literal["waypoints"] = "waypoints"
+    """Discriminator."""
+    name: str | None = Field(default=None, max_length=128)
+    """Label echoed in the result; the index is used when omitted."""
+    t: list[float] = Field(min_length=2, max_length=MAX_PIECES + 1)
+    """Increasing absolute times."""
+    position: list[Point] = Field(min_length=2, max_length=MAX_PIECES + 1)
+    """Position ``[x, y]`` at each time, m."""
+    velocity: list[Point] | None = Field(default=None, max_length=MAX_PIECES + 1)
+    """Velocity ``[vx, vy]`` at each time, m/s; makes the path cubic Hermite."""
+
+    @model_validator(mode="after")
+    def _shapes(self) -> WaypointsTrajectory:
+        _check_increasing(self.t, "t")
+        if len(self.position) != len(self.t):
+            raise ValueError(
+                f"expected one position per time ({len(self.t)}), got {len(self.position)}"
+            )
+        if self.velocity is not None and len(self.velocity) != len(self.t):
+            raise ValueError(
+                f"expected one velocity per time ({len(self.t)}), got {len(self.velocity)}"
+            )
+        return self
+
+
+Trajectory = Annotated[
+    PPolyTrajectory | BernsteinTrajectory | WaypointsTrajectory,
+    Field(discriminator="kind"),
+]
+"""An agent's planned trajectory; ``kind`` selects the representation."""
+
+
+# --- checks -------------------------------------------------------------------
+
+
+class CheckRequest(WireModel):
+    """Ask whether candidate trajectories come within ``safety_distance`` of the tubes."""
+
+    trajectories: list[Trajectory] = Field(min_length=1, max_length=MAX_TRAJECTORIES)
+    """Candidate trajectories (1–64)."""
+    safety_distance: PositiveFloat
+    """Safety distance Δ, m; a distance to the tube ≤ Δ is a collision."""
+    kappa: PositiveFloat | None = None
+    """Tube half-width in standard deviations; default 2 (the paper's 2σ)."""
+    confidence: float | None = Field(default=None, gt=0.0, lt=1.0)
+    """Instead of ``kappa``: probability that the joint box holds the obstacle,
+    ``κ = Φ⁻¹((1 + √p)/2)``."""
+    obstacles: list[ObstacleId] | None = Field(default=None, max_length=MAX_OBSTACLES_PER_CHECK)
+    """Obstacles to check against; all tracked ones when omitted. Unknown ids are errors."""
+    horizon: Interval | None = None
+    """Only check ``[t0, t1]`` (absolute seconds)."""
+    include_tubes: bool = False
+    """Also return the tubes used."""
+
+    @model_validator(mode="after")
+    def _consistent(self) -> CheckRequest:
+        if self.kappa is not None and self.confidence is not None:
+            raise ValueError("expected kappa or confidence, not both")
+        if self.horizon is not None and not self.horizon[1] > self.horizon[0]:
+            raise ValueError(f"expected horizon [t0, t1] with t1 > t0, got {list(self.horizon)}")
+        return self
+
+
+class AxisIntervals(WireModel):
+    """Per-axis collision sets ``T_x^C`` and ``T_y^C``."""
+
+    x: list[Interval]
+    """Times when ``d_x ≤ Δ``."""
+    y: list[Interval]
+    """Times when ``d_y ≤ Δ``."""
+
+
+class ObstacleResult(WireModel):
+    """One candidate against one obstacle."""
+
+    obstacle: ObstacleId
+    """Obstacle id."""
+    version: int
+    """Version of the obstacle's data the answer used."""
+    as_of: float | None = None
+    """Newest observation time ``t_b`` of that data, absolute seconds."""
+    kappa: float | None = None
+    """κ used for the tube."""
+    collision: bool
+    """True when ``intervals`` is not empty."""
+    intervals: list[Interval]
+    """Exact Euclidean collision set ``{t : d(t) ≤ Δ}``."""
+    box_intervals: list[Interval]
+    """The paper's decision rule ``T_x^C ∩ T_y^C`` (a superset of ``intervals``)."""
+    axis_intervals: AxisIntervals
+    """Per-axis sets."""
+    min_distance: float
+    """Minimum of ``d(t)`` over the checked span, m."""
+    min_distance_time: float
+    """Where that minimum is reached, absolute seconds."""
+    span: Interval | None = None
+    """The checked span: trajectory domain ∩ ``[t_b, ∞)`` ∩ horizon."""
+
+
+class TrajectoryResult(WireModel):
+    """One candidate against every obstacle checked."""
+
+    trajectory: str | int
+    """The candidate's name, or its index when it has none."""
+    safe: bool
+    """True when no obstacle collides."""
+    first_collision: float | None = None
+    """Earliest start of any collision interval, or null."""
+    min_distance: float | None = None
+    """Smallest ``min_distance`` over the obstacles (null with no obstacles), m."""
+    min_distance_time: float | None = None
+    """Where that minimum is reached."""
+    obstacles: list[ObstacleResult]
+    """Per-obstacle details."""
+
+
+class CheckResult(WireModel):
+    """Answer to a ``CheckRequest``."""
+
+    results: list[TrajectoryResult]
+    """One per candidate, in request order."""
+    tubes: list[Tube] | None = None
+    """The tubes used, when ``include_tubes`` was set."""
+
+
+# --- service ------------------------------------------------------------------
+
+
+class Status(WireModel):
+    """Health and counters of one service replica."""
+
+    service: str = "tubecast"
+    """Service name."""
+    version: str
+    """Package version of the replica."""
+    replica: str
+    """Zenoh id of the replica."""
+    obstacles: int
+    """Obstacles tracked now."""
+    uptime_s: float
+    """Seconds since start."""
+    synced: bool = True
+    """False while the replica is still recovering state at start-up."""
+    counters: dict[str, int] = Field(default_factory=dict)
+    """Monotonic counters (observations accepted/rejected, checks, errors by code, evictions)."""
+    latency_ms: dict[str, float] = Field(default_factory=dict)
+    """Check latency percentiles (p50, p95, p99, max), ms."""
+
+
+class Error(WireModel):
+    """Payload of every ``reply_err``."""
+
+    code: str
+    """One of ``invalid_request``, ``unknown_obstacle``, ``insufficient_data``, ``too_large``,
+    ``unsupported_version``, ``overloaded``, ``internal``."""
+    message: str
+    """Human-readable reason."""
+    details: dict[str, Any] | None = None
+    """Machine-readable context (for example the offending field)."""
+
+
+MESSAGES: Final[tuple[type[WireModel], ...]] = (
+    Observation,
+    Intention,
+    IngestRequest,
+    IngestReply,
+    Tube,
+    PPolyTrajectory,
+    BernsteinTrajectory,
+    WaypointsTrajectory,
+    CheckRequest,
+    CheckResult,
+    TrajectoryResult,
+    ObstacleResult,
+    Status,
+    Error,
+)
+"""Every top-level message, in the order ``tubecast schema`` writes them."""

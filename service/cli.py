@@ -1,0 +1,110 @@
+"""``tubecast`` command line (SPEC §6). Heavy imports happen inside each command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from importlib import util
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _need_service_extra(command: str) -> None:
+    if util.find_spec("scipy") is None:
+        sys.exit(
+            f"tubecast {command}: needs the service extra; install it with "
+            "pip install 'tubecast[service]'"
+        )
+
+
+def _not_yet(command: str, issue: str) -> Handler:
+    def run(args: argparse.Namespace) -> int:
+        print(f"tubecast {command}: not implemented yet (tracked in {issue})", file=sys.stderr)
+        return 2
+
+    return run
+
+
+def _schema(args: argparse.Namespace) -> int:
+    from tubecast.schemas.jsonschema import write_schemas
+
+    written = write_schemas(args.out)
+    for path in written:
+        print(path)
+    return 0
+
+
+def _add_network(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (repeatable)",
+    )
+    p.add_argument(
+        "--mode", choices=("peer", "client", "router"), default=None, help="zenoh session mode"
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="zenoh JSON5 config file (TLS, ACL, ... pass through)",
+    )
+    p.add_argument("--namespace", default=None, help="key-expression namespace (default tubecast)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tubecast",
+        description="Intent-aware GP trajectory tubes and exact collision checks over zenoh.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("serve", help="run the prediction service")
+    _add_network(p)
+    p.set_defaults(run=_not_yet("serve", "issue 6"), needs_service=True)
+
+    p = sub.add_parser("demo", help="the paper's two scenarios end to end, with figures")
+    p.add_argument("scenario", nargs="?", default="all", choices=("merging", "crossing", "all"))
+    p.add_argument("--out", default="tubecast-demo", help="folder for the figures")
+    p.add_argument("--json", action="store_true", help="print CheckResults as JSON")
+    p.add_argument("--no-plot", action="store_true", help="skip the figures")
+    p.set_defaults(run=_not_yet("demo", "issue 7"), needs_service=True)
+
+    p = sub.add_parser("check", help="send a CheckRequest (JSON file or -) and print the result")
+    p.add_argument("file", help="JSON file holding a CheckRequest, or - for stdin")
+    _add_network(p)
+    p.set_defaults(run=_not_yet("check", "issue 6"), needs_service=False)
+
+    p = sub.add_parser("status", help="ask running services for their Status")
+    _add_network(p)
+    p.set_defaults(run=_not_yet("status", "issue 6"), needs_service=False)
+
+    p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
+    _add_network(p)
+    p.set_defaults(run=_not_yet("loadtest", "issue 8"), needs_service=True)
+
+    p = sub.add_parser("schema", help="write the JSON Schema of every message")
+    p.add_argument("--out", default=None, help="folder to write into (default: print to stdout)")
+    p.set_defaults(run=_schema, needs_service=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.needs_service:
+        _need_service_extra(args.command)
+    return int(args.run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

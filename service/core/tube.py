@@ -1,0 +1,266 @@
+"""The exact tube: posterior mean (cubic) and variance (sextic) as piecewise polynomials.
+
+Between consecutive data times ``u_k < u_{k+1}`` (``h = u_{k+1} − u_k``,
+local ``x = u − u_k``) the integrated Wiener process bridged by the smoothed
+states ``z_k, z_{k+1}`` gives, exactly (Lemmas 1–3 and Theorem 1 of the paper):
+
+    μ(x)  = θ_f · g(x)ᵀ m₄
+    σ²(x) = θ_f² · ( x³(h − x)³ / (3h³) + g(x)ᵀ S₄ g(x) )
+
+with ``g = (h00, h10, h01, h11)`` the cubic Hermite basis, ``m₄`` and ``S₄`` the
+joint posterior mean and covariance of ``(z_k, z_{k+1})``. After the last data
+time the state is extrapolated: ``μ`` linear and ``σ²`` cubic. Both terms of
+``σ²`` are non-negative, so variances cannot go negative beyond rounding.
+Coefficients come straight from this algebra; nothing is fitted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .hyper import AxisHyper, Hyper
+from .smoother import smooth_axis
+
+if TYPE_CHECKING:
+    from tubecast.schemas import Tube
+
+# M (4×4 over powers) → ascending coefficients of Σ_{i+j=p} M_ij, p = 0..6.
+_ANTIDIAG = np.zeros((16, 7))
+for _i in range(4):
+    for _j in range(4):
+        _ANTIDIAG[4 * _i + _j, _i + _j] = 1.0
+
+
+@dataclass(frozen=True)
+class AxisData:
+    """Data of one axis: (n,) local times, positions, velocities and noise variances."""
+
+    s: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    rp: np.ndarray
+    rv: np.ndarray
+
+
+def axis_pieces(data: AxisData, hyper: AxisHyper) -> tuple[np.ndarray, np.ndarray]:
+    """Exact polynomial pieces of one axis.
+
+    Returns:
+        ``(mean, var)`` in PPoly layout on the knots ``data.s``: mean (4, n),
+        var (7, n). Column ``i < n − 1`` is the bridge on ``[s_i, s_{i+1}]``;
+        the last column extrapolates from ``s_{n−1}`` to infinity.
+    """
+    s = data.s
+    n = len(s)
+    u = s + hyper.tau
+    ms, ps, cs = smooth_axis(
+        u.tolist(), data.p.tolist(), data.v.tolist(), data.rp.tolist(), data.rv.tolist(), hyper
+    )
+    tf, tf2 = hyper.theta_f, hyper.theta_f**2
+    mean = np.zeros((n, 4))
+    var = np.zeros((n, 7))
+    if n > 1:
+        h = np.diff(u)
+        ih = 1.0 / h
+        ih2, ih3 = ih * ih, ih * ih * ih
+        basis = np.zeros((n - 1, 4, 4))  # [piece, basis function, power]
+        basis[:, 0, 0] = 1.0
+        basis[:, 0, 2] = -3.0 * ih2
+        basis[:, 0, 3] = 2.0 * ih3
+        basis[:, 1, 1] = 1.0
+        basis[:, 1, 2] = -2.0 * ih
+        basis[:, 1, 3] = ih2
+        basis[:, 2, 2] = 3.0 * ih2
+        basis[:, 2, 3] = -2.0 * ih3
+        basis[:, 3, 2] = -ih
+        basis[:, 3, 3] = ih2
+        m4 = np.concatenate([ms[:-1], ms[1:]], axis=1)
+        s4 = np.empty((n - 1, 4, 4))
+        s4[:, :2, :2] = ps[:-1]
+        s4[:, 2:, 2:] = ps[1:]
+        s4[:, :2, 2:] = cs
+        s4[:, 2:, :2] = np.transpose(cs, (0, 2, 1))
+        mean[:-1, :] = tf * np.einsum("nf,nfp->np", m4, basis)
+        quad = np.einsum("nfp,nfg,ngq->npq", basis, s4, basis).reshape(n - 1, 16)
+        var[:-1, :] = quad @ _ANTIDIAG
+        var[:-1, 3] += 1.0 / 3.0
+        var[:-1, 4] -= ih
+        var[:-1, 5] += ih2
+        var[:-1, 6] -= ih3 / 3.0
+        var[:-1, :] *= tf2
+    q, w = ms[-1]
+    pa, pb, pd = ps[-1, 0, 0], ps[-1, 0, 1], ps[-1, 1, 1]
+    mean[-1, :2] = (tf * q, tf * w)
+    var[-1, :4] = (tf2 * pa, tf2 * 2.0 * pb, tf2 * pd, tf2 / 3.0)
+    return mean[:, ::-1].T.copy(), var[:, ::-1].T.copy()
+
+
+def _horner(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(x)
+    for row in c:
+        out = out * x + row
+    return out
+
+
+@dataclass(frozen=True)
+class TubeModel:
+    """The tube of one obstacle, exact, on absolute knots ``knots`` (the data times).
+
+    ``mean`` is (2, 4, n) and ``var`` (2, 7, n): axis, PPoly row, piece. Piece
+    ``i`` starts at ``knots[i]``; the last extends to infinity. Times are
+    evaluated as local offsets from the knots, so epochs of 1.7e9 s lose
+    nothing but the resolution of the times themselves.
+    """
+
+    knots: np.ndarray
+    mean: np.ndarray
+    var: np.ndarray
+    as_of: float
+    window: int
+    intention_time: float | None = None
+    obstacle: str = ""
+    version: int = 0
+
+    @property
+    def t_a(self) -> float:
+        return float(self.knots[0])
+
+    def _locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=float)
+        if np.any(t < self.knots[0]):
+            raise ValueError(f"expected times ≥ t_a = {self.knots[0]!r}, the oldest observation")
+        i = np.clip(np.searchsorted(self.knots, t, side="right") - 1, 0, len(self.knots) - 1)
+        return i, t - self.knots[i]
+
+    def mean_at(self, t: Any) -> np.ndarray:
+        """Posterior mean, shape ``t.shape + (2,)``, m."""
+        i, x = self._locate(t)
+        return np.stack([_horner(self.mean[a][:, i], x) for a in (0, 1)], axis=-1)
+
+    def var_at(self, t: Any) -> np.ndarray:
+        """Posterior variance, shape ``t.shape + (2,)``, m² (clipped at 0 against rounding)."""
+        i, x = self._locate(t)
+        v = np.stack([_horner(self.var[a][:, i], x) for a in (0, 1)], axis=-1)
+        return np.maximum(v, 0.0)
+
+    def sigma_at(self, t: Any) -> np.ndarray:
+        """Posterior standard deviation, shape ``t.shape + (2,)``, m."""
+        return np.sqrt(self.var_at(t))
+
+    def band_at(self, t: Any, kappa: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper edges ``μ ∓ κσ`` of the tube, each ``t.shape + (2,)``."""
+        mu, sd = self.mean_at(t), self.sigma_at(t)
+        return mu - kappa * sd, mu + kappa * sd
+
+    def pieces_until(self, until: float) -> tuple[np.ndarray, int]:
+        """Breakpoints (m + 1,) ending at ``until`` and the number of pieces m."""
+        if not until > self.as_of:
+            raise ValueError(f"expected until > as_of = {self.as_of!r}, got {until!r}")
+        m = int(np.searchsorted(self.knots, until, side="left"))
+        return np.append(self.knots[:m], until), m
+
+    def to_ppoly(self, until: float) -> dict[str, Any]:
+        """``scipy.interpolate.PPoly`` objects ``mean_x``, ``mean_y``, ``var_x``, ``var_y``."""
+        from scipy.interpolate import PPoly
+
+        bp, m = self.pieces_until(until)
+        return {
+            "mean_x": PPoly(self.mean[0][:, :m], bp),
+            "mean_y": PPoly(self.mean[1][:, :m], bp),
+            "var_x": PPoly(self.var[0][:, :m], bp),
+            "var_y": PPoly(self.var[1][:, :m], bp),
+        }
+
+    def to_wire(self, until: float, kappa: float = 2.0) -> Tube:
+        """The ``Tube`` message on ``[t_a, until]``."""
+        from tubecast.schemas import Tube
+
+        bp, m = self.pieces_until(until)
+        return Tube.model_construct(
+            obstacle=self.obstacle,
+            version=self.version,
+            as_of=self.as_of,
+            window=self.window,
+            intention_time=self.intention_time,
+            kappa=kappa,
+            breakpoints=bp.tolist(),
+            mean_x=self.mean[0][:, :m].tolist(),
+            mean_y=self.mean[1][:, :m].tolist(),
+            var_x=self.var[0][:, :m].tolist(),
+            var_y=self.var[1][:, :m].tolist(),
+        )
+
+
+def build_tube(
+    t: np.ndarray,
+    position: np.ndarray,
+    velocity: np.ndarray,
+    position_variance: np.ndarray,
+    velocity_variance: np.ndarray,
+    hyper: Hyper | None = None,
+    intention: tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
+    *,
+    obstacle: str = "",
+    version: int = 0,
+) -> TubeModel:
+    """Condition the GP on a window (and optional intention) and return its exact tube.
+
+    Args:
+        t: (n,) strictly increasing absolute times, n ≥ 1.
+        position, velocity: (n, 2) observations.
+        position_variance, velocity_variance: (n, 2) noise variances, ≥ 0.
+        hyper: kernel hyperparameters per axis.
+        intention: ``(t_I, position (2,), velocity (2,), pos var (2,), vel var (2,))``
+            with ``t_I > t[-1]``, appended as one more observation.
+    """
+    hyper = hyper or Hyper()
+    t = np.asarray(t, dtype=float)
+    n = len(t)
+    if n < 1:
+        raise ValueError("expected at least one observation, got none")
+    arrays = [
+        np.asarray(a, dtype=float).reshape(n, 2)
+        for a in (position, velocity, position_variance, velocity_variance)
+    ]
+    if not np.all(np.isfinite(t)) or not all(np.all(np.isfinite(a)) for a in arrays):
+        raise ValueError("expected finite times, positions, velocities and variances")
+    if n > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("expected strictly increasing observation times")
+    if np.any(arrays[2] < 0) or np.any(arrays[3] < 0):
+        raise ValueError("expected non-negative measurement variances")
+    knots = t
+    t_i = None
+    if intention is not None:
+        t_i = float(intention[0])
+        if not (math.isfinite(t_i) and t_i > t[-1]):
+            raise ValueError(f"expected an intention time after t_b = {t[-1]!r}, got {t_i!r}")
+        extra = [np.asarray(a, dtype=float).reshape(1, 2) for a in intention[1:]]
+        if (
+            not all(np.all(np.isfinite(a)) for a in extra)
+            or np.any(extra[2] <= 0)
+            or np.any(extra[3] <= 0)
+        ):
+            raise ValueError("expected finite intention values and positive intention variances")
+        knots = np.append(t, t_i)
+        arrays = [np.concatenate([a, e]) for a, e in zip(arrays, extra, strict=True)]
+    s = knots - knots[0]
+    means, varss = [], []
+    for axis, h in enumerate((hyper.x, hyper.y)):
+        data = AxisData(s, *(a[:, axis] for a in arrays))
+        mu, var = axis_pieces(data, h)
+        means.append(mu)
+        varss.append(var)
+    return TubeModel(
+        knots=knots.copy(),
+        mean=np.stack(means),
+        var=np.stack(varss),
+        as_of=float(t[-1]),
+        window=n,
+        intention_time=t_i,
+        obstacle=obstacle,
+        version=version,
+    )

@@ -1,0 +1,66 @@
+"""Shared fixtures: real zenoh sessions on loopback, multicast scouting off."""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+import zenoh
+
+from tubecast.client import zenoh_config
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def endpoint() -> str:
+    """A fresh ``tcp/127.0.0.1:PORT`` endpoint."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def open_session() -> Iterator[Callable[..., zenoh.Session]]:
+    """Factory of zenoh peer sessions that are closed after the test.
+
+    ``open_session(listen=[ep])`` or ``open_session(connect=[ep])``.
+    """
+    sessions: list[zenoh.Session] = []
+
+    def opener(**kwargs: object) -> zenoh.Session:
+        session = zenoh.open(zenoh_config(mode="peer", **kwargs))  # type: ignore[arg-type]
+        sessions.append(session)
+        return session
+
+    yield opener
+    for s in reversed(sessions):
+        s.close()
+
+
+@pytest.fixture
+def session_pair(
+    endpoint: str, open_session: Callable[..., zenoh.Session]
+) -> tuple[zenoh.Session, zenoh.Session]:
+    """Two connected peers: the first listens on ``endpoint``, the second connects to it."""
+    a = open_session(listen=[endpoint])
+    b = open_session(connect=[endpoint])
+    wait_for(lambda: any(True for _ in b.info.peers_zid()), what="peers to connect")
+    return a, b
+
+
+def wait_for(
+    predicate: Callable[[], bool], *, timeout: float = 10.0, what: str = "condition"
+) -> None:
+    """Poll ``predicate`` until it holds, failing the test after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

@@ -1,0 +1,86 @@
+"""The real wheel installs only the ``tubecast`` namespace (SPEC §1)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def build_wheel(out: Path) -> Path:
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(out),
+            str(ROOT),
+        ],
+        check=True,
+    )
+    (wheel,) = out.glob("tubecast-*.whl")
+    return wheel
+
+
+def test_wheel_holds_only_the_namespace(tmp_path: Path) -> None:
+    wheel = build_wheel(tmp_path / "dist")
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names}
+    assert {t for t in tops if not t.endswith(".dist-info")} == {"tubecast"}
+    assert "tubecast/__init__.py" not in names  # PEP 420 namespace
+    for pkg in ("schemas", "client", "service"):
+        assert f"tubecast/{pkg}/__init__.py" in names
+        assert f"tubecast/{pkg}/py.typed" in names
+    assert "tubecast/schemas/json/CheckRequest.schema.json" in names
+    entry_points = next(n for n in names if n.endswith("entry_points.txt"))
+    assert (
+        "tubecast = tubecast.service.cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
+    )
+
+
+def test_installed_wheel_imports_namespaced_names_only(tmp_path: Path) -> None:
+    wheel = build_wheel(tmp_path / "dist")
+    target = tmp_path / "site"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--no-deps",
+            "-q",
+            "--target",
+            str(target),
+            str(wheel),
+        ],
+        check=True,
+    )
+    probe = (
+        "import importlib, sys\n"
+        "import tubecast.client, tubecast.schemas, tubecast.service\n"
+        f"assert tubecast.client.__file__.startswith({str(target)!r}), tubecast.client.__file__\n"
+        "for bare in ('client', 'schemas', 'service'):\n"
+        "    try:\n"
+        "        importlib.import_module(bare)\n"
+        "    except ModuleNotFoundError:\n"
+        "        continue\n"
+        "    sys.exit(f'bare import {bare} worked')\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-P", "-c", probe],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "ok"
