@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import zenoh
 
+from tests.conftest import wait_for
+
 
 def test_query_crosses_loopback(session_pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = session_pair
@@ -14,6 +16,15 @@ def test_query_crosses_loopback(session_pair: tuple[zenoh.Session, zenoh.Session
                 query.key_expr, b"pong:" + (query.payload.to_bytes() if query.payload else b"")
             )
 
+    got: list[bytes] = []
+
+    def answered() -> bool:
+        replies = b.get("fixture/ping", payload=b"hi", timeout=2.0)
+        got[:] = [r.ok.payload.to_bytes() for r in replies if r.ok]
+        return bool(got)
+
+    # The declaration takes a moment to reach the other peer: an empty reply list
+    # until then is exactly the "retryable" case clients must handle.
     with a.declare_queryable("fixture/ping", handler):
-        replies = list(b.get("fixture/ping", payload=b"hi", timeout=5.0))
-    assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"pong:hi"]
+        wait_for(answered, what="the queryable to be reachable")
+    assert got == [b"pong:hi"]
