@@ -1,0 +1,93 @@
+"""Independent references for the numerics: equation (1) of the paper, evaluated densely.
+
+Written from SPEC §2 alone (the kernel blocks and the joint position/velocity
+posterior), sharing no code with ``tubecast.service``.
+"""
+
+from __future__ import annotations
+
+import mpmath
+import numpy as np
+
+
+def _blocks(u: np.ndarray, w: np.ndarray, tf: float, tv: float):
+    uu, ww = np.meshgrid(u, w, indexing="ij")
+    m = np.minimum(uu, ww)
+    kff = tf**2 * (m**3 / 3 + np.abs(uu - ww) * m**2 / 2)
+    kfg = tf * tv * np.where(uu < ww, uu**2 / 2, uu * ww - ww**2 / 2)  # cov(f(u), f'(w))
+    kgf = tf * tv * np.where(ww < uu, ww**2 / 2, uu * ww - uu**2 / 2)  # cov(f'(u), f(w))
+    kgg = tv**2 * m
+    return kff, kfg, kgf, kgg
+
+
+def dense_posterior(s, p, v, rp, rv, query, tf=10.0, tv=30.0, tau=11.0, refine=3):
+    """Posterior mean and variance of position at local times ``query`` (one axis).
+
+    ``s`` are local data times (observations and intention), ``p, v`` the data,
+    ``rp, rv`` their noise variances. The Gram matrix and residuals are formed
+    in extended precision (``np.longdouble``) and the double Cholesky solves
+    are refined ``refine`` times, so the reference stays accurate where the
+    windows are long and the plain double evaluation of equation (1) is not.
+    """
+    ld = np.longdouble
+    s, query = np.asarray(s, ld), np.asarray(query, ld)
+    tf, tv = ld(tf), ld(tv)
+    u, uq = s + ld(tau), query + ld(tau)
+    kff, kfg, kgf, kgg = _blocks(u, u, tf, tv)
+    k = np.block([[kff, kfg], [kgf, kgg]]) + np.diag(np.concatenate([rp, rv]).astype(ld))
+    qff, qfg, _, _ = _blocks(uq, u, tf, tv)
+    ks = np.hstack([qff, qfg])  # (q, 2n)
+    y = np.concatenate([p, v]).astype(ld)
+    chol = np.linalg.cholesky(k.astype(float))
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        x = np.linalg.solve(chol.T, np.linalg.solve(chol, rhs.astype(float))).astype(ld)
+        for _ in range(refine):
+            r = rhs - k @ x
+            x = x + np.linalg.solve(chol.T, np.linalg.solve(chol, r.astype(float)))
+        return x
+
+    alpha = solve(y)
+    kinv_ks = solve(ks.T)
+    mean = ks @ alpha
+    var = tf**2 * uq**3 / 3 - np.einsum("qi,iq->q", ks, kinv_ks)
+    return mean.astype(float), var.astype(float)
+
+
+def mp_posterior(s, p, v, rp, rv, query, tf=10.0, tv=30.0, tau=11.0, dps=50):
+    """The same in ``mpmath`` at ``dps`` digits: the high-precision reference."""
+    with mpmath.workdps(dps):
+        f = mpmath.mpf
+        u = [f(x) + f(tau) for x in s]
+        n = len(u)
+        tf, tv = f(tf), f(tv)
+
+        def kff(a, b):
+            m = min(a, b)
+            return tf**2 * (m**3 / 3 + abs(a - b) * m**2 / 2)
+
+        def kfg(a, b):
+            return tf * tv * (a**2 / 2 if a < b else a * b - b**2 / 2)
+
+        def kgg(a, b):
+            return tv**2 * min(a, b)
+
+        k = mpmath.matrix(2 * n, 2 * n)
+        for i in range(n):
+            for j in range(n):
+                k[i, j] = kff(u[i], u[j])
+                k[i, n + j] = kfg(u[i], u[j])
+                k[n + i, j] = kfg(u[j], u[i])
+                k[n + i, n + j] = kgg(u[i], u[j])
+            k[i, i] += f(rp[i])
+            k[n + i, n + i] += f(rv[i])
+        y = mpmath.matrix([f(x) for x in p] + [f(x) for x in v])
+        alpha = mpmath.lu_solve(k, y)
+        means, varss = [], []
+        for q in query:
+            uq = f(q) + f(tau)
+            ks = mpmath.matrix([kff(uq, x) for x in u] + [kfg(uq, x) for x in u])
+            means.append(float(sum(ks[i] * alpha[i] for i in range(2 * n))))
+            kinv = mpmath.lu_solve(k, ks)
+            varss.append(float(tf**2 * uq**3 / 3 - sum(ks[i] * kinv[i] for i in range(2 * n))))
+        return np.array(means), np.array(varss)
