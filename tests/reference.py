@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import mpmath
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 
 def _blocks(u: np.ndarray, w: np.ndarray, tf: float, tv: float):
@@ -91,3 +92,97 @@ def mp_posterior(s, p, v, rp, rv, query, tf=10.0, tv=30.0, tau=11.0, dps=50):
             kinv = mpmath.lu_solve(k, ks)
             varss.append(float(tf**2 * uq**3 / 3 - sum(ks[i] * kinv[i] for i in range(2 * n))))
         return np.array(means), np.array(varss)
+
+
+class DenseWorld:
+    """The test's own evaluation of the tube (equation (1), double precision) and distances.
+
+    ``data`` is a window ``(t, pos, vel, pvar, vvar, intent)`` as the engine takes it;
+    ``path`` maps absolute times (q,) to positions (q, 2), computed independently.
+    """
+
+    def __init__(self, data, path, hyper=(10.0, 30.0, 11.0)):
+        t, pos, vel, pvar, vvar, intent = data
+        times = t if intent is None else np.append(t, intent[0])
+        self.t_a = float(times[0])
+        self.s = times - times[0]
+        self.cols = []
+        for axis in (0, 1):
+            cols = [a[:, axis] for a in (pos, vel, pvar, vvar)]
+            if intent is not None:
+                cols = [np.append(c, intent[1 + i][axis]) for i, c in enumerate(cols)]
+            self.cols.append(cols)
+        self.path = path
+        self.hyper = hyper
+
+    def axis_distances(self, q: np.ndarray, kappa: float) -> np.ndarray:
+        """(q, 2) per-axis distances d_x, d_y at absolute times."""
+        local = q - self.t_a
+        out = np.empty((len(q), 2))
+        psi = self.path(q)
+        for axis in (0, 1):
+            p, v, rp, rv = self.cols[axis]
+            mu, var = dense_posterior(self.s, p, v, rp, rv, local, *self.hyper, refine=0)
+            out[:, axis] = np.maximum(
+                0.0, np.abs(psi[:, axis] - mu) - kappa * np.sqrt(np.maximum(var, 0.0))
+            )
+        return out
+
+    def sets(self, lo: float, hi: float, delta: float, kappa: float, samples: int = 100_001):
+        """Brute force: intervals of d_x ≤ Δ, d_y ≤ Δ and d ≤ Δ, plus min d, on [lo, hi].
+
+        Sampled at ``samples`` points, each boundary refined by bisection to 1e-11 s.
+        """
+        q = np.linspace(lo, hi, samples)
+        dd = self.axis_distances(q, kappa)
+        fns = {
+            "x": lambda z: self.axis_distances(z, kappa)[:, 0],
+            "y": lambda z: self.axis_distances(z, kappa)[:, 1],
+            "d": lambda z: np.hypot(*self.axis_distances(z, kappa).T),
+        }
+        vals = {"x": dd[:, 0], "y": dd[:, 1], "d": np.hypot(dd[:, 0], dd[:, 1])}
+        out = {}
+        for key, val in vals.items():
+            inside = val <= delta
+            out[key] = _runs(q, inside, lambda z, f=fns[key]: f(np.atleast_1d(z))[0] <= delta)
+        i = int(np.argmin(vals["d"]))
+        a, b = q[max(i - 1, 0)], q[min(i + 1, len(q) - 1)]
+        best = minimize_scalar(
+            lambda z: float(fns["d"](np.atleast_1d(z))[0]),
+            bounds=(a, b),
+            method="bounded",
+            options={"xatol": 1e-12},
+        )
+        out["min"] = min((float(vals["d"][i]), float(q[i])), (float(best.fun), float(best.x)))
+        return out
+
+
+def _runs(q, inside, pred):
+    runs = []
+    n = len(q)
+    i = 0
+    while i < n:
+        if not inside[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and inside[j + 1]:
+            j += 1
+        a = q[i] if i == 0 else _bisect(q[i - 1], q[i], pred, want_left=False)
+        b = q[j] if j == n - 1 else _bisect(q[j], q[j + 1], pred, want_left=True)
+        runs.append((a, b))
+        i = j + 1
+    return runs
+
+
+def _bisect(a, b, pred, want_left):
+    """Boundary between ``a`` and ``b``; ``want_left``: pred(a) true, pred(b) false."""
+    for _ in range(60):
+        if b - a < 1e-11:
+            break
+        m = 0.5 * (a + b)
+        if pred(m) == want_left:
+            a = m
+        else:
+            b = m
+    return a if want_left else b

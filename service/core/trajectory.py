@@ -1,0 +1,121 @@
+"""Agent trajectories as piecewise polynomials (PPoly layout, degree ≤ 7)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import comb
+from typing import Any
+
+import numpy as np
+
+from .poly import DEG
+
+
+@dataclass(frozen=True)
+class Path:
+    """A planar trajectory: ``coef`` (2, k + 1, m) in PPoly layout on ``breakpoints`` (m + 1,)."""
+
+    breakpoints: np.ndarray
+    coef: np.ndarray
+    name: str | int = 0
+
+    def __post_init__(self) -> None:
+        bp, c = self.breakpoints, self.coef
+        if bp.ndim != 1 or len(bp) < 2:
+            raise ValueError(f"expected at least 2 breakpoints, got {len(bp)}")
+        if not np.all(np.isfinite(bp)) or not np.all(np.isfinite(c)):
+            raise ValueError("expected finite breakpoints and coefficients")
+        if not np.all(np.diff(bp) > 0):
+            raise ValueError("expected strictly increasing breakpoints")
+        if c.ndim != 3 or c.shape[0] != 2 or c.shape[2] != len(bp) - 1:
+            raise ValueError(
+                f"expected coefficients of shape (2, k + 1, {len(bp) - 1}), got {c.shape}"
+            )
+        if c.shape[1] > DEG + 1:
+            raise ValueError(f"expected degree ≤ {DEG}, got {c.shape[1] - 1}")
+
+    @property
+    def t0(self) -> float:
+        return float(self.breakpoints[0])
+
+    @property
+    def t1(self) -> float:
+        return float(self.breakpoints[-1])
+
+    def at(self, t: Any) -> np.ndarray:
+        """Positions at times ``t`` (clipped to the domain), shape ``t.shape + (2,)``."""
+        t = np.asarray(t, dtype=float)
+        i = np.clip(
+            np.searchsorted(self.breakpoints, t, side="right") - 1, 0, len(self.breakpoints) - 2
+        )
+        x = t - self.breakpoints[i]
+        out = np.zeros((*t.shape, 2))
+        for axis in (0, 1):
+            acc = np.zeros_like(x)
+            for row in self.coef[axis]:
+                acc = acc * x + row[i]
+            out[..., axis] = acc
+        return out
+
+
+def from_ppoly(breakpoints: Any, x: Any, y: Any, name: str | int = 0) -> Path:
+    """From PPoly-layout coefficient arrays (k + 1, m) per axis; degrees may differ."""
+    cx, cy = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    k1 = max(cx.shape[0], cy.shape[0])
+    pad = lambda c: np.vstack([np.zeros((k1 - c.shape[0], c.shape[1])), c])  # noqa: E731
+    return Path(np.asarray(breakpoints, dtype=float), np.stack([pad(cx), pad(cy)]), name)
+
+
+def from_bernstein(t0: float, t1: float, control_points: Any, name: str | int = 0) -> Path:
+    """From Bézier control points (n + 1, 2) on ``[t0, t1]`` (BeBOT's convention)."""
+    p = np.asarray(control_points, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2 or not 1 <= len(p) <= DEG + 1:
+        raise ValueError(
+            f"expected 1 to {DEG + 1} control points of shape (n + 1, 2), got {p.shape}"
+        )
+    if not t1 > t0:
+        raise ValueError(f"expected t1 > t0, got t0={t0!r}, t1={t1!r}")
+    n = len(p) - 1
+    width = t1 - t0
+    # b_{i,n}(w) = C(n,i) w^i (1-w)^(n-i) = Σ_k C(n,i) C(n-i,k-i) (-1)^(k-i) w^k
+    asc = np.zeros((n + 1, 2))
+    for i in range(n + 1):
+        for k in range(i, n + 1):
+            asc[k] += comb(n, i) * comb(n - i, k - i) * (-1) ** (k - i) * p[i]
+    asc /= (width ** np.arange(n + 1))[:, None]  # w = (t − t0)/width
+    coef = asc[::-1].T[:, :, None]  # (2, n + 1, 1)
+    return Path(np.array([t0, t1], dtype=float), coef, name)
+
+
+def from_waypoints(t: Any, position: Any, velocity: Any | None = None, name: str | int = 0) -> Path:
+    """Linear between waypoints, or cubic Hermite when velocities are given."""
+    t = np.asarray(t, dtype=float)
+    p = np.asarray(position, dtype=float)
+    if p.shape != (len(t), 2):
+        raise ValueError(f"expected positions of shape ({len(t)}, 2), got {p.shape}")
+    if t.ndim != 1 or len(t) < 2 or not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
+        raise ValueError("expected at least 2 finite, strictly increasing waypoint times")
+    h = np.diff(t)
+    if velocity is None:
+        coef = np.stack([np.diff(p, axis=0).T / h, p[:-1].T], axis=1)  # (2, 2, m)
+        return Path(t, coef, name)
+    v = np.asarray(velocity, dtype=float)
+    if v.shape != (len(t), 2):
+        raise ValueError(f"expected velocities of shape ({len(t)}, 2), got {v.shape}")
+    p0, p1, v0, v1 = p[:-1].T, p[1:].T, v[:-1].T, v[1:].T
+    dp = p1 - p0
+    c3 = (v0 + v1) / h**2 - 2 * dp / h**3
+    c2 = 3 * dp / h**2 - (2 * v0 + v1) / h
+    return Path(t, np.stack([c3, c2, v0, p0], axis=1), name)
+
+
+def from_model(model: Any, index: int) -> Path:
+    """From a ``tubecast.schemas`` trajectory model; the name defaults to the index."""
+    name = model.name if model.name is not None else index
+    if model.kind == "ppoly":
+        return from_ppoly(model.breakpoints, model.x, model.y, name)
+    if model.kind == "bernstein":
+        return from_bernstein(model.t0, model.t1, model.control_points, name)
+    if model.kind == "waypoints":
+        return from_waypoints(model.t, model.position, model.velocity, name)
+    raise ValueError(f"expected kind ppoly, bernstein or waypoints, got {model.kind!r}")

@@ -1,0 +1,275 @@
+"""The collision engine against brute force on an independent dense oracle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.interpolate import PPoly
+from scipy.special import comb
+
+from tests.reference import DenseWorld
+from tubecast.service.core.collision import check_pairs
+from tubecast.service.core.trajectory import from_bernstein, from_ppoly, from_waypoints
+from tubecast.service.core.tube import build_tube
+
+ENDPOINT_TOL = 1e-6  # s, SPEC §3
+
+
+def window(rng: np.random.Generator, intention: bool):
+    n = int(rng.integers(2, 12))
+    t = np.sort(rng.uniform(0.0, 1.0, n))
+    t = t[np.r_[True, np.diff(t) > 1e-3]]
+    v0 = rng.normal(0, 6, 2)
+    pos = t[:, None] * v0 + rng.normal(0, 0.3, (len(t), 2))
+    vel = np.tile(v0 * 10 / 30, (len(t), 1)) + rng.normal(0, 0.3, (len(t), 2))
+    pvar = rng.uniform(0.01, 1.0, (len(t), 2))
+    vvar = rng.uniform(0.01, 1.0, (len(t), 2))
+    intent = None
+    if intention:
+        intent = (
+            t[-1] + rng.uniform(0.5, 3.0),
+            v0 * 3 + rng.normal(0, 2, 2),
+            v0 + rng.normal(0, 1, 2),
+            rng.uniform(0.1, 4, 2),
+            rng.uniform(0.1, 4, 2),
+        )
+    return t, pos, vel, pvar, vvar, intent
+
+
+def bernstein_eval(t0, t1, cp, q):
+    cp = np.asarray(cp)
+    n = len(cp) - 1
+    w = (q - t0) / (t1 - t0)
+    basis = np.stack([comb(n, i) * w**i * (1 - w) ** (n - i) for i in range(n + 1)], axis=1)
+    return basis @ cp
+
+
+def random_path(rng: np.random.Generator, tube, t_lo: float, t_hi: float, kind: str):
+    """A path that wanders around the tube's mean, with its own independent evaluator."""
+    if kind == "bernstein":
+        k = int(rng.integers(1, 8))
+        ts = np.linspace(t_lo, t_hi, k + 1)
+        cp = tube.mean_at(np.maximum(ts, tube.t_a)) + rng.normal(0, 4, (k + 1, 2))
+        return from_bernstein(t_lo, t_hi, cp), lambda q: bernstein_eval(t_lo, t_hi, cp, q)
+    inner = np.sort(rng.uniform(t_lo + 1e-2, t_hi - 1e-2, int(rng.integers(0, 5))))
+    inner = inner[np.r_[True, np.diff(inner) > 1e-2]] if len(inner) else inner
+    ts = np.r_[t_lo, inner, t_hi]
+    pts = tube.mean_at(np.maximum(ts, tube.t_a)) + rng.normal(0, 4, (len(ts), 2))
+    if kind == "waypoints":
+        return from_waypoints(ts, pts), lambda q: np.stack(
+            [np.interp(q, ts, pts[:, 0]), np.interp(q, ts, pts[:, 1])], axis=1
+        )
+    # ppoly: random cubics per piece (discontinuous is fine)
+    m = len(ts) - 1
+    cx = rng.normal(0, 2, (4, m))
+    cy = rng.normal(0, 2, (4, m))
+    cx[-1], cy[-1] = pts[:-1, 0], pts[:-1, 1]
+    px, py = PPoly(cx, ts), PPoly(cy, ts)
+    return from_ppoly(ts, cx, cy), lambda q: np.stack([px(q), py(q)], axis=1)
+
+
+def assert_same(engine, oracle, what):
+    assert len(engine) == len(oracle), f"{what}: engine {engine} vs oracle {oracle}"
+    for (a, b), (c, d) in zip(engine, oracle, strict=True):
+        assert abs(a - c) <= ENDPOINT_TOL and abs(b - d) <= ENDPOINT_TOL, (
+            f"{what}: engine {(a, b)} vs oracle {(c, d)}"
+        )
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    kind=st.sampled_from(["bernstein", "waypoints", "ppoly"]),
+    intention=st.booleans(),
+    kappa=st.sampled_from([1.0, 2.0, 3.0]),
+)
+def test_random_worlds_match_brute_force(seed, kind, intention, kappa) -> None:
+    rng = np.random.default_rng(seed)
+    data = window(rng, intention)
+    tube = build_tube(*data[:5], intention=data[5])
+    t_lo = data[0][-1] - rng.uniform(0, 0.5)
+    t_hi = data[0][-1] + rng.uniform(0.5, 4.0)
+    path, path_fn = random_path(rng, tube, t_lo, t_hi, kind)
+    delta = float(rng.uniform(0.3, 4.0))
+    (res,) = check_pairs([tube], [path], [(0, 0)], delta, kappa)
+    lo, hi = res.span
+    assert lo == max(t_lo, data[0][-1]) and hi == t_hi
+    oracle = DenseWorld(data, path_fn).sets(lo, hi, delta, kappa)
+    assert_same(res.axis_x, oracle["x"], "axis x")
+    assert_same(res.axis_y, oracle["y"], "axis y")
+    assert_same(res.intervals, oracle["d"], "euclidean")
+    dmin, _ = oracle["min"]
+    assert abs(res.min_distance - dmin) <= 1e-7 * (1 + dmin)
+    assert res.min_distance <= dmin + 1e-9  # certified: never above an attained value
+    assert res.collision == bool(oracle["d"])
+
+
+def paper_tube(intention: bool = True):
+    t = np.linspace(0.0, 1.0, 10)
+    pos = np.c_[10 * t, 3.5 + 0 * t]
+    vel = np.c_[np.full(10, 10.0), np.zeros(10)]
+    var = np.tile([0.25, 0.01], (10, 1))
+    intent = (
+        (
+            3.0,
+            np.array([30.0, 3.5]),
+            np.array([10.0, 0.0]),
+            np.array([1.0, 0.0625]),
+            np.array([1.0, 0.0625]),
+        )
+        if intention
+        else None
+    )
+    data = (t, pos, vel, var, var.copy(), intent)
+    return build_tube(*data[:5], intention=intent), data
+
+
+def band_taylor(tube, t_star: float, kappa: float, sign: float = 1.0):
+    """Value, slope and curvature at t* of μ ± κσ on both axes (exact from the pieces)."""
+    i = int(np.searchsorted(tube.knots, t_star, side="right") - 1)
+    x = t_star - tube.knots[i]
+    out = np.zeros((3, 2))
+    for a in (0, 1):
+        mu = np.poly1d(tube.mean[a][:, i])
+        var = np.poly1d(tube.var[a][:, i])
+        s0, s1, s2 = var(x), var.deriv(1)(x), var.deriv(2)(x)
+        sd = np.sqrt(s0)
+        sd1 = s1 / (2 * sd)
+        sd2 = (s2 * sd - s1 * sd1) / (2 * s0)
+        out[:, a] = [
+            mu(x) + sign * kappa * sd,
+            mu.deriv(1)(x) + sign * kappa * sd1,
+            mu.deriv(2)(x) + sign * kappa * sd2,
+        ]
+    return out
+
+
+def graze_path(
+    tube,
+    t_star: float,
+    delta: float,
+    depth: float,
+    direction,
+    kappa: float = 2.0,
+    curvature: float = 50.0,
+):
+    """A quadratic path whose distance to the box corner region is Δ − depth + c s² + O(s³)."""
+    direction = np.asarray(direction, float) / np.hypot(*direction)
+    c0, c1, c2 = band_taylor(tube, t_star, kappa)
+    lo, hi = t_star - 0.05, t_star + 0.05
+    # p(t) = c0 + c1 s + (c2/2) s² + (Δ − depth + curvature s²) · direction, s = t − t*
+    a0 = c0 + (delta - depth) * direction
+    a1 = c1
+    a2 = c2 / 2 + curvature * direction
+    # PPoly on [lo, hi] with local variable t − lo: re-centre the quadratic at lo
+    d = lo - t_star
+    coef = np.stack([a2, a1 + 2 * a2 * d, a0 + a1 * d + a2 * d * d])  # (3, 2)
+    path = from_ppoly([lo, hi], coef[:, :1], coef[:, 1:])
+    return path, lambda q: np.stack(
+        [np.polyval(coef[:, 0], q - lo), np.polyval(coef[:, 1], q - lo)], axis=1
+    )
+
+
+@pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0), (1.0, 1.0), (0.6, 0.8)])
+def test_graze_just_inside_is_a_collision(direction) -> None:
+    tube, data = paper_tube()
+    delta, t_star = 2.0, 1.9
+    path, fn = graze_path(tube, t_star, delta, 1e-6, direction)
+    (res,) = check_pairs([tube], [path], [(0, 0)], delta)
+    assert res.collision, res
+    assert res.box and res.intervals
+    ((a, b),) = res.intervals
+    assert a < t_star < b and b - a < 1e-3
+    oracle = DenseWorld(data, fn).sets(a - 0.01, b + 0.01, delta, 2.0, samples=20_001)
+    assert_same(res.intervals, oracle["d"], "graze")
+    assert delta - 1.1e-6 <= res.min_distance <= delta - 0.9e-6
+    assert abs(res.min_distance_time - t_star) < 1e-3
+
+
+@pytest.mark.parametrize("direction", [(1.0, 0.0), (1.0, 1.0)])
+def test_graze_just_outside_is_not(direction) -> None:
+    tube, _ = paper_tube()
+    path, _ = graze_path(tube, 1.9, 2.0, -1e-6, direction)
+    (res,) = check_pairs([tube], [path], [(0, 0)], 2.0)
+    assert not res.collision and res.intervals == []
+    assert 2.0 + 0.9e-6 <= res.min_distance <= 2.0 + 1.1e-6
+
+
+@pytest.mark.parametrize("direction", [(1.0, 0.0), (0.6, 0.8)])
+def test_exact_tangency_counts_as_contact(direction) -> None:
+    tube, _ = paper_tube()
+    path, _ = graze_path(tube, 1.9, 2.0, 0.0, direction)
+    (res,) = check_pairs([tube], [path], [(0, 0)], 2.0)
+    assert res.collision
+    ((a, b),) = res.intervals
+    assert a <= 1.9 + 1e-6 and b >= 1.9 - 1e-6 and b - a < 1e-4
+    assert abs(res.min_distance - 2.0) < 1e-9
+
+
+def test_agent_inside_the_tube_for_the_whole_span() -> None:
+    tube, _ = paper_tube(intention=False)
+    ts = np.array([1.0, 4.0])
+    path = from_waypoints(ts, tube.mean_at(ts))  # the mean is linear after t_b: identical
+    (res,) = check_pairs([tube], [path], [(0, 0)], 0.5)
+    assert res.intervals == [(1.0, 4.0)] == res.box
+    assert res.axis_x == [(1.0, 4.0)] == res.axis_y
+    assert res.min_distance == 0.0
+
+
+def test_intervals_touch_the_span_ends_and_cross_pieces() -> None:
+    tube, data = paper_tube()
+    # waypoints through the tube at both ends, far away in the middle, across t_I = 3
+    ts = np.array([0.5, 1.2, 1.8, 2.8, 3.4, 4.0])
+    off = np.array([[0, 0], [0, 0], [0, 9], [0, 9], [0, 9], [0, 0.0]])
+    pts = tube.mean_at(ts) + off
+    path = from_waypoints(ts, pts)
+    fn = lambda q: np.stack([np.interp(q, ts, pts[:, 0]), np.interp(q, ts, pts[:, 1])], axis=1)  # noqa: E731
+    (res,) = check_pairs([tube], [path], [(0, 0)], 1.0)
+    assert res.span == (1.0, 4.0)
+    assert res.intervals[0][0] == 1.0 and res.intervals[-1][1] == 4.0
+    assert len(res.intervals) == 2
+    oracle = DenseWorld(data, fn).sets(1.0, 4.0, 1.0, 2.0)
+    assert_same(res.intervals, oracle["d"], "ends")
+
+
+def test_horizon_and_past_trajectories() -> None:
+    tube, _ = paper_tube(intention=False)
+    ts = np.array([1.0, 4.0])
+    path = from_waypoints(ts, tube.mean_at(ts))
+    (res,) = check_pairs([tube], [path], [(0, 0)], 1.0, horizon=(2.0, 2.5))
+    assert res.span == (2.0, 2.5) and res.intervals == [(2.0, 2.5)]
+    past = from_waypoints([0.0, 0.5], [[0, 0], [1, 1]])
+    (res,) = check_pairs([tube], [past], [(0, 0)], 1.0)
+    assert res.span is None and res.intervals == []
+
+
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda: from_waypoints([1.0, 1.0], [[0, 0], [1, 1]]),
+        lambda: from_bernstein(2.0, 2.0, [[0, 0], [1, 1]]),
+        lambda: from_ppoly([1.0, 1.0], [[1.0]], [[1.0]]),
+        lambda: from_ppoly([1.0, 2.0], np.zeros((9, 1)), np.zeros((9, 1))),
+        lambda: from_waypoints([1.0, 2.0], [[0, np.nan], [1, 1]]),
+    ],
+)
+def test_bad_trajectories_are_rejected(build) -> None:
+    with pytest.raises(ValueError, match="expected"):
+        build()
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kappa=st.floats(0.0, 3.0))
+def test_box_contains_the_euclidean_set(seed, kappa) -> None:
+    rng = np.random.default_rng(seed)
+    data = window(rng, bool(seed % 2))
+    tube = build_tube(*data[:5], intention=data[5])
+    path, _ = random_path(rng, tube, data[0][-1], data[0][-1] + 3.0, "bernstein")
+    (res,) = check_pairs([tube], [path], [(0, 0)], float(rng.uniform(0.3, 4.0)), kappa)
+    for a, b in res.intervals:
+        assert any(c <= a and b <= d for c, d in res.box), (res.intervals, res.box)
+    for a, b in res.box:
+        assert any(c <= a and b <= d for c, d in res.axis_x)
+        assert any(c <= a and b <= d for c, d in res.axis_y)
