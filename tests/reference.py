@@ -128,12 +128,16 @@ class DenseWorld:
             )
         return out
 
-    def sets(self, lo: float, hi: float, delta: float, kappa: float, samples: int = 100_001):
+    def sets(self, lo: float, hi: float, delta: float, kappa: float, samples: int = 100_001,
+             extra=()):
         """Brute force: intervals of d_x ≤ Δ, d_y ≤ Δ and d ≤ Δ, plus min d, on [lo, hi].
 
-        Sampled at ``samples`` points, each boundary refined by bisection to 1e-11 s.
+        Sampled at ``samples`` points plus ``extra`` ones (breakpoints, where a
+        discontinuous path may reach its minimum), each boundary refined by
+        bisection to 1e-11 s.
         """
-        q = np.linspace(lo, hi, samples)
+        extra = np.asarray(extra, dtype=float)
+        q = np.union1d(np.linspace(lo, hi, samples), extra[(extra >= lo) & (extra <= hi)])
         dd = self.axis_distances(q, kappa)
         fns = {
             "x": lambda z: self.axis_distances(z, kappa)[:, 0],

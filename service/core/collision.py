@@ -30,8 +30,10 @@ EPS_T = 2e-8
 """Width (s) below which a branch-and-bound leaf is no longer split."""
 TOUCH = 1e-12
 """Relative slack in ``d ≤ Δ`` so exact tangencies (``d = Δ``) count as contact."""
-MIN_TOL = 1e-10
+MIN_TOL = 1e-9
 """Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
+FANOUT = 8
+"""Children per split: fewer, wider numpy passes beat many narrow ones."""
 
 
 @dataclass
@@ -283,6 +285,15 @@ def _sub(
     return e, s
 
 
+def _split(p: np.ndarray, zl: np.ndarray, zr: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut every interval into ``FANOUT`` equal children."""
+    f = np.arange(FANOUT + 1) / FANOUT
+    edges = zl[:, None] + (zr - zl)[:, None] * f
+    edges[:, -1] = zr
+    return np.repeat(p, FANOUT), edges[:, :-1].ravel(), edges[:, 1:].ravel()
+
+
 def _euclidean(pc: Pieces, boxes: list[Intervals], delta: float, kappa: float) -> list[Intervals]:
     """{t : d(t) ≤ Δ} per pair, searched inside the box sets only."""
     lim = delta * (1.0 + TOUCH)
@@ -306,9 +317,7 @@ def _euclidean(pc: Pieces, boxes: list[Intervals], delta: float, kappa: float) -
         for i in np.flatnonzero(hit):
             found.setdefault(int(pc.pair[p_[i]]), []).append((float(ta[i]), float(tb[i])))
         split = (lo <= lim) & ~hit
-        p_, zl_, zr_ = p_[split], zl_[split], zr_[split]
-        zm = 0.5 * (zl_ + zr_)
-        p_, zl_, zr_ = np.r_[p_, p_], np.r_[zl_, zm], np.r_[zm, zr_]
+        p_, zl_, zr_ = _split(p_[split], zl_[split], zr_[split])
     n = len(boxes)
     return [intersect(merge(found.get(k, [])), boxes[k]) for k in range(n)]
 
@@ -340,9 +349,7 @@ def _min_distance(pc: Pieces, n_pairs: int, kappa: float) -> tuple[np.ndarray, n
         offer(p_, 0.5 * (zl_ + zr_), dmid)
         b = best[pc.pair[p_]]
         keep = (lo < b - (MIN_TOL + MIN_TOL * b)) & ((zr_ - zl_) * pc.width[p_] >= EPS_T)
-        p_, zl_, zr_ = p_[keep], zl_[keep], zr_[keep]
-        zm = 0.5 * (zl_ + zr_)
-        p_, zl_, zr_ = np.r_[p_, p_], np.r_[zl_, zm], np.r_[zm, zr_]
+        p_, zl_, zr_ = _split(p_[keep], zl_[keep], zr_[keep])
     return best, where
 
 

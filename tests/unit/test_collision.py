@@ -61,11 +61,14 @@ def random_path(rng: np.random.Generator, tube, t_lo: float, t_hi: float, kind: 
         return from_waypoints(ts, pts), lambda q: np.stack(
             [np.interp(q, ts, pts[:, 0]), np.interp(q, ts, pts[:, 1])], axis=1
         )
-    # ppoly: random cubics per piece (discontinuous is fine)
+    # ppoly: random continuous cubics (a jump would make the minimum an unattained infimum)
     m = len(ts) - 1
     cx = rng.normal(0, 2, (4, m))
     cy = rng.normal(0, 2, (4, m))
-    cx[-1], cy[-1] = pts[:-1, 0], pts[:-1, 1]
+    cx[-1, 0], cy[-1, 0] = pts[0]
+    for i in range(1, m):
+        h = ts[i] - ts[i - 1]
+        cx[-1, i], cy[-1, i] = np.polyval(cx[:, i - 1], h), np.polyval(cy[:, i - 1], h)
     px, py = PPoly(cx, ts), PPoly(cy, ts)
     return from_ppoly(ts, cx, cy), lambda q: np.stack([px(q), py(q)], axis=1)
 
@@ -78,7 +81,7 @@ def assert_same(engine, oracle, what):
         )
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**32 - 1),
     kind=st.sampled_from(["bernstein", "waypoints", "ppoly"]),
@@ -96,7 +99,8 @@ def test_random_worlds_match_brute_force(seed, kind, intention, kappa) -> None:
     (res,) = check_pairs([tube], [path], [(0, 0)], delta, kappa)
     lo, hi = res.span
     assert lo == max(t_lo, data[0][-1]) and hi == t_hi
-    oracle = DenseWorld(data, path_fn).sets(lo, hi, delta, kappa)
+    knots = np.concatenate([tube.knots, path.breakpoints])
+    oracle = DenseWorld(data, path_fn).sets(lo, hi, delta, kappa, extra=knots)
     assert_same(res.axis_x, oracle["x"], "axis x")
     assert_same(res.axis_y, oracle["y"], "axis y")
     assert_same(res.intervals, oracle["d"], "euclidean")
