@@ -128,8 +128,9 @@ class DenseWorld:
             )
         return out
 
-    def sets(self, lo: float, hi: float, delta: float, kappa: float, samples: int = 100_001,
-             extra=()):
+    def sets(
+        self, lo: float, hi: float, delta: float, kappa: float, samples: int = 100_001, extra=()
+    ):
         """Brute force: intervals of d_x ≤ Δ, d_y ≤ Δ and d ≤ Δ, plus min d, on [lo, hi].
 
         Sampled at ``samples`` points plus ``extra`` ones (breakpoints, where a

@@ -132,12 +132,14 @@ def build_pieces(
         np.concatenate(c) for c in zip(*rows, strict=True)
     )
     n = len(left)
+
     def flat(c, o):
         return poly.reparam(
             c.reshape(n * 2, 8),
             np.repeat(o, 2),
             np.repeat(width, 2),
         ).reshape(n, 2, 8)
+
     e = flat(psi, op) - flat(mu, ot)
     s = flat(var, ot)
     return Pieces(pair, left, right, width, e, s)
@@ -285,8 +287,9 @@ def _sub(
     return e, s
 
 
-def _split(p: np.ndarray, zl: np.ndarray, zr: np.ndarray
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _split(
+    p: np.ndarray, zl: np.ndarray, zr: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cut every interval into ``FANOUT`` equal children."""
     f = np.arange(FANOUT + 1) / FANOUT
     edges = zl[:, None] + (zr - zl)[:, None] * f

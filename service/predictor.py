@@ -1,0 +1,294 @@
+"""``Predictor``: the in-process engine behind the service (SPEC §5).
+
+It takes and returns ``tubecast.schemas`` models, so code moves unchanged
+between a ``Predictor`` and a ``tubecast.client.Client``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from statistics import NormalDist
+
+from tubecast.schemas import (
+    AxisIntervals,
+    CheckRequest,
+    CheckResult,
+    IngestReply,
+    IngestRequest,
+    InsufficientData,
+    Intention,
+    InvalidRequest,
+    Observation,
+    ObstacleResult,
+    Rejection,
+    TrajectoryResult,
+    Tube,
+    TubecastError,
+    UnknownObstacle,
+)
+from tubecast.schemas import errors as codes
+
+from .core.collision import check_pairs
+from .core.hyper import Hyper
+from .core.trajectory import Path, from_model
+from .core.tube import TubeModel
+from .store import IntentionRow, ObstacleStore, Row, StaleObservation, StoreConfig
+
+DEFAULT_KAPPA = 2.0
+"""The paper's 2σ tube."""
+
+
+def kappa_for(kappa: float | None, confidence: float | None) -> float:
+    """κ of a check: given, or from a joint-box confidence ``p``: ``Φ⁻¹((1 + √p)/2)``."""
+    if kappa is not None:
+        return float(kappa)
+    if confidence is not None:
+        return NormalDist().inv_cdf((1.0 + math.sqrt(confidence)) / 2.0)
+    return DEFAULT_KAPPA
+
+
+def axis_kappa(confidence: float) -> float:
+    """Per-axis κ for a confidence ``p``: ``Φ⁻¹((1 + p)/2)`` (SPEC §2)."""
+    return NormalDist().inv_cdf((1.0 + confidence) / 2.0)
+
+
+@dataclass
+class PredictorConfig:
+    """Service-wide settings; every field is documented in the README."""
+
+    store: StoreConfig = field(default_factory=StoreConfig)
+    position_variance: tuple[float, float] = (0.01, 0.01)
+    """Default measurement variance of positions when an observation omits it, m²."""
+    velocity_variance: tuple[float, float] = (0.01, 0.01)
+    """Default measurement variance of velocities when an observation omits it, (m/s)²."""
+    horizon: float = 5.0
+    """Default tube length after the last data time (newest observation or intention), s."""
+
+
+class Predictor:
+    """GP tubes and exact collision checks for many obstacles, thread-safe."""
+
+    def __init__(
+        self,
+        config: PredictorConfig | None = None,
+        *,
+        hyper: Hyper | None = None,
+        window: int | None = None,
+    ) -> None:
+        self.config = config or PredictorConfig()
+        if hyper is not None:
+            self.config.store.hyper = hyper
+        if window is not None:
+            self.config.store.window = window
+        self.store = ObstacleStore(self.config.store)
+
+    # --- writes ---------------------------------------------------------------
+
+    def _row(self, obs: Observation) -> Row:
+        pv = obs.position_variance or self.config.position_variance
+        vv = obs.velocity_variance or self.config.velocity_variance
+        return (
+            float(obs.t),
+            *map(float, obs.position),
+            *map(float, obs.velocity),
+            *map(float, pv),
+            *map(float, vv),
+        )  # type: ignore[return-value]
+
+    def _observe_one(self, obs: Observation, obstacle: str | None = None) -> bool:
+        name = obstacle or obs.obstacle
+        if name is None:
+            raise InvalidRequest("observation.obstacle: an observation must name its obstacle")
+        if obstacle is not None and obs.obstacle is not None and obs.obstacle != obstacle:
+            raise InvalidRequest(
+                f"observation.obstacle: {obs.obstacle!r} does not match the key's {obstacle!r}"
+            )
+        try:
+            return self.store.add(name, self._row(obs))
+        except StaleObservation as e:
+            raise InvalidRequest(f"observation.t: {e}") from None
+
+    def observe(
+        self, observation: Observation | Sequence[Observation], *, obstacle: str | None = None
+    ) -> int:
+        """Add one observation or several; returns how many were new.
+
+        Good items are stored even when a later one fails; the first failure
+        is then raised, saying how many were accepted.
+        """
+        items = [observation] if isinstance(observation, Observation) else list(observation)
+        accepted = 0
+        failure: TubecastError | None = None
+        for i, obs in enumerate(items):
+            try:
+                accepted += self._observe_one(obs, obstacle)
+            except TubecastError as e:
+                if failure is None:
+                    failure = (
+                        e
+                        if len(items) == 1
+                        else type(e)(
+                            f"item {i}: {e.message} ({accepted} of {len(items)} stored before it)"
+                        )
+                    )
+        if failure is not None:
+            raise failure
+        return accepted
+
+    def ingest(self, request: IngestRequest) -> IngestReply:
+        """Acknowledged write: every item is stored or rejected with its reason."""
+        accepted = 0
+        rejected: list[Rejection] = []
+        for i, obs in enumerate(request.observations):
+            try:
+                self._observe_one(obs)
+                accepted += 1
+            except TubecastError as e:
+                rejected.append(
+                    Rejection(index=i, item="observations", code=e.code, message=e.message)
+                )
+        for i, intention in enumerate(request.intentions):
+            try:
+                self.set_intention(intention)
+                accepted += 1
+            except TubecastError as e:
+                rejected.append(
+                    Rejection(index=i, item="intentions", code=e.code, message=e.message)
+                )
+        return IngestReply(accepted=accepted, rejected=rejected)
+
+    def set_intention(self, intention: Intention, *, obstacle: str | None = None) -> None:
+        """Set (or replace) an obstacle's intention; the tube version increases."""
+        name = obstacle or intention.obstacle
+        if name is None:
+            raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
+        row: IntentionRow = (
+            float(intention.t),
+            tuple(map(float, intention.position)),  # type: ignore[arg-type]
+            tuple(map(float, intention.velocity)),  # type: ignore[arg-type]
+            tuple(map(float, intention.position_variance)),  # type: ignore[arg-type]
+            tuple(map(float, intention.velocity_variance)),  # type: ignore[arg-type]
+        )
+        try:
+            self.store.set_intention(name, row)
+        except StaleObservation as e:
+            raise InvalidRequest(f"intention.t: {e}") from None
+
+    def clear_intention(self, obstacle: str) -> bool:
+        """Drop an obstacle's intention; False when it had none."""
+        return self.store.clear_intention(obstacle)
+
+    def set_hyper(self, obstacle: str, hyper: Hyper | None) -> None:
+        """Per-obstacle kernel hyperparameters (None restores the service's)."""
+        self.store.set_hyper(obstacle, hyper)
+
+    # --- reads ----------------------------------------------------------------
+
+    @property
+    def obstacles(self) -> list[str]:
+        return self.store.names()
+
+    def model(self, obstacle: str) -> TubeModel:
+        """The exact tube of ``obstacle`` (cached by version)."""
+        try:
+            tube = self.store.tube(obstacle)
+        except ValueError as e:
+            raise InsufficientData(str(e), details={"obstacle": obstacle}) from None
+        if tube is None:
+            raise UnknownObstacle(
+                f"obstacle {obstacle!r} is not tracked", details={"obstacle": obstacle}
+            )
+        return tube
+
+    def default_until(self, tube: TubeModel) -> float:
+        return float(tube.knots[-1]) + self.config.horizon
+
+    def tube(self, obstacle: str, until: float | None = None, kappa: float = DEFAULT_KAPPA) -> Tube:
+        """The ``Tube`` message of ``obstacle`` on ``[t_a, until]``."""
+        if not (math.isfinite(kappa) and kappa >= 0):
+            raise InvalidRequest(f"kappa: expected a finite value ≥ 0, got {kappa!r}")
+        model = self.model(obstacle)
+        end = self.default_until(model) if until is None else float(until)
+        if not (math.isfinite(end) and end > model.as_of):
+            raise InvalidRequest(
+                f"until: expected a time after the newest observation {model.as_of!r}, got {end!r}"
+            )
+        return model.to_wire(end, kappa)
+
+    def check(self, request: CheckRequest) -> CheckResult:
+        """SPEC §3 for every candidate against every requested obstacle."""
+        names = request.obstacles if request.obstacles is not None else self.obstacles
+        names = list(dict.fromkeys(names))
+        unknown = [n for n in names if n not in self.store]
+        if unknown:
+            raise UnknownObstacle(
+                f"obstacles not tracked: {', '.join(map(repr, unknown[:10]))}"
+                + (f" (+{len(unknown) - 10} more)" if len(unknown) > 10 else ""),
+                details={"obstacles": unknown},
+            )
+        tubes: list[TubeModel] = []
+        for n in names:
+            try:
+                tubes.append(self.model(n))
+            except UnknownObstacle:
+                raise UnknownObstacle(
+                    f"obstacle {n!r} was evicted while checking", details={"obstacles": [n]}
+                ) from None
+        paths: list[Path] = []
+        for i, traj in enumerate(request.trajectories):
+            try:
+                paths.append(from_model(traj, i))
+            except ValueError as e:
+                raise InvalidRequest(f"trajectories.{i}: {e}") from None
+        kappa = kappa_for(request.kappa, request.confidence)
+        pairs = [(i, j) for j in range(len(paths)) for i in range(len(tubes))]
+        results = check_pairs(tubes, paths, pairs, request.safety_distance, kappa, request.horizon)
+        for (i, j), r in zip(pairs, results, strict=True):
+            if r.span is None:
+                raise InvalidRequest(
+                    f"trajectories.{j}: nothing to check against obstacle {names[i]!r}: the "
+                    f"trajectory [{paths[j].t0!r}, {paths[j].t1!r}] ends before its newest "
+                    f"observation {tubes[i].as_of!r} or outside the horizon",
+                    details={"trajectory": j, "obstacle": names[i]},
+                )
+        out: list[TrajectoryResult] = []
+        for j, path in enumerate(paths):
+            per = [(tubes[i], results[j * len(tubes) + i]) for i in range(len(tubes))]
+            obstacles = [
+                ObstacleResult.model_construct(
+                    obstacle=t.obstacle,
+                    version=t.version,
+                    as_of=t.as_of,
+                    kappa=kappa,
+                    collision=r.collision,
+                    intervals=r.intervals,
+                    box_intervals=r.box,
+                    axis_intervals=AxisIntervals.model_construct(x=r.axis_x, y=r.axis_y),
+                    min_distance=r.min_distance,
+                    min_distance_time=r.min_distance_time,
+                    span=r.span,
+                )
+                for t, r in per
+            ]
+            starts = [r.intervals[0][0] for _, r in per if r.intervals]
+            closest = min(per, key=lambda tr: tr[1].min_distance, default=None)
+            out.append(
+                TrajectoryResult.model_construct(
+                    trajectory=path.name,
+                    safe=not starts,
+                    first_collision=min(starts) if starts else None,
+                    min_distance=closest[1].min_distance if closest else None,
+                    min_distance_time=closest[1].min_distance_time if closest else None,
+                    obstacles=obstacles,
+                )
+            )
+        tubes_out = None
+        if request.include_tubes:
+            end = max((r.span[1] for r in results if r.span), default=None)
+            tubes_out = [t.to_wire(max(end or 0.0, self.default_until(t)), kappa) for t in tubes]
+        return CheckResult.model_construct(results=out, tubes=tubes_out)
+
+
+__all__ = ["Predictor", "PredictorConfig", "axis_kappa", "codes", "kappa_for"]

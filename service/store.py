@@ -1,0 +1,254 @@
+"""Thread-safe obstacle store: windows, intentions, versions, a tube cache, bounded size."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .core.hyper import Hyper
+from .core.tube import TubeModel, build_tube
+
+Row = tuple[float, float, float, float, float, float, float, float, float]
+"""(t, px, py, vx, vy, pvar_x, pvar_y, vvar_x, vvar_y)"""
+IntentionRow = tuple[
+    float, tuple[float, float], tuple[float, float], tuple[float, float], tuple[float, float]
+]
+
+
+class StaleObservation(ValueError):
+    """An observation not after the newest one of its obstacle (and not a duplicate of it)."""
+
+
+@dataclass
+class Track:
+    """One obstacle's state. Mutated only under the store's lock."""
+
+    window: deque[Row]
+    intention: IntentionRow | None = None
+    version: int = 0
+    hyper: Hyper | None = None
+    last_seen: float = 0.0
+    tube: TubeModel | None = None
+
+
+@dataclass
+class Snapshot:
+    """A consistent copy of one obstacle, taken under the lock."""
+
+    obstacle: str
+    rows: list[Row]
+    intention: IntentionRow | None
+    version: int
+    hyper: Hyper | None
+    tube: TubeModel | None
+
+
+@dataclass
+class StoreConfig:
+    """Bounds of the store (documented in the README)."""
+
+    window: int = 10
+    """Observations kept per obstacle (the paper's n)."""
+    max_age: float | None = None
+    """Drop observations older than ``t_b − max_age`` from the window, s."""
+    ttl: float | None = 300.0
+    """Evict obstacles not updated for this many wall-clock seconds (None: never)."""
+    max_obstacles: int = 10_000
+    """Track at most this many obstacles; the least recently updated goes first."""
+    hyper: Hyper = field(default_factory=Hyper)
+    """Service-wide kernel hyperparameters; per-obstacle overrides win."""
+
+
+class ObstacleStore:
+    """Per-obstacle windows with a version that increases with every accepted update.
+
+    All public methods are thread-safe. Tubes are built outside the lock from
+    a snapshot and cached against the version they were built from.
+    """
+
+    def __init__(
+        self, config: StoreConfig | None = None, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.config = config or StoreConfig()
+        if self.config.window < 1:
+            raise ValueError(
+                f"expected a window of at least 1 observation, got {self.config.window}"
+            )
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._tracks: OrderedDict[str, Track] = OrderedDict()
+        self.evictions = 0
+
+    # --- writes ---------------------------------------------------------------
+
+    def _track(self, obstacle: str) -> Track:
+        track = self._tracks.get(obstacle)
+        if track is None:
+            while len(self._tracks) >= self.config.max_obstacles:
+                self._tracks.popitem(last=False)
+                self.evictions += 1
+            track = Track(window=deque(maxlen=self.config.window))
+            self._tracks[obstacle] = track
+        else:
+            self._tracks.move_to_end(obstacle)
+        track.last_seen = self._clock()
+        return track
+
+    def add(self, obstacle: str, row: Row) -> bool:
+        """Append an observation; False for an exact duplicate of the newest one.
+
+        Raises ``StaleObservation`` for a time not after the newest observation.
+        """
+        with self._lock:
+            track = self._tracks.get(obstacle)
+            if track is not None and track.window:
+                newest = track.window[-1]
+                if row[0] <= newest[0]:
+                    if row == newest or row in track.window:
+                        return False
+                    raise StaleObservation(
+                        f"observation at t={row[0]!r} is not after the newest one of "
+                        f"{obstacle!r} (t={newest[0]!r})"
+                    )
+            track = self._track(obstacle)
+            track.window.append(row)
+            if track.intention is not None and track.intention[0] <= row[0]:
+                track.intention = None  # its time has passed: the data speaks for itself now
+            track.version += 1
+            track.tube = None
+            return True
+
+    def set_intention(self, obstacle: str, intention: IntentionRow) -> None:
+        with self._lock:
+            track = self._tracks.get(obstacle)
+            if track is not None and track.window and intention[0] <= track.window[-1][0]:
+                raise StaleObservation(
+                    f"intention at t={intention[0]!r} is not after the newest observation of "
+                    f"{obstacle!r} (t={track.window[-1][0]!r})"
+                )
+            track = self._track(obstacle)
+            track.intention = intention
+            track.version += 1
+            track.tube = None
+
+    def clear_intention(self, obstacle: str) -> bool:
+        """Drop the obstacle's intention; False when it had none."""
+        with self._lock:
+            track = self._tracks.get(obstacle)
+            if track is None or track.intention is None:
+                return False
+            track.intention = None
+            track.version += 1
+            track.tube = None
+            return True
+
+    def set_hyper(self, obstacle: str, hyper: Hyper | None) -> None:
+        """Per-obstacle hyperparameters (None: the service's)."""
+        with self._lock:
+            track = self._track(obstacle)
+            track.hyper = hyper
+            track.version += 1
+            track.tube = None
+
+    def evict_expired(self) -> int:
+        """Drop obstacles not updated within the TTL; returns how many went."""
+        ttl = self.config.ttl
+        if ttl is None:
+            return 0
+        cutoff = self._clock() - ttl
+        gone = 0
+        with self._lock:
+            while self._tracks:
+                name, track = next(iter(self._tracks.items()))
+                if track.last_seen >= cutoff:
+                    break
+                del self._tracks[name]
+                gone += 1
+            self.evictions += gone
+        return gone
+
+    # --- reads ----------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self._tracks)
+
+    def __contains__(self, obstacle: object) -> bool:
+        return obstacle in self._tracks
+
+    def names(self) -> list[str]:
+        with self._lock:
+            return list(self._tracks)
+
+    def snapshot(self, obstacle: str) -> Snapshot | None:
+        with self._lock:
+            track = self._tracks.get(obstacle)
+            if track is None:
+                return None
+            return Snapshot(
+                obstacle,
+                list(track.window),
+                track.intention,
+                track.version,
+                track.hyper,
+                track.tube,
+            )
+
+    def tube(self, obstacle: str) -> TubeModel | None:
+        """The obstacle's tube at its current version (built on demand, cached).
+
+        None when the obstacle is unknown; ``ValueError`` when it has no
+        usable observation.
+        """
+        snap = self.snapshot(obstacle)
+        if snap is None:
+            return None
+        if snap.tube is not None:
+            return snap.tube
+        tube = self._build(snap)
+        with self._lock:
+            track = self._tracks.get(obstacle)
+            if track is not None and track.version == snap.version:
+                track.tube = tube
+        return tube
+
+    def _build(self, snap: Snapshot) -> TubeModel:
+        rows = snap.rows
+        if rows and self.config.max_age is not None:
+            oldest = rows[-1][0] - self.config.max_age
+            rows = [r for r in rows if r[0] >= oldest]
+        if not rows:
+            raise ValueError(f"obstacle {snap.obstacle!r} has no observation in its window")
+        a = np.array(rows, dtype=float)
+        intent = None
+        if snap.intention is not None and snap.intention[0] > a[-1, 0]:
+            ti, pos, vel, pv, vv = snap.intention
+            intent = (ti, np.array(pos), np.array(vel), np.array(pv), np.array(vv))
+        return build_tube(
+            a[:, 0],
+            a[:, 1:3],
+            a[:, 3:5],
+            a[:, 5:7],
+            a[:, 7:9],
+            snap.hyper or self.config.hyper,
+            intent,
+            obstacle=snap.obstacle,
+            version=snap.version,
+        )
+
+    def export(self) -> dict[str, Any]:
+        """Windows and intentions of every obstacle, as plain data (for state sync)."""
+        with self._lock:
+            return {
+                name: {
+                    "window": [list(r) for r in t.window],
+                    "intention": t.intention,
+                    "version": t.version,
+                }
+                for name, t in self._tracks.items()
+            }

@@ -1,0 +1,207 @@
+"""``Predictor``: the in-process surface of SPEC §5 on top of the store and the core."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tubecast.schemas import (
+    CheckRequest,
+    IngestRequest,
+    InsufficientData,
+    Intention,
+    InvalidRequest,
+    Observation,
+    UnknownObstacle,
+    WaypointsTrajectory,
+)
+from tubecast.service import Hyper, Predictor, PredictorConfig, StoreConfig, kappa_for
+from tubecast.service.core.tube import build_tube
+
+
+def feed(p: Predictor, name: str = "car", epoch: float = 0.0, n: int = 10) -> None:
+    for t in np.linspace(0.0, 1.0, n):
+        p.observe(
+            Observation(
+                obstacle=name,
+                t=epoch + t,
+                position=(10 * t, 3.5),
+                velocity=(10.0, 0.0),
+                position_variance=(0.25, 0.01),
+                velocity_variance=(0.25, 0.01),
+            )
+        )
+
+
+def intention(name: str = "car", t: float = 3.0) -> Intention:
+    return Intention(
+        obstacle=name,
+        t=t,
+        position=(30.0, 0.0),
+        velocity=(10.0, 0.0),
+        position_variance=(1.0, 0.0625),
+        velocity_variance=(1.0, 0.0625),
+    )
+
+
+def request(**kw) -> CheckRequest:
+    traj = WaypointsTrajectory(t=[1.0, 4.0], position=[[0.0, 0.0], [40.0, 0.0]], name="straight")
+    return CheckRequest(trajectories=[traj], safety_distance=2.0, **kw)
+
+
+def test_tube_equals_the_core_on_the_same_window() -> None:
+    p = Predictor()
+    feed(p)
+    p.set_intention(intention())
+    tube = p.tube("car", until=6.0)
+    t = np.linspace(0.0, 1.0, 10)
+    var = np.tile([0.25, 0.01], (10, 1))
+    ref = build_tube(
+        t,
+        np.c_[10 * t, np.full(10, 3.5)],
+        np.tile([10.0, 0.0], (10, 1)),
+        var,
+        var,
+        intention=(
+            3.0,
+            np.array([30.0, 0.0]),
+            np.array([10.0, 0.0]),
+            np.array([1.0, 0.0625]),
+            np.array([1.0, 0.0625]),
+        ),
+    )
+    assert tube.breakpoints == [*t.tolist(), 3.0, 6.0]
+    assert tube.mean_x == ref.to_wire(6.0).mean_x and tube.var_y == ref.to_wire(6.0).var_y
+    assert tube.version == 11 and tube.window == 10 and tube.intention_time == 3.0
+
+
+def test_window_keeps_the_last_n_and_versions_increase() -> None:
+    p = Predictor(window=4)
+    feed(p)
+    tube = p.tube("car")
+    assert tube.window == 4 and tube.breakpoints[0] == pytest.approx(6 / 9)
+    v = tube.version
+    p.set_intention(intention())
+    assert p.tube("car").version == v + 1
+    assert p.clear_intention("car") and p.tube("car").version == v + 2
+    assert not p.clear_intention("car")
+
+
+def test_duplicates_are_ignored_and_stale_observations_rejected() -> None:
+    p = Predictor()
+    feed(p)
+    dup = Observation(
+        obstacle="car",
+        t=1.0,
+        position=(10.0, 3.5),
+        velocity=(10.0, 0.0),
+        position_variance=(0.25, 0.01),
+        velocity_variance=(0.25, 0.01),
+    )
+    assert p.observe(dup) == 0
+    with pytest.raises(InvalidRequest, match="not after the newest"):
+        p.observe(Observation(obstacle="car", t=0.5, position=(0, 0), velocity=(0, 0)))
+    with pytest.raises(InvalidRequest, match="name its obstacle"):
+        p.observe(Observation(t=2.0, position=(0, 0), velocity=(0, 0)))
+
+
+def test_ingest_reports_each_rejection_and_keeps_the_rest() -> None:
+    p = Predictor()
+    obs = [Observation(obstacle="a", t=t, position=(t, 0), velocity=(1, 0)) for t in (0, 1, 0.5)]
+    reply = p.ingest(IngestRequest(observations=obs, intentions=[intention("a", t=0.2)]))
+    assert reply.accepted == 2
+    assert [(r.item, r.index, r.code) for r in reply.rejected] == [
+        ("observations", 2, "invalid_request"),
+        ("intentions", 0, "invalid_request"),
+    ]
+    assert p.tube("a").window == 2
+
+
+def test_intention_is_dropped_once_its_time_has_passed() -> None:
+    p = Predictor()
+    feed(p)
+    p.set_intention(intention(t=1.5))
+    assert p.tube("car").intention_time == 1.5
+    p.observe(Observation(obstacle="car", t=1.6, position=(16, 3.5), velocity=(10, 0)))
+    assert p.tube("car").intention_time is None
+
+
+def test_check_names_unknown_obstacles_never_safe() -> None:
+    p = Predictor()
+    feed(p)
+    with pytest.raises(UnknownObstacle, match="ghost"):
+        p.check(request(obstacles=["car", "ghost"]))
+    p.set_intention(intention("lonely"))
+    with pytest.raises(InsufficientData):
+        p.check(request(obstacles=["lonely"]))
+
+
+def test_check_reports_every_field() -> None:
+    p = Predictor()
+    feed(p, "car")
+    feed(p, "far")
+    p.set_intention(intention())
+    res = p.check(request(obstacles=["car"], include_tubes=True))
+    (tr,) = res.results
+    assert tr.trajectory == "straight" and not tr.safe
+    (ob,) = tr.obstacles
+    assert ob.obstacle == "car" and ob.collision and ob.version == 11
+    assert tr.first_collision == ob.intervals[0][0]
+    assert ob.span == (1.0, 4.0)
+    assert res.tubes is not None and res.tubes[0].obstacle == "car"
+    everything = p.check(request())
+    assert {o.obstacle for o in everything.results[0].obstacles} == {"car", "far"}
+
+
+def test_past_trajectory_is_an_error_not_safe() -> None:
+    p = Predictor()
+    feed(p)
+    past = WaypointsTrajectory(t=[0.0, 0.5], position=[[0, 0], [1, 1]])
+    with pytest.raises(InvalidRequest, match="nothing to check"):
+        p.check(CheckRequest(trajectories=[past], safety_distance=1.0))
+
+
+def test_confidence_sets_the_joint_box_kappa() -> None:
+    assert kappa_for(None, 0.9545**2) == pytest.approx(2.0, abs=1e-3)
+    assert kappa_for(3.0, None) == 3.0 and kappa_for(None, None) == 2.0
+    p = Predictor()
+    feed(p)
+    res = p.check(request(confidence=0.9))
+    assert res.results[0].obstacles[0].kappa == pytest.approx(kappa_for(None, 0.9))
+
+
+def test_store_is_bounded_by_cap_and_ttl() -> None:
+    now = [0.0]
+    p = Predictor(PredictorConfig(store=StoreConfig(max_obstacles=3, ttl=10.0)))
+    p.store._clock = lambda: now[0]
+    for i in range(5):
+        now[0] += 1.0
+        p.observe(Observation(obstacle=f"o{i}", t=0.0, position=(0, 0), velocity=(0, 0)))
+    assert p.obstacles == ["o2", "o3", "o4"] and p.store.evictions == 2
+    now[0] = 14.5
+    assert p.store.evict_expired() == 2 and p.obstacles == ["o4"]
+
+
+def test_per_obstacle_hyperparameters_change_the_tube() -> None:
+    p = Predictor()
+    feed(p)
+    base = p.tube("car").var_x
+    p.set_hyper("car", Hyper.same(theta_f=5.0, theta_v=5.0, tau=3.0))
+    assert p.tube("car").var_x != base
+
+
+def test_epoch_times_are_as_accurate_as_zero() -> None:
+    """Times k/8 are exact at 1.7e9 s too, so the pieces must agree to rounding."""
+    a, b = Predictor(), Predictor()
+    for p, epoch in ((a, 0.0), (b, 1.7e9)):
+        for k in range(9):
+            p.observe(
+                Observation(
+                    obstacle="car", t=epoch + k / 8, position=(1.25 * k, 3.5), velocity=(10.0, 0.0)
+                )
+            )
+    ta, tb = a.tube("car", until=3.0), b.tube("car", until=1.7e9 + 3.0)
+    for name in ("mean_x", "mean_y", "var_x", "var_y"):
+        np.testing.assert_allclose(
+            np.array(getattr(tb, name)), np.array(getattr(ta, name)), rtol=1e-12, atol=1e-12
+        )
