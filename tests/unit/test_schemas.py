@@ -1,0 +1,289 @@
+"""Wire models, codec, key expressions and the committed JSON Schemas."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tubecast.schemas import (
+    MESSAGES,
+    BernsteinTrajectory,
+    CheckRequest,
+    CheckResult,
+    Error,
+    IngestRequest,
+    Intention,
+    InvalidRequest,
+    Keys,
+    Observation,
+    PPolyTrajectory,
+    TooLarge,
+    Tube,
+    WaypointsTrajectory,
+    codec,
+    errors,
+)
+from tubecast.schemas.jsonschema import render, schemas
+
+ROOT = Path(__file__).resolve().parents[2]
+OBS = {"obstacle": "car-1", "t": 1.7e9, "position": [1.0, 2.0], "velocity": [0.5, -0.5]}
+TRAJ = {"kind": "waypoints", "t": [0.0, 1.0], "position": [[0, 0], [1, 1]]}
+
+
+def check(**kw):
+    return {"trajectories": [TRAJ], "safety_distance": 2.0, **kw}
+
+
+@pytest.mark.parametrize("encoding", [codec.MSGPACK, codec.JSON])
+def test_round_trips(encoding: str) -> None:
+    req = CheckRequest.model_validate(
+        check(
+            obstacles=["a", "b.c"],
+            horizon=[0.0, 5.0],
+            kappa=2.5,
+            trajectories=[
+                TRAJ,
+                {
+                    "kind": "bernstein",
+                    "t0": 0,
+                    "t1": 2,
+                    "control_points": [[0, 0], [1, 2], [3, 3]],
+                    "name": "b",
+                },
+                {
+                    "kind": "ppoly",
+                    "breakpoints": [0, 1, 2],
+                    "x": [[1, 2], [0, 1]],
+                    "y": [[0, 0], [1, 1]],
+                },
+            ],
+        )
+    )
+    back = codec.decode(CheckRequest, codec.encode(req, encoding), encoding)
+    assert back == req
+    assert [type(t) for t in back.trajectories] == [
+        WaypointsTrajectory,
+        BernsteinTrajectory,
+        PPolyTrajectory,
+    ]
+    obs = Observation.model_validate(OBS)
+    assert codec.decode(Observation, codec.encode(obs, encoding), encoding) == obs
+
+
+@pytest.mark.parametrize(
+    ("model", "data", "field", "reason"),
+    [
+        (Observation, {**OBS, "t": float("nan")}, "t", "finite"),
+        (Observation, {**OBS, "position": [1.0]}, "position.1", "Field required"),
+        (
+            Observation,
+            {**OBS, "position_variance": [-1.0, 0.0]},
+            "position_variance.0",
+            "greater than or equal to 0",
+        ),
+        (Observation, {**OBS, "obstacle": "car/*"}, "obstacle", "pattern"),
+        (Observation, {**OBS, "obstacle": "a..b"}, "obstacle", "without '..'"),
+        (Observation, {**OBS, "obstacle": "$x"}, "obstacle", "pattern"),
+        (
+            Intention,
+            {**OBS, "position_variance": [0.0, 1.0], "velocity_variance": [1.0, 1.0]},
+            "position_variance.0",
+            "greater than 0",
+        ),
+        (CheckRequest, check(safety_distance=0.0), "safety_distance", "greater than 0"),
+        (CheckRequest, check(trajectories=[]), "trajectories", "at least 1"),
+        (CheckRequest, check(trajectories=[TRAJ] * 65), "trajectories", "at most 64"),
+        (CheckRequest, check(kappa=2.0, confidence=0.9), "(root)", "not both"),
+        (CheckRequest, check(confidence=1.0), "confidence", "less than 1"),
+        (CheckRequest, check(horizon=[2.0, 1.0]), "(root)", "t1 > t0"),
+        (
+            CheckRequest,
+            check(trajectories=[{**TRAJ, "t": [1.0, 1.0]}]),
+            "trajectories.0.waypoints",
+            "strictly increasing",
+        ),
+        (
+            CheckRequest,
+            check(trajectories=[{**TRAJ, "kind": "spline"}]),
+            "trajectories.0",
+            "does not match any of the expected tags",
+        ),
+        (
+            CheckRequest,
+            check(
+                trajectories=[
+                    {"kind": "ppoly", "breakpoints": [0, 1, 2], "x": [[1, 2], [0]], "y": [[0, 0]]}
+                ]
+            ),
+            "trajectories.0.ppoly",
+            "one per piece",
+        ),
+        (
+            CheckRequest,
+            check(
+                trajectories=[{"kind": "ppoly", "breakpoints": [0, 1], "x": [[0]] * 9, "y": [[0]]}]
+            ),
+            "trajectories.0.ppoly.x",
+            "at most 8",
+        ),
+        (
+            CheckRequest,
+            check(
+                trajectories=[{"kind": "bernstein", "t0": 1, "t1": 1, "control_points": [[0, 0]]}]
+            ),
+            "trajectories.0.bernstein",
+            "t1 > t0",
+        ),
+        (CheckRequest, check(obstacles=["ok", "no*"]), "obstacles.1", "pattern"),
+        (IngestRequest, {"observations": [OBS] * 10_001}, "observations", "at most 10000"),
+        (
+            Tube,
+            {
+                "obstacle": "a",
+                "version": 1,
+                "as_of": 0,
+                "window": 1,
+                "kappa": 2,
+                "breakpoints": [0, 1],
+                "mean_x": [[0]] * 4,
+                "mean_y": [[0]] * 4,
+                "var_x": [[0]] * 6,
+                "var_y": [[0]] * 7,
+            },
+            "(root)",
+            "var_x of shape (7, 1)",
+        ),
+    ],
+)
+def test_every_rule_names_its_field(model, data, field: str, reason: str) -> None:
+    with pytest.raises(InvalidRequest) as info:
+        codec.validate(model, data)
+    message = info.value.message
+    assert f"{field}:" in message and reason in message, message
+    assert info.value.code == errors.INVALID_REQUEST
+
+
+def test_bad_bytes_and_big_payloads_are_coded() -> None:
+    with pytest.raises(InvalidRequest, match="not valid msgpack"):
+        codec.decode(CheckRequest, b"\xc1\xc1", codec.MSGPACK)
+    with pytest.raises(InvalidRequest, match="not valid JSON"):
+        codec.decode(CheckRequest, b"{nope", codec.JSON)
+    with pytest.raises(TooLarge) as info:
+        codec.loads(b"0" * (codec.MAX_PAYLOAD_BYTES + 1))
+    assert info.value.code == "too_large"
+
+
+def test_encoding_is_chosen_by_zenoh_encoding_string() -> None:
+    assert codec.media_type("application/json") == codec.JSON
+    assert codec.media_type("application/json;charset=utf-8") == codec.JSON
+    assert codec.media_type("application/msgpack") == codec.MSGPACK
+    assert codec.media_type(None) == codec.MSGPACK
+
+
+def test_error_codes_map_to_exceptions() -> None:
+    assert len(errors.ERROR_CODES) == 7
+    for code in errors.ERROR_CODES:
+        exc = errors.exception_for(code, "m")
+        assert exc.code == code and isinstance(exc, errors.TubecastError)
+    assert isinstance(errors.exception_for("unknown_obstacle", "x"), errors.UnknownObstacle)
+    assert isinstance(errors.exception_for("bogus", "x"), errors.Internal)
+    err = Error(code="unknown_obstacle", message="ghost", details={"obstacles": ["ghost"]})
+    assert codec.decode(Error, codec.encode(err)) == err
+
+
+def test_keys_build_and_parse() -> None:
+    k = Keys("fleet/a")
+    assert k.observation("car-1") == "fleet/a/@v1/obstacles/car-1/observation"
+    assert k.check == "fleet/a/@v1/check" and k.replica_check("z") == "fleet/a/@v1/replicas/z/check"
+    assert k.parse_obstacle(k.tube("x.y")) == ("x.y", "tube")
+    assert k.parse_replica(k.replica_check("abc")) == "abc"
+    for bad in ("a*", "a/b", "$x", "..", "a..b", ""):
+        with pytest.raises(ValueError, match="expected"):
+            k.tube(bad)
+    with pytest.raises(ValueError):
+        k.parse_obstacle("other/@v1/obstacles/a/tube")
+    with pytest.raises(ValueError):
+        Keys("bad*ns")
+
+
+finite = st.floats(-1e6, 1e6, allow_nan=False)
+point = st.tuples(finite, finite)
+ids = st.from_regex(r"\A[A-Za-z0-9][A-Za-z0-9_-]{0,20}\Z")
+observations = st.builds(
+    Observation,
+    obstacle=ids,
+    t=finite,
+    position=point,
+    velocity=point,
+    position_variance=st.none() | st.tuples(st.floats(0, 1e3), st.floats(0, 1e3)),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    obs=st.lists(observations, max_size=20), encoding=st.sampled_from([codec.MSGPACK, codec.JSON])
+)
+def test_random_valid_messages_survive(obs, encoding) -> None:
+    req = IngestRequest(observations=obs)
+    assert codec.decode(IngestRequest, codec.encode(req, encoding), encoding) == req
+
+
+def test_committed_json_schemas_match_the_models() -> None:
+    folder = ROOT / "schemas" / "json"
+    current = schemas()
+    assert sorted(p.name for p in folder.glob("*.schema.json")) == sorted(
+        f"{n}.schema.json" for n in current
+    )
+    for name, schema in current.items():
+        committed = (folder / f"{name}.schema.json").read_text(encoding="utf-8")
+        assert committed == render(schema), f"{name}: run `tubecast schema --out schemas/json`"
+    assert len(current) == len(MESSAGES)
+
+
+def test_json_schemas_validate_example_messages() -> None:
+    folder = ROOT / "schemas" / "json"
+    load = lambda n: json.loads((folder / f"{n}.schema.json").read_text())  # noqa: E731
+    jsonschema.validate(OBS, load("Observation"))
+    jsonschema.validate(check(horizon=[0, 1]), load("CheckRequest"))
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**OBS, "obstacle": "a/b"}, load("Observation"))
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(check(trajectories=[]), load("CheckRequest"))
+    result = CheckResult.model_validate(
+        {
+            "results": [
+                {
+                    "trajectory": 0,
+                    "safe": True,
+                    "min_distance": 3.0,
+                    "min_distance_time": 1.0,
+                    "obstacles": [
+                        {
+                            "obstacle": "a",
+                            "version": 3,
+                            "collision": False,
+                            "intervals": [],
+                            "box_intervals": [],
+                            "axis_intervals": {"x": [[1.0, 2.0]], "y": []},
+                            "min_distance": 3.0,
+                            "min_distance_time": 1.0,
+                        }
+                    ],
+                }
+            ]
+        }
+    )
+    jsonschema.validate(json.loads(codec.encode(result, codec.JSON)), load("CheckResult"))
+
+
+def test_schema_command_writes_the_same_files(tmp_path: Path) -> None:
+    from tubecast.service.cli import main
+
+    assert main(["schema", "--out", str(tmp_path)]) == 0
+    for path in (ROOT / "schemas" / "json").glob("*.schema.json"):
+        assert (tmp_path / path.name).read_text() == path.read_text()
