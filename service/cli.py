@@ -35,6 +35,27 @@ def _schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    from .serve import run
+
+    return run(args)
+
+
+def _serve_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=None, help="query worker threads (default 4)")
+    p.add_argument("--window", type=int, default=None, help="observations per obstacle (10)")
+    p.add_argument("--max-obstacles", type=int, default=None, help="tracked obstacles cap")
+    p.add_argument(
+        "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"
+    )
+    p.add_argument("--log-level", default=None, help="python log level (default INFO)")
+    p.add_argument(
+        "--zenoh-log",
+        default=None,
+        help="also enable zenoh's own log at this level (info, debug, ...)",
+    )
+
+
 def _add_network(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--connect",
@@ -71,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="run the prediction service")
     _add_network(p)
-    p.set_defaults(run=_not_yet("serve", "issue 6"), needs_service=True)
+    _serve_arguments(p)
+    p.set_defaults(run=_serve, needs_service=True)
 
     p = sub.add_parser("demo", help="the paper's two scenarios end to end, with figures")
     p.add_argument("scenario", nargs="?", default="all", choices=("merging", "crossing", "all"))

@@ -1,0 +1,299 @@
+"""``Client``: the ``Predictor`` surface over zenoh (SPEC §5).
+
+Many agents may share one service; one ``Client`` may be shared by many
+threads. Writes go through zenoh advanced publishers (a per-key cache and
+miss detection, so a replica that starts late recovers recent samples from
+the publishers themselves); queries go to a replica chosen from the
+liveliness tokens, failing over to the others.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zenoh
+from pydantic import BaseModel
+from zenoh import ext as zext
+
+from tubecast.schemas import (
+    CheckRequest,
+    CheckResult,
+    Error,
+    IngestReply,
+    IngestRequest,
+    Intention,
+    Keys,
+    NoReplica,
+    Observation,
+    Status,
+    Timeout,
+    TransportError,
+    Tube,
+    TubecastError,
+    codec,
+    errors,
+)
+
+from .config import DEFAULT_ENDPOINT, zenoh_config
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class Client:
+    """Talk to tubecast replicas over zenoh.
+
+    >>> with Client(connect=["tcp/127.0.0.1:7447"]) as c:   # doctest: +SKIP
+    ...     c.observe(Observation(obstacle="car", t=0.0, position=(0, 0), velocity=(1, 0)))
+    ...     result = c.check(request)
+
+    Options are keyword-only. Without ``connect``, ``listen`` or ``config``
+    the client connects to ``tcp/127.0.0.1:7447``, where ``tubecast serve``
+    listens by default.
+    """
+
+    def __init__(
+        self,
+        *,
+        connect: Sequence[str] = (),
+        listen: Sequence[str] = (),
+        mode: str = "peer",
+        namespace: str = "tubecast",
+        timeout: float = 5.0,
+        config: str | Path | zenoh.Config | None = None,
+        encoding: str = codec.MSGPACK,
+        retries: int = 3,
+        cache: int = 10,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        if encoding not in (codec.MSGPACK, codec.JSON):
+            raise ValueError(
+                f"expected encoding {codec.MSGPACK!r} or {codec.JSON!r}, got {encoding!r}"
+            )
+        if not timeout > 0:
+            raise ValueError(f"expected a timeout > 0, got {timeout!r}")
+        self.keys = Keys(namespace)
+        self.timeout = float(timeout)
+        self.encoding = encoding
+        self.retries = max(0, int(retries))
+        self._cache = max(1, int(cache))
+        if session is None:
+            if not connect and not listen and config is None:
+                connect = [DEFAULT_ENDPOINT]
+            session = zenoh.open(
+                zenoh_config(mode=mode, connect=connect, listen=listen, config=config)
+            )
+            self._owns_session = True
+        else:
+            self._owns_session = False
+        self.session = session
+        self._lock = threading.Lock()
+        self._publishers: dict[str, Any] = {}
+        self._replicas: dict[str, float] = {}
+        self._suspect: dict[str, float] = {}
+        self._rr = itertools.count()
+        self._closed = False
+        self._liveliness = session.liveliness().declare_subscriber(
+            self.keys.all_replicas, self._on_replica, history=True
+        )
+
+    # --- lifecycle ----------------------------------------------------------------
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare publishers and close the session (when this client opened it)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            pubs = list(self._publishers.values())
+            self._publishers.clear()
+        for p in pubs:
+            p.undeclare()
+        self._liveliness.undeclare()
+        if self._owns_session:
+            self.session.close()
+
+    # --- replicas -------------------------------------------------------------------
+
+    def _on_replica(self, sample: zenoh.Sample) -> None:
+        try:
+            zid = self.keys.parse_replica(str(sample.key_expr))
+        except ValueError:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._replicas.pop(zid, None)
+            else:
+                self._replicas[zid] = time.monotonic()
+                self._suspect.pop(zid, None)
+
+    @property
+    def replicas(self) -> list[str]:
+        """Zenoh ids of the replicas currently alive (from their liveliness tokens)."""
+        with self._lock:
+            return sorted(self._replicas)
+
+    def _check_targets(self) -> list[str]:
+        """Replica-specific check keys in round-robin order, suspects last, shared key at the end."""
+        with self._lock:
+            now = time.monotonic()
+            alive = sorted(self._replicas)
+            fresh = [z for z in alive if now - self._suspect.get(z, -1e9) > 2.0]
+            stale = [z for z in alive if z not in fresh]
+        if fresh:
+            k = next(self._rr) % len(fresh)
+            fresh = fresh[k:] + fresh[:k]
+        return [self.keys.replica_check(z) for z in fresh + stale] + [self.keys.check]
+
+    def _mark_suspect(self, key: str) -> None:
+        try:
+            zid = self.keys.parse_replica(key)
+        except ValueError:
+            return
+        with self._lock:
+            self._suspect[zid] = time.monotonic()
+
+    # --- queries ----------------------------------------------------------------------
+
+    def _get_once(self, selector: str, payload: bytes | None, timeout: float) -> list[zenoh.Reply]:
+        kwargs: dict[str, Any] = {"timeout": timeout}
+        if payload is not None:
+            kwargs["payload"] = payload
+            kwargs["encoding"] = zenoh.Encoding(self.encoding)
+        return list(self.session.get(selector, **kwargs))
+
+    def _query(
+        self, keys: Sequence[str], payload: bytes | None, model: type[M], params: str = ""
+    ) -> M:
+        """First good reply among ``keys`` (tried in order), with bounded retries."""
+        deadline = time.monotonic() + self.timeout * (self.retries + 1)
+        attempt = 0
+        last: TubecastError | None = None
+        while True:
+            for key in keys:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                selector = f"{key}?{params}" if params else key
+                replies = self._get_once(selector, payload, min(self.timeout, remaining))
+                for reply in replies:
+                    if reply.ok is not None:
+                        return codec.decode(
+                            model, reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding)
+                        )
+                errs = [r.err for r in replies if r.err is not None]
+                if errs:
+                    err = _error_from(errs[0])
+                    if err.code not in errors.RETRYABLE_CODES:
+                        raise err
+                    last = err
+                self._mark_suspect(key)
+            attempt += 1
+            if attempt > self.retries or time.monotonic() >= deadline:
+                break
+            time.sleep(min(0.05 * 2**attempt, 0.5))
+        if last is not None:
+            raise last
+        if time.monotonic() >= deadline:
+            raise Timeout(
+                f"no reply from {list(keys)} within {self.timeout} s ({self.retries} retries)"
+            )
+        raise NoReplica(f"no tubecast service answered on {list(keys)}")
+
+    def check(self, request: CheckRequest) -> CheckResult:
+        """Check candidate trajectories against the tubes (SPEC §3)."""
+        return self._query(self._check_targets(), codec.encode(request, self.encoding), CheckResult)
+
+    def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
+        """The exact tube of one obstacle."""
+        params = [f"kappa={kappa!r}"]
+        if until is not None:
+            params.append(f"until={until!r}")
+        if self.encoding == codec.JSON:
+            params.append("encoding=json")
+        return self._query([self.keys.tube(obstacle)], None, Tube, ";".join(params))
+
+    def ingest(self, request: IngestRequest) -> IngestReply:
+        """Acknowledged write: every item stored or rejected with its reason."""
+        return self._query([self.keys.ingest], codec.encode(request, self.encoding), IngestReply)
+
+    def status(self) -> list[Status]:
+        """``Status`` of every replica that answers within the timeout."""
+        params = "encoding=json" if self.encoding == codec.JSON else ""
+        selector = f"{self.keys.status}?{params}" if params else self.keys.status
+        out = []
+        for reply in self._get_once(selector, None, self.timeout):
+            if reply.ok is not None:
+                out.append(
+                    codec.decode(
+                        Status, reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding)
+                    )
+                )
+        return out
+
+    # --- writes ------------------------------------------------------------------------
+
+    def _publisher(self, key: str) -> Any:
+        with self._lock:
+            if self._closed:
+                raise TransportError("client is closed")
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = zext.declare_advanced_publisher(
+                    self.session,
+                    key,
+                    encoding=zenoh.Encoding(self.encoding),
+                    cache=zext.CacheConfig(self._cache),
+                    sample_miss_detection=zext.MissDetectionConfig(
+                        heartbeat=0.5, sporadic_heartbeat=None
+                    ),
+                    publisher_detection=True,
+                )
+                self._publishers[key] = pub
+            return pub
+
+    def observe(self, observation: Observation | Sequence[Observation]) -> int:
+        """Publish observations (fire and forget, cached for late joiners); returns the count."""
+        items = [observation] if isinstance(observation, Observation) else list(observation)
+        by_obstacle: dict[str, list[Observation]] = {}
+        for obs in items:
+            if obs.obstacle is None:
+                raise errors.InvalidRequest(
+                    "observation.obstacle: an observation must name its obstacle"
+                )
+            by_obstacle.setdefault(obs.obstacle, []).append(obs)
+        for name, group in by_obstacle.items():
+            pub = self._publisher(self.keys.observation(name))
+            for obs in group:  # one sample each, so the per-key cache holds the window
+                pub.put(codec.encode(obs, self.encoding))
+        return len(items)
+
+    def set_intention(self, intention: Intention) -> None:
+        """Publish an obstacle's intention (replaces the previous one)."""
+        if intention.obstacle is None:
+            raise errors.InvalidRequest("intention.obstacle: an intention must name its obstacle")
+        self._publisher(self.keys.intention(intention.obstacle)).put(
+            codec.encode(intention, self.encoding)
+        )
+
+    def clear_intention(self, obstacle: str) -> None:
+        """Delete an obstacle's intention."""
+        self._publisher(self.keys.intention(obstacle)).delete()
+
+
+def _error_from(err: zenoh.ReplyError) -> TubecastError:
+    try:
+        e = codec.decode(Error, err.payload.to_bytes(), codec.media_type(err.encoding))
+    except TubecastError:
+        return errors.Internal(f"undecodable error reply: {err.payload.to_bytes()[:200]!r}")
+    return errors.exception_for(e.code, e.message, e.details)

@@ -1,0 +1,81 @@
+"""``tubecast serve``: run one replica until SIGTERM/SIGINT, then exit 0."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+
+import zenoh
+
+from tubecast.client.config import DEFAULT_ENDPOINT, zenoh_config
+
+from .predictor import Predictor, PredictorConfig
+from .server import Server, ServerConfig
+from .store import StoreConfig
+
+log = logging.getLogger("tubecast.serve")
+
+ENV = {
+    "listen": "TUBECAST_LISTEN",
+    "connect": "TUBECAST_CONNECT",
+    "mode": "TUBECAST_MODE",
+    "config": "TUBECAST_CONFIG",
+    "namespace": "TUBECAST_NAMESPACE",
+    "workers": "TUBECAST_WORKERS",
+    "window": "TUBECAST_WINDOW",
+    "max_obstacles": "TUBECAST_MAX_OBSTACLES",
+    "ttl": "TUBECAST_TTL",
+    "log_level": "TUBECAST_LOG",
+}
+"""Environment equivalents of the options; a command-line value wins."""
+
+
+def _env_list(name: str) -> list[str]:
+    raw = os.environ.get(name, "")
+    return [s.strip() for s in raw.split(",") if s.strip()]
+
+
+def run(args: argparse.Namespace) -> int:
+    level = args.log_level or os.environ.get(ENV["log_level"], "INFO")
+    logging.basicConfig(
+        level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    if args.zenoh_log:
+        zenoh.init_log_from_env_or(args.zenoh_log)
+    listen = args.listen or _env_list(ENV["listen"])
+    connect = args.connect or _env_list(ENV["connect"])
+    config_file = args.config or os.environ.get(ENV["config"])
+    mode = args.mode or os.environ.get(ENV["mode"]) or "peer"
+    if not listen and not connect and not config_file:
+        listen = [DEFAULT_ENDPOINT]
+    store = StoreConfig()
+    window = args.window or int(os.environ.get(ENV["window"], 0) or 0)
+    if window:
+        store.window = window
+    cap = args.max_obstacles or int(os.environ.get(ENV["max_obstacles"], 0) or 0)
+    if cap:
+        store.max_obstacles = cap
+    ttl = args.ttl if args.ttl is not None else os.environ.get(ENV["ttl"])
+    if ttl is not None:
+        store.ttl = float(ttl) if float(ttl) > 0 else None
+    server_config = ServerConfig(
+        namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
+        workers=args.workers or int(os.environ.get(ENV["workers"], 4)),
+        history=store.window,
+    )
+    conf = zenoh_config(mode=mode, listen=listen, connect=connect, config=config_file)
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    with zenoh.open(conf) as session:
+        with Server(Predictor(PredictorConfig(store=store)), session, server_config) as server:
+            log.info(
+                "tubecast %s ready: mode=%s listen=%s connect=%s", server.zid, mode, listen, connect
+            )
+            print(f"tubecast serve: ready replica={server.zid}", flush=True)
+            done.wait()
+            log.info("shutting down")
+    return 0

@@ -1,0 +1,363 @@
+"""The zenoh server: a thin layer over ``Predictor`` (SPEC §4).
+
+Queries arrive through callbacks that only enqueue them into one bounded
+queue; a pool of worker threads answers them (numpy and zenoh release the
+GIL, so checks run in parallel). A full queue is answered at once with
+``overloaded`` instead of letting callers wait out their timeouts.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+import zenoh
+from zenoh import ext as zext
+
+from tubecast.schemas import (
+    CheckRequest,
+    Error,
+    IngestRequest,
+    Intention,
+    InvalidRequest,
+    Keys,
+    Observation,
+    Status,
+    TubecastError,
+    UnsupportedVersion,
+    codec,
+)
+from tubecast.schemas import errors as codes
+
+from .metrics import Metrics
+from .predictor import Predictor, axis_kappa
+
+log = logging.getLogger("tubecast.server")
+
+try:
+    VERSION = version("tubecast")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    VERSION = "0+unknown"
+
+
+@dataclass
+class ServerConfig:
+    """Knobs of the network layer (documented in the README)."""
+
+    namespace: str = "tubecast"
+    workers: int = 4
+    """Threads answering queries."""
+    queue_size: int = 256
+    """Queries waiting for a worker before new ones get ``overloaded``."""
+    history: int = 10
+    """Samples per observation key asked from advanced publishers' caches on start."""
+    evict_every: float = 5.0
+    """Seconds between TTL sweeps of the store."""
+
+
+Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
+
+
+class Server:
+    """Serves one ``Predictor`` on one zenoh session; ``start()``/``stop()`` or ``with``."""
+
+    def __init__(
+        self, predictor: Predictor, session: zenoh.Session, config: ServerConfig | None = None
+    ) -> None:
+        self.predictor = predictor
+        self.session = session
+        self.config = config or ServerConfig()
+        self.keys = Keys(self.config.namespace)
+        self.zid = str(session.info.zid())
+        self.metrics = Metrics()
+        self._queue: queue.Queue[tuple[zenoh.Query, Handler, float] | None] = queue.Queue(
+            self.config.queue_size
+        )
+        self._workers: list[threading.Thread] = []
+        self._declared: list[Any] = []
+        self._subscribers: list[Any] = []
+        self._token: Any = None
+        self._stop = threading.Event()
+        self._started = time.monotonic()
+        self.synced = False
+
+    # --- lifecycle --------------------------------------------------------------
+
+    def __enter__(self) -> Server:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        k = self.keys
+        history = zext.HistoryConfig(detect_late_publishers=True, max_samples=self.config.history)
+        self._subscribers = [
+            zext.declare_advanced_subscriber(
+                self.session,
+                k.all_observations,
+                self._on_observation,
+                history=history,
+                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                subscriber_detection=True,
+            ),
+            zext.declare_advanced_subscriber(
+                self.session,
+                k.all_intentions,
+                self._on_intention,
+                history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                subscriber_detection=True,
+            ),
+        ]
+        for _ in range(max(1, self.config.workers)):
+            t = threading.Thread(target=self._work, name="tubecast-worker", daemon=True)
+            t.start()
+            self._workers.append(t)
+        self.synced = True
+        routes: list[tuple[str, Handler, bool]] = [
+            (k.ingest, self._ingest, False),
+            (k.all_tubes, self._tube, False),
+            (k.check, self._check, True),
+            (k.replica_check(self.zid), self._check, False),
+            (k.status, self._status, False),
+            (k.state, self._state, False),
+        ]
+        # Verbatim chunks match only themselves, so neighbouring versions get their own
+        # queryables: an outdated or newer client learns why nobody speaks its version.
+        for other in ("@v0", "@v2", "@v3"):
+            routes.append((f"{self.config.namespace}/{other}/**", self._unsupported, False))
+        for key, handler, complete in routes:
+            self._declared.append(
+                self.session.declare_queryable(key, self._enqueue(handler), complete=complete)
+            )
+        self._token = self.session.liveliness().declare_token(k.replica(self.zid))
+        threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
+        log.info("serving namespace %r as replica %s", self.config.namespace, self.zid)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop taking queries, answer those already queued, then release zenoh entities."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        if self._token is not None:
+            self._token.undeclare()
+        for q in self._declared:
+            q.undeclare()
+        for _ in self._workers:
+            self._queue.put(None)
+        deadline = time.monotonic() + timeout
+        for t in self._workers:
+            t.join(max(0.0, deadline - time.monotonic()))
+        for s in self._subscribers:
+            s.undeclare()
+        log.info("stopped replica %s", self.zid)
+
+    # --- plumbing -----------------------------------------------------------------
+
+    def _enqueue(self, handler: Handler) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                self._queue.put_nowait((query, handler, time.perf_counter()))
+            except queue.Full:
+                self.metrics.inc("errors.overloaded")
+                enc = codec.media_type(query.encoding)
+                with query:
+                    query.reply_err(
+                        codec.encode(
+                            Error(
+                                code=codes.OVERLOADED,
+                                message=f"replica {self.zid} has {self.config.queue_size} queries waiting",
+                            ),
+                            enc,
+                        ),
+                        encoding=enc,
+                    )
+
+        return on_query
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            query, handler, _queued = item
+            with query:
+                self._answer(query, handler)
+
+    def _answer(self, query: zenoh.Query, handler: Handler) -> None:
+        enc = _reply_encoding(query)
+        try:
+            payload, extra = handler(query, enc)
+        except TubecastError as e:
+            self.metrics.inc(f"errors.{e.code}")
+            query.reply_err(
+                codec.encode(Error(code=e.code, message=e.message, details=e.details), enc),
+                encoding=enc,
+            )
+            return
+        except Exception as e:  # a bug: answer it, log it, keep serving
+            log.exception("internal error on %s", query.key_expr)
+            self.metrics.inc(f"errors.{codes.INTERNAL}")
+            query.reply_err(
+                codec.encode(Error(code=codes.INTERNAL, message=f"{type(e).__name__}: {e}"), enc),
+                encoding=enc,
+            )
+            return
+        if payload is not None:
+            query.reply(str(query.key_expr), payload, encoding=enc)
+        for key, data in extra:
+            query.reply(key, data, encoding=enc)
+
+    def _evict_loop(self) -> None:
+        while not self._stop.wait(self.config.evict_every):
+            gone = self.predictor.store.evict_expired()
+            if gone:
+                self.metrics.inc("evictions.ttl", gone)
+
+    # --- subscriptions --------------------------------------------------------------
+
+    def _on_observation(self, sample: zenoh.Sample) -> None:
+        try:
+            obstacle, _ = self.keys.parse_obstacle(str(sample.key_expr))
+            data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
+            items = data if isinstance(data, list) else [data]
+            for item in items:
+                obs = codec.validate(Observation, item)
+                new = self.predictor.observe(obs, obstacle=obstacle)
+                self.metrics.inc("observations.accepted" if new else "observations.duplicate")
+        except (TubecastError, ValueError) as e:
+            self.metrics.inc("observations.rejected")
+            log.warning("dropped observation on %s: %s", sample.key_expr, e)
+
+    def _on_intention(self, sample: zenoh.Sample) -> None:
+        try:
+            obstacle, _ = self.keys.parse_obstacle(str(sample.key_expr))
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.predictor.clear_intention(obstacle)
+            else:
+                data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
+                self.predictor.set_intention(codec.validate(Intention, data), obstacle=obstacle)
+            self.metrics.inc("intentions.accepted")
+        except (TubecastError, ValueError) as e:
+            self.metrics.inc("intentions.rejected")
+            log.warning("dropped intention on %s: %s", sample.key_expr, e)
+
+    # --- queryables -----------------------------------------------------------------
+
+    def _ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+        req = codec.decode(IngestRequest, _payload(query), _request_encoding(query))
+        reply = self.predictor.ingest(req)
+        self.metrics.inc("observations.accepted", reply.accepted)
+        self.metrics.inc("observations.rejected", len(reply.rejected))
+        return codec.encode(reply, enc), []
+
+    def _tube(self, query: zenoh.Query, enc: str) -> tuple[bytes | None, list[tuple[str, bytes]]]:
+        params = query.parameters
+        until = _float_param(params, "until")
+        kappa = _float_param(params, "kappa")
+        confidence = _float_param(params, "confidence")
+        if confidence is not None:
+            if kappa is not None:
+                raise InvalidRequest("kappa: give kappa or confidence, not both")
+            if not 0.0 < confidence < 1.0:
+                raise InvalidRequest(f"confidence: expected 0 < p < 1, got {confidence!r}")
+            kappa = axis_kappa(confidence)
+        kappa = 2.0 if kappa is None else kappa
+        key = str(query.key_expr)
+        try:
+            obstacle, _ = self.keys.parse_obstacle(key)
+        except ValueError:
+            # a wildcard query: one reply per tracked obstacle it matches
+            kx = zenoh.KeyExpr(key)
+            out = []
+            for name in self.predictor.obstacles:
+                tkey = self.keys.tube(name)
+                if kx.intersects(tkey):
+                    try:
+                        out.append(
+                            (tkey, codec.encode(self.predictor.tube(name, until, kappa), enc))
+                        )
+                    except TubecastError:
+                        continue
+            return None, out
+        self.metrics.inc("tubes")
+        return codec.encode(self.predictor.tube(obstacle, until, kappa), enc), []
+
+    def _check(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+        start = time.perf_counter()
+        req = codec.decode(CheckRequest, _payload(query), _request_encoding(query))
+        result = self.predictor.check(req)
+        data = codec.encode(result, enc)
+        self.metrics.observe_latency(time.perf_counter() - start)
+        self.metrics.inc("checks")
+        self.metrics.inc("checks.pairs", len(req.trajectories) * len(result.results[0].obstacles))
+        return data, []
+
+    _unsupported = staticmethod(_unsupported_handler)
+
+    def status(self) -> Status:
+        counters = self.metrics.counters()
+        counters["evictions"] = self.predictor.store.evictions + counters.get("evictions.ttl", 0)
+        return Status(
+            version=VERSION,
+            replica=self.zid,
+            obstacles=len(self.predictor.store),
+            uptime_s=time.monotonic() - self._started,
+            synced=self.synced,
+            counters=counters,
+            latency_ms=self.metrics.latency_ms(),
+        )
+
+    def _status(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+        return codec.encode(self.status(), enc), []
+
+    def _state(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+        return codec.dumps(
+            {"replica": self.zid, "obstacles": self.predictor.store.export()}, enc
+        ), []
+
+
+def _unsupported_handler(query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+    raise UnsupportedVersion(
+        f"{query.key_expr}: this service speaks protocol @v1 only",
+        details={"supported": ["@v1"]},
+    )
+
+
+def _payload(query: zenoh.Query) -> bytes:
+    if query.payload is None:
+        raise InvalidRequest("payload: this key expects a request payload")
+    return query.payload.to_bytes()
+
+
+def _request_encoding(query: zenoh.Query) -> str:
+    return codec.media_type(query.encoding)
+
+
+def _reply_encoding(query: zenoh.Query) -> str:
+    """The request's encoding; for payload-less gets, ``?encoding=json`` may ask for JSON."""
+    if query.payload is not None:
+        return codec.media_type(query.encoding)
+    asked = query.parameters.get("encoding")
+    return codec.JSON if asked in ("json", codec.JSON) else codec.MSGPACK
+
+
+def _float_param(params: zenoh.Parameters, name: str) -> float | None:
+    raw = params.get(name)
+    if raw is None or raw == "":
+        return None
+    try:
+        value = float(raw)
+    except ValueError:
+        raise InvalidRequest(f"{name}: expected a number, got {raw!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise InvalidRequest(f"{name}: expected a finite number, got {raw!r}")
+    return value
