@@ -144,7 +144,7 @@ class Client:
             return sorted(self._replicas)
 
     def _check_targets(self) -> list[str]:
-        """Replica-specific check keys in round-robin order, suspects last, shared key at the end."""
+        """Replica check keys, round-robin, suspects last, then the shared key."""
         with self._lock:
             now = time.monotonic()
             alive = sorted(self._replicas)

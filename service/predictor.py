@@ -67,6 +67,10 @@ class PredictorConfig:
     """Default tube length after the last data time (newest observation or intention), s."""
 
 
+def _pair(v: Sequence[float]) -> tuple[float, float]:
+    return (float(v[0]), float(v[1]))
+
+
 class Predictor:
     """GP tubes and exact collision checks for many obstacles, thread-safe."""
 
@@ -166,10 +170,10 @@ class Predictor:
             raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
         row: IntentionRow = (
             float(intention.t),
-            tuple(map(float, intention.position)),  # type: ignore[arg-type]
-            tuple(map(float, intention.velocity)),  # type: ignore[arg-type]
-            tuple(map(float, intention.position_variance)),  # type: ignore[arg-type]
-            tuple(map(float, intention.velocity_variance)),  # type: ignore[arg-type]
+            _pair(intention.position),
+            _pair(intention.velocity),
+            _pair(intention.position_variance),
+            _pair(intention.velocity_variance),
         )
         try:
             self.store.set_intention(name, row)

@@ -174,7 +174,7 @@ class Server:
                         codec.encode(
                             Error(
                                 code=codes.OVERLOADED,
-                                message=f"replica {self.zid} has {self.config.queue_size} queries waiting",
+                                message=f"replica {self.zid} has a full queue",
                             ),
                             enc,
                         ),
@@ -301,7 +301,11 @@ class Server:
         self.metrics.inc("checks.pairs", len(req.trajectories) * len(result.results[0].obstacles))
         return data, []
 
-    _unsupported = staticmethod(_unsupported_handler)
+    def _unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+        raise UnsupportedVersion(
+            f"{query.key_expr}: this service speaks protocol @v1 only",
+            details={"supported": ["@v1"]},
+        )
 
     def status(self) -> Status:
         counters = self.metrics.counters()
@@ -323,13 +327,6 @@ class Server:
         return codec.dumps(
             {"replica": self.zid, "obstacles": self.predictor.store.export()}, enc
         ), []
-
-
-def _unsupported_handler(query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
-    raise UnsupportedVersion(
-        f"{query.key_expr}: this service speaks protocol @v1 only",
-        details={"supported": ["@v1"]},
-    )
 
 
 def _payload(query: zenoh.Query) -> bytes:

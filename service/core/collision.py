@@ -18,6 +18,7 @@ are single polynomials, re-expressed on ``z ∈ [0, 1]`` for conditioning.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -64,7 +65,7 @@ class Pieces:
     e: np.ndarray
     s: np.ndarray
 
-    def at(self, p: np.ndarray | int, z: np.ndarray | float) -> np.ndarray:
+    def at(self, p: Any, z: Any) -> np.ndarray:
         """Absolute time of ``z`` on piece ``p``; the ends map exactly onto the breakpoints."""
         z = np.asarray(z, dtype=float)
         t = self.left[p] + self.width[p] * z
@@ -304,7 +305,7 @@ def _euclidean(pc: Pieces, boxes: list[Intervals], delta: float, kappa: float) -
     for p in range(len(pc.left)):
         a, w = pc.left[p], pc.width[p]
         for lo, hi in boxes[int(pc.pair[p])]:
-            zl, zr = max((lo - a) / w, 0.0), min((hi - a) / w, 1.0)
+            zl, zr = max(float((lo - a) / w), 0.0), min(float((hi - a) / w), 1.0)
             if zr > zl or (zr == zl and lo == hi and 0.0 <= zl <= 1.0):
                 ps.append(p)
                 zls.append(zl)
@@ -313,13 +314,13 @@ def _euclidean(pc: Pieces, boxes: list[Intervals], delta: float, kappa: float) -
     p_, zl_, zr_ = np.array(ps, int), np.array(zls), np.array(zrs)
     while len(p_):
         e, s = _sub(pc, p_, zl_, zr_)
-        lo, hi, _ = distance_bounds(e, s, kappa)
+        dlo, dhi, _ = distance_bounds(e, s, kappa)
         tiny = (zr_ - zl_) * pc.width[p_] < EPS_T
-        hit = (hi <= lim) | ((lo <= lim) & tiny)
+        hit = (dhi <= lim) | ((dlo <= lim) & tiny)
         ta, tb = pc.at(p_, zl_), pc.at(p_, zr_)
         for i in np.flatnonzero(hit):
             found.setdefault(int(pc.pair[p_[i]]), []).append((float(ta[i]), float(tb[i])))
-        split = (lo <= lim) & ~hit
+        split = (dlo <= lim) & ~hit
         p_, zl_, zr_ = _split(p_[split], zl_[split], zr_[split])
     n = len(boxes)
     return [intersect(merge(found.get(k, [])), boxes[k]) for k in range(n)]
@@ -379,8 +380,8 @@ def check_pairs(
     live = [k for k, sp in enumerate(spans) if sp is not None]
     results = [PairResult(span=sp) for sp in spans]
     sub_pairs = [pairs[k] for k in live]
-    sub_spans = [spans[k] for k in live]
-    pc = build_pieces(tubes, paths, sub_spans, sub_pairs)  # type: ignore[arg-type]
+    sub_spans = [sp for sp in spans if sp is not None]
+    pc = build_pieces(tubes, paths, sub_spans, sub_pairs)
     n = len(live)
     xs = _axis_sets(pc, 0, delta, kappa) if len(pc.left) else [[] for _ in range(n)]
     ys = _axis_sets(pc, 1, delta, kappa) if len(pc.left) else [[] for _ in range(n)]

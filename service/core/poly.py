@@ -79,7 +79,7 @@ def derivative(c: np.ndarray) -> np.ndarray:
     return out
 
 
-def horner(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+def horner(c: np.ndarray, x: np.ndarray | float) -> np.ndarray:
     """Evaluate ascending ``c`` (n, k + 1) at ``x`` (n,) row by row."""
     out = np.zeros(np.shape(x))
     for j in range(c.shape[-1] - 1, -1, -1):
