@@ -165,8 +165,12 @@ class Client:
 
     # --- queries ----------------------------------------------------------------------
 
-    def _get_once(self, selector: str, payload: bytes | None, timeout: float) -> list[zenoh.Reply]:
+    def _get_once(
+        self, selector: str, payload: bytes | None, timeout: float, *, every: bool = False
+    ) -> list[zenoh.Reply]:
         kwargs: dict[str, Any] = {"timeout": timeout}
+        if every:  # replicas reply on one key; the default consolidation would keep one
+            kwargs["consolidation"] = zenoh.ConsolidationMode.NONE
         if payload is not None:
             kwargs["payload"] = payload
             kwargs["encoding"] = zenoh.Encoding(self.encoding)
@@ -232,7 +236,7 @@ class Client:
         params = "encoding=json" if self.encoding == codec.JSON else ""
         selector = f"{self.keys.status}?{params}" if params else self.keys.status
         out = []
-        for reply in self._get_once(selector, None, self.timeout):
+        for reply in self._get_once(selector, None, self.timeout, every=True):
             if reply.ok is not None:
                 out.append(
                     codec.decode(

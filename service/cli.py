@@ -26,6 +26,15 @@ def _not_yet(command: str, issue: str) -> Handler:
     return run
 
 
+def _command(name: str) -> Handler:
+    def run(args: argparse.Namespace) -> int:
+        from . import commands
+
+        return int(getattr(commands, name)(args))
+
+    return run
+
+
 def _schema(args: argparse.Namespace) -> int:
     from tubecast.schemas.jsonschema import write_schemas
 
@@ -105,11 +114,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="send a CheckRequest (JSON file or -) and print the result")
     p.add_argument("file", help="JSON file holding a CheckRequest, or - for stdin")
     _add_network(p)
-    p.set_defaults(run=_not_yet("check", "issue 6"), needs_service=False)
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds per attempt (5)")
+    p.set_defaults(run=_command("check"), needs_service=False)
 
     p = sub.add_parser("status", help="ask running services for their Status")
     _add_network(p)
-    p.set_defaults(run=_not_yet("status", "issue 6"), needs_service=False)
+    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies (2)")
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        help="first wait up to --timeout for a replica's liveliness token",
+    )
+    p.set_defaults(run=_command("status"), needs_service=False)
 
     p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
     _add_network(p)

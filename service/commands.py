@@ -1,0 +1,60 @@
+"""``tubecast check`` and ``tubecast status``: thin commands over ``tubecast.client``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from tubecast.schemas import CheckRequest, TubecastError, codec
+
+
+def _client(args: argparse.Namespace) -> Any:
+    from tubecast.client import Client
+
+    return Client(
+        connect=args.connect,
+        listen=args.listen,
+        mode=args.mode or "peer",
+        namespace=args.namespace or "tubecast",
+        timeout=args.timeout,
+        config=args.config,
+    )
+
+
+def check(args: argparse.Namespace) -> int:
+    raw = sys.stdin.read() if args.file == "-" else open(args.file, encoding="utf-8").read()
+    try:
+        request = codec.validate(CheckRequest, json.loads(raw))
+    except (ValueError, TubecastError) as e:
+        print(f"tubecast check: {getattr(e, 'message', e)}", file=sys.stderr)
+        return 2
+    try:
+        with _client(args) as client:
+            result = client.check(request)
+    except TubecastError as e:
+        print(f"tubecast check: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    print(result.model_dump_json(indent=2, exclude_none=True))
+    return 0
+
+
+def status(args: argparse.Namespace) -> int:
+    try:
+        with _client(args) as client:
+            if args.wait:
+                import time
+
+                deadline = time.monotonic() + args.timeout
+                while not client.replicas and time.monotonic() < deadline:
+                    time.sleep(0.05)
+            found = client.status()
+    except TubecastError as e:
+        print(f"tubecast status: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    print(json.dumps([s.model_dump(mode="json") for s in found], indent=2))
+    if not found:
+        print("tubecast status: no service answered", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,68 @@
+"""Server behaviour under overload and internal failures (in process, real zenoh)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zenoh
+
+from tests.conftest import wait_for
+from tubecast.schemas import CheckRequest, Error, WaypointsTrajectory, codec
+from tubecast.service import Predictor
+from tubecast.service.server import Server, ServerConfig
+
+REQ = codec.encode(
+    CheckRequest(
+        trajectories=[WaypointsTrajectory(t=[0.0, 1.0], position=[[0, 0], [1, 1]])],
+        safety_distance=1.0,
+    )
+)
+
+
+def ask(session: zenoh.Session, key: str = "tubecast/@v1/check") -> list[zenoh.Reply]:
+    return list(session.get(key, payload=REQ, timeout=5.0))
+
+
+def codes(replies: list[zenoh.Reply]) -> list[str]:
+    return [codec.decode(Error, r.err.payload.to_bytes()).code if r.err else "ok" for r in replies]
+
+
+def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
+    a, b = session_pair
+    predictor = Predictor()
+    real = predictor.check
+
+    def slow(req):
+        time.sleep(0.3)
+        return real(req)
+
+    predictor.check = slow  # type: ignore[method-assign]
+    with Server(predictor, a, ServerConfig(workers=1, queue_size=1)):
+        wait_for(lambda: bool(ask(b)), what="the check queryable")
+        results: list[list[str]] = []
+        threads = [threading.Thread(target=lambda: results.append(codes(ask(b)))) for _ in range(8)]
+        start = time.monotonic()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        flat = [c for r in results for c in r]
+        assert len(flat) == 8, "every query got exactly one reply"
+        assert "overloaded" in flat and "ok" in flat, flat
+        assert time.monotonic() - start < 5.0
+
+
+def test_internal_errors_are_answered_and_serving_goes_on(session_pair) -> None:
+    a, b = session_pair
+    predictor = Predictor()
+    real = predictor.check
+    predictor.check = lambda req: 1 / 0  # type: ignore[method-assign,assignment,return-value]
+    with Server(predictor, a) as server:
+        wait_for(lambda: bool(ask(b)), what="the check queryable")
+        replies = ask(b)
+        assert codes(replies) == ["internal"]
+        assert "ZeroDivisionError" in codec.decode(Error, replies[0].err.payload.to_bytes()).message
+        predictor.check = real  # type: ignore[method-assign]
+        assert codes(ask(b)) == ["ok"]
+        assert server.status().counters["errors.internal"] >= 1

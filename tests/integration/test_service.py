@@ -1,0 +1,301 @@
+"""The service over real zenoh on loopback, started as a subprocess (SPEC §4–6)."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from tests.conftest import wait_for
+from tests.integration.conftest import Service
+from tubecast.client import Client
+from tubecast.schemas import (
+    BernsteinTrajectory,
+    CheckRequest,
+    CheckResult,
+    Error,
+    IngestRequest,
+    InsufficientData,
+    Intention,
+    InvalidRequest,
+    Observation,
+    Tube,
+    UnknownObstacle,
+    WaypointsTrajectory,
+    codec,
+    errors,
+)
+from tubecast.service import Predictor
+
+
+def window(name: str, epoch: float = 0.0, n: int = 10, speed: float = 10.0) -> list[Observation]:
+    return [
+        Observation(
+            obstacle=name,
+            t=epoch + t,
+            position=(speed * t, 3.5),
+            velocity=(speed / 3, 0.0),
+            position_variance=(0.25, 0.01),
+            velocity_variance=(0.25, 0.01),
+        )
+        for t in np.linspace(0.0, 1.0, n)
+    ]
+
+
+def intention(name: str, t: float = 3.0) -> Intention:
+    return Intention(
+        obstacle=name,
+        t=t,
+        position=(30.0, 0.0),
+        velocity=(10.0, 0.0),
+        position_variance=(1.0, 0.0625),
+        velocity_variance=(1.0, 0.0625),
+    )
+
+
+def candidates() -> list:
+    return [
+        WaypointsTrajectory(name="constant", t=[1.0, 4.0], position=[[0.0, 0.0], [40.0, 0.0]]),
+        BernsteinTrajectory(
+            name="slow", t0=1.0, t1=4.0, control_points=[[0, 0], [5, 0], [10, -1], [12, -1]]
+        ),
+    ]
+
+
+def client(svc: Service, **kw) -> Client:
+    c = Client(connect=[svc.endpoint], timeout=3.0, **kw)
+    wait_for(lambda: bool(c.replicas), what="the replica's liveliness token")
+    return c
+
+
+def feed(target, names=("car", "bus")) -> None:
+    for name in names:
+        target.ingest(
+            IngestRequest(
+                observations=window(name, speed=10 + len(name)), intentions=[intention(name)]
+            )
+        )
+
+
+@pytest.mark.parametrize("encoding", [codec.MSGPACK, codec.JSON])
+def test_wire_results_equal_in_process(service: Service, encoding: str) -> None:
+    local = Predictor()
+    feed(local)
+    with client(service, encoding=encoding) as c:
+        feed(c)
+        req = CheckRequest(trajectories=candidates(), safety_distance=2.0, include_tubes=True)
+        remote = c.check(req)
+        assert remote == CheckResult.model_validate(local.check(req).model_dump())
+        assert c.tube("car", until=6.0) == Tube.model_validate(local.tube("car", 6.0).model_dump())
+        assert not remote.results[0].safe
+
+
+def test_put_ingest_and_ack_ingest_give_the_same_tubes(service: Service) -> None:
+    local = Predictor()
+    with client(service) as c:
+        c.observe(window("put-car"))
+        c.set_intention(intention("put-car"))
+        c.ingest(IngestRequest(observations=window("ack-car"), intentions=[intention("ack-car")]))
+        local.observe(window("ref"))
+        local.set_intention(intention("ref"))
+        wait_for(lambda: _version(c, "put-car") == 11, what="puts to arrive")
+        ref = local.tube("ref", until=5.0)
+        for name in ("put-car", "ack-car"):
+            got = c.tube(name, until=5.0)
+            assert (got.breakpoints, got.mean_x, got.var_y) == (
+                ref.breakpoints,
+                ref.mean_x,
+                ref.var_y,
+            )
+        c.clear_intention("put-car")
+        wait_for(lambda: c.tube("put-car").intention_time is None, what="the delete to arrive")
+
+
+def _version(c: Client, name: str) -> int:
+    try:
+        return c.tube(name).version
+    except UnknownObstacle:
+        return -1
+
+
+def test_foreign_plain_puts_work(service: Service, open_session) -> None:
+    s = open_session(connect=[service.endpoint])
+    key = "tubecast/@v1/obstacles/foreign/observation"
+    with client(service) as c:
+        for obs in window("foreign"):
+            s.put(key, codec.encode(obs, codec.JSON), encoding=zenoh.Encoding.APPLICATION_JSON)
+        wait_for(lambda: _version(c, "foreign") == 10, what="plain puts")
+        s.put(key, b"\x00garbage")  # counted and dropped, never fatal
+        stale = Observation(t=0.5, position=(1.0, 1.0), velocity=(0.0, 0.0))
+        s.put(key, codec.encode(stale))  # older than the newest: rejected
+        s.put(key, codec.encode(window("foreign")[-1]))  # a duplicate: ignored
+        wait_for(
+            lambda: c.status()[0].counters.get("observations.duplicate", 0) >= 1,
+            what="the duplicate to be counted",
+        )
+        assert c.status()[0].counters["observations.rejected"] == 2
+        assert _version(c, "foreign") == 10
+
+
+def test_many_agents_concurrently(service: Service) -> None:
+    local = Predictor()
+    feed(local)
+    req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
+    expected = CheckResult.model_validate(local.check(req).model_dump())
+    failures: list[BaseException] = []
+    with client(service) as c:
+        feed(c)
+
+        def agent() -> None:
+            try:
+                for _ in range(100):
+                    assert c.check(req) == expected
+            except BaseException as e:  # collected for the main thread
+                failures.append(e)
+
+        threads = [threading.Thread(target=agent) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        assert not failures, failures[:3]
+        assert c.status()[0].counters["checks"] == 800
+
+
+def test_every_error_code_is_reachable(service: Service, open_session) -> None:
+    s = open_session(connect=[service.endpoint])
+    with client(service) as c:
+        feed(c, ["car"])
+        c.set_intention(intention("only-intent"))
+        wait_for(lambda: _known(c, "only-intent"), what="the intention put")
+        req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
+        with pytest.raises(UnknownObstacle, match="ghost"):
+            c.check(req.model_copy(update={"obstacles": ["car", "ghost"]}))
+        with pytest.raises(InsufficientData):
+            c.check(req.model_copy(update={"obstacles": ["only-intent"]}))
+        with pytest.raises(UnknownObstacle):
+            c.tube("nobody")
+        with pytest.raises(InvalidRequest, match="until"):
+            c.tube("car", until=0.5)
+    codes_seen = {}
+    for key, payload in [
+        ("tubecast/@v1/check", b"\xc1"),
+        ("tubecast/@v1/check", codec.dumps({"trajectories": [], "safety_distance": 1})),
+        ("tubecast/@v1/check", b"0" * (codec.MAX_PAYLOAD_BYTES + 10)),
+        ("tubecast/@v2/check", codec.dumps({})),
+        ("tubecast/@v1/ingest", None),
+    ]:
+        replies = list(s.get(key, payload=payload, timeout=5.0))
+        assert len(replies) == 1 and replies[0].err is not None, key
+        err = codec.decode(Error, replies[0].err.payload.to_bytes())
+        codes_seen.setdefault(err.code, err.message)
+    assert set(codes_seen) == {"invalid_request", "too_large", "unsupported_version"}, codes_seen
+    with client(service) as c:  # still serving after all that
+        assert c.tube("car").obstacle == "car"
+
+
+def _known(c: Client, name: str) -> bool:
+    try:
+        c.tube(name)
+    except InsufficientData:
+        return True
+    except UnknownObstacle:
+        return False
+    return True
+
+
+def test_json_error_replies_mirror_the_request(service: Service, open_session) -> None:
+    s = open_session(connect=[service.endpoint])
+    replies = list(
+        s.get(
+            "tubecast/@v1/check",
+            payload=b"{not json",
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            timeout=5.0,
+        )
+    )
+    err = replies[0].err
+    assert str(err.encoding).startswith("application/json")
+    assert codec.decode(Error, err.payload.to_bytes(), codec.JSON).code == "invalid_request"
+
+
+def test_sigterm_exits_cleanly(service: Service) -> None:
+    with client(service) as c:
+        feed(c, ["car"])
+    start = time.monotonic()
+    assert service.stop(signal.SIGTERM) == 0
+    assert time.monotonic() - start < 5.0
+    assert "stopped replica" in service.log.read_text()
+
+
+def test_two_replicas_survive_a_kill(spawn) -> None:
+    a = spawn()
+    b = spawn("--connect", a.endpoint)
+    req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
+    with Client(connect=[a.endpoint, b.endpoint], timeout=2.0) as c:
+        wait_for(lambda: len(c.replicas) == 2, what="both replicas")
+        feed(c)
+        wait_for(
+            lambda: all(st.obstacles == 2 for st in c.status()) and len(c.status()) == 2,
+            what="both replicas to hold the data",
+        )
+        seen = set()
+        for _ in range(20):
+            r = c.check(req)
+            assert not r.results[0].safe
+        for st in c.status():
+            seen.add(st.replica)
+            assert st.counters.get("checks", 0) > 0, "client-side balancing spreads checks"
+        assert seen == {a.zid, b.zid}
+        a.process.kill()
+        failures = 0
+        for _ in range(30):
+            try:
+                assert not c.check(req).results[0].safe
+            except errors.TubecastError:
+                failures += 1
+        assert failures == 0
+        wait_for(lambda: c.replicas == [b.zid], what="the dead replica's token to go")
+
+
+def test_check_and_status_commands(service: Service, tmp_path) -> None:
+    import json
+    import subprocess
+
+    from tests.integration.conftest import tubecast_exe
+
+    with client(service) as c:
+        feed(c, ["car"])
+    req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
+    path = tmp_path / "req.json"
+    path.write_text(req.model_dump_json())
+    done = subprocess.run(
+        [*tubecast_exe(), "check", str(path), "--connect", service.endpoint],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    result = CheckResult.model_validate_json(done.stdout)
+    assert [r.safe for r in result.results] == [False, True]
+    done = subprocess.run(
+        [*tubecast_exe(), "check", "-", "--connect", service.endpoint],
+        input=req.model_copy(update={"obstacles": ["ghost"]}).model_dump_json(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1 and "unknown_obstacle" in done.stderr
+    done = subprocess.run(
+        [*tubecast_exe(), "status", "--wait", "--connect", service.endpoint],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    (st,) = json.loads(done.stdout)
+    assert st["replica"] == service.zid and st["obstacles"] == 1
