@@ -44,6 +44,12 @@ def _schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from .demo.run import main as demo
+
+    return demo(args)
+
+
 def _serve(args: argparse.Namespace) -> int:
     from .serve import run
 
@@ -109,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="tubecast-demo", help="folder for the figures")
     p.add_argument("--json", action="store_true", help="print CheckResults as JSON")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
-    p.set_defaults(run=_not_yet("demo", "issue 7"), needs_service=True)
+    p.set_defaults(run=_demo, needs_service=True)
 
     p = sub.add_parser("check", help="send a CheckRequest (JSON file or -) and print the result")
     p.add_argument("file", help="JSON file holding a CheckRequest, or - for stdin")

@@ -1,0 +1,1 @@
+"""``tubecast demo``: the paper's two scenarios (section V), end to end over zenoh."""
