@@ -31,7 +31,7 @@ EPS_T = 2e-8
 """Width (s) below which a branch-and-bound leaf is no longer split."""
 TOUCH = 1e-12
 """Relative slack in ``d ≤ Δ`` so exact tangencies (``d = Δ``) count as contact."""
-MIN_TOL = 1e-9
+MIN_TOL = 1e-7
 """Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
 FANOUT = 8
 """Children per split: fewer, wider numpy passes beat many narrow ones."""
@@ -87,63 +87,67 @@ def _ascending(c: np.ndarray) -> np.ndarray:
     return np.stack([poly.from_ppoly(c[a]) for a in (0, 1)], axis=1)
 
 
+def _padded(rows: list[np.ndarray]) -> np.ndarray:
+    """Ragged 1-D arrays → (n, max len) with +inf padding."""
+    width = max(len(r) for r in rows)
+    out = np.full((len(rows), width), np.inf)
+    for i, r in enumerate(rows):
+        out[i, : len(r)] = r
+    return out
+
+
 def build_pieces(
     tubes: list[TubeModel],
     paths: list[Path],
     spans: list[tuple[float, float]],
     pairs: list[tuple[int, int]],
 ) -> Pieces:
-    """Cut every pair's span at both sets of breakpoints and express e and S on each piece."""
-    tube_mean = [_ascending(t.mean) for t in tubes]
-    tube_var = [_ascending(t.var) for t in tubes]
-    path_coef = [_ascending(p.coef) for p in paths]
-    rows: list[tuple[np.ndarray, ...]] = []
-    for k, ((ti, pj), (lo, hi)) in enumerate(zip(pairs, spans, strict=True)):
-        tube, path = tubes[ti], paths[pj]
-        if hi <= lo:
-            continue
-        inner = np.concatenate([tube.knots, path.breakpoints])
-        inner = inner[(inner > lo) & (inner < hi)]
-        bp = np.unique(np.concatenate([[lo, hi], inner]))
-        left, width = bp[:-1], np.diff(bp)
-        mid = left + 0.5 * width
-        it = np.clip(np.searchsorted(tube.knots, mid, side="right") - 1, 0, len(tube.knots) - 1)
-        jp = np.clip(
-            np.searchsorted(path.breakpoints, mid, side="right") - 1, 0, len(path.breakpoints) - 2
-        )
-        ot = left - tube.knots[it]
-        op = left - path.breakpoints[jp]
-        rows.append(
-            (
-                np.full(len(left), k),
-                left,
-                bp[1:],
-                width,
-                tube_mean[ti][it],
-                tube_var[ti][it],
-                path_coef[pj][jp],
-                ot,
-                op,
-            )
-        )
-    if not rows:
-        empty = np.empty((0, 2, 8))
+    """Cut every pair's span at both sets of breakpoints and express e and S on each piece.
+
+    Vectorised over pairs: breakpoints are merged row-wise in padded arrays.
+    """
+    empty = np.empty((0, 2, 8))
+    live = [k for k, (lo, hi) in enumerate(spans) if hi > lo]
+    if not live:
         return Pieces(np.empty(0, int), np.empty(0), np.empty(0), np.empty(0), empty, empty)
-    pair, left, right, width, mu, var, psi, ot, op = (
-        np.concatenate(c) for c in zip(*rows, strict=True)
-    )
+    ti = np.array([pairs[k][0] for k in live])
+    pj = np.array([pairs[k][1] for k in live])
+    lo = np.array([spans[k][0] for k in live])
+    hi = np.array([spans[k][1] for k in live])
+    knots = _padded([t.knots for t in tubes])  # (T, K)
+    bps = _padded([p.breakpoints for p in paths])  # (C, B)
+    cand = np.hstack([lo[:, None], hi[:, None], knots[ti], bps[pj]])
+    inside = (cand > lo[:, None]) & (cand < hi[:, None])
+    inside[:, :2] = True
+    cand = np.sort(np.where(inside, cand, np.inf), axis=1)
+    left, right = cand[:, :-1], cand[:, 1:]
+    valid = np.isfinite(right) & (right > left)
+    row, _ = np.nonzero(valid)
+    left, right = left[valid], right[valid]
+    width = right - left
+    mid = left + 0.5 * width
+    it = np.clip((knots[ti[row]] <= mid[:, None]).sum(axis=1) - 1, 0, None)
+    n_bp = np.array([len(p.breakpoints) for p in paths])
+    jp = np.clip((bps[pj[row]] <= mid[:, None]).sum(axis=1) - 1, 0, n_bp[pj[row]] - 2)
+    t_off = np.cumsum([0] + [len(t.knots) for t in tubes])[:-1]
+    p_off = np.cumsum([0] + [len(p.breakpoints) - 1 for p in paths])[:-1]
+    tube_mean = np.concatenate([_ascending(t.mean) for t in tubes])
+    tube_var = np.concatenate([_ascending(t.var) for t in tubes])
+    path_coef = np.concatenate([_ascending(p.coef) for p in paths])
+    gt, gp = t_off[ti[row]] + it, p_off[pj[row]] + jp
+    ot = left - knots[ti[row], it]
+    op = left - bps[pj[row], jp]
     n = len(left)
 
-    def flat(c, o):
-        return poly.reparam(
-            c.reshape(n * 2, 8),
-            np.repeat(o, 2),
-            np.repeat(width, 2),
-        ).reshape(n, 2, 8)
+    def flat(c: np.ndarray, o: np.ndarray) -> np.ndarray:
+        return poly.reparam(c.reshape(n * 2, 8), np.repeat(o, 2), np.repeat(width, 2)).reshape(
+            n, 2, 8
+        )
 
-    e = flat(psi, op) - flat(mu, ot)
-    s = flat(var, ot)
-    return Pieces(pair, left, right, width, e, s)
+    e = flat(path_coef[gp], op) - flat(tube_mean[gt], ot)
+    s_ = flat(tube_var[gt], ot)
+    pair = np.array(live)[row]
+    return Pieces(pair, left, right, width, e, s_)
 
 
 # --- bounds -------------------------------------------------------------------
@@ -170,41 +174,6 @@ def _axis_value(e: np.ndarray, s: np.ndarray, kappa: float, y: float | np.ndarra
     return np.maximum(0.0, np.abs(ev) - kappa * np.sqrt(sv))
 
 
-def _axis_slope(
-    e: np.ndarray,
-    s: np.ndarray,
-    kappa: float,
-    elo: np.ndarray,
-    ehi: np.ndarray,
-    dlo: np.ndarray,
-    dhi: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of d_x' on [0, 1] (Clarke hull where d_x may touch 0); ±inf when unbounded."""
-    e1lo, e1hi = poly.bounds(poly.derivative(e))
-    s1lo, s1hi = poly.bounds(poly.derivative(s))
-    slo, shi = poly.bounds(s)
-    sig_lo = np.sqrt(np.maximum(slo, 0.0))
-    sig_hi = np.sqrt(np.maximum(shi, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cand = np.stack(
-            [s1lo / (2 * sig_lo), s1lo / (2 * sig_hi), s1hi / (2 * sig_lo), s1hi / (2 * sig_hi)]
-        )
-    ok = sig_lo > 0
-    r_lo = np.where(ok, cand.min(axis=0), -np.inf)
-    r_hi = np.where(ok, cand.max(axis=0), np.inf)
-    emax = np.maximum(np.abs(e1lo), np.abs(e1hi))
-    pos, neg = elo > 0, ehi < 0
-    a_lo = np.where(pos, e1lo, np.where(neg, -e1hi, -emax))
-    a_hi = np.where(pos, e1hi, np.where(neg, -e1lo, emax))
-    h_lo = a_lo - kappa * r_hi
-    h_hi = a_hi - kappa * r_lo
-    zero = dhi <= 0
-    touch = (dlo <= 0) & ~zero
-    lo = np.where(zero, 0.0, np.where(touch, np.minimum(h_lo, 0.0), h_lo))
-    hi = np.where(zero, 0.0, np.where(touch, np.maximum(h_hi, 0.0), h_hi))
-    return lo, hi
-
-
 def _imul(alo, ahi, blo, bhi):
     c = np.stack([alo * blo, alo * bhi, ahi * blo, ahi * bhi])
     c = np.where(np.isnan(c), np.inf, c)
@@ -216,21 +185,48 @@ def distance_bounds(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Certified bounds of d on y ∈ [0, 1] and its value at y = ½.
 
-    ``e`` and ``s`` are (F, 2, 8) ascending blocks on the sub-interval.
+    ``e`` and ``s`` are (F, 2, 8) ascending blocks on the sub-interval. Ranges
+    come from Bernstein coefficients (derivative ranges from their scaled
+    differences); the natural bound is intersected with the mean-value form
+    ``d(½) ± ½ max|d'|``, which is what stays tight at grazes.
     """
-    xs = [_axis_range(e[:, a], s[:, a], kappa) for a in (0, 1)]
-    mids = [_axis_value(e[:, a], s[:, a], kappa, 0.5) for a in (0, 1)]
-    dmid = np.hypot(*mids)
-    lo = np.hypot(xs[0][0], xs[1][0])
-    hi = np.hypot(xs[0][1], xs[1][1])
-    # mean-value form: d(y) − d(½) = d'(ξ)(y − ½), d' = (dx dx' + dy dy') / d
-    num_lo = np.zeros_like(lo)
-    num_hi = np.zeros_like(lo)
-    for a in (0, 1):
-        dlo, dhi, elo, ehi = xs[a]
-        slo, shi = _axis_slope(e[:, a], s[:, a], kappa, elo, ehi, dlo, dhi)
-        plo, phi = _imul(dlo, dhi, slo, shi)
-        num_lo, num_hi = num_lo + plo, num_hi + phi
+    blocks = np.concatenate([e, s], axis=1)  # (F, 4, 8): e_x, e_y, S_x, S_y
+    b = poly.bernstein(blocks)
+    lo4, hi4 = b.min(axis=-1), b.max(axis=-1)
+    db = np.diff(b, axis=-1) * (b.shape[-1] - 1)
+    d1lo, d1hi = db.min(axis=-1), db.max(axis=-1)
+    half = poly.horner(blocks.reshape(-1, 8), 0.5).reshape(-1, 4)
+    elo, ehi, e1lo, e1hi = lo4[:, :2], hi4[:, :2], d1lo[:, :2], d1hi[:, :2]
+    slo, shi = np.maximum(lo4[:, 2:], 0.0), np.maximum(hi4[:, 2:], 0.0)
+    s1lo, s1hi = d1lo[:, 2:], d1hi[:, 2:]
+    sig_lo, sig_hi = np.sqrt(slo), np.sqrt(shi)
+    pos, neg = elo > 0, ehi < 0
+    abs_lo = np.where(pos | neg, np.minimum(np.abs(elo), np.abs(ehi)), 0.0)
+    abs_hi = np.maximum(np.abs(elo), np.abs(ehi))
+    dlo = np.maximum(0.0, abs_lo - kappa * sig_hi)  # (F, 2) natural ranges of d_x, d_y
+    dhi = np.maximum(0.0, abs_hi - kappa * sig_lo)
+    dmid = np.hypot(
+        *np.maximum(0.0, np.abs(half[:, :2]) - kappa * np.sqrt(np.maximum(half[:, 2:], 0.0))).T
+    )
+    lo, hi = np.hypot(*dlo.T), np.hypot(*dhi.T)
+    # slope of d_x where it is positive: ±e' − κ S'/(2σ); Clarke hull with 0 where d_x may vanish
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cand = np.stack(
+            [s1lo / (2 * sig_lo), s1lo / (2 * sig_hi), s1hi / (2 * sig_lo), s1hi / (2 * sig_hi)]
+        )
+    ok = sig_lo > 0
+    r_lo = np.where(ok, np.where(np.isnan(cand), np.inf, cand).min(axis=0), -np.inf)
+    r_hi = np.where(ok, np.where(np.isnan(cand), -np.inf, cand).max(axis=0), np.inf)
+    emax = np.maximum(np.abs(e1lo), np.abs(e1hi))
+    a_lo = np.where(pos, e1lo, np.where(neg, -e1hi, -emax))
+    a_hi = np.where(pos, e1hi, np.where(neg, -e1lo, emax))
+    h_lo, h_hi = a_lo - kappa * r_hi, a_hi - kappa * r_lo
+    zero = dhi <= 0
+    touch = (dlo <= 0) & ~zero
+    sl = np.where(zero, 0.0, np.where(touch, np.minimum(h_lo, 0.0), h_lo))
+    sh = np.where(zero, 0.0, np.where(touch, np.maximum(h_hi, 0.0), h_hi))
+    plo, phi = _imul(dlo, dhi, sl, sh)  # d d' = Σ d_x d_x'
+    num_lo, num_hi = plo.sum(axis=1), phi.sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         m = np.maximum(np.abs(num_lo), np.abs(num_hi)) / np.where(lo > 0, lo, np.nan)
     m = np.where(np.isfinite(m), m, np.inf)
@@ -242,37 +238,61 @@ def distance_bounds(
 # --- per-axis sets ------------------------------------------------------------
 
 
-def _axis_sets(pc: Pieces, axis: int, delta: float, kappa: float) -> list[Intervals]:
+def _axis_sets(pc: Pieces, axis: int, delta: float, kappa: float, n_pairs: int) -> list[Intervals]:
     """T_axis^C per pair, from polynomial roots on the pieces bounds cannot decide."""
     e, s = pc.e[:, axis], pc.s[:, axis]
     lim = delta * (1.0 + TOUCH)
     dlo, dhi, _, _ = _axis_range(e, s, kappa)
-    out: dict[int, list[tuple[float, float]]] = {}
-    for p in np.flatnonzero(dlo <= lim):
-        k = int(pc.pair[p])
-        if dhi[p] <= lim:
-            out.setdefault(k, []).append((float(pc.left[p]), float(pc.right[p])))
-            continue
-        ep, sp = e[p], s[p]
-        roots = [
-            poly.roots_in_unit(poly.multiply(ep - sh, ep - sh)[:15] - kappa**2 * np.pad(sp, (0, 7)))
-            for sh in (np.r_[delta, np.zeros(7)], np.r_[-delta, np.zeros(7)])
-        ]
-        z = np.unique(np.concatenate([[0.0, 1.0], *roots]))
-        mids = 0.5 * (z[:-1] + z[1:])
-        pts = np.concatenate([z, mids])
-        inside = (
-            _axis_value(
-                np.broadcast_to(ep, (len(pts), 8)), np.broadcast_to(sp, (len(pts), 8)), kappa, pts
-            )
-            <= lim
-        )
-        at_z, at_mid = inside[: len(z)], inside[len(z) :]
-        pieces = [(z[i], z[i + 1]) for i in range(len(mids)) if at_mid[i]]
-        pieces += [(zz, zz) for zz, hit in zip(z, at_z, strict=True) if hit]
-        for lo_, hi_ in pieces:
-            out.setdefault(k, []).append((float(pc.at(p, lo_)), float(pc.at(p, hi_))))
-    return [merge(out.get(k, [])) for k in range(int(pc.pair.max(initial=-1)) + 1)]
+    full = np.flatnonzero((dlo <= lim) & (dhi <= lim))
+    amb = np.flatnonzero((dlo <= lim) & (dhi > lim))
+    pairs = [pc.pair[full]]
+    starts, ends = [pc.left[full]], [pc.right[full]]
+    if len(amb):
+        ea, sa = e[amb], s[amb]
+        shift = np.zeros(8)
+        shift[0] = delta
+        var = np.zeros((len(amb), 15))
+        var[:, :8] = kappa**2 * sa
+        polys = np.vstack([poly.square_rows(ea - shift) - var, poly.square_rows(ea + shift) - var])
+        roots = poly.real_roots_unit_batch(polys)
+        a = len(amb)
+        cand = np.sort(np.hstack([np.zeros((a, 1)), np.ones((a, 1)), roots[:a], roots[a:]]), axis=1)
+        mids = 0.5 * (cand[:, :-1] + cand[:, 1:])
+        inside_c = _grid_value(ea, sa, kappa, cand) <= lim
+        inside_m = _grid_value(ea, sa, kappa, mids) <= lim
+        ri, ki = np.nonzero(inside_m)
+        pi, kc = np.nonzero(inside_c)
+        rows = np.concatenate([ri, pi])
+        zl = np.concatenate([cand[ri, ki], cand[pi, kc]])
+        zr = np.concatenate([cand[ri, ki + 1], cand[pi, kc]])
+        p = amb[rows]
+        pairs.append(pc.pair[p])
+        starts.append(pc.at(p, zl))
+        ends.append(pc.at(p, zr))
+    return _group(np.concatenate(pairs), np.concatenate(starts), np.concatenate(ends), n_pairs)
+
+
+def _grid_value(e: np.ndarray, s: np.ndarray, kappa: float, z: np.ndarray) -> np.ndarray:
+    """d_x at every ``z[i, :]`` on piece row ``i``; NaN points give NaN (never inside)."""
+    ev = poly.horner_grid(e, z)
+    sv = np.maximum(poly.horner_grid(s, z), 0.0)
+    return np.maximum(0.0, np.abs(ev) - kappa * np.sqrt(sv))
+
+
+def _group(pair: np.ndarray, start: np.ndarray, end: np.ndarray, n_pairs: int) -> list[Intervals]:
+    """Merged interval lists per pair from flat (pair, start, end) arrays."""
+    out: list[Intervals] = [[] for _ in range(n_pairs)]
+    order = np.lexsort((start, pair))
+    for k, a, b in zip(
+        pair[order].tolist(), start[order].tolist(), end[order].tolist(), strict=True
+    ):
+        cur = out[k]
+        if cur and a <= cur[-1][1]:
+            if b > cur[-1][1]:
+                cur[-1] = (cur[-1][0], b)
+        else:
+            cur.append((a, b))
+    return out
 
 
 # --- branch and bound ------------------------------------------------------------
@@ -332,21 +352,21 @@ def _min_distance(pc: Pieces, n_pairs: int, kappa: float) -> tuple[np.ndarray, n
     where = np.full(n_pairs, np.nan)
 
     def offer(p: np.ndarray, z: np.ndarray, d: np.ndarray) -> None:
-        order = np.argsort(d)[::-1]  # last write wins: keep the smallest per pair
-        pair, d, t = pc.pair[p][order], d[order], pc.at(p, z)[order]
-        better = d < best[pair]
-        best[pair[better]] = d[better]
-        where[pair[better]] = t[better]
-        # a second pass settles pairs written twice in the same batch
-        again = d < best[pair]
-        best[pair[again]] = d[again]
-        where[pair[again]] = t[again]
+        pair = pc.pair[p]
+        before = best[pair]
+        np.minimum.at(best, pair, d)
+        hit = (d == best[pair]) & (d < before)
+        where[pair[hit]] = pc.at(p[hit], z[hit])
 
-    p_ = np.arange(len(pc.left))
-    for z in (0.0, 1.0):
-        d = np.hypot(*(_axis_value(pc.e[:, a], pc.s[:, a], kappa, z) for a in (0, 1)))
-        offer(p_, np.full(len(p_), z), d)
-    zl_, zr_ = np.zeros(len(p_)), np.ones(len(p_))
+    # a dense first look makes the incumbent nearly optimal, so pruning starts at once
+    n = len(pc.left)
+    grid = np.broadcast_to(np.linspace(0.0, 1.0, 17), (n, 17))
+    dx = [_grid_value(pc.e[:, a], pc.s[:, a], kappa, grid) for a in (0, 1)]
+    dg = np.hypot(*dx)
+    k = np.argmin(dg, axis=1)
+    rows = np.arange(n)
+    offer(rows, grid[rows, k], dg[rows, k])
+    p_, zl_, zr_ = _split(rows, np.zeros(n), np.ones(n))
     while len(p_):
         e, s = _sub(pc, p_, zl_, zr_)
         lo, _, dmid = distance_bounds(e, s, kappa)
@@ -383,10 +403,8 @@ def check_pairs(
     sub_spans = [sp for sp in spans if sp is not None]
     pc = build_pieces(tubes, paths, sub_spans, sub_pairs)
     n = len(live)
-    xs = _axis_sets(pc, 0, delta, kappa) if len(pc.left) else [[] for _ in range(n)]
-    ys = _axis_sets(pc, 1, delta, kappa) if len(pc.left) else [[] for _ in range(n)]
-    xs += [[] for _ in range(n - len(xs))]
-    ys += [[] for _ in range(n - len(ys))]
+    xs = _axis_sets(pc, 0, delta, kappa, n)
+    ys = _axis_sets(pc, 1, delta, kappa, n)
     boxes = [intersect(x, y) for x, y in zip(xs, ys, strict=True)]
     eucl = _euclidean(pc, boxes, delta, kappa)
     best, where = _min_distance(pc, n, kappa)

@@ -38,15 +38,16 @@ def _binomial(n: int) -> np.ndarray:
 def reparam(c: np.ndarray, origin: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """Coefficients of ``p(origin + scale * y)`` in ``y``, batched.
 
-    ``c`` is (n, k + 1); ``origin`` and ``scale`` are (n,).
+    ``c`` is (n, k + 1); ``origin`` and ``scale`` are (n,). A Taylor shift by
+    repeated synthetic division (k(k + 1)/2 fused vector updates), then scaling.
     """
-    n1 = c.shape[-1]
-    powers = np.arange(n1)
-    diff = powers[:, None] - powers[None, :]  # j − k
-    # T[n, j, k] = C(j, k) origin^(j − k) for j ≥ k, so p(o + y) = Σ_k (Σ_j c_j T_jk) y^k
-    t = _binomial(n1) * np.asarray(origin, dtype=float)[:, None, None] ** np.clip(diff, 0, None)
-    shifted = np.einsum("nj,njk->nk", c, t)
-    return shifted * np.asarray(scale, dtype=float)[:, None] ** powers
+    out = np.array(c, dtype=float, copy=True)
+    o = np.asarray(origin, dtype=float)
+    n1 = out.shape[-1]
+    for k in range(n1 - 1):
+        for j in range(n1 - 2, k - 1, -1):
+            out[:, j] += o * out[:, j + 1]
+    return out * np.asarray(scale, dtype=float)[:, None] ** np.arange(n1)
 
 
 @cache
@@ -92,6 +93,23 @@ def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.convolve(a, b)
 
 
+def square_rows(c: np.ndarray) -> np.ndarray:
+    """Ascending coefficients of ``p²`` for every row of ``c`` (n, k + 1) → (n, 2k + 1)."""
+    n, n1 = c.shape
+    out = np.zeros((n, 2 * n1 - 1))
+    for i in range(n1):
+        out[:, i : i + n1] += c[:, i : i + 1] * c
+    return out
+
+
+def horner_grid(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Evaluate row ``i`` of ascending ``c`` (n, k + 1) at every ``x[i, :]`` (n, w)."""
+    out = np.zeros(x.shape)
+    for j in range(c.shape[-1] - 1, -1, -1):
+        out = out * x + c[:, j : j + 1]
+    return out
+
+
 def roots_in_unit(c: np.ndarray, imag_tol: float = 1e-6) -> np.ndarray:
     """Real roots in [0, 1] of ascending 1-D ``c``, polished by Newton steps.
 
@@ -121,3 +139,47 @@ def roots_in_unit(c: np.ndarray, imag_tol: float = 1e-6) -> np.ndarray:
         ok = np.abs(step) < 1e-3
         r = np.where(ok, r - step, r)
     return np.clip(r, 0.0, 1.0)
+
+
+def real_roots_unit_batch(c: np.ndarray, imag_tol: float = 1e-6) -> np.ndarray:
+    """Real roots in [0, 1] of every ascending row of ``c`` (n, k + 1), NaN-padded (n, k).
+
+    Rows are grouped by effective degree and solved as batched companion
+    eigenvalue problems; near-real complex roots count as real (see
+    ``roots_in_unit``) and every root is polished by Newton steps.
+    """
+    n, n1 = c.shape
+    out = np.full((n, max(n1 - 1, 1)), np.nan)
+    if n == 0 or n1 < 2:
+        return out
+    scale = np.max(np.abs(c), axis=1)
+    safe = np.where(scale > 0, scale, 1.0)
+    cn = c / safe[:, None]
+    big = np.abs(cn) >= 1e-15
+    deg = np.where(big.any(axis=1), n1 - 1 - np.argmax(big[:, ::-1], axis=1), 0)
+    deg = np.where(scale > 0, deg, 0)
+    for d in np.unique(deg):
+        if d < 1:
+            continue
+        rows = np.flatnonzero(deg == d)
+        lead = cn[rows, d]
+        comp = np.zeros((len(rows), d, d))
+        comp[:, 0, :] = -cn[rows, d - 1 :: -1][:, :d] / lead[:, None]
+        if d > 1:
+            idx = np.arange(d - 1)
+            comp[:, idx + 1, idx] = 1.0
+        r = np.linalg.eigvals(comp)
+        ok = np.abs(r.imag) <= imag_tol * (1.0 + np.abs(r.real))
+        x = np.where(ok, r.real, np.nan)
+        x = np.where((x >= -1e-9) & (x <= 1.0 + 1e-9), x, np.nan)
+        coef = cn[rows, : d + 1]
+        dcoef = coef[:, 1:] * np.arange(1, d + 1)
+        for _ in range(3):
+            fx = horner(np.repeat(coef, x.shape[1], axis=0), x.ravel()).reshape(x.shape)
+            dx = horner(np.repeat(dcoef, x.shape[1], axis=0), x.ravel()).reshape(x.shape)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = fx / dx
+            good = np.isfinite(step) & (np.abs(step) < 1e-3)
+            x = np.where(good, x - step, x)
+        out[rows, :d] = np.clip(x, 0.0, 1.0)
+    return out

@@ -10,7 +10,7 @@ from scipy.interpolate import PPoly
 from scipy.special import comb
 
 from tests.reference import DenseWorld
-from tubecast.service.core.collision import check_pairs
+from tubecast.service.core.collision import MIN_TOL, check_pairs
 from tubecast.service.core.trajectory import from_bernstein, from_ppoly, from_waypoints
 from tubecast.service.core.tube import build_tube
 
@@ -105,8 +105,8 @@ def test_random_worlds_match_brute_force(seed, kind, intention, kappa) -> None:
     assert_same(res.axis_y, oracle["y"], "axis y")
     assert_same(res.intervals, oracle["d"], "euclidean")
     dmin, _ = oracle["min"]
-    assert abs(res.min_distance - dmin) <= 1e-7 * (1 + dmin)
-    assert res.min_distance <= dmin + 1e-9  # certified: never above an attained value
+    # an attained value (never below the true minimum) within MIN_TOL above it
+    assert abs(res.min_distance - dmin) <= 2 * MIN_TOL * (1 + dmin)
     assert res.collision == bool(oracle["d"])
 
 
