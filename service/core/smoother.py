@@ -92,13 +92,11 @@ def smooth_axis(
         mf.append((m0, m1))
         pf.append((a, b, d))
 
-    ms = np.empty((n, 2))
-    ps = np.empty((n, 2, 2))
-    cs = np.empty((max(n - 1, 0), 2, 2))
+    ms: list[tuple[float, float]] = [mf[-1]] * n
+    ps: list[Mat] = [pf[-1]] * n
+    cs: list[tuple[float, float, float, float]] = [(0.0, 0.0, 0.0, 0.0)] * max(n - 1, 0)
     s0, s1 = mf[-1]
     sa_, sb_, sd_ = pf[-1]
-    ms[-1] = (s0, s1)
-    ps[-1] = ((sa_, sb_), (sb_, sd_))
     for k in range(n - 2, -1, -1):
         h = u[k + 1] - u[k]
         fa, fb, fd = pf[k]
@@ -114,9 +112,12 @@ def smooth_axis(
         s0n = mf[k][0] + g00 * e0 + g01 * e1
         s1n = mf[k][1] + g10 * e0 + g11 * e1
         # C = G P_s(k+1)
-        c00, c01 = g00 * sa_ + g01 * sb_, g00 * sb_ + g01 * sd_
-        c10, c11 = g10 * sa_ + g11 * sb_, g10 * sb_ + g11 * sd_
-        cs[k] = ((c00, c01), (c10, c11))
+        cs[k] = (
+            g00 * sa_ + g01 * sb_,
+            g00 * sb_ + g01 * sd_,
+            g10 * sa_ + g11 * sb_,
+            g10 * sb_ + g11 * sd_,
+        )
         # P_s(k) = P_f + G (P_s(k+1) − P_pred(k+1)) Gᵀ
         da, db, dd = sa_ - pa, sb_ - pb, sd_ - pd
         w00, w01 = g00 * da + g01 * db, g00 * db + g01 * dd
@@ -126,5 +127,10 @@ def smooth_axis(
         sd_ = fd + w10 * g10 + w11 * g11
         s0, s1 = s0n, s1n
         ms[k] = (s0, s1)
-        ps[k] = ((sa_, sb_), (sb_, sd_))
-    return ms, ps, cs
+        ps[k] = (sa_, sb_, sd_)
+    p_arr = np.array(ps)
+    return (
+        np.array(ms),
+        p_arr[:, [0, 1, 1, 2]].reshape(n, 2, 2),
+        np.array(cs).reshape(-1, 2, 2) if cs else np.empty((0, 2, 2)),
+    )

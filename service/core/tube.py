@@ -84,8 +84,9 @@ def axis_pieces(data: AxisData, hyper: AxisHyper) -> tuple[np.ndarray, np.ndarra
         s4[:, 2:, 2:] = ps[1:]
         s4[:, :2, 2:] = cs
         s4[:, 2:, :2] = np.transpose(cs, (0, 2, 1))
-        mean[:-1, :] = tf * np.einsum("nf,nfp->np", m4, basis)
-        quad = np.einsum("nfp,nfg,ngq->npq", basis, s4, basis).reshape(n - 1, 16)
+        mean[:-1, :] = tf * (m4[:, None, :] @ basis)[:, 0, :]
+        bt = np.transpose(basis, (0, 2, 1))
+        quad = (bt @ s4 @ basis).reshape(n - 1, 16)
         var[:-1, :] = quad @ _ANTIDIAG
         var[:-1, 3] += 1.0 / 3.0
         var[:-1, 4] -= ih
