@@ -35,6 +35,15 @@ def _command(name: str) -> Handler:
     return run
 
 
+def _command_module(name: str) -> Handler:
+    def run(args: argparse.Namespace) -> int:
+        from importlib import import_module
+
+        return int(import_module(f"tubecast.service.{name}").run(args))
+
+    return run
+
+
 def _schema(args: argparse.Namespace) -> int:
     from tubecast.schemas.jsonschema import write_schemas
 
@@ -135,7 +144,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
     _add_network(p)
-    p.set_defaults(run=_not_yet("loadtest", "issue 8"), needs_service=True)
+    p.add_argument("--agents", type=int, default=8, help="agent processes (8)")
+    p.add_argument("--obstacles", type=int, default=20, help="obstacles fed (20)")
+    p.add_argument("--candidates", type=int, default=2, help="trajectories per check (2)")
+    p.add_argument(
+        "--rate", type=float, default=0.0, help="checks/s per agent (0: as fast as replies come)"
+    )
+    p.add_argument("--duration", type=float, default=20.0, help="seconds of load (≤ 600)")
+    p.add_argument("--feed-rate", type=float, default=10.0, help="observations/s per obstacle")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--plot", default=None, metavar="PNG", help="latency histogram ([plot])")
+    p.set_defaults(run=_command_module("loadtest"), needs_service=True)
 
     p = sub.add_parser("schema", help="write the JSON Schema of every message")
     p.add_argument("--out", default=None, help="folder to write into (default: print to stdout)")
