@@ -118,13 +118,15 @@ def agent(
         n = 0
         while time.monotonic() < end and n < MAX_CHECKS_PER_AGENT:
             now = time.time()
-            trajs = [
-                WaypointsTrajectory(
-                    t=[now, now + 3.0],
-                    position=[list(rng.uniform(-30, 30, 2)), list(rng.uniform(-30, 30, 2))],
+            trajs: list[Any] = []
+            for _ in range(candidates):
+                a, b = rng.uniform(-30, 30, 2), rng.uniform(-30, 30, 2)
+                trajs.append(
+                    WaypointsTrajectory(
+                        t=[now, now + 3.0],
+                        position=[(float(a[0]), float(a[1])), (float(b[0]), float(b[1]))],
+                    )
                 )
-                for _ in range(candidates)
-            ]
             req = CheckRequest(trajectories=trajs, safety_distance=1.0, obstacles=names)
             start = time.perf_counter()
             try:
