@@ -59,6 +59,8 @@ class ServerConfig:
     """Samples per observation key asked from advanced publishers' caches on start."""
     evict_every: float = 5.0
     """Seconds between TTL sweeps of the store."""
+    sync_timeout: float = 2.0
+    """How long a starting replica waits for peers' ``state`` before serving checks, s."""
 
 
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
@@ -86,6 +88,7 @@ class Server:
         self._stop = threading.Event()
         self._started = time.monotonic()
         self.synced = False
+        self.sync_report: dict[str, int] = {}
 
     # --- lifecycle --------------------------------------------------------------
 
@@ -121,6 +124,8 @@ class Server:
             t = threading.Thread(target=self._work, name="tubecast-worker", daemon=True)
             t.start()
             self._workers.append(t)
+        self.synced = False
+        self.sync_report = self._sync()
         self.synced = True
         routes: list[tuple[str, Handler, bool]] = [
             (k.ingest, self._ingest, False),
@@ -159,6 +164,47 @@ class Server:
         for s in self._subscribers:
             s.undeclare()
         log.info("stopped replica %s", self.zid)
+
+    def _sync(self) -> dict[str, int]:
+        """Recover windows and intentions before answering checks.
+
+        Advanced subscribers already asked the publishers' caches for history
+        (what ``Client.observe`` published); this asks live peer replicas for
+        their ``state``, which also covers what plain puts delivered to them.
+        """
+        report = {"peers": 0, "observations": 0, "intentions": 0}
+        try:
+            replies = list(
+                self.session.get(
+                    self.keys.state,
+                    timeout=self.config.sync_timeout,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                )
+            )
+        except Exception as e:  # sync is best effort; serving without it is still correct
+            log.warning("state sync failed: %s", e)
+            return report
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                data = codec.loads(reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding))
+                if data.get("replica") == self.zid:
+                    continue
+                got = self.predictor.store.absorb(data.get("obstacles", {}))
+            except Exception as e:
+                log.warning("ignored a malformed state reply: %s", e)
+                continue
+            report["peers"] += 1
+            report["observations"] += got[0]
+            report["intentions"] += got[1]
+        if report["peers"]:
+            log.info(
+                "synced from %(peers)d peer(s): %(observations)d observations, "
+                "%(intentions)d intentions",
+                report,
+            )
+        return report
 
     # --- plumbing -----------------------------------------------------------------
 
@@ -310,6 +356,8 @@ class Server:
     def status(self) -> Status:
         counters = self.metrics.counters()
         counters["evictions"] = self.predictor.store.evictions + counters.get("evictions.ttl", 0)
+        for key, value in self.sync_report.items():
+            counters[f"sync.{key}"] = value
         return Status(
             version=VERSION,
             replica=self.zid,

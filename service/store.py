@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from tubecast.schemas.keys import is_obstacle_id
+
 from .core.hyper import Hyper
 from .core.tube import TubeModel, build_tube
 
@@ -19,6 +21,13 @@ Row = tuple[float, float, float, float, float, float, float, float, float]
 IntentionRow = tuple[
     float, tuple[float, float], tuple[float, float], tuple[float, float], tuple[float, float]
 ]
+
+
+def _pair(v: Any) -> tuple[float, float]:
+    a, b = (float(x) for x in v)
+    if not (np.isfinite(a) and np.isfinite(b)):
+        raise ValueError("expected finite values")
+    return (a, b)
 
 
 class StaleObservation(ValueError):
@@ -240,6 +249,35 @@ class ObstacleStore:
             obstacle=snap.obstacle,
             version=snap.version,
         )
+
+    def absorb(self, state: dict[str, Any]) -> tuple[int, int]:
+        """Merge another replica's ``export()``; returns (observations, intentions) taken.
+
+        Rows go through ``add``, so duplicates are skipped and nothing older
+        than what this replica already holds replaces it.
+        """
+        rows = intents = 0
+        for name, entry in state.items():
+            if not isinstance(name, str) or not is_obstacle_id(name):
+                continue
+            for raw in entry.get("window", []):
+                row = tuple(float(x) for x in raw)
+                if len(row) != 9 or not all(np.isfinite(row)):
+                    continue
+                try:
+                    rows += self.add(name, row)  # type: ignore[arg-type]
+                except StaleObservation:
+                    continue
+            raw_i = entry.get("intention")
+            if raw_i:
+                t, pos, vel, pv, vv = raw_i
+                intention: IntentionRow = (float(t), _pair(pos), _pair(vel), _pair(pv), _pair(vv))
+                try:
+                    self.set_intention(name, intention)
+                    intents += 1
+                except StaleObservation:
+                    pass
+        return rows, intents
 
     def export(self) -> dict[str, Any]:
         """Windows and intentions of every obstacle, as plain data (for state sync)."""

@@ -1,0 +1,48 @@
+"""A starting replica recovers state before it serves checks (never "safe" out of ignorance)."""
+
+from __future__ import annotations
+
+from tests.conftest import free_port, wait_for
+from tests.integration.test_service import candidates, intention, window
+from tubecast.client import Client
+from tubecast.schemas import CheckRequest, codec
+
+
+def test_late_replica_syncs_plain_puts_from_a_peer(spawn, open_session) -> None:
+    a = spawn()
+    s = open_session(connect=[a.endpoint])
+    with Client(connect=[a.endpoint], timeout=3.0) as c:
+        wait_for(lambda: bool(c.replicas), what="replica a")
+        for obs in window("plain"):  # plain puts: no publisher cache to recover them from
+            s.put("tubecast/@v1/obstacles/plain/observation", codec.encode(obs))
+        s.put("tubecast/@v1/obstacles/plain/intention", codec.encode(intention("plain")))
+        wait_for(lambda: _tube_version(c, "plain") == 11, what="a to hold the puts")
+        b = spawn("--connect", a.endpoint)
+        wait_for(lambda: len(c.replicas) == 2, what="replica b")
+        (st_b,) = [st for st in c.status() if st.replica == b.zid]
+        assert st_b.synced and st_b.obstacles == 1
+        assert st_b.counters["sync.observations"] == 10 and st_b.counters["sync.intentions"] == 1
+        req = CheckRequest(trajectories=candidates(), safety_distance=2.0, obstacles=["plain"])
+        via_a = c._query([c.keys.replica_check(a.zid)], codec.encode(req), type(c.check(req)))
+        via_b = c._query([c.keys.replica_check(b.zid)], codec.encode(req), type(c.check(req)))
+        assert via_a == via_b and not via_a.results[0].safe
+
+
+def test_late_replica_recovers_published_history(spawn) -> None:
+    sensor_ep = f"tcp/127.0.0.1:{free_port()}"
+    with Client(listen=[sensor_ep], timeout=3.0) as sensor:
+        sensor.observe(window("cached"))  # advanced publisher: cached for late joiners
+        sensor.set_intention(intention("cached"))
+        b = spawn("--connect", sensor_ep)
+        wait_for(lambda: bool(sensor.replicas), what="the late replica")
+        wait_for(lambda: _tube_version(sensor, "cached") >= 11, what="history to be recovered")
+        tube = sensor.tube("cached")
+        assert tube.window == 10 and tube.intention_time == 3.0
+        assert b.process.poll() is None
+
+
+def _tube_version(c: Client, name: str) -> int:
+    try:
+        return c.tube(name).version
+    except Exception:
+        return -1
