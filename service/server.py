@@ -30,6 +30,7 @@ from tubecast.schemas import (
     Observation,
     Status,
     TubecastError,
+    UnknownObstacle,
     UnsupportedVersion,
     codec,
 )
@@ -318,10 +319,12 @@ class Server:
             kappa = axis_kappa(confidence)
         kappa = 2.0 if kappa is None else kappa
         key = str(query.key_expr)
-        try:
-            obstacle, _ = self.keys.parse_obstacle(key)
-        except ValueError:
-            # a wildcard query: one reply per tracked obstacle it matches
+        if "*" not in key:
+            try:
+                obstacle, _ = self.keys.parse_obstacle(key)
+            except ValueError as e:
+                raise InvalidRequest(f"key: {e}") from None
+        else:  # a wildcard query: one reply per tracked obstacle it matches
             kx = zenoh.KeyExpr(key)
             out = []
             for name in self.predictor.obstacles:
@@ -333,6 +336,8 @@ class Server:
                         )
                     except TubecastError:
                         continue
+            if not out:
+                raise UnknownObstacle(f"{key}: no tracked obstacle with a tube matches")
             return None, out
         self.metrics.inc("tubes")
         return codec.encode(self.predictor.tube(obstacle, until, kappa), enc), []
