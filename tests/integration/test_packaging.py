@@ -40,6 +40,13 @@ def test_wheel_holds_only_the_namespace(tmp_path: Path) -> None:
         assert f"tubecast/{pkg}/__init__.py" in names
         assert f"tubecast/{pkg}/py.typed" in names
     assert "tubecast/schemas/json/CheckRequest.schema.json" in names
+    # every package folder of the source tree ships, with its py.typed
+    for init in sorted(ROOT.glob("*/**/__init__.py")):
+        rel = init.relative_to(ROOT)
+        if rel.parts[0] not in ("schemas", "client", "service"):
+            continue
+        assert f"tubecast/{rel.as_posix()}" in names, rel
+        assert f"tubecast/{rel.parent.as_posix()}/py.typed" in names, rel.parent
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     assert (
         "tubecast = tubecast.service.cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
