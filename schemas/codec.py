@@ -51,7 +51,12 @@ def loads(payload: bytes, encoding: str = MSGPACK) -> Any:
 
 
 def encode(model: BaseModel, encoding: str = MSGPACK) -> bytes:
-    """Serialise a wire model (``None`` fields are dropped)."""
+    """Serialise a wire model (``None`` fields are dropped).
+
+    JSON goes straight through pydantic's serializer (no intermediate dicts).
+    """
+    if encoding == JSON:
+        return model.model_dump_json(exclude_none=True).encode()
     return dumps(model.model_dump(mode="json", exclude_none=True), encoding)
 
 
@@ -64,8 +69,20 @@ def validate(model: type[M], data: Any) -> M:
 
 
 def decode(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
-    """Parse and validate ``payload`` as ``model``."""
-    return validate(model, loads(payload, encoding))
+    """Parse and validate ``payload`` as ``model``.
+
+    JSON is parsed by pydantic itself (one pass, no intermediate objects).
+    """
+    if encoding != JSON:
+        return validate(model, loads(payload, encoding))
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        loads(payload, encoding)  # raises TooLarge
+    try:
+        return model.model_validate_json(payload)
+    except ValidationError as e:
+        if e.errors()[0]["type"] == "json_invalid":
+            raise InvalidRequest(f"payload is not valid JSON: {e.errors()[0]['msg']}") from None
+        raise InvalidRequest(describe(e, model.__name__), details={"errors": _errors(e)}) from None
 
 
 def describe(error: ValidationError, title: str) -> str:
