@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 from tubecast.schemas import BernsteinTrajectory, PPolyTrajectory, WaypointsTrajectory
 
@@ -47,9 +48,9 @@ def bezier(
     return BernsteinTrajectory(name=name, t0=t0, t1=t1, control_points=list(control_points))
 
 
-def from_scipy(x: object, y: object, *, name: str | None = None) -> PPolyTrajectory:
+def from_scipy(x: Any, y: Any, *, name: str | None = None) -> PPolyTrajectory:
     """From two ``scipy.interpolate.PPoly`` (or ``CubicSpline``) objects on the same breakpoints."""
-    bx, by = getattr(x, "x"), getattr(y, "x")  # noqa: B009 - duck-typed PPoly
+    bx, by = x.x, y.x
     if list(bx) != list(by):
         raise ValueError("expected x and y on the same breakpoints")
     return PPolyTrajectory(

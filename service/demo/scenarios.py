@@ -1,6 +1,6 @@
 """The paper's scenarios (section V) with coordinates of our choosing (the paper gives none).
 
-Common: t_a = 0, t_b = 1, t_I = 3, n = 10 observations on [0, 1], θ_f = 10,
+Common: t_a = 0, t_b = 1, t_I = 3, n = 10 observations on (0, 1), θ_f = 10,
 θ_v = 30, τ = 11. Lanes are 3.5 m wide; the agent drives along +x.
 """
 
@@ -85,13 +85,13 @@ MERGING = Scenario(
     candidates=(
         # the agent is at x = 10 m doing 14 m/s at t_b
         BernsteinTrajectory(
-            name="constant speed", t0=T_B, t1=T_I, control_points=[[10.0, 0.0], [38.0, 0.0]]
+            name="constant speed", t0=T_B, t1=T_I, control_points=[(10.0, 0.0), (38.0, 0.0)]
         ),
         BernsteinTrajectory(
             name="slow down",
             t0=T_B,
             t1=T_I,
-            control_points=[[10.0, 0.0], [10.0 + 14.0 * 2 / 3, 0.0], [20.0, 0.0], [22.0, 0.0]],
+            control_points=[(10.0, 0.0), (10.0 + 14.0 * 2 / 3, 0.0), (20.0, 0.0), (22.0, 0.0)],
         ),
     ),
     expected_safe=(False, True),
@@ -119,11 +119,11 @@ CROSSING = Scenario(
             name="hold course",
             t0=T_B,
             t1=T_I,
-            control_points=[[15.0, 0.0], [21.0, 0.0], [27.0, 0.0]],
+            control_points=[(15.0, 0.0), (21.0, 0.0), (27.0, 0.0)],
         ),
         # re-planned: turn left and keep ahead of the crossing obstacle
         BernsteinTrajectory(
-            name="re-plan", t0=T_B, t1=T_I, control_points=[[15.0, 0.0], [18.0, 12.0], [20.0, 23.0]]
+            name="re-plan", t0=T_B, t1=T_I, control_points=[(15.0, 0.0), (18.0, 12.0), (20.0, 23.0)]
         ),
     ),
     expected_safe=(False, True),
