@@ -140,6 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="first wait up to --timeout for a replica's liveliness token",
     )
+    p.add_argument(
+        "--self",
+        dest="self_check",
+        action="store_true",
+        help="health check: succeed only if the replica whose id `tubecast serve` wrote to "
+        "$TUBECAST_ZID_FILE answers (network options default to the serve environment)",
+    )
     p.set_defaults(run=_command("status"), needs_service=False)
 
     p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
@@ -155,6 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", default=None, metavar="PNG", help="latency histogram ([plot])")
     p.set_defaults(run=_command_module("loadtest"), needs_service=True)
+
+    p = sub.add_parser("router", help="a zenoh router in Python (where no zenohd is at hand)")
+    _add_network(p)
+    p.set_defaults(run=_command_module("router"), needs_service=False)
 
     p = sub.add_parser("schema", help="write the JSON Schema of every message")
     p.add_argument("--out", default=None, help="folder to write into (default: print to stdout)")

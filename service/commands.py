@@ -40,7 +40,31 @@ def check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _self_network(args: argparse.Namespace) -> str | None:
+    """For ``--self``: the replica id, and network options taken from the serve environment."""
+    import os
+
+    path = os.environ.get("TUBECAST_ZID_FILE")
+    if not path or not os.path.exists(path):
+        return None
+    if not args.connect and not args.config:
+        env = os.environ.get("TUBECAST_CONNECT", "")
+        listen = [e for e in os.environ.get("TUBECAST_LISTEN", "").split(",") if e]
+        args.connect = (
+            [e for e in env.split(",") if e]
+            or [e.replace("0.0.0.0", "127.0.0.1") for e in listen]
+            or ["tcp/127.0.0.1:7447"]
+        )
+        args.mode = args.mode or "client"
+    args.wait = True
+    return open(path, encoding="utf-8").read().strip()
+
+
 def status(args: argparse.Namespace) -> int:
+    me = _self_network(args) if args.self_check else None
+    if args.self_check and me is None:
+        print("tubecast status --self: no replica id file (TUBECAST_ZID_FILE)", file=sys.stderr)
+        return 1
     try:
         with _client(args) as client:
             if args.wait:
@@ -53,6 +77,8 @@ def status(args: argparse.Namespace) -> int:
     except TubecastError as e:
         print(f"tubecast status: {e.code}: {e.message}", file=sys.stderr)
         return 1
+    if me is not None:
+        found = [s for s in found if s.replica == me]
     print(json.dumps([s.model_dump(mode="json") for s in found], indent=2))
     if not found:
         print("tubecast status: no service answered", file=sys.stderr)

@@ -33,6 +33,17 @@ ENV = {
 """Environment equivalents of the options; a command-line value wins."""
 
 
+ZID_FILE = "TUBECAST_ZID_FILE"
+"""Where ``serve`` writes its replica id (for ``tubecast status --self``); unset: nowhere."""
+
+
+def _write_zid(zid: str) -> None:
+    path = os.environ.get(ZID_FILE)
+    if path:
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(zid + "\n")
+
+
 def _env_list(name: str) -> list[str]:
     raw = os.environ.get(name, "")
     return [s.strip() for s in raw.split(",") if s.strip()]
@@ -75,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             log.info(
                 "tubecast %s ready: mode=%s listen=%s connect=%s", server.zid, mode, listen, connect
             )
+            _write_zid(server.zid)
             print(f"tubecast serve: ready replica={server.zid}", flush=True)
             done.wait()
             log.info("shutting down")

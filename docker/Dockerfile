@@ -1,0 +1,31 @@
+# tubecast service image. Build from the repository root:
+#   docker build -f docker/Dockerfile -t tubecast:local .
+# BASE is pinned by tag; where registries are out of reach, pass a local
+# Debian bookworm image with python3 and python3-venv (see docker/test).
+ARG BASE=python:3.11.11-slim-bookworm
+
+FROM ${BASE} AS build
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY schemas ./schemas
+COPY client ./client
+COPY service ./service
+RUN python3 -m venv /opt/tubecast \
+    && /opt/tubecast/bin/pip install --no-cache-dir ".[service]"
+
+FROM ${BASE}
+LABEL org.opencontainers.image.title="tubecast" \
+      org.opencontainers.image.description="Intent-aware GP tubes and exact collision checks over zenoh"
+COPY --from=build /opt/tubecast /opt/tubecast
+RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin tubecast
+USER 10001
+ENV PATH=/opt/tubecast/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    TUBECAST_LISTEN=tcp/0.0.0.0:7447 \
+    TUBECAST_ZID_FILE=/tmp/tubecast.zid
+EXPOSE 7447
+# Ask the service itself: succeed only when this replica answers Status.
+HEALTHCHECK --interval=10s --timeout=8s --start-period=15s --retries=3 \
+    CMD ["tubecast", "status", "--self", "--timeout", "3"]
+ENTRYPOINT ["tubecast", "serve"]

@@ -1,0 +1,39 @@
+# A zenoh router, two tubecast replicas in client mode behind it, and an
+# optional load generator:  docker compose -f docker/compose.yaml up -d
+# Fleets connect to the router: tcp/<host>:7447.
+name: tubecast
+
+services:
+  router:
+    image: eclipse/zenoh:1.1.0
+    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+
+  tubecast:
+    image: tubecast:local
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    environment:
+      TUBECAST_MODE: client
+      TUBECAST_CONNECT: tcp/router:7447
+      TUBECAST_LOG: INFO
+    depends_on:
+      - router
+    deploy:
+      replicas: 2
+    restart: unless-stopped
+    stop_grace_period: 10s
+
+  loadgen:
+    image: tubecast:local
+    entrypoint: ["tubecast", "loadtest"]
+    command: ["--connect", "tcp/router:7447", "--mode", "client", "--agents", "4",
+              "--obstacles", "20", "--duration", "20"]
+    depends_on:
+      tubecast:
+        condition: service_healthy
+    profiles: ["load"]
+    restart: "no"
