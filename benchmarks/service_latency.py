@@ -1,0 +1,199 @@
+"""Check latency and throughput over zenoh against an empty queryable, measured side by side.
+
+    python benchmarks/service_latency.py [--requests 400] [--agents 16]
+
+Starts `tubecast serve` and an "empty" queryable (a subprocess that answers
+every query at once with a reply of the same size as a CheckResult) on
+loopback, feeds 10 obstacles, then interleaves: one sequential client doing a
+10-obstacle × 2-candidate check vs. the same payload to the empty queryable
+(p50, p99), and N agent processes hammering each in turn (throughput).
+Ratios are what to read; absolute numbers depend on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+EMPTY = r"""
+import sys, threading, zenoh, signal
+from tubecast.client import zenoh_config
+size = int(sys.argv[2])
+conf = zenoh_config(mode="peer", connect=[sys.argv[1]])
+done = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: done.set())
+reply = b"x" * size
+with zenoh.open(conf) as s:
+    def answer(q):
+        with q:
+            q.reply("bench/empty", reply)
+    with s.declare_queryable("bench/empty", answer):
+        print("ready", flush=True)
+        done.wait()
+"""
+
+
+def endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def request():
+    from tubecast.client import trajectories as tr
+    from tubecast.schemas import CheckRequest
+
+    now = 1.0
+    return CheckRequest(
+        trajectories=[
+            tr.straight(now, now + 3, (0, 0), (30, 0)),
+            tr.straight(now, now + 3, (0, 5), (30, -5)),
+        ],
+        safety_distance=2.0,
+        obstacles=[f"o{i}" for i in range(10)],
+    )
+
+
+def feed(ep: str) -> int:
+    from tubecast.client import Client
+    from tubecast.schemas import CheckRequest, IngestRequest, Observation, codec
+
+    obs = [
+        Observation(
+            obstacle=f"o{i}", t=t, position=(3 * i + 10 * t, 2.0 * i - 9), velocity=(10 / 3, 0.0)
+        )
+        for i in range(10)
+        for t in np.linspace(0, 1, 10)
+    ]
+    with Client(connect=[ep]) as c:
+        while not c.replicas:
+            time.sleep(0.05)
+        c.ingest(IngestRequest(observations=obs))
+        result = c.check(request())
+        assert isinstance(
+            result, type(c.check(CheckRequest.model_validate(request().model_dump())))
+        )
+        return len(codec.encode(result))
+
+
+def one(ep: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    import zenoh
+
+    from tubecast.client import Client, zenoh_config
+    from tubecast.schemas import codec
+
+    req = request()
+    payload = codec.encode(req)
+    a, b = [], []
+    with Client(connect=[ep]) as c, zenoh.open(zenoh_config(mode="peer", connect=[ep])) as s:
+        while not c.replicas:
+            time.sleep(0.05)
+        for _ in range(20):
+            c.check(req)
+            list(s.get("bench/empty", payload=payload))
+        for _ in range(n):
+            t0 = time.perf_counter()
+            c.check(req)
+            t1 = time.perf_counter()
+            list(s.get("bench/empty", payload=payload))
+            t2 = time.perf_counter()
+            a.append(t1 - t0)
+            b.append(t2 - t1)
+    return np.array(a), np.array(b)
+
+
+def hammer(ep: str, target: str, n: int, go, out) -> None:
+    import zenoh
+
+    from tubecast.client import Client, zenoh_config
+    from tubecast.schemas import codec
+
+    req = request()
+    payload = codec.encode(req)
+    with Client(connect=[ep]) as c, zenoh.open(zenoh_config(mode="peer", connect=[ep])) as s:
+        while not c.replicas:
+            time.sleep(0.05)
+        go.wait()
+        for _ in range(n):
+            if target == "check":
+                c.check(req)
+            else:
+                list(s.get("bench/empty", payload=payload))
+    out.put(n)
+
+
+def throughput(ep: str, target: str, agents: int, n: int) -> float:
+    ctx = mp.get_context("spawn")
+    go, out = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=hammer, args=(ep, target, n, go, out)) for _ in range(agents)]
+    for p in procs:
+        p.start()
+    time.sleep(3.0)
+    start = time.perf_counter()
+    go.set()
+    total = sum(out.get(timeout=600) for _ in procs)
+    elapsed = time.perf_counter() - start
+    for p in procs:
+        p.join()
+    return total / elapsed
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--requests", type=int, default=400)
+    ap.add_argument("--agents", type=int, default=16)
+    ap.add_argument("--per-agent", type=int, default=40)
+    args = ap.parse_args()
+    ep = endpoint()
+    serve = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tubecast.service.cli",
+            "serve",
+            "--listen",
+            ep,
+            "--log-level",
+            "WARNING",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    while "ready" not in (serve.stdout.readline() if serve.stdout else "ready"):
+        pass
+    size = feed(ep)
+    empty = subprocess.Popen(
+        [sys.executable, "-c", EMPTY, ep, str(size)], stdout=subprocess.PIPE, text=True
+    )
+    while "ready" not in (empty.stdout.readline() if empty.stdout else "ready"):
+        pass
+    time.sleep(0.5)
+    try:
+        a, b = one(ep, args.requests)
+        print(f"one agent, 10 obstacles × 2 candidates, reply {size} bytes, {args.requests} each:")
+        for name, x in (("tubecast check", a), ("empty queryable", b)):
+            print(
+                f"  {name:<16} p50 {np.median(x) * 1e3:7.3f} ms   p99 "
+                f"{np.percentile(x, 99) * 1e3:7.3f} ms"
+            )
+        print(f"  ratio p50 check/empty = {np.median(a) / np.median(b):.1f}  (target ≤ 2)")
+        tc = throughput(ep, "check", args.agents, args.per_agent)
+        te = throughput(ep, "empty", args.agents, args.per_agent * 10)
+        print(
+            f"{args.agents} agent processes: check {tc:,.0f}/s, empty {te:,.0f}/s, "
+            f"ratio {tc / te:.3f}  (target ≥ 0.5)"
+        )
+    finally:
+        for p in (serve, empty):
+            p.terminate()
+            p.wait(10)
+
+
+if __name__ == "__main__":
+    main()
