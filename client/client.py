@@ -10,6 +10,7 @@ liveliness tokens, failing over to the others.
 from __future__ import annotations
 
 import itertools
+import queue
 import threading
 import time
 from collections.abc import Sequence
@@ -67,6 +68,7 @@ class Client:
         config: str | Path | zenoh.Config | None = None,
         encoding: str = codec.MSGPACK,
         retries: int = 3,
+        hedge_after: float = 0.5,
         cache: int = 10,
         session: zenoh.Session | None = None,
     ) -> None:
@@ -80,6 +82,7 @@ class Client:
         self.timeout = float(timeout)
         self.encoding = encoding
         self.retries = max(0, int(retries))
+        self.hedge_after = float(hedge_after)
         self._cache = max(1, int(cache))
         if session is None:
             if not connect and not listen and config is None:
@@ -179,33 +182,28 @@ class Client:
     def _query(
         self, keys: Sequence[str], payload: bytes | None, model: type[M], params: str = ""
     ) -> M:
-        """First good reply among ``keys`` (tried in order), with bounded retries."""
+        """First good reply among ``keys``, hedged, with bounded retries.
+
+        The first key is asked at once; when it has not answered within
+        ``hedge_after`` seconds the next key is asked too (a hung replica
+        then costs ``hedge_after``, not the whole timeout), and so on. The
+        first successful reply wins. Empty answers are retried with backoff.
+        """
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
-        attempt = 0
         last: TubecastError | None = None
-        while True:
-            for key in keys:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                selector = f"{key}?{params}" if params else key
-                replies = self._get_once(selector, payload, min(self.timeout, remaining))
-                for reply in replies:
-                    if reply.ok is not None:
-                        return codec.decode(
-                            model, reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding)
-                        )
-                errs = [r.err for r in replies if r.err is not None]
-                if errs:
-                    err = _error_from(errs[0])
-                    if err.code not in errors.RETRYABLE_CODES:
-                        raise err
-                    last = err
-                self._mark_suspect(key)
-            attempt += 1
-            if attempt > self.retries or time.monotonic() >= deadline:
+        for attempt in range(self.retries + 1):
+            outcome = self._hedged(keys, payload, params, deadline)
+            if isinstance(outcome, zenoh.Sample):
+                return codec.decode(
+                    model, outcome.payload.to_bytes(), codec.media_type(outcome.encoding)
+                )
+            if isinstance(outcome, TubecastError):
+                if outcome.code not in errors.RETRYABLE_CODES:
+                    raise outcome
+                last = outcome
+            if time.monotonic() >= deadline:
                 break
-            time.sleep(min(0.05 * 2**attempt, 0.5))
+            time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5))
         if last is not None:
             raise last
         if time.monotonic() >= deadline:
@@ -213,6 +211,62 @@ class Client:
                 f"no reply from {list(keys)} within {self.timeout} s ({self.retries} retries)"
             )
         raise NoReplica(f"no tubecast service answered on {list(keys)}")
+
+    def _hedged(
+        self, keys: Sequence[str], payload: bytes | None, params: str, deadline: float
+    ) -> zenoh.Sample | TubecastError | None:
+        """One round over ``keys``: a Sample, the first error reply, or None (silence)."""
+        inbox: queue.Queue[tuple[str, zenoh.Reply | None]] = queue.Queue()
+        pending: set[str] = set()
+        answered: set[str] = set()
+        first_error: TubecastError | None = None
+        todo = list(keys)
+
+        def launch() -> None:
+            key = todo.pop(0)
+            pending.add(key)
+            kwargs: dict[str, Any] = {
+                "timeout": max(0.01, min(self.timeout, deadline - time.monotonic()))
+            }
+            if payload is not None:
+                kwargs["payload"] = payload
+                kwargs["encoding"] = zenoh.Encoding(self.encoding)
+            selector = f"{key}?{params}" if params else key
+            self.session.get(
+                selector,
+                zenoh.handlers.Callback(
+                    lambda r, k=key: inbox.put((k, r)), lambda k=key: inbox.put((k, None))
+                ),
+                **kwargs,
+            )
+
+        launch()
+        while pending:
+            wait = deadline - time.monotonic()
+            if todo:
+                wait = min(wait, self.hedge_after)
+            try:
+                key, reply = inbox.get(timeout=max(wait, 0.0))
+            except queue.Empty:
+                if todo and time.monotonic() < deadline:
+                    launch()
+                    continue
+                return first_error
+            if reply is None:  # that query is finished
+                pending.discard(key)
+                if key not in answered:
+                    self._mark_suspect(key)
+                    if todo:
+                        launch()
+                continue
+            answered.add(key)
+            if reply.ok is not None:
+                return reply.ok
+            if reply.err is not None and first_error is None:
+                first_error = _error_from(reply.err)
+                if first_error.code not in errors.RETRYABLE_CODES:
+                    return first_error
+        return first_error
 
     def check(self, request: CheckRequest) -> CheckResult:
         """Check candidate trajectories against the tubes (SPEC §3)."""

@@ -260,6 +260,10 @@ def test_two_replicas_survive_a_kill(spawn) -> None:
                 failures += 1
         assert failures == 0
         wait_for(lambda: c.replicas == [b.zid], what="the dead replica's token to go")
+        # published while a replica is down: the survivor has it
+        before = c.tube("car").version
+        c.observe(Observation(obstacle="car", t=1.05, position=(10.6, 3.5), velocity=(4.3, 0.0)))
+        wait_for(lambda: c.tube("car").version == before + 1, what="the survivor to get it")
 
 
 def test_check_and_status_commands(service: Service, tmp_path) -> None:
