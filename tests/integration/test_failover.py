@@ -18,12 +18,13 @@ def test_sigstop_stall_is_bounded_by_hedging_and_the_lease(spawn) -> None:
     a = spawn("--config", str(FAST))
     b = spawn("--config", str(FAST), "--connect", a.endpoint)
     req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
-    with Client(connect=[a.endpoint, b.endpoint], config=FAST, timeout=3.0,
-                hedge_after=0.5) as c:
+    with Client(connect=[a.endpoint, b.endpoint], config=FAST, timeout=3.0, hedge_after=0.5) as c:
         wait_for(lambda: len(c.replicas) == 2, what="both replicas")
         feed(c)
-        wait_for(lambda: len(c.status()) == 2 and all(s.obstacles == 2 for s in c.status()),
-                 what="both replicas to hold the data")
+        wait_for(
+            lambda: len(c.status()) == 2 and all(s.obstacles == 2 for s in c.status()),
+            what="both replicas to hold the data",
+        )
         a.process.send_signal(signal.SIGSTOP)
         try:
             worst, failures = 0.0, 0
@@ -35,8 +36,11 @@ def test_sigstop_stall_is_bounded_by_hedging_and_the_lease(spawn) -> None:
                 except Exception:
                     failures += 1
                 worst = max(worst, time.monotonic() - start)
-            wait_for(lambda: c.replicas == [b.zid], timeout=5.0,
-                     what="the hung replica's token to expire")
+            wait_for(
+                lambda: c.replicas == [b.zid],
+                timeout=5.0,
+                what="the hung replica's token to expire",
+            )
         finally:
             a.process.send_signal(signal.SIGCONT)
     print(f"\n[sigstop] worst call {worst:.2f} s, failed checks {failures}")

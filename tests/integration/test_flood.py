@@ -43,7 +43,8 @@ def test_million_ids_stay_under_the_cap(spawn, open_session) -> None:
         def drained() -> bool:
             st = c.status()[0]
             n = st.counters.get("observations.accepted", 0) + st.counters.get(
-                "observations.rejected", 0)
+                "observations.rejected", 0
+            )
             if n != seen[0]:
                 seen[:] = [n, time.monotonic()]
             return time.monotonic() - seen[1] > 1.5
@@ -52,9 +53,11 @@ def test_million_ids_stay_under_the_cap(spawn, open_session) -> None:
         st = c.status()[0]
         peak = max(peak, rss_mb(svc.process.pid))
     accepted = st.counters.get("observations.accepted", 0)
-    print(f"\n[flood] {FLOOD} ids put in {sent:.1f} s; accepted {accepted}; tracked "
-          f"{st.obstacles} (cap {CAP}); evictions {st.counters['evictions']}; "
-          f"RSS {base:.0f} → peak {peak:.0f} MB")
+    print(
+        f"\n[flood] {FLOOD} ids put in {sent:.1f} s; accepted {accepted}; tracked "
+        f"{st.obstacles} (cap {CAP}); evictions {st.counters['evictions']}; "
+        f"RSS {base:.0f} → peak {peak:.0f} MB"
+    )
     assert st.obstacles <= CAP
     assert st.counters["evictions"] >= accepted - CAP
     assert peak - base < 150, "memory must not grow with the number of ids seen"

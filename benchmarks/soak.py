@@ -1,0 +1,137 @@
+"""Soak: load on two replicas with periodic restarts; RSS and errors over time (not in CI).
+
+    python benchmarks/soak.py --minutes 10 --restart-every 60
+
+Two `tubecast serve` replicas on loopback (the second connects to the first),
+a sensor feeder and agent processes from `tubecast loadtest`, and every
+``--restart-every`` seconds one replica (alternating) is stopped with SIGTERM
+and started again. Prints a line every ``--report-every`` seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import re
+import socket
+import subprocess
+import sys
+import time
+from collections import Counter
+
+from tubecast.service import loadtest
+
+
+def endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def serve(listen: str, connect: str | None = None) -> subprocess.Popen[str]:
+    args = [
+        sys.executable,
+        "-m",
+        "tubecast.service.cli",
+        "serve",
+        "--listen",
+        listen,
+        "--log-level",
+        "WARNING",
+    ]
+    if connect:
+        args += ["--connect", connect]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    while not re.search("ready", proc.stdout.readline()):
+        if proc.poll() is not None:
+            raise SystemExit("replica did not start")
+    return proc
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except FileNotFoundError:
+        pass
+    return float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--restart-every", type=float, default=60.0)
+    ap.add_argument("--report-every", type=float, default=30.0)
+    ap.add_argument("--agents", type=int, default=4)
+    ap.add_argument("--obstacles", type=int, default=20)
+    args = ap.parse_args()
+    duration = min(args.minutes * 60, loadtest.MAX_DURATION)
+    eps = [endpoint(), endpoint()]
+    reps = [serve(eps[0]), None]
+    reps[1] = serve(eps[1], eps[0])
+    ctx = mp.get_context("spawn")
+    ready, stop, go = ctx.Event(), ctx.Event(), ctx.Event()
+    sent, done = ctx.Value("q", 0), ctx.Value("q", 0)
+    results = ctx.Queue()
+    feed = ctx.Process(
+        target=loadtest.feeder,
+        args=(eps, "tubecast", args.obstacles, 10.0, duration, ready, stop, sent),
+    )
+    feed.start()
+    ready.wait(60)
+    time.sleep(2.0)
+    agents = [
+        ctx.Process(
+            target=loadtest.agent,
+            args=(i, eps, "tubecast", args.obstacles, 2, 5.0, duration, go, done, results),
+        )
+        for i in range(args.agents)
+    ]
+    for p in agents:
+        p.start()
+    time.sleep(2.0)
+    go.set()
+    start = time.monotonic()
+    next_restart, next_report, which, restarts = args.restart_every, 0.0, 0, 0
+    print(f"{'t (s)':>6} {'checks':>8} {'rss A MB':>9} {'rss B MB':>9} {'restarts':>8}", flush=True)
+    while (elapsed := time.monotonic() - start) < duration:
+        if elapsed >= next_report:
+            pids = [r.pid for r in reps if r is not None]
+            print(
+                f"{elapsed:6.0f} {done.value:8d} {rss_mb(pids[0]):9.1f} {rss_mb(pids[1]):9.1f} "
+                f"{restarts:8d}",
+                flush=True,
+            )
+            next_report += args.report_every
+        if elapsed >= next_restart:
+            old = reps[which]
+            assert old is not None
+            old.terminate()
+            old.wait(10)
+            other = eps[1 - which]
+            reps[which] = serve(eps[which], other)
+            restarts += 1
+            which = 1 - which
+            next_restart += args.restart_every
+        time.sleep(0.5)
+    errors: Counter[str] = Counter()
+    checks = 0
+    for _ in agents:
+        r = results.get(timeout=120)
+        errors.update(r["errors"])
+        checks += len(r["latencies"])
+    stop.set()
+    for p in [*agents, feed]:
+        p.join(10)
+    for r in reps:
+        if r is not None:
+            r.terminate()
+            r.wait(10)
+    print(f"done: {checks} checks, {restarts} restarts, errors {dict(errors) or 'none'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,146 @@
+"""TLS, mutual TLS, user/password and ACL through the zenoh config (docker/config/*.json5)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import free_port, wait_for
+from tests.integration.test_service import candidates, window
+from tubecast.client import Client
+from tubecast.schemas import CheckRequest, IngestRequest, NoReplica, Observation, TubecastError
+
+CONFIG = Path(__file__).resolve().parents[2] / "docker" / "config"
+
+
+def json5(path: Path) -> dict:
+    """Our example configs are JSON5 with // comments and trailing commas only."""
+    text = re.sub(r"//[^\n]*", "", path.read_text())
+    text = re.sub(r",(\s*[}\]])", r"\1", text)
+    text = re.sub(r"([{,]\s*)([A-Za-z_][A-Za-z0-9_]*)\s*:", r'\1"\2":', text)
+    return json.loads(text)
+
+
+def write(tmp: Path, name: str, conf: dict) -> Path:
+    path = tmp / name
+    path.write_text(json.dumps(conf))
+    return path
+
+
+def cert(tmp: Path, name: str) -> None:
+    subprocess.run(
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-days",
+            "1",
+            "-subj",
+            "/CN=localhost",
+            "-addext",
+            "subjectAltName=DNS:localhost",
+            "-addext",
+            "basicConstraints=critical,CA:FALSE",
+            "-keyout",
+            str(tmp / f"{name}.key"),
+            "-out",
+            str(tmp / f"{name}.pem"),
+        ],
+        check=True,
+        capture_output=True,
+    )
+
+
+def test_mutual_tls(spawn, tmp_path: Path) -> None:
+    for name in ("service", "client", "stranger"):
+        cert(tmp_path, name)
+    (tmp_path / "trusted.pem").write_text(
+        (tmp_path / "service.pem").read_text() + (tmp_path / "client.pem").read_text()
+    )
+    port = free_port()
+    ep = f"tls/localhost:{port}"
+    conf = json5(CONFIG / "tls-service.json5")
+    conf["listen"]["endpoints"] = [ep]
+    tls = conf["transport"]["link"]["tls"]
+    for key in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
+        tls[key] = str(tmp_path / tls[key])
+    spawn("--config", str(write(tmp_path, "svc.json5", conf)), listen=ep)
+
+    def client_conf(pem: str | None) -> Path:
+        c = json5(CONFIG / "tls-client.json5")
+        c["connect"]["endpoints"] = [ep]
+        t = c["transport"]["link"]["tls"]
+        t["root_ca_certificate"] = str(tmp_path / "trusted.pem")
+        if pem is None:
+            del t["connect_certificate"], t["connect_private_key"], t["enable_mtls"]
+        else:
+            t["connect_certificate"] = str(tmp_path / f"{pem}.pem")
+            t["connect_private_key"] = str(tmp_path / f"{pem}.key")
+        return write(tmp_path, f"client-{pem}.json5", c)
+
+    with Client(config=client_conf("client"), timeout=3.0) as c:
+        wait_for(lambda: bool(c.replicas), what="the TLS service")
+        c.ingest(IngestRequest(observations=window("car")))
+        assert (
+            not c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+            .results[0]
+            .safe
+        )
+    for who in (None, "stranger"):  # no client certificate, or one the service does not trust
+        with Client(config=client_conf(who), timeout=1.0, retries=0) as c:
+            with pytest.raises(NoReplica):
+                c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+    with Client(connect=[f"tcp/127.0.0.1:{port}"], timeout=1.0, retries=0) as c:  # no TLS
+        with pytest.raises(TubecastError):
+            c.status() or c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+
+
+def test_passwords_and_acl_roles(spawn, tmp_path: Path) -> None:
+    (tmp_path / "users.txt").write_text("sensor:s3nsor\nagent:ag3nt\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    conf = json5(CONFIG / "acl-service.json5")
+    conf["listen"]["endpoints"] = [ep]
+    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "users.txt")
+    spawn("--config", str(write(tmp_path, "svc.json5", conf)), listen=ep)
+
+    def peer(user: str | None, password: str = "") -> Path:
+        c = json5(CONFIG / "acl-sensor.json5")
+        c["connect"]["endpoints"] = [ep]
+        if user is None:
+            del c["transport"]
+        else:
+            c["transport"]["auth"]["usrpwd"] = {"user": user, "password": password}
+        return write(tmp_path, f"peer-{user}-{password}.json5", c)
+
+    req = CheckRequest(trajectories=candidates(), safety_distance=2.0, obstacles=["car"])
+    with (
+        Client(config=peer("sensor", "s3nsor"), timeout=1.5, retries=0) as sensor,
+        Client(config=peer("agent", "ag3nt"), timeout=3.0) as agent,
+    ):
+        wait_for(lambda: bool(agent.replicas), what="the service")
+        sensor.observe(window("car"))  # sensors may write
+        wait_for(lambda: _version(agent, "car") == 10, what="the sensor's observations")
+        assert not agent.check(req).results[0].safe  # agents may query
+        agent.observe(Observation(obstacle="car", t=2.0, position=(0, 0), velocity=(0, 0)))
+        with pytest.raises(NoReplica):  # sensors may not query
+            sensor.check(req)
+        assert _version(agent, "car") == 10, "the agent's write was denied"
+    for creds in ((None, ""), ("agent", "wrong")):
+        with Client(config=peer(*creds), timeout=1.0, retries=0) as stranger:
+            with pytest.raises(NoReplica):
+                stranger.check(req)
+            assert stranger.status() == []
+
+
+def _version(c: Client, name: str) -> int:
+    try:
+        return c.tube(name).version
+    except TubecastError:
+        return -1
