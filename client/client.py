@@ -232,13 +232,14 @@ class Client:
                 kwargs["payload"] = payload
                 kwargs["encoding"] = zenoh.Encoding(self.encoding)
             selector = f"{key}?{params}" if params else key
-            self.session.get(
-                selector,
-                zenoh.handlers.Callback(
-                    lambda r, k=key: inbox.put((k, r)), lambda k=key: inbox.put((k, None))
-                ),
-                **kwargs,
-            )
+
+            def on_reply(reply: zenoh.Reply) -> None:
+                inbox.put((key, reply))
+
+            def on_done() -> None:
+                inbox.put((key, None))
+
+            self.session.get(selector, zenoh.handlers.Callback(on_reply, on_done), **kwargs)
 
         launch()
         while pending:
