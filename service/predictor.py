@@ -10,6 +10,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from statistics import NormalDist
+from typing import Any, Literal
 
 from tubecast.schemas import (
     AxisIntervals,
@@ -145,22 +146,17 @@ class Predictor:
         """Acknowledged write: every item is stored or rejected with its reason."""
         accepted = 0
         rejected: list[Rejection] = []
-        for i, obs in enumerate(request.observations):
-            try:
-                self._observe_one(obs)
-                accepted += 1
-            except TubecastError as e:
-                rejected.append(
-                    Rejection(index=i, item="observations", code=e.code, message=e.message)
-                )
-        for i, intention in enumerate(request.intentions):
-            try:
-                self.set_intention(intention)
-                accepted += 1
-            except TubecastError as e:
-                rejected.append(
-                    Rejection(index=i, item="intentions", code=e.code, message=e.message)
-                )
+        lists: tuple[tuple[Literal["observations", "intentions"], Sequence[Any], Any], ...] = (
+            ("observations", request.observations, self._observe_one),
+            ("intentions", request.intentions, self.set_intention),
+        )
+        for item, items, apply in lists:
+            for i, entry in enumerate(items):
+                try:
+                    apply(entry)
+                    accepted += 1
+                except TubecastError as e:
+                    rejected.append(Rejection(index=i, item=item, code=e.code, message=e.message))
         return IngestReply(accepted=accepted, rejected=rejected)
 
     def set_intention(self, intention: Intention, *, obstacle: str | None = None) -> None:

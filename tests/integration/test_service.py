@@ -11,6 +11,7 @@ import pytest
 import zenoh
 
 from tests.conftest import wait_for
+from tests.data import paper_intention as intention
 from tests.integration.conftest import Service
 from tubecast.client import Client
 from tubecast.schemas import (
@@ -20,7 +21,6 @@ from tubecast.schemas import (
     Error,
     IngestRequest,
     InsufficientData,
-    Intention,
     InvalidRequest,
     Observation,
     Tube,
@@ -44,17 +44,6 @@ def window(name: str, epoch: float = 0.0, n: int = 10, speed: float = 10.0) -> l
         )
         for t in np.linspace(0.0, 1.0, n)
     ]
-
-
-def intention(name: str, t: float = 3.0) -> Intention:
-    return Intention(
-        obstacle=name,
-        t=t,
-        position=(30.0, 0.0),
-        velocity=(10.0, 0.0),
-        position_variance=(1.0, 0.0625),
-        velocity_variance=(1.0, 0.0625),
-    )
 
 
 def candidates() -> list:

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.data import paper_intention as intention
 from tubecast.schemas import (
     CheckRequest,
     IngestRequest,
     InsufficientData,
-    Intention,
     InvalidRequest,
     Observation,
     UnknownObstacle,
@@ -31,17 +31,6 @@ def feed(p: Predictor, name: str = "car", epoch: float = 0.0, n: int = 10) -> No
                 velocity_variance=(0.25, 0.01),
             )
         )
-
-
-def intention(name: str = "car", t: float = 3.0) -> Intention:
-    return Intention(
-        obstacle=name,
-        t=t,
-        position=(30.0, 0.0),
-        velocity=(10.0, 0.0),
-        position_variance=(1.0, 0.0625),
-        velocity_variance=(1.0, 0.0625),
-    )
 
 
 def request(**kw) -> CheckRequest:
