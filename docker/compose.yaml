@@ -5,7 +5,7 @@ name: tubecast
 
 services:
   router:
-    image: eclipse/zenoh:1.1.0
+    image: eclipse/zenoh:1.10.2  # the zenoh release matching eclipse-zenoh 1.10.2
     command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
     ports:
       - "7447:7447"
