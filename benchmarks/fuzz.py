@@ -24,9 +24,9 @@ import msgpack
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.integration.test_hostile import KEYS, junk, near_miss  # noqa: E402
-from tubecast.client import Client, zenoh_config  # noqa: E402
-from tubecast.schemas import ERROR_CODES, CheckRequest, Error, codec  # noqa: E402
+from tests.integration.test_hostile import KEYS, junk, near_miss
+from tubecast.client import Client, zenoh_config
+from tubecast.schemas import ERROR_CODES, CheckRequest, Error, codec
 
 
 def main() -> int:
@@ -41,8 +41,20 @@ def main() -> int:
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-        proc = subprocess.Popen([sys.executable, "-m", "tubecast.service.cli", "serve", "--listen",
-                                 ep, "--log-level", "ERROR"], stdout=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tubecast.service.cli",
+                "serve",
+                "--listen",
+                ep,
+                "--log-level",
+                "ERROR",
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         while proc.stdout and not re.search("ready", proc.stdout.readline()):
             pass
     rng = random.Random(args.seed)
@@ -59,13 +71,19 @@ def main() -> int:
                     payload = rng.randbytes(rng.randrange(0, 300))
                 else:
                     value = (junk if kind < 0.6 else near_miss).example()
-                    payload = (json.dumps(value, default=repr).encode() if rng.random() < 0.5
-                               else msgpack.packb(value, use_bin_type=True, default=repr))
+                    payload = (
+                        json.dumps(value, default=repr).encode()
+                        if rng.random() < 0.5
+                        else msgpack.packb(value, use_bin_type=True, default=repr)
+                    )
                 key = rng.choice(KEYS)
                 if rng.random() < 0.1:
-                    s.put(key.replace("/tube", "/observation").replace("**", "x/observation")
-                          if "obstacles" in key else "tubecast/@v1/obstacles/f/observation",
-                          payload)
+                    s.put(
+                        key.replace("/tube", "/observation").replace("**", "x/observation")
+                        if "obstacles" in key
+                        else "tubecast/@v1/obstacles/f/observation",
+                        payload,
+                    )
                     continue
                 replies = list(s.get(key, payload=payload, timeout=5.0))
                 n += 1
@@ -73,8 +91,9 @@ def main() -> int:
                     silent += 1
                 for r in replies:
                     if r.err is not None:
-                        e = codec.decode(Error, r.err.payload.to_bytes(),
-                                         codec.media_type(r.err.encoding))
+                        e = codec.decode(
+                            Error, r.err.payload.to_bytes(), codec.media_type(r.err.encoding)
+                        )
                         assert e.code in ERROR_CODES
                         codes[e.code] += 1
                     else:
@@ -86,14 +105,21 @@ def main() -> int:
 
             while not c.replicas:
                 time.sleep(0.05)
-            c.check(CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 1))],
-                                 safety_distance=1.0, obstacles=[]))
+            c.check(
+                CheckRequest(
+                    trajectories=[tr.straight(0, 1, (0, 0), (1, 1))],
+                    safety_distance=1.0,
+                    obstacles=[],
+                )
+            )
     finally:
         if proc is not None:
             proc.terminate()
             proc.wait(10)
-    print(f"done: {n} fuzzed queries, {ok} ok replies, {silent} silent, by code {dict(codes)}; "
-          f"service still answers checks")
+    print(
+        f"done: {n} fuzzed queries, {ok} ok replies, {silent} silent, by code {dict(codes)}; "
+        f"service still answers checks"
+    )
     return 1 if silent else 0
 
 

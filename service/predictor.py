@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Any, Literal
 
+import numpy as np
+
 from tubecast.schemas import (
     AxisIntervals,
     CheckRequest,
@@ -32,6 +34,7 @@ from tubecast.schemas import (
 from tubecast.schemas import errors as codes
 
 from .core.collision import check_pairs
+from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
 from .core.tube import TubeModel
@@ -183,6 +186,39 @@ class Predictor:
     def set_hyper(self, obstacle: str, hyper: Hyper | None) -> None:
         """Per-obstacle kernel hyperparameters (None restores the service's)."""
         self.store.set_hyper(obstacle, hyper)
+
+    def fit_hyper(self, obstacle: str, bounds: Bounds | None = None) -> Hyper:
+        """Fit the obstacle's hyperparameters to its window (maximum marginal likelihood).
+
+        Warm-started from its current ones; the result is kept per obstacle (so
+        checks pay nothing for it) until the next ``fit_hyper`` or ``set_hyper``.
+        The intention is a belief, not data, and does not enter the fit.
+        """
+        snap = self.store.snapshot(obstacle)
+        if snap is None:
+            raise UnknownObstacle(
+                f"obstacle {obstacle!r} is not tracked", details={"obstacle": obstacle}
+            )
+        if not snap.rows:
+            raise InsufficientData(f"obstacle {obstacle!r} has no observation to fit")
+        a = np.array(snap.rows, dtype=float)
+        s = a[:, 0] - a[0, 0]
+        current = snap.hyper or self.config.store.hyper
+        axes = [
+            fit_axis(
+                s,
+                a[:, 1 + k],
+                a[:, 3 + k],
+                a[:, 5 + k],
+                a[:, 7 + k],
+                start=(current.x, current.y)[k],
+                bounds=bounds,
+            )
+            for k in (0, 1)
+        ]
+        hyper = Hyper(axes[0], axes[1])
+        self.store.set_hyper(obstacle, hyper)
+        return hyper
 
     # --- reads ----------------------------------------------------------------
 

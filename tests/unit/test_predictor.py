@@ -194,3 +194,18 @@ def test_epoch_times_are_as_accurate_as_zero() -> None:
         np.testing.assert_allclose(
             np.array(getattr(tb, name)), np.array(getattr(ta, name)), rtol=1e-12, atol=1e-12
         )
+
+
+def test_fit_hyper_is_kept_per_obstacle() -> None:
+    from tubecast.service.core.fit import Bounds
+
+    p = Predictor()
+    feed(p)
+    feed(p, "other")
+    before = p.tube("car").var_x
+    hyper = p.fit_hyper("car", Bounds.physical(max_speed=20.0, max_accel=5.0))
+    assert hyper.x.theta_v <= 60.0 and hyper.x.theta_f <= 15.0
+    assert p.tube("car").var_x != before
+    assert p.tube("other").var_x == before, "other obstacles keep the service's"
+    with pytest.raises(UnknownObstacle):
+        p.fit_hyper("ghost")

@@ -1,0 +1,112 @@
+"""Hyperparameters by maximum marginal likelihood of a window (O(N) per evaluation).
+
+The likelihood comes from the same Kalman recursion as the posterior
+(``smoother``): ``log p(y) = Σ_k log N(ν_k; 0, S_k) − n log(θ_f θ_v)``, the
+last term undoing the scaling of observations into state units.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .hyper import AxisHyper
+
+_LOG2PI = math.log(2.0 * math.pi)
+
+
+def log_likelihood(
+    s: Sequence[float],
+    p: Sequence[float],
+    v: Sequence[float],
+    rp: Sequence[float],
+    rv: Sequence[float],
+    hyper: AxisHyper,
+) -> float:
+    """Log marginal likelihood of one axis's position/velocity data under the kernel.
+
+    Args:
+        s: (n,) local times (oldest first); p, v: (n,) data; rp, rv: (n,) noise variances.
+    """
+    tf, tv, tau = hyper.theta_f, hyper.theta_v, hyper.tau
+    tf2, tv2 = tf * tf, tv * tv
+    m0 = m1 = 0.0
+    a = b = d = 0.0
+    prev = 0.0
+    total = 0.0
+    for k in range(len(s)):
+        u = s[k] + tau
+        h = u - prev
+        prev = u
+        m0 += h * m1
+        a, b, d = (a + 2.0 * h * b + h * h * d + h**3 / 3.0, b + h * d + h * h / 2.0, d + h)
+        sa, sb, sd = a + rp[k] / tf2, b, d + rv[k] / tv2
+        det = sa * sd - sb * sb
+        if not det > 0.0:
+            return -math.inf
+        y0, y1 = p[k] / tf - m0, v[k] / tv - m1
+        ia, ib, id_ = sd / det, -sb / det, sa / det
+        total -= 0.5 * (
+            y0 * (ia * y0 + ib * y1) + y1 * (ib * y0 + id_ * y1) + math.log(det) + 2.0 * _LOG2PI
+        )
+        k00, k01 = a * ia + b * ib, a * ib + b * id_
+        k10, k11 = b * ia + d * ib, b * ib + d * id_
+        m0, m1 = m0 + k00 * y0 + k01 * y1, m1 + k10 * y0 + k11 * y1
+        a, b, d = a - (k00 * a + k01 * b), b - (k00 * b + k01 * d), d - (k10 * b + k11 * d)
+    return total - len(s) * math.log(tf * tv)
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Search box of the fit, from what the obstacle can physically do (defaults are loose)."""
+
+    theta_f: tuple[float, float] = (0.05, 100.0)
+    theta_v: tuple[float, float] = (0.05, 300.0)
+    tau: tuple[float, float] = (0.05, 60.0)
+
+    @classmethod
+    def physical(cls, max_speed: float, max_accel: float) -> Bounds:
+        """Bounds for an obstacle that never exceeds ``max_speed`` (m/s) or ``max_accel`` (m/s²).
+
+        The velocity channel's prior spread after τ is θ_v √τ; the position
+        channel's slope changes with intensity θ_f, so a 1-second change of
+        velocity has standard deviation θ_f: cap both at three times the limits.
+        """
+        if not (max_speed > 0 and max_accel > 0):
+            raise ValueError(f"expected positive limits, got {max_speed!r}, {max_accel!r}")
+        return cls(
+            theta_f=(0.05, 3.0 * max_accel), theta_v=(0.05, 3.0 * max_speed), tau=(0.05, 60.0)
+        )
+
+
+def fit_axis(
+    s: Sequence[float],
+    p: Sequence[float],
+    v: Sequence[float],
+    rp: Sequence[float],
+    rv: Sequence[float],
+    *,
+    start: AxisHyper | None = None,
+    bounds: Bounds | None = None,
+) -> AxisHyper:
+    """Maximum-likelihood hyperparameters of one axis (L-BFGS-B in log space, warm-startable)."""
+    from scipy.optimize import minimize
+
+    bounds = bounds or Bounds()
+    start = start or AxisHyper()
+    box = [tuple(math.log(x) for x in b) for b in (bounds.theta_f, bounds.theta_v, bounds.tau)]
+    x0 = np.clip(
+        np.log([start.theta_f, start.theta_v, start.tau]), [b[0] for b in box], [b[1] for b in box]
+    )
+
+    def cost(x: np.ndarray) -> float:
+        tf, tv, tau = np.exp(x)
+        ll = log_likelihood(s, p, v, rp, rv, AxisHyper(float(tf), float(tv), float(tau)))
+        return 1e300 if not math.isfinite(ll) else -ll
+
+    res = minimize(cost, x0, method="L-BFGS-B", bounds=box, options={"maxiter": 200})
+    tf, tv, tau = np.exp(res.x)
+    return AxisHyper(float(tf), float(tv), float(tau))

@@ -1,0 +1,53 @@
+"""Marginal likelihood against the dense Gaussian density; the fit recovers known parameters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from tests.reference import _blocks
+from tubecast.service.core.fit import Bounds, fit_axis, log_likelihood
+from tubecast.service.core.hyper import AxisHyper
+
+
+def dense_cov(s, rp, rv, h: AxisHyper) -> np.ndarray:
+    u = np.asarray(s) + h.tau
+    kff, kfg, kgf, kgg = _blocks(u, u, h.theta_f, h.theta_v)
+    return np.block([[kff, kfg], [kgf, kgg]]) + np.diag(np.concatenate([rp, rv]))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_log_likelihood_equals_the_dense_density(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 15))
+    s = np.cumsum(rng.uniform(0.05, 0.3, n)) - 0.05
+    s -= s[0]
+    p, v = rng.normal(0, 5, n), rng.normal(0, 2, n)
+    rp, rv = rng.uniform(0.01, 1, n), rng.uniform(0.01, 1, n)
+    h = AxisHyper(float(rng.uniform(1, 20)), float(rng.uniform(1, 40)), float(rng.uniform(1, 15)))
+    ref = multivariate_normal(np.zeros(2 * n), dense_cov(s, rp, rv, h)).logpdf(np.r_[p, v])
+    assert log_likelihood(s, p, v, rp, rv, h) == pytest.approx(ref, rel=1e-9, abs=1e-7)
+
+
+def test_fit_recovers_the_generating_hyperparameters() -> None:
+    rng = np.random.default_rng(3)
+    truth = AxisHyper(4.0, 2.0, 3.0)
+    s = np.linspace(0.0, 4.0, 40)
+    noise = np.full(40, 0.01)
+    cov = dense_cov(s, noise, noise, truth)
+    fits = []
+    for _ in range(12):
+        y = rng.multivariate_normal(np.zeros(80), cov)
+        fits.append(fit_axis(s, y[:40], y[40:], noise, noise, bounds=Bounds()))
+    med = np.median([[f.theta_f, f.theta_v] for f in fits], axis=0)
+    np.testing.assert_allclose(med, [truth.theta_f, truth.theta_v], rtol=0.35)
+    ll = [log_likelihood(s, y[:40], y[40:], noise, noise, h) for h in (fits[-1], AxisHyper())]
+    assert ll[0] >= ll[1], "the fit is at least as likely as the paper's defaults"
+
+
+def test_physical_bounds() -> None:
+    b = Bounds.physical(max_speed=15.0, max_accel=3.0)
+    assert b.theta_v == (0.05, 45.0) and b.theta_f == (0.05, 9.0)
+    with pytest.raises(ValueError, match="positive"):
+        Bounds.physical(0.0, 1.0)
