@@ -16,6 +16,8 @@ import numpy as np
 from .hyper import AxisHyper
 
 _LOG2PI = math.log(2.0 * math.pi)
+Data = Sequence[float] | np.ndarray
+"""(n,) values of one axis."""
 
 
 def log_likelihood(
