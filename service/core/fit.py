@@ -21,11 +21,11 @@ Data = Sequence[float] | np.ndarray
 
 
 def log_likelihood(
-    s: Sequence[float],
-    p: Sequence[float],
-    v: Sequence[float],
-    rp: Sequence[float],
-    rv: Sequence[float],
+    s: Data,
+    p: Data,
+    v: Data,
+    rp: Data,
+    rv: Data,
     hyper: AxisHyper,
 ) -> float:
     """Log marginal likelihood of one axis's position/velocity data under the kernel.
@@ -85,11 +85,11 @@ class Bounds:
 
 
 def fit_axis(
-    s: Sequence[float],
-    p: Sequence[float],
-    v: Sequence[float],
-    rp: Sequence[float],
-    rv: Sequence[float],
+    s: Data,
+    p: Data,
+    v: Data,
+    rp: Data,
+    rv: Data,
     *,
     start: AxisHyper | None = None,
     bounds: Bounds | None = None,
