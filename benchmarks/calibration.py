@@ -1,0 +1,267 @@
+"""Calibration of the tube: does μ ± κσ hold the obstacle as often as it claims? (issue 11)
+
+    python benchmarks/calibration.py [--adsb] [--plot docs/calibration.png]
+
+Rolling windows of n = 10 observations (the paper's n) predict 0.5–3 s ahead,
+without intention. For each horizon it reports per-axis coverage of the 2σ band
+(nominal 95.45 %), joint coverage of the box (nominal 91.1 % for independent
+axes), the mean negative log predictive density of the truth per axis, and the
+mean band width 2κσ, for: the GP with the paper's hyperparameters, the GP with
+hyperparameters fitted to each window, and a constant-velocity Kalman filter
+with its process noise fitted to each window (the classical peer: the
+cubic-spline kernel is the integrated Wiener process).
+
+Data: (1) simulated double integrators with piecewise-constant accelerations,
+lane changes and stops, made here with a fixed seed; (2) with --adsb, the 236
+recorded flights that the `traffic` package ships (install it, `pip install
+--no-deps traffic`; the file is read by path, traffic is not imported).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from tubecast.service.core.fit import fit_axis
+from tubecast.service.core.hyper import AxisHyper, Hyper
+from tubecast.service.core.tube import build_tube
+
+HORIZONS = (0.5, 1.0, 2.0, 3.0)
+KAPPA = 2.0
+N = 10
+
+
+def simulate(n_tracks: int, seed: int = 11, rate: float = 10.0, duration: float = 40.0):
+    """Vehicles: piecewise-constant accelerations, lane changes, occasional stops."""
+    rng = np.random.default_rng(seed)
+    tracks = []
+    dt = 1.0 / rate
+    for _ in range(n_tracks):
+        steps = int(duration * rate)
+        p, v = np.zeros(2), np.array([rng.uniform(5, 20), 0.0])
+        acc, left = np.zeros(2), 0.0
+        pos, vel = [], []
+        for _ in range(steps):
+            if left <= 0:
+                left = rng.uniform(1.0, 4.0)
+                mode = rng.random()
+                if mode < 0.15:  # brake to a stop
+                    acc = np.array([-min(4.0, v[0] / left), -v[1] / left])
+                elif mode < 0.35:  # lane change: lateral pulse
+                    acc = np.array([rng.normal(0, 0.5), rng.choice([-1.0, 1.0]) * 1.2])
+                else:
+                    acc = np.array([rng.normal(0, 1.0), rng.normal(0, 0.2)])
+            v = v + acc * dt
+            v[0] = max(v[0], 0.0)
+            p = p + v * dt
+            left -= dt
+            pos.append(p.copy())
+            vel.append(v.copy())
+        t = np.arange(steps) * dt
+        tracks.append((t, np.array(pos), np.array(vel), 0.25, 0.25))
+    return tracks
+
+
+def adsb(limit: int = 236):
+    """Flights from traffic's quickstart sample, projected to local metres at 1 Hz."""
+    spec = importlib.util.find_spec("traffic")
+    if spec is None or not spec.submodule_search_locations:
+        raise SystemExit("--adsb needs the traffic package: pip install --no-deps traffic")
+    path = (
+        Path(next(iter(spec.submodule_search_locations)))
+        / "data"
+        / "samples"
+        / "collections"
+        / "quickstart.json.gz"
+    )
+    rows = json.loads(gzip.decompress(path.read_bytes()))
+    flights: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        if None in (r.get("latitude"), r.get("longitude"), r.get("groundspeed"), r.get("track")):
+            continue
+        flights.setdefault((r["icao24"], r.get("callsign") or ""), []).append(r)
+    tracks = []
+    for recs in list(flights.values())[:limit]:
+        recs.sort(key=lambda r: r["timestamp"])
+        keep, last = [], None
+        for r in recs:
+            here = (r["latitude"], r["longitude"])
+            if here != last:
+                keep.append(r)
+            last = here
+        if len(keep) < 60:
+            continue
+        lat0, lon0 = keep[0]["latitude"], keep[0]["longitude"]
+        k = math.pi / 180 * 6_371_000
+        t = np.array([(r["timestamp"] - keep[0]["timestamp"]) / 1000 for r in keep])
+        x = np.array([(r["longitude"] - lon0) * k * math.cos(math.radians(lat0)) for r in keep])
+        y = np.array([(r["latitude"] - lat0) * k for r in keep])
+        gs = np.array([r["groundspeed"] * 0.514444 for r in keep])
+        tr = np.radians([r["track"] for r in keep])
+        ok = np.r_[True, np.diff(t) > 0]
+        tracks.append(
+            (t[ok], np.c_[x, y][ok], np.c_[gs * np.sin(tr), gs * np.cos(tr)][ok], 100.0, 4.0)
+        )
+    return tracks
+
+
+def kalman_cv(t, p, v, rp, rv, q, horizon):
+    """Constant-velocity KF (white acceleration of density q) on one axis; predict at horizon."""
+    m = np.array([p[0], v[0]])
+    P = np.diag([rp, rv])
+    ll = 0.0
+    for k in range(1, len(t)):
+        h = t[k] - t[k - 1]
+        F = np.array([[1, h], [0, 1]])
+        Q = q * np.array([[h**3 / 3, h**2 / 2], [h**2 / 2, h]])
+        m, P = F @ m, F @ P @ F.T + Q
+        S = P + np.diag([rp, rv])
+        nu = np.array([p[k], v[k]]) - m
+        ll -= 0.5 * (nu @ np.linalg.solve(S, nu) + math.log(np.linalg.det(S)))
+        K = P @ np.linalg.inv(S)
+        m, P = m + K @ nu, (np.eye(2) - K) @ P
+    F = np.array([[1, horizon], [0, 1]])
+    Q = q * np.array([[horizon**3 / 3, horizon**2 / 2], [horizon**2 / 2, horizon]])
+    mp, Pp = F @ m, F @ P @ F.T + Q
+    return mp[0], Pp[0, 0], ll
+
+
+def fit_q(t, p, v, rp, rv) -> float:
+    """Maximum-likelihood process noise of the constant-velocity filter on one window."""
+    res = minimize_scalar(
+        lambda lq: -kalman_cv(t, p, v, rp, rv, math.exp(lq), 0.0)[2],
+        bounds=(-6, 8),
+        method="bounded",
+    )
+    return math.exp(res.x)
+
+
+def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
+    methods = ["GP paper", "GP fitted", "KF (fitted q)"] if fit else ["GP paper", "KF (fitted q)"]
+    stats = {(m, h): [] for m in methods for h in HORIZONS}
+    for t, pos, vel, rp, rv in tracks:
+        for i in range(0, len(t) - N, step):
+            w = slice(i, i + N)
+            tw = t[w]
+            t_b = tw[-1]
+            targets = {}
+            for h in HORIZONS:
+                j = int(np.searchsorted(t, t_b + h - 1e-9))
+                if j < len(t) and abs(t[j] - (t_b + h)) < 0.26:
+                    targets[h] = (t[j] - t_b, pos[j])
+            if not targets:
+                continue
+            pv = np.full((N, 2), rp)
+            vv = np.full((N, 2), rv)
+            hypers = {"GP paper": Hyper()}
+            if fit:
+                s = tw - tw[0]
+                hypers["GP fitted"] = Hyper(
+                    *(
+                        fit_axis(
+                            s, pos[w, a], vel[w, a], pv[:, a], vv[:, a], start=AxisHyper(3, 3, 5)
+                        )
+                        for a in (0, 1)
+                    )
+                )
+            for name, hy in hypers.items():
+                tube = build_tube(tw, pos[w], vel[w], pv, vv, hyper=hy)
+                for h, (dh, truth) in targets.items():
+                    mu = tube.mean_at(np.array([t_b + dh]))[0]
+                    sd = tube.sigma_at(np.array([t_b + dh]))[0]
+                    stats[(name, h)].append((truth, mu, sd))
+            qs = [fit_q(tw, pos[w, a], vel[w, a], rp, rv) for a in (0, 1)]
+            for h, (dh, truth) in targets.items():
+                out = [kalman_cv(tw, pos[w, a], vel[w, a], rp, rv, qs[a], dh) for a in (0, 1)]
+                stats[("KF (fitted q)", h)].append(
+                    (truth, np.array([o[0] for o in out]), np.sqrt([o[1] for o in out]))
+                )
+    lines = [
+        f"### {label}",
+        "",
+        "| method | horizon (s) | n | x coverage | y coverage | box coverage | NLPD/axis "
+        "| width 2κσ (m) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    summary = {}
+    for m in methods:
+        for h in HORIZONS:
+            rows = stats[(m, h)]
+            if not rows:
+                continue
+            tr = np.array([r[0] for r in rows])
+            mu = np.array([r[1] for r in rows])
+            sd = np.maximum(np.array([r[2] for r in rows]), 1e-9)
+            inside = np.abs(tr - mu) <= KAPPA * sd
+            nlpd = np.mean(0.5 * ((tr - mu) / sd) ** 2 + np.log(sd) + 0.5 * math.log(2 * math.pi))
+            cov = inside.mean(axis=0) * 100
+            box = inside.all(axis=1).mean() * 100
+            width = np.mean(2 * KAPPA * sd)
+            summary[(m, h)] = (cov, box, nlpd)
+            lines.append(
+                f"| {m} | {h:g} | {len(rows)} | {cov[0]:.1f} % | {cov[1]:.1f} % | "
+                f"{box:.1f} % | {nlpd:.2f} | {width:.2f} |"
+            )
+    return "\n".join(lines), stats
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--tracks", type=int, default=30)
+    ap.add_argument("--adsb", action="store_true")
+    ap.add_argument("--flights", type=int, default=60)
+    ap.add_argument("--plot", default=None)
+    args = ap.parse_args()
+    print("nominal: per-axis 95.45 %, box 91.1 % (κ = 2)\n")
+    table, stats = evaluate(simulate(args.tracks), "Simulated traffic (10 Hz)")
+    print(table, "\n")
+    all_stats = {"simulated": stats}
+    if args.adsb:
+        table, stats = evaluate(
+            adsb(args.flights), "ADS-B flights (traffic quickstart, 1 Hz)", step=20
+        )
+        print(table, "\n")
+        all_stats["adsb"] = stats
+    if args.plot:
+        reliability(all_stats, args.plot)
+
+
+def reliability(all_stats, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import norm
+
+    kappas = np.linspace(0.25, 3.0, 12)
+    nominal = (2 * norm.cdf(kappas) - 1) * 100
+    fig, axes = plt.subplots(1, len(all_stats), figsize=(6 * len(all_stats), 4.5), squeeze=False)
+    for ax, (label, stats) in zip(axes[0], all_stats.items(), strict=True):
+        for (m, h), rows in stats.items():
+            if h != 2.0 or not rows:
+                continue
+            tr = np.array([r[0] for r in rows])
+            mu = np.array([r[1] for r in rows])
+            sd = np.maximum(np.array([r[2] for r in rows]), 1e-9)
+            z = np.abs(tr - mu) / sd
+            ax.plot(nominal, [(z <= k).mean() * 100 for k in kappas], "o-", label=m)
+        ax.plot([0, 100], [0, 100], "k--", lw=1, label="perfect")
+        ax.set(
+            xlabel="nominal per-axis coverage (%)",
+            ylabel="observed (%)",
+            title=f"{label}: reliability at 2 s ahead",
+        )
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    main()
