@@ -27,7 +27,6 @@ from tubecast.schemas import (
     UnknownObstacle,
     WaypointsTrajectory,
     codec,
-    errors,
 )
 from tubecast.service import Predictor
 
@@ -240,14 +239,30 @@ def test_two_replicas_survive_a_kill(spawn) -> None:
             seen.add(st.replica)
             assert st.counters.get("checks", 0) > 0, "client-side balancing spreads checks"
         assert seen == {a.zid, b.zid}
+        # SIGKILL one replica while four agent threads keep checking
+        failures: list[BaseException] = []
+        done = [0]
+        stop = threading.Event()
+
+        def agent() -> None:
+            while not stop.is_set():
+                try:
+                    assert not c.check(req).results[0].safe
+                    done[0] += 1
+                except BaseException as e:  # collected for the main thread
+                    failures.append(e)
+
+        threads = [threading.Thread(target=agent) for _ in range(4)]
+        for t in threads:
+            t.start()
+        wait_for(lambda: done[0] >= 20, what="load before the kill")
         a.process.kill()
-        failures = 0
-        for _ in range(30):
-            try:
-                assert not c.check(req).results[0].safe
-            except errors.TubecastError:
-                failures += 1
-        assert failures == 0
+        at_kill = done[0]
+        wait_for(lambda: done[0] >= at_kill + 40, timeout=30.0, what="load after the kill")
+        stop.set()
+        for t in threads:
+            t.join(30)
+        assert not failures, failures[:3]
         wait_for(lambda: c.replicas == [b.zid], what="the dead replica's token to go")
         # published while a replica is down: the survivor has it
         before = c.tube("car").version
