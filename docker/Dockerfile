@@ -23,7 +23,8 @@ USER 10001
 ENV PATH=/opt/tubecast/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     TUBECAST_LISTEN=tcp/0.0.0.0:7447 \
-    TUBECAST_ZID_FILE=/tmp/tubecast.zid
+    TUBECAST_ZID_FILE=/tmp/tubecast.zid \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 EXPOSE 7447
 # Ask the service itself: succeed only when this replica answers Status.
 HEALTHCHECK --interval=10s --timeout=8s --start-period=15s --retries=3 \

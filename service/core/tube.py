@@ -22,8 +22,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from . import compiled
 from .hyper import AxisHyper, Hyper
 from .smoother import smooth_axis
+
+USE_COMPILED = True
+"""Use the numba kernel when numba is installed (tests switch it off to compare)."""
 
 if TYPE_CHECKING:
     from tubecast.schemas import Tube
@@ -57,6 +61,10 @@ def axis_pieces(data: AxisData, hyper: AxisHyper) -> tuple[np.ndarray, np.ndarra
     s = data.s
     n = len(s)
     u = s + hyper.tau
+    if compiled.axis_pieces is not None and USE_COMPILED:
+        return compiled.axis_pieces(
+            u, data.p, data.v, data.rp, data.rv, hyper.theta_f, hyper.theta_v
+        )
     ms, ps, cs = smooth_axis(
         u.tolist(), data.p.tolist(), data.v.tolist(), data.rp.tolist(), data.rv.tolist(), hyper
     )
@@ -223,45 +231,51 @@ def build_tube(
     n = len(t)
     if n < 1:
         raise ValueError("expected at least one observation, got none")
-    arrays = [
-        np.asarray(a, dtype=float).reshape(n, 2)
-        for a in (position, velocity, position_variance, velocity_variance)
-    ]
-    if not np.all(np.isfinite(t)) or not all(np.all(np.isfinite(a)) for a in arrays):
+    # one (n, 9) block: t, position, velocity, their variances — one pass of checks
+    block = np.empty((n, 9))
+    block[:, 0] = t
+    for j, a in enumerate((position, velocity, position_variance, velocity_variance)):
+        block[:, 1 + 2 * j : 3 + 2 * j] = np.asarray(a, dtype=float).reshape(n, 2)
+    if not np.isfinite(block).all():
         raise ValueError("expected finite times, positions, velocities and variances")
-    if n > 1 and not np.all(np.diff(t) > 0):
+    if n > 1 and not (t[1:] > t[:-1]).all():
         raise ValueError("expected strictly increasing observation times")
-    if np.any(arrays[2] < 0) or np.any(arrays[3] < 0):
+    if (block[:, 5:] < 0).any():
         raise ValueError("expected non-negative measurement variances")
-    knots = t
     t_i = None
     if intention is not None:
         t_i = float(intention[0])
         if not (math.isfinite(t_i) and t_i > t[-1]):
             raise ValueError(f"expected an intention time after t_b = {t[-1]!r}, got {t_i!r}")
-        extra = [np.asarray(a, dtype=float).reshape(1, 2) for a in intention[1:]]
-        if (
-            not all(np.all(np.isfinite(a)) for a in extra)
-            or np.any(extra[2] <= 0)
-            or np.any(extra[3] <= 0)
-        ):
+        row = np.empty(9)
+        row[0] = t_i
+        for j, a in enumerate(intention[1:]):
+            row[1 + 2 * j : 3 + 2 * j] = np.asarray(a, dtype=float).reshape(2)
+        if not np.isfinite(row).all() or (row[5:] <= 0).any():
             raise ValueError("expected finite intention values and positive intention variances")
-        knots = np.append(t, t_i)
-        arrays = [np.concatenate([a, e]) for a, e in zip(arrays, extra, strict=True)]
-    s = knots - knots[0]
-    means, varss = [], []
+        block = np.vstack([block, row])
+    cols = np.ascontiguousarray(block.T)  # (9, m): contiguous rows for the kernel
+    knots = cols[0].copy()
+    s = cols[0] - cols[0, 0]
+    m = len(knots)
+    mean = np.empty((2, 4, m))
+    var = np.empty((2, 7, m))
     for axis, h in enumerate((hyper.x, hyper.y)):
-        data = AxisData(s, *(a[:, axis] for a in arrays))
-        mu, var = axis_pieces(data, h)
-        means.append(mu)
-        varss.append(var)
+        data = AxisData(s, cols[1 + axis], cols[3 + axis], cols[5 + axis], cols[7 + axis])
+        mean[axis], var[axis] = axis_pieces(data, h)
     return TubeModel(
-        knots=knots.copy(),
-        mean=np.stack(means),
-        var=np.stack(varss),
+        knots=knots,
+        mean=mean,
+        var=var,
         as_of=float(t[-1]),
         window=n,
         intention_time=t_i,
         obstacle=obstacle,
         version=version,
     )
+
+
+def warm_up() -> None:
+    """Compile the numba kernel now (≈ 1 s once, cached on disk) instead of on the first tube."""
+    one = np.zeros((1, 2))
+    build_tube(np.zeros(1), one, one, one, one)

@@ -213,3 +213,32 @@ def test_rejects_bad_windows(change, message: str) -> None:
     change(data)
     with pytest.raises(ValueError, match=message):
         build_tube(*data[:5], intention=data[5])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 60),
+    intention=st.booleans(),
+    hx=hypers,
+    hy=hypers,
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_compiled_kernel_equals_the_python_path(n, intention, hx, hy, seed) -> None:
+    from tubecast.service.core import compiled
+    from tubecast.service.core import tube as tube_module
+
+    if not compiled.AVAILABLE:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(seed)
+    data = random_window(rng, n, 1.7e9, intention)
+    fast = build_tube(*data[:5], hyper=Hyper(hx, hy), intention=data[5])
+    tube_module.USE_COMPILED = False
+    try:
+        slow = build_tube(*data[:5], hyper=Hyper(hx, hy), intention=data[5])
+    finally:
+        tube_module.USE_COMPILED = True
+    # coefficients may differ in the last bits (summation order); what they evaluate to may not
+    q = query_times(rng, slow.knots)
+    scale = 1.0 + np.abs(np.concatenate([d.ravel() for d in data[1:3]])).max()
+    assert np.max(np.abs(fast.mean_at(q) - slow.mean_at(q))) <= 1e-10 * scale
+    np.testing.assert_allclose(fast.sigma_at(q), slow.sigma_at(q), rtol=1e-9)
