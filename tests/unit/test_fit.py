@@ -51,3 +51,17 @@ def test_physical_bounds() -> None:
     assert b.theta_v == (0.05, 45.0) and b.theta_f == (0.05, 9.0)
     with pytest.raises(ValueError, match="positive"):
         Bounds.physical(0.0, 1.0)
+
+
+def test_kernel_module_matches_the_reference_and_is_psd() -> None:
+    from tubecast.service.core.kernel import blocks, gram
+
+    rng = np.random.default_rng(9)
+    h = AxisHyper(10.0, 30.0, 11.0)
+    u, w = rng.uniform(5, 20, 7), rng.uniform(5, 20, 5)
+    for mine, ref in zip(blocks(u, w, h), _blocks(u, w, h.theta_f, h.theta_v), strict=True):
+        np.testing.assert_allclose(mine, ref, rtol=1e-14)
+    s = np.sort(rng.uniform(0, 2, 12))
+    k = gram(s, np.zeros(12), np.zeros(12), h)
+    np.testing.assert_allclose(k, k.T, rtol=1e-14)
+    assert np.linalg.eigvalsh(k).min() > -1e-9 * np.abs(k).max()
