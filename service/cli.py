@@ -18,8 +18,7 @@ def _need_service_extra(command: str) -> None:
         )
 
 
-def _not_yet(command: str, issue: str) -> Handler:
-    def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
         print(f"tubecast {command}: not implemented yet (tracked in {issue})", file=sys.stderr)
         return 2
 
