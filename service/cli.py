@@ -18,13 +18,6 @@ def _need_service_extra(command: str) -> None:
         )
 
 
-def run(args: argparse.Namespace) -> int:
-        print(f"tubecast {command}: not implemented yet (tracked in {issue})", file=sys.stderr)
-        return 2
-
-    return run
-
-
 def _command(name: str) -> Handler:
     def run(args: argparse.Namespace) -> int:
         from . import commands
