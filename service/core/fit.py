@@ -1,7 +1,7 @@
 """Hyperparameters by maximum marginal likelihood of a window (O(N) per evaluation).
 
 The likelihood comes from the same Kalman recursion as the posterior
-(``smoother``): ``log p(y) = Σ_k log N(ν_k; 0, S_k) − n log(θ_f θ_v)``, the
+(``statespace``): ``log p(y) = Σ_k log N(ν_k; 0, S_k) − n log(θ_f θ_v)``, the
 last term undoing the scaling of observations into state units.
 """
 

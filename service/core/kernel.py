@@ -1,6 +1,6 @@
 """The shifted cubic-spline kernel of SPEC §2 and its derivative blocks (dense form).
 
-The engine itself uses the equivalent state-space form (``smoother``), which is
+The engine itself uses the equivalent state-space form (``statespace``), which is
 O(N) and better conditioned; these blocks state the model, build dense Gram
 matrices for small problems, and are what the tests hold the engine to.
 """

@@ -22,21 +22,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import compiled
+from . import statespace
 from .hyper import AxisHyper, Hyper
-from .smoother import smooth_axis
 
 USE_COMPILED = True
 """Use the numba kernel when numba is installed (tests switch it off to compare)."""
 
 if TYPE_CHECKING:
     from tubecast.schemas import Tube
-
-# M (4×4 over powers) → ascending coefficients of Σ_{i+j=p} M_ij, p = 0..6.
-_ANTIDIAG = np.zeros((16, 7))
-for _i in range(4):
-    for _j in range(4):
-        _ANTIDIAG[4 * _i + _j, _i + _j] = 1.0
 
 
 @dataclass(frozen=True)
@@ -58,54 +51,11 @@ def axis_pieces(data: AxisData, hyper: AxisHyper) -> tuple[np.ndarray, np.ndarra
         var (7, n). Column ``i < n − 1`` is the bridge on ``[s_i, s_{i+1}]``;
         the last column extrapolates from ``s_{n−1}`` to infinity.
     """
-    s = data.s
-    n = len(s)
-    u = s + hyper.tau
-    if compiled.axis_pieces is not None and USE_COMPILED:
-        return compiled.axis_pieces(
-            u, data.p, data.v, data.rp, data.rv, hyper.theta_f, hyper.theta_v
-        )
-    ms, ps, cs = smooth_axis(
-        u.tolist(), data.p.tolist(), data.v.tolist(), data.rp.tolist(), data.rv.tolist(), hyper
+    kernel = statespace.compiled_axis_pieces if USE_COMPILED else None
+    kernel = kernel or statespace.python_axis_pieces
+    return kernel(
+        data.s + hyper.tau, data.p, data.v, data.rp, data.rv, hyper.theta_f, hyper.theta_v
     )
-    tf, tf2 = hyper.theta_f, hyper.theta_f**2
-    mean = np.zeros((n, 4))
-    var = np.zeros((n, 7))
-    if n > 1:
-        h = np.diff(u)
-        ih = 1.0 / h
-        ih2, ih3 = ih * ih, ih * ih * ih
-        basis = np.zeros((n - 1, 4, 4))  # [piece, basis function, power]
-        basis[:, 0, 0] = 1.0
-        basis[:, 0, 2] = -3.0 * ih2
-        basis[:, 0, 3] = 2.0 * ih3
-        basis[:, 1, 1] = 1.0
-        basis[:, 1, 2] = -2.0 * ih
-        basis[:, 1, 3] = ih2
-        basis[:, 2, 2] = 3.0 * ih2
-        basis[:, 2, 3] = -2.0 * ih3
-        basis[:, 3, 2] = -ih
-        basis[:, 3, 3] = ih2
-        m4 = np.concatenate([ms[:-1], ms[1:]], axis=1)
-        s4 = np.empty((n - 1, 4, 4))
-        s4[:, :2, :2] = ps[:-1]
-        s4[:, 2:, 2:] = ps[1:]
-        s4[:, :2, 2:] = cs
-        s4[:, 2:, :2] = np.transpose(cs, (0, 2, 1))
-        mean[:-1, :] = tf * (m4[:, None, :] @ basis)[:, 0, :]
-        bt = np.transpose(basis, (0, 2, 1))
-        quad = (bt @ s4 @ basis).reshape(n - 1, 16)
-        var[:-1, :] = quad @ _ANTIDIAG
-        var[:-1, 3] += 1.0 / 3.0
-        var[:-1, 4] -= ih
-        var[:-1, 5] += ih2
-        var[:-1, 6] -= ih3 / 3.0
-        var[:-1, :] *= tf2
-    q, w = ms[-1]
-    pa, pb, pd = ps[-1, 0, 0], ps[-1, 0, 1], ps[-1, 1, 1]
-    mean[-1, :2] = (tf * q, tf * w)
-    var[-1, :4] = (tf2 * pa, tf2 * 2.0 * pb, tf2 * pd, tf2 / 3.0)
-    return mean[:, ::-1].T.copy(), var[:, ::-1].T.copy()
 
 
 def _horner(c: np.ndarray, x: np.ndarray) -> np.ndarray:

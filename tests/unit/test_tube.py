@@ -224,10 +224,10 @@ def test_rejects_bad_windows(change, message: str) -> None:
     seed=st.integers(0, 2**32 - 1),
 )
 def test_compiled_kernel_equals_the_python_path(n, intention, hx, hy, seed) -> None:
-    from tubecast.service.core import compiled
+    from tubecast.service.core import statespace
     from tubecast.service.core import tube as tube_module
 
-    if not compiled.AVAILABLE:
+    if not statespace.AVAILABLE:
         pytest.skip("numba is not installed")
     rng = np.random.default_rng(seed)
     data = random_window(rng, n, 1.7e9, intention)

@@ -1,9 +1,13 @@
-"""The tube's per-axis algebra compiled with numba, when it is installed (``[fast]`` extra).
+"""Posterior of the cubic-spline GP in state-space form, and its exact pieces, in O(N).
 
-Line for line the same recursion as ``smoother.smooth_axis`` and the same
-assembly as ``tube.axis_pieces`` (tests hold the two to 1e-12); numba only
-removes the interpreter overhead, which is what dominates at window sizes
-of 10. Without numba, ``AVAILABLE`` is False and the pure-Python path runs.
+The shifted cubic-spline kernel is the integrated Wiener process started at
+``u = 0``: with a standard Brownian motion ``W``, position ``f = θ_f ∫₀ᵘ W``
+and velocity ``g = θ_v W`` have exactly the covariances of SPEC §2. So the
+joint position/velocity posterior of equation (1) equals a Kalman filter plus
+Rauch–Tung–Striebel smoother on the state ``z = (∫W, W)`` (tests prove the
+equality against a dense evaluation of equation (1)). Every 2×2 operation is
+written out in scalars and compiled with numba when it is installed (the
+``service`` extra); without numba the same source runs interpreted.
 """
 
 from __future__ import annotations
@@ -148,7 +152,7 @@ def _axis_pieces(u: Any, p: Any, v: Any, rp: Any, rv: Any, tf: float, tv: float)
     return mean, var
 
 
-axis_pieces = njit(cache=True)(_axis_pieces) if njit is not None else None
-"""Compiled ``(u, p, v, rp, rv, θ_f, θ_v) → (mean (4, n), var (7, n))``, or None."""
+compiled_axis_pieces = njit(cache=True)(_axis_pieces) if njit is not None else None
+"""``(u, p, v, rp, rv, θ_f, θ_v) → (mean (4, n), var (7, n))`` compiled, or None."""
 python_axis_pieces = _axis_pieces
-"""The same function uncompiled (slow; for tests)."""
+"""The same function, interpreted."""
