@@ -12,9 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import random
-import re
-import socket
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -27,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.integration.test_hostile import KEYS, junk, near_miss
 from tubecast.client import Client, zenoh_config
 from tubecast.schemas import ERROR_CODES, CheckRequest, Error, codec
+from tubecast.service.loadtest import free_endpoint, start_service
 
 
 def main() -> int:
@@ -38,25 +36,8 @@ def main() -> int:
     proc = None
     ep = args.connect
     if ep is None:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "tubecast.service.cli",
-                "serve",
-                "--listen",
-                ep,
-                "--log-level",
-                "ERROR",
-            ],
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        while proc.stdout and not re.search("ready", proc.stdout.readline()):
-            pass
+        ep = free_endpoint()
+        proc = start_service(ep)
     rng = random.Random(args.seed)
     codes: Counter[str] = Counter()
     silent = ok = 0

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import socket
 import subprocess
 import sys
 import time
 
 import numpy as np
+
+from tubecast.service.loadtest import free_endpoint, start_service
 
 EMPTY = r"""
 import sys, threading, zenoh, signal
@@ -37,12 +38,6 @@ with zenoh.open(conf) as s:
         print("ready", flush=True)
         done.wait()
 """
-
-
-def endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def request():
@@ -150,23 +145,8 @@ def main() -> None:
     ap.add_argument("--agents", type=int, default=16)
     ap.add_argument("--per-agent", type=int, default=40)
     args = ap.parse_args()
-    ep = endpoint()
-    serve = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "tubecast.service.cli",
-            "serve",
-            "--listen",
-            ep,
-            "--log-level",
-            "WARNING",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    while "ready" not in (serve.stdout.readline() if serve.stdout else "ready"):
-        pass
+    ep = free_endpoint()
+    serve = start_service(ep)
     size = feed(ep)
     empty = subprocess.Popen(
         [sys.executable, "-c", EMPTY, ep, str(size)], stdout=subprocess.PIPE, text=True

@@ -12,41 +12,15 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import re
-import socket
 import subprocess
-import sys
 import time
 from collections import Counter
 
 from tubecast.service import loadtest
 
 
-def endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def serve(listen: str, connect: str | None = None) -> subprocess.Popen[str]:
-    args = [
-        sys.executable,
-        "-m",
-        "tubecast.service.cli",
-        "serve",
-        "--listen",
-        listen,
-        "--log-level",
-        "WARNING",
-    ]
-    if connect:
-        args += ["--connect", connect]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
-    assert proc.stdout is not None
-    while not re.search("ready", proc.stdout.readline()):
-        if proc.poll() is not None:
-            raise SystemExit("replica did not start")
-    return proc
+    return loadtest.start_service(listen, *(["--connect", connect] if connect else []))
 
 
 def rss_mb(pid: int) -> float:
@@ -69,7 +43,7 @@ def main() -> None:
     ap.add_argument("--obstacles", type=int, default=20)
     args = ap.parse_args()
     duration = min(args.minutes * 60, loadtest.MAX_DURATION)
-    eps = [endpoint(), endpoint()]
+    eps = [loadtest.free_endpoint(), loadtest.free_endpoint()]
     reps = [serve(eps[0]), None]
     reps[1] = serve(eps[1], eps[0])
     ctx = mp.get_context("spawn")

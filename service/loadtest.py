@@ -30,7 +30,8 @@ MAX_CHECKS_PER_AGENT = 1_000_000
 """Upper bound on the checks one agent sends."""
 
 
-def _free_endpoint() -> str:
+def free_endpoint() -> str:
+    """A ``tcp/127.0.0.1:PORT`` endpoint that was free a moment ago."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
@@ -146,7 +147,8 @@ def agent(
     results.put({"agent": index, "latencies": latencies, "errors": dict(errors)})
 
 
-def _embedded(endpoint: str) -> subprocess.Popen[str]:
+def start_service(listen: str, *args: str, timeout: float = 30.0) -> subprocess.Popen[str]:
+    """``tubecast serve --listen LISTEN ARGS`` as a subprocess, returned once it is ready."""
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -154,16 +156,17 @@ def _embedded(endpoint: str) -> subprocess.Popen[str]:
             "tubecast.service.cli",
             "serve",
             "--listen",
-            endpoint,
+            listen,
             "--log-level",
             "WARNING",
+            *args,
         ],
         stdout=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     assert proc.stdout is not None
-    deadline = time.monotonic() + 30.0
+    deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if re.search(r"ready replica=", line or ""):
@@ -171,7 +174,7 @@ def _embedded(endpoint: str) -> subprocess.Popen[str]:
         if proc.poll() is not None:
             break
     proc.kill()
-    raise SystemExit("tubecast loadtest: the embedded service did not start")
+    raise SystemExit(f"tubecast: the service on {listen} did not start")
 
 
 def _status(connect: list[str], namespace: str) -> list[Any]:
@@ -190,8 +193,8 @@ def run(args: argparse.Namespace) -> int:
     service = None
     connect = list(args.connect)
     if not connect:
-        endpoint = _free_endpoint()
-        service = _embedded(endpoint)
+        endpoint = free_endpoint()
+        service = start_service(endpoint)
         connect = [endpoint]
     ctx = mp.get_context("spawn")
     ready, stop, go = ctx.Event(), ctx.Event(), ctx.Event()
