@@ -45,7 +45,7 @@ def _axis_pieces(u: Any, p: Any, v: Any, rp: Any, rv: Any, tf: float, tv: float)
         ra, rd = rp[k] / tf2, rv[k] / tv2
         xa, xb, xd = a + ra, b, d + rd
         det = xa * xd - xb * xb
-        if not det > 0.0:
+        if not det > 0.0:  # PD in exact arithmetic; rounding on extreme windows: add jitter
             jit = 1e-12 * max(abs(xa), abs(xd), 1e-300)
             xa, xd = xa + jit, xd + jit
             det = xa * xd - xb * xb
