@@ -8,6 +8,11 @@ Rauch–Tung–Striebel smoother on the state ``z = (∫W, W)`` (tests prove the
 equality against a dense evaluation of equation (1)). Every 2×2 operation is
 written out in scalars and compiled with numba when it is installed (the
 ``service`` extra); without numba the same source runs interpreted.
+
+Ill-conditioned windows: only 2×2 matrices are ever inverted (innovation and
+predicted covariances, positive definite in exact arithmetic). When rounding
+makes one singular, a relative jitter of 1e-12 is added to its diagonal — the
+fallback in place of a failing Cholesky of a dense 2N × 2N system.
 """
 
 from __future__ import annotations
