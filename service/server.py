@@ -236,8 +236,14 @@ class Server:
             if item is None:
                 return
             query, handler, _queued = item
-            with query:
-                self._answer(query, handler)
+            key = "?"
+            try:
+                key = str(query.key_expr)
+                with query:
+                    self._answer(query, handler)
+            except Exception:  # e.g. replying to a query whose caller is gone: keep the worker
+                self.metrics.inc("replies.failed")
+                log.warning("could not answer %s", key, exc_info=True)
 
     def _answer(self, query: zenoh.Query, handler: Handler) -> None:
         enc = _reply_encoding(query)
