@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-COMMANDS = ("serve", "demo", "check", "status", "loadtest", "schema")
+COMMANDS = ("serve", "demo", "check", "status", "loadtest", "schema", "router")
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
