@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from . import poly
+from . import bnb, poly
 from .intervals import Intervals, intersect, merge
 from .trajectory import Path
 from .tube import TubeModel
@@ -33,8 +33,6 @@ TOUCH = 1e-12
 """Relative slack in ``d ≤ Δ`` so exact tangencies (``d = Δ``) count as contact."""
 MIN_TOL = 1e-7
 """Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
-FANOUT = 8
-"""Children per split: fewer, wider numpy passes beat many narrow ones."""
 
 
 @dataclass
@@ -168,76 +166,6 @@ def _axis_range(
     return dlo, dhi, elo, ehi
 
 
-def _axis_value(e: np.ndarray, s: np.ndarray, kappa: float, y: float | np.ndarray) -> np.ndarray:
-    ev = poly.horner(e, y)
-    sv = np.maximum(poly.horner(s, y), 0.0)
-    return np.maximum(0.0, np.abs(ev) - kappa * np.sqrt(sv))
-
-
-def _imul(alo, ahi, blo, bhi):
-    c = np.stack([alo * blo, alo * bhi, ahi * blo, ahi * bhi])
-    c = np.where(np.isnan(c), np.inf, c)
-    return c.min(axis=0), c.max(axis=0)
-
-
-def distance_bounds(
-    e: np.ndarray, s: np.ndarray, kappa: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Certified bounds of d on y ∈ [0, 1] and its value at y = ½.
-
-    ``e`` and ``s`` are (F, 2, 8) ascending blocks on the sub-interval. Ranges
-    come from Bernstein coefficients (derivative ranges from their scaled
-    differences); the natural bound is intersected with the mean-value form
-    ``d(½) ± ½ max|d'|``, which is what stays tight at grazes.
-    """
-    blocks = np.concatenate([e, s], axis=1)  # (F, 4, 8): e_x, e_y, S_x, S_y
-    b = poly.bernstein(blocks)
-    lo4, hi4 = b.min(axis=-1), b.max(axis=-1)
-    db = np.diff(b, axis=-1) * (b.shape[-1] - 1)
-    d1lo, d1hi = db.min(axis=-1), db.max(axis=-1)
-    half = poly.horner(blocks.reshape(-1, 8), 0.5).reshape(-1, 4)
-    elo, ehi, e1lo, e1hi = lo4[:, :2], hi4[:, :2], d1lo[:, :2], d1hi[:, :2]
-    slo, shi = np.maximum(lo4[:, 2:], 0.0), np.maximum(hi4[:, 2:], 0.0)
-    s1lo, s1hi = d1lo[:, 2:], d1hi[:, 2:]
-    sig_lo, sig_hi = np.sqrt(slo), np.sqrt(shi)
-    pos, neg = elo > 0, ehi < 0
-    abs_lo = np.where(pos | neg, np.minimum(np.abs(elo), np.abs(ehi)), 0.0)
-    abs_hi = np.maximum(np.abs(elo), np.abs(ehi))
-    dlo = np.maximum(0.0, abs_lo - kappa * sig_hi)  # (F, 2) natural ranges of d_x, d_y
-    dhi = np.maximum(0.0, abs_hi - kappa * sig_lo)
-    dmid = np.hypot(
-        *np.maximum(0.0, np.abs(half[:, :2]) - kappa * np.sqrt(np.maximum(half[:, 2:], 0.0))).T
-    )
-    lo, hi = np.hypot(*dlo.T), np.hypot(*dhi.T)
-    # slope of d_x where it is positive: ±e' − κ S'/(2σ); Clarke hull with 0 where d_x may vanish
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cand = np.stack(
-            [s1lo / (2 * sig_lo), s1lo / (2 * sig_hi), s1hi / (2 * sig_lo), s1hi / (2 * sig_hi)]
-        )
-    ok = sig_lo > 0
-    r_lo = np.where(ok, np.where(np.isnan(cand), np.inf, cand).min(axis=0), -np.inf)
-    r_hi = np.where(ok, np.where(np.isnan(cand), -np.inf, cand).max(axis=0), np.inf)
-    emax = np.maximum(np.abs(e1lo), np.abs(e1hi))
-    a_lo = np.where(pos, e1lo, np.where(neg, -e1hi, -emax))
-    a_hi = np.where(pos, e1hi, np.where(neg, -e1lo, emax))
-    h_lo, h_hi = a_lo - kappa * r_hi, a_hi - kappa * r_lo
-    zero = dhi <= 0
-    touch = (dlo <= 0) & ~zero
-    sl = np.where(zero, 0.0, np.where(touch, np.minimum(h_lo, 0.0), h_lo))
-    sh = np.where(zero, 0.0, np.where(touch, np.maximum(h_hi, 0.0), h_hi))
-    plo, phi = _imul(dlo, dhi, sl, sh)  # d d' = Σ d_x d_x'
-    num_lo, num_hi = plo.sum(axis=1), phi.sum(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        m = np.maximum(np.abs(num_lo), np.abs(num_hi)) / np.where(lo > 0, lo, np.nan)
-    m = np.where(np.isfinite(m), m, np.inf)
-    lo = np.maximum(lo, dmid - 0.5 * m)
-    hi = np.minimum(hi, dmid + 0.5 * m)
-    return lo, np.maximum(hi, lo), dmid
-
-
-# --- per-axis sets ------------------------------------------------------------
-
-
 def _axis_sets(pc: Pieces, axis: int, delta: float, kappa: float, n_pairs: int) -> list[Intervals]:
     """T_axis^C per pair, from polynomial roots on the pieces bounds cannot decide."""
     e, s = pc.e[:, axis], pc.s[:, axis]
@@ -298,26 +226,6 @@ def _group(pair: np.ndarray, start: np.ndarray, end: np.ndarray, n_pairs: int) -
 # --- branch and bound ------------------------------------------------------------
 
 
-def _sub(
-    pc: Pieces, p: np.ndarray, zl: np.ndarray, zr: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    n = len(p)
-    o, h = np.repeat(zl, 2), np.repeat(zr - zl, 2)
-    e = poly.reparam(pc.e[p].reshape(n * 2, 8), o, h).reshape(n, 2, 8)
-    s = poly.reparam(pc.s[p].reshape(n * 2, 8), o, h).reshape(n, 2, 8)
-    return e, s
-
-
-def _split(
-    p: np.ndarray, zl: np.ndarray, zr: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cut every interval into ``FANOUT`` equal children."""
-    f = np.arange(FANOUT + 1) / FANOUT
-    edges = zl[:, None] + (zr - zl)[:, None] * f
-    edges[:, -1] = zr
-    return np.repeat(p, FANOUT), edges[:, :-1].ravel(), edges[:, 1:].ravel()
-
-
 def _euclidean(pc: Pieces, boxes: list[Intervals], delta: float, kappa: float) -> list[Intervals]:
     """{t : d(t) ≤ Δ} per pair, searched inside the box sets only."""
     lim = delta * (1.0 + TOUCH)
@@ -330,50 +238,33 @@ def _euclidean(pc: Pieces, boxes: list[Intervals], delta: float, kappa: float) -
                 ps.append(p)
                 zls.append(zl)
                 zrs.append(zr)
-    found: dict[int, list[tuple[float, float]]] = {}
-    p_, zl_, zr_ = np.array(ps, int), np.array(zls), np.array(zrs)
-    while len(p_):
-        e, s = _sub(pc, p_, zl_, zr_)
-        dlo, dhi, _ = distance_bounds(e, s, kappa)
-        tiny = (zr_ - zl_) * pc.width[p_] < EPS_T
-        hit = (dhi <= lim) | ((dlo <= lim) & tiny)
-        ta, tb = pc.at(p_, zl_), pc.at(p_, zr_)
-        for i in np.flatnonzero(hit):
-            found.setdefault(int(pc.pair[p_[i]]), []).append((float(ta[i]), float(tb[i])))
-        split = (dlo <= lim) & ~hit
-        p_, zl_, zr_ = _split(p_[split], zl_[split], zr_[split])
     n = len(boxes)
-    return [intersect(merge(found.get(k, [])), boxes[k]) for k in range(n)]
+    if not ps:
+        return [[] for _ in range(n)]
+    hp, hl, hr, count = bnb.euclidean(
+        pc.e,
+        pc.s,
+        pc.width,
+        np.array(ps, np.int64),
+        np.array(zls),
+        np.array(zrs),
+        kappa,
+        lim,
+        EPS_T,
+    )
+    hp, hl, hr = hp[:count], hl[:count], hr[:count]
+    found = _group(pc.pair[hp], pc.at(hp, hl), pc.at(hp, hr), n)
+    return [intersect(found[k], boxes[k]) for k in range(n)]
 
 
 def _min_distance(pc: Pieces, n_pairs: int, kappa: float) -> tuple[np.ndarray, np.ndarray]:
     """Certified minimum of d and where it is reached, per pair (inf/nan without pieces)."""
-    best = np.full(n_pairs, np.inf)
+    if not len(pc.left):
+        return np.full(n_pairs, np.inf), np.full(n_pairs, np.nan)
+    best, piece, z = bnb.min_distance(pc.e, pc.s, pc.pair, pc.width, n_pairs, kappa, EPS_T, MIN_TOL)
     where = np.full(n_pairs, np.nan)
-
-    def offer(p: np.ndarray, z: np.ndarray, d: np.ndarray) -> None:
-        pair = pc.pair[p]
-        before = best[pair]
-        np.minimum.at(best, pair, d)
-        hit = (d == best[pair]) & (d < before)
-        where[pair[hit]] = pc.at(p[hit], z[hit])
-
-    # a dense first look makes the incumbent nearly optimal, so pruning starts at once
-    n = len(pc.left)
-    grid = np.broadcast_to(np.linspace(0.0, 1.0, 17), (n, 17))
-    dx = [_grid_value(pc.e[:, a], pc.s[:, a], kappa, grid) for a in (0, 1)]
-    dg = np.hypot(*dx)
-    k = np.argmin(dg, axis=1)
-    rows = np.arange(n)
-    offer(rows, grid[rows, k], dg[rows, k])
-    p_, zl_, zr_ = _split(rows, np.zeros(n), np.ones(n))
-    while len(p_):
-        e, s = _sub(pc, p_, zl_, zr_)
-        lo, _, dmid = distance_bounds(e, s, kappa)
-        offer(p_, 0.5 * (zl_ + zr_), dmid)
-        b = best[pc.pair[p_]]
-        keep = (lo < b - (MIN_TOL + MIN_TOL * b)) & ((zr_ - zl_) * pc.width[p_] >= EPS_T)
-        p_, zl_, zr_ = _split(p_[keep], zl_[keep], zr_[keep])
+    ok = piece >= 0
+    where[ok] = pc.at(piece[ok], z[ok])
     return best, where
 
 

@@ -277,3 +277,22 @@ def test_box_contains_the_euclidean_set(seed, kappa) -> None:
     for a, b in res.box:
         assert any(c <= a and b <= d for c, d in res.axis_x)
         assert any(c <= a and b <= d for c, d in res.axis_y)
+
+
+def test_compiled_branch_and_bound_equals_the_interpreted_one() -> None:
+    from tubecast.service.core import bnb
+    from tubecast.service.core.collision import EPS_T, build_pieces, checked_span
+
+    rng = np.random.default_rng(5)
+    data = window(rng, True)
+    tube = build_tube(*data[:5], intention=data[5])
+    path, _ = random_path(rng, tube, data[0][-1], data[0][-1] + 2.0, "bernstein")
+    span = checked_span(tube, path, None)
+    pc = build_pieces([tube], [path], [span], [(0, 0)])
+    args = (pc.e, pc.s, pc.pair, pc.width, 1, 2.0, EPS_T, MIN_TOL)
+    fast, slow = bnb.min_distance(*args), bnb._min_distance(*args)
+    assert fast[0][0] == pytest.approx(slow[0][0], abs=1e-12)
+    ip = np.arange(len(pc.left))
+    e_args = (pc.e, pc.s, pc.width, ip, np.zeros(len(ip)), np.ones(len(ip)), 2.0, 3.0, EPS_T)
+    f, s = bnb.euclidean(*e_args), bnb._euclidean(*e_args)
+    assert f[3] == s[3] and np.allclose(f[1][: f[3]], s[1][: s[3]])
