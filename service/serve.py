@@ -77,9 +77,9 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers or int(os.environ.get(ENV["workers"], 4)),
         history=store.window,
     )
-    from .core.tube import warm_up
+    from .core.collision import warm_up
 
-    warm_up()  # compile before taking queries, not on the first check
+    warm_up()  # compile (or load) the numba kernels before taking queries
     conf = zenoh_config(mode=mode, listen=listen, connect=connect, config=config_file)
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

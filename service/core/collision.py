@@ -317,3 +317,13 @@ def check_pairs(
             r.intervals = [(t, t)]
             r.box = merge([*r.box, (t, t)])
     return results
+
+
+def warm_up() -> None:
+    """Compile (or load from the on-disk cache) the numba kernels before the first check."""
+    from .trajectory import from_waypoints
+    from .tube import build_tube
+
+    one = np.ones((1, 2))
+    tube = build_tube(np.zeros(1), one, one, one, one)
+    check_pairs([tube], [from_waypoints([0.0, 1.0], [[0.0, 0.0], [1.0, 1.0]])], [(0, 0)], 1.0)
