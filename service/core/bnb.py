@@ -45,6 +45,14 @@ def _shift(c: Any, o: float, h: float, out: Any) -> None:
         hp *= h
 
 
+def _load(e: Any, s: Any, p: int, zl: float, h: float, ex: Any, ey: Any, sx: Any, sy: Any) -> None:
+    """Piece ``p``'s e and S re-expressed on ``[zl, zl + h]`` into the four buffers."""
+    _shift(e[p, 0], zl, h, ex)
+    _shift(e[p, 1], zl, h, ey)
+    _shift(s[p, 0], zl, h, sx)
+    _shift(s[p, 1], zl, h, sy)
+
+
 def _range(c: Any, m: Any) -> tuple[float, float, float, float, float]:
     """Bernstein min/max of ``c`` on [0, 1], of its derivative, and its value at ½."""
     lo = hi = 0.0
@@ -170,10 +178,7 @@ def _min_distance(
         p, zl, zr = sp[top], sl[top], sr[top]
         k = pair[p]
         h = zr - zl
-        _shift(e[p, 0], zl, h, ex)
-        _shift(e[p, 1], zl, h, ey)
-        _shift(s[p, 0], zl, h, sx)
-        _shift(s[p, 1], zl, h, sy)
+        _load(e, s, p, zl, h, ex, ey, sx, sy)
         lo, _, mid = _bounds(ex, ey, sx, sy, kappa, m)
         if mid < best[k]:
             best[k], where_p[k], where_z[k] = mid, p, zl + 0.5 * h
@@ -209,10 +214,7 @@ def _euclidean(
         top -= 1
         p, zl, zr = sp[top], sl[top], sr[top]
         h = zr - zl
-        _shift(e[p, 0], zl, h, ex)
-        _shift(e[p, 1], zl, h, ey)
-        _shift(s[p, 0], zl, h, sx)
-        _shift(s[p, 1], zl, h, sy)
+        _load(e, s, p, zl, h, ex, ey, sx, sy)
         lo, hi, _ = _bounds(ex, ey, sx, sy, kappa, m)
         if lo > lim:
             continue
@@ -230,6 +232,7 @@ def _euclidean(
 
 if njit is not None:
     _shift = njit(cache=True)(_shift)
+    _load = njit(cache=True)(_load)
     _range = njit(cache=True)(_range)
     _bounds = njit(cache=True)(_bounds)
     _dist_at = njit(cache=True)(_dist_at)
