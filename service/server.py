@@ -125,7 +125,6 @@ class Server:
             t = threading.Thread(target=self._work, name="tubecast-worker", daemon=True)
             t.start()
             self._workers.append(t)
-        self.synced = False
         self.sync_report = self._sync()
         self.synced = True
         routes: list[tuple[str, Handler, bool]] = [
@@ -366,7 +365,8 @@ class Server:
 
     def status(self) -> Status:
         counters = self.metrics.counters()
-        counters["evictions"] = self.predictor.store.evictions + counters.get("evictions.ttl", 0)
+        # the store counts every eviction (TTL and cap); "evictions.ttl" is the TTL share
+        counters["evictions"] = self.predictor.store.evictions
         for key, value in self.sync_report.items():
             counters[f"sync.{key}"] = value
         return Status(

@@ -66,3 +66,17 @@ def test_internal_errors_are_answered_and_serving_goes_on(session_pair) -> None:
         predictor.check = real  # type: ignore[method-assign]
         assert codes(ask(b)) == ["ok"]
         assert server.status().counters["errors.internal"] >= 1
+
+
+def test_ttl_evictions_are_counted_once(session_pair) -> None:
+    from tubecast.schemas import Observation
+    from tubecast.service import PredictorConfig, StoreConfig
+
+    a, _ = session_pair
+    predictor = Predictor(PredictorConfig(store=StoreConfig(ttl=0.05)))
+    for i in range(3):
+        predictor.observe(Observation(obstacle=f"o{i}", t=0.0, position=(0, 0), velocity=(0, 0)))
+    with Server(predictor, a, ServerConfig(evict_every=0.05)) as server:
+        wait_for(lambda: server.status().obstacles == 0, what="the TTL sweep")
+        counters = server.status().counters
+    assert counters["evictions"] == 3 == counters["evictions.ttl"]
