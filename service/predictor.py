@@ -31,14 +31,13 @@ from tubecast.schemas import (
     TubecastError,
     UnknownObstacle,
 )
-from tubecast.schemas import errors as codes
 
 from .core.collision import check_pairs
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
 from .core.tube import TubeModel
-from .store import IntentionRow, ObstacleStore, Row, StaleObservation, StoreConfig
+from .store import IntentionRow, ObstacleStore, Row, StaleObservation, StoreConfig, as_pair
 
 DEFAULT_KAPPA = 2.0
 """The paper's 2σ tube."""
@@ -69,10 +68,6 @@ class PredictorConfig:
     """Default measurement variance of velocities when an observation omits it, (m/s)²."""
     horizon: float = 5.0
     """Default tube length after the last data time (newest observation or intention), s."""
-
-
-def _pair(v: Sequence[float]) -> tuple[float, float]:
-    return (float(v[0]), float(v[1]))
 
 
 class Predictor:
@@ -169,10 +164,10 @@ class Predictor:
             raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
         row: IntentionRow = (
             float(intention.t),
-            _pair(intention.position),
-            _pair(intention.velocity),
-            _pair(intention.position_variance),
-            _pair(intention.velocity_variance),
+            as_pair(intention.position),
+            as_pair(intention.velocity),
+            as_pair(intention.position_variance),
+            as_pair(intention.velocity_variance),
         )
         try:
             self.store.set_intention(name, row)
@@ -327,4 +322,4 @@ class Predictor:
         return CheckResult.model_construct(results=out, tubes=tubes_out)
 
 
-__all__ = ["Predictor", "PredictorConfig", "axis_kappa", "codes", "kappa_for"]
+__all__ = ["Predictor", "PredictorConfig", "axis_kappa", "kappa_for"]

@@ -23,7 +23,8 @@ IntentionRow = tuple[
 ]
 
 
-def _pair(v: Any) -> tuple[float, float]:
+def as_pair(v: Any) -> tuple[float, float]:
+    """Two finite floats from any pair-like value (``ValueError`` otherwise)."""
     a, b = (float(x) for x in v)
     if not (np.isfinite(a) and np.isfinite(b)):
         raise ValueError("expected finite values")
@@ -271,7 +272,13 @@ class ObstacleStore:
             raw_i = entry.get("intention")
             if raw_i:
                 t, pos, vel, pv, vv = raw_i
-                intention: IntentionRow = (float(t), _pair(pos), _pair(vel), _pair(pv), _pair(vv))
+                intention: IntentionRow = (
+                    float(t),
+                    as_pair(pos),
+                    as_pair(vel),
+                    as_pair(pv),
+                    as_pair(vv),
+                )
                 try:
                     self.set_intention(name, intention)
                     intents += 1
