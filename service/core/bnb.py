@@ -1,11 +1,21 @@
-"""The branch and bound of ``collision`` as scalar code compiled with numba.
+"""The search of ``collision`` for every pair at once, as scalar code compiled with numba.
 
-Bounds of d on a sub-interval are Bernstein ranges of e and S (derivative
-ranges from scaled differences), intersected with the mean-value form
-``d(½) ± ½ max|d'|``, which stays tight at grazes; intervals are bisected one at a time in
-compiled loops instead of whole numpy frontiers: at the sizes of a check the
-numpy passes, not the arithmetic, were the cost (14× faster here). Without
-numba the same code runs interpreted: exact, only slower.
+For each pair the checked span is cut at both sets of breakpoints; on each
+piece ``e = ψ − μ`` and ``S = σ²`` become Bernstein coefficients on [0, 1] and
+a node is split by de Casteljau at ½, so it costs O(n²) additions. A node's
+bounds are coefficient ranges (derivative ranges from differences),
+intersected with the mean-value form ``d(½) ± ½ max|d'|``, which stays tight
+at grazes.
+
+* Axis and Euclidean sets: a node is dropped, kept, or, when its slope
+  bounds exclude zero, holds one boundary that a bracketing root finder
+  (Illinois) places to ~1e-13 s. Nodes still undecided below ``eps_t`` count
+  as inside: endpoints err by at most ``eps_t`` on the safe side and no set is
+  ever missed. The Euclidean search runs only inside the box set.
+* Minimum distance: depth-first branch and bound on the same bounds to
+  ``tol`` (absolute plus relative), seeded from a grid.
+
+Without numba the same code runs interpreted: exact, only slower.
 """
 
 from __future__ import annotations
@@ -17,101 +27,161 @@ import numpy as np
 
 from .statespace import njit
 
-_DEG1 = 8
+W = 8
+"""Coefficients per polynomial (degree ≤ 7)."""
+CAP = 160
+"""Depth-first stack size; deeper nodes are settled on the safe side."""
+
+STATUS_OK = 0
+STATUS_OVERFLOW = 1
+"""A pair produced more intervals than the buffers hold (the caller retries bigger)."""
 
 
-def _bernstein_matrix() -> np.ndarray:
-    m = np.zeros((_DEG1, _DEG1))
-    k = _DEG1 - 1
-    for i in range(_DEG1):
-        for j in range(i + 1):
-            m[j, i] = math.comb(i, j) / math.comb(k, j)
+def _bernstein_tables() -> np.ndarray:
+    """(W, W, W): ``m[n, j, i]`` takes power coefficient j to Bernstein i at degree n."""
+    m = np.zeros((W, W, W))
+    for n in range(W):
+        for i in range(n + 1):
+            for j in range(i + 1):
+                m[n, j, i] = math.comb(i, j) / math.comb(n, j)
     return m
 
 
-_M = _bernstein_matrix()
+TABLES = _bernstein_tables()
 
 
-def _shift(c: Any, o: float, h: float, out: Any) -> None:
-    """``out`` = coefficients of ``c(o + h y)`` (ascending, 8 of them)."""
-    for j in range(_DEG1):
-        out[j] = c[j]
-    for k in range(_DEG1 - 1):
-        for j in range(_DEG1 - 2, k - 1, -1):
-            out[j] += o * out[j + 1]
+# --- one polynomial, as a row of a 2-D array --------------------------------------
+# Rows are passed as (array, row index), never as slices: in compiled code a
+# slice is a reference-counted view, and those atomic counts were 44% of the
+# time here.
+
+
+def _degree(c: Any, r: int) -> int:
+    n = W - 1
+    while n > 0 and c[r, n] == 0.0:
+        n -= 1
+    return n
+
+
+def _shift(c: Any, r: int, n: int, o: float, h: float, out: Any, ro: int) -> None:
+    """``out[ro]`` = power coefficients of ``c[r](o + h y)`` (degree n, rest zeroed)."""
+    for j in range(W):
+        out[ro, j] = c[r, j] if j <= n else 0.0
+    for k in range(n):
+        for j in range(n - 1, k - 1, -1):
+            out[ro, j] += o * out[ro, j + 1]
     hp = 1.0
-    for j in range(_DEG1):
-        out[j] *= hp
+    for j in range(n + 1):
+        out[ro, j] *= hp
         hp *= h
 
 
-def _load(e: Any, s: Any, p: int, zl: float, h: float, ex: Any, ey: Any, sx: Any, sy: Any) -> None:
-    """Piece ``p``'s e and S re-expressed on ``[zl, zl + h]`` into the four buffers."""
-    _shift(e[p, 0], zl, h, ex)
-    _shift(e[p, 1], zl, h, ey)
-    _shift(s[p, 0], zl, h, sx)
-    _shift(s[p, 1], zl, h, sy)
-
-
-def _range(c: Any, m: Any) -> tuple[float, float, float, float, float]:
-    """Bernstein min/max of ``c`` on [0, 1], of its derivative, and its value at ½."""
-    lo = hi = 0.0
-    dlo = dhi = 0.0
-    prev = 0.0
-    for i in range(_DEG1):
+def _to_bernstein(c: Any, r: int, n: int, m: Any, out: Any, ro: int) -> None:
+    for i in range(n + 1):
         b = 0.0
         for j in range(i + 1):
-            b += c[j] * m[j, i]
-        if i == 0:
-            lo = hi = b
+            b += c[r, j] * m[n, j, i]
+        out[ro, i] = b
+
+
+def _split(b: Any, rs: int, rl: int, n: int, t: float) -> None:
+    """de Casteljau at ``t`` in place: row ``rs`` becomes [t, 1], row ``rl`` gets [0, t].
+
+    After round r entry n − r of ``rs`` is final, so no scratch is needed.
+    """
+    b[rl, 0] = b[rs, 0]
+    u = 1.0 - t
+    for r in range(1, n + 1):
+        for i in range(n - r + 1):
+            b[rs, i] = u * b[rs, i] + t * b[rs, i + 1]
+        b[rl, r] = b[rs, 0]
+
+
+def _restrict(src: Any, r: int, n: int, zl: float, zr: float, out: Any, ro: int, work: Any) -> None:
+    """``out[ro]`` = Bernstein coefficients of ``src[r]`` on [zl, zr] ⊆ [0, 1]."""
+    for i in range(n + 1):
+        work[0, i] = src[r, i]
+    if zr < 1.0:
+        _split(work, 0, 1, n, zr)  # row 1: [0, zr]
+    else:
+        for i in range(n + 1):
+            work[1, i] = work[0, i]
+    if zl > 0.0:
+        _split(work, 1, 0, n, zl / zr)  # row 1: [zl, zr]
+    for i in range(n + 1):
+        out[ro, i] = work[1, i]
+
+
+def _horner(c: Any, r: int, n: int, z: float) -> float:
+    v = 0.0
+    for j in range(n, -1, -1):
+        v = v * z + c[r, j]
+    return v
+
+
+# --- bounds -------------------------------------------------------------------
+
+
+def _axis(
+    b: Any, re: int, rs: int, ne: int, ns: int, em: float, sm: float, kappa: float
+) -> tuple[float, float, float, float, float, bool]:
+    """Bounds of d_axis on a node (e in row ``re``, S in ``rs``), its value at ½, slope
+    bounds of |e| − κσ, and whether e is sign-definite."""
+    elo = ehi = b[re, 0]
+    e1lo = e1hi = 0.0
+    for i in range(1, ne + 1):
+        elo, ehi = min(elo, b[re, i]), max(ehi, b[re, i])
+        d = ne * (b[re, i] - b[re, i - 1])
+        if i == 1:
+            e1lo = e1hi = d
         else:
-            lo, hi = min(lo, b), max(hi, b)
-            d = (b - prev) * (_DEG1 - 1)
-            if i == 1:
-                dlo = dhi = d
-            else:
-                dlo, dhi = min(dlo, d), max(dhi, d)
-        prev = b
-    half = 0.0
-    for j in range(_DEG1 - 1, -1, -1):
-        half = half * 0.5 + c[j]
-    return lo, hi, dlo, dhi, half
+            e1lo, e1hi = min(e1lo, d), max(e1hi, d)
+    slo = shi = b[rs, 0]
+    s1lo = s1hi = 0.0
+    for i in range(1, ns + 1):
+        slo, shi = min(slo, b[rs, i]), max(shi, b[rs, i])
+        d = ns * (b[rs, i] - b[rs, i - 1])
+        if i == 1:
+            s1lo = s1hi = d
+        else:
+            s1lo, s1hi = min(s1lo, d), max(s1hi, d)
+    sig_lo, sig_hi = math.sqrt(max(slo, 0.0)), math.sqrt(max(shi, 0.0))
+    pos, neg = elo > 0, ehi < 0
+    abs_lo = min(abs(elo), abs(ehi)) if (pos or neg) else 0.0
+    abs_hi = max(abs(elo), abs(ehi))
+    dlo = max(0.0, abs_lo - kappa * sig_hi)
+    dhi = max(0.0, abs_hi - kappa * sig_lo)
+    dmid = max(0.0, abs(em) - kappa * math.sqrt(max(sm, 0.0)))
+    if pos:
+        a_lo, a_hi = e1lo, e1hi
+    elif neg:
+        a_lo, a_hi = -e1hi, -e1lo
+    else:
+        emax = max(abs(e1lo), abs(e1hi))
+        a_lo, a_hi = -emax, emax
+    if kappa == 0.0:
+        return dlo, dhi, dmid, a_lo, a_hi, pos or neg
+    if sig_lo > 0:
+        c1, c2 = s1lo / (2 * sig_lo), s1lo / (2 * sig_hi)
+        c3, c4 = s1hi / (2 * sig_lo), s1hi / (2 * sig_hi)
+        r_lo, r_hi = min(c1, c2, c3, c4), max(c1, c2, c3, c4)
+        return dlo, dhi, dmid, a_lo - kappa * r_hi, a_hi - kappa * r_lo, pos or neg
+    return dlo, dhi, dmid, -math.inf, math.inf, pos or neg
 
 
-def _bounds(ex: Any, ey: Any, sx: Any, sy: Any, kappa: float, m: Any) -> tuple[float, float, float]:
-    """Certified (lower, upper) bounds of d on [0, 1] and d(½), as ``distance_bounds``."""
-    num_lo = num_hi = 0.0
+def _joint(
+    b: Any, base: int, ne: int, ns: int, mid: Any, kappa: float
+) -> tuple[float, float, float, float, float]:
+    """Bounds of d on a node (rows e_x, e_y, S_x, S_y from ``base``), d(½), bounds of d·d'."""
     sq_lo = sq_hi = sq_mid = 0.0
-    for axis in range(2):
-        e = ex if axis == 0 else ey
-        s = sx if axis == 0 else sy
-        elo, ehi, e1lo, e1hi, emid = _range(e, m)
-        slo, shi, s1lo, s1hi, smid = _range(s, m)
-        slo, shi = max(slo, 0.0), max(shi, 0.0)
-        sig_lo, sig_hi = math.sqrt(slo), math.sqrt(shi)
-        pos, neg = elo > 0, ehi < 0
-        abs_lo = min(abs(elo), abs(ehi)) if (pos or neg) else 0.0
-        abs_hi = max(abs(elo), abs(ehi))
-        dlo = max(0.0, abs_lo - kappa * sig_hi)
-        dhi = max(0.0, abs_hi - kappa * sig_lo)
-        dmid = max(0.0, abs(emid) - kappa * math.sqrt(max(smid, 0.0)))
+    num_lo = num_hi = 0.0
+    for a in range(2):
+        dlo, dhi, dmid, h_lo, h_hi, _ = _axis(
+            b, base + a, base + 2 + a, ne, ns, mid[a], mid[2 + a], kappa
+        )
         sq_lo += dlo * dlo
         sq_hi += dhi * dhi
         sq_mid += dmid * dmid
-        if sig_lo > 0:
-            c1, c2 = s1lo / (2 * sig_lo), s1lo / (2 * sig_hi)
-            c3, c4 = s1hi / (2 * sig_lo), s1hi / (2 * sig_hi)
-            r_lo, r_hi = min(c1, c2, c3, c4), max(c1, c2, c3, c4)
-        else:
-            r_lo, r_hi = -math.inf, math.inf
-        emax = max(abs(e1lo), abs(e1hi))
-        if pos:
-            a_lo, a_hi = e1lo, e1hi
-        elif neg:
-            a_lo, a_hi = -e1hi, -e1lo
-        else:
-            a_lo, a_hi = -emax, emax
-        h_lo, h_hi = a_lo - kappa * r_hi, a_hi - kappa * r_lo
         if dhi <= 0:
             sl = sh = 0.0
         elif dlo <= 0:
@@ -125,119 +195,502 @@ def _bounds(ex: Any, ey: Any, sx: Any, sy: Any, kappa: float, m: Any) -> tuple[f
         p4 = math.inf if p4 != p4 else p4
         num_lo += min(p1, p2, p3, p4)
         num_hi += max(p1, p2, p3, p4)
-    lo, hi, mid = math.sqrt(sq_lo), math.sqrt(sq_hi), math.sqrt(sq_mid)
+    lo, hi, dm = math.sqrt(sq_lo), math.sqrt(sq_hi), math.sqrt(sq_mid)
     if lo > 0:
         mv = max(abs(num_lo), abs(num_hi)) / lo
         if mv == mv and mv < math.inf:
-            lo = max(lo, mid - 0.5 * mv)
-            hi = min(hi, mid + 0.5 * mv)
-    return lo, max(hi, lo), mid
+            lo = max(lo, dm - 0.5 * mv)
+            hi = min(hi, dm + 0.5 * mv)
+    return lo, max(hi, lo), dm, num_lo, num_hi
 
 
-def _dist_at(ex: Any, ey: Any, sx: Any, sy: Any, kappa: float, z: float) -> float:
+def _middle(pe: Any, ps: Any, ne: int, ns: int, z: float, out: Any) -> None:
+    """e_x, e_y, S_x, S_y at ``z`` (piece units) into ``out``."""
+    for a in range(2):
+        out[a] = _horner(pe, a, ne, z)
+        out[2 + a] = _horner(ps, a, ns, z)
+
+
+def _value(pe: Any, ps: Any, ne: int, ns: int, mode: int, z: float, kappa: float) -> float:
+    """d_x (mode 0), d_y (mode 1) or d (mode 2) at ``z`` from the piece's power coefficients."""
     total = 0.0
-    for axis in range(2):
-        e = ex if axis == 0 else ey
-        s = sx if axis == 0 else sy
-        ev = sv = 0.0
-        for j in range(_DEG1 - 1, -1, -1):
-            ev = ev * z + e[j]
-            sv = sv * z + s[j]
-        d = max(0.0, abs(ev) - kappa * math.sqrt(max(sv, 0.0)))
-        total += d * d
+    for a in range(2):
+        if mode == 2 or mode == a:
+            d = max(
+                0.0,
+                abs(_horner(pe, a, ne, z)) - kappa * math.sqrt(max(_horner(ps, a, ns, z), 0.0)),
+            )
+            if mode != 2:
+                return d
+            total += d * d
     return math.sqrt(total)
 
 
-def _min_distance(
-    e: Any, s: Any, pair: Any, width: Any, n_pairs: int, kappa: float, eps_t: float, tol: float
-) -> tuple[Any, Any, Any]:
-    """Per pair: the certified minimum of d, and the piece and z where it is attained."""
-    n = e.shape[0]
-    m = _M
-    best = np.full(n_pairs, np.inf)
-    where_p = np.full(n_pairs, -1)
-    where_z = np.zeros(n_pairs)
-    for p in range(n):
-        k = pair[p]
-        for g in range(17):
-            z = g / 16.0
-            d = _dist_at(e[p, 0], e[p, 1], s[p, 0], s[p, 1], kappa, z)
-            if d < best[k]:
-                best[k], where_p[k], where_z[k] = d, p, z
-    cap = 64 * n + 4096
-    sp = np.empty(cap, np.int64)
-    sl = np.empty(cap)
-    sr = np.empty(cap)
-    top = 0
-    for p in range(n):
-        sp[top], sl[top], sr[top] = p, 0.0, 1.0
-        top += 1
-    ex, ey, sx, sy = np.empty(8), np.empty(8), np.empty(8), np.empty(8)
-    while top > 0:
-        top -= 1
-        p, zl, zr = sp[top], sl[top], sr[top]
-        k = pair[p]
-        h = zr - zl
-        _load(e, s, p, zl, h, ex, ey, sx, sy)
-        lo, _, mid = _bounds(ex, ey, sx, sy, kappa, m)
-        if mid < best[k]:
-            best[k], where_p[k], where_z[k] = mid, p, zl + 0.5 * h
-        if lo < best[k] - (tol + tol * best[k]) and h * width[p] >= eps_t:
-            if top + 2 > cap:  # cannot happen for sane inputs; stop refining, stay certified
-                continue
-            zm = zl + 0.5 * h
-            sp[top], sl[top], sr[top] = p, zm, zr
-            sp[top + 1], sl[top + 1], sr[top + 1] = p, zl, zm
-            top += 2
-    return best, where_p, where_z
+def _cross(
+    pe: Any, ps: Any, ne: int, ns: int, mode: int, kappa: float, lim: float,
+    a: float, b: float, fa: float, fb: float, tol: float,
+) -> float:  # fmt: skip
+    """Illinois on the one crossing of ``lim`` in [a, b]; returns the bracket end outside."""
+    side = 0
+    for _ in range(200):
+        if b - a <= tol:
+            break
+        c = (a * fb - b * fa) / (fb - fa)
+        if not (a < c < b):
+            c = 0.5 * (a + b)
+        fc = _value(pe, ps, ne, ns, mode, c, kappa) - lim
+        if (fc <= 0) == (fa <= 0):
+            a, fa = c, fc
+            if side == -1:
+                fb *= 0.5
+            side = -1
+        else:
+            b, fb = c, fc
+            if side == 1:
+                fa *= 0.5
+            side = 1
+    return b if fa <= 0 else a
 
 
-def _euclidean(
-    e: Any, s: Any, width: Any, ip: Any, izl: Any, izr: Any, kappa: float, lim: float, eps_t: float
-) -> tuple[Any, Any, Any, int]:
-    """Sub-intervals (piece, zl, zr) of the given ones where d ≤ lim (leaves < eps_t count)."""
-    m = _M
-    cap = 64 * len(ip) + 4096
-    sp = np.empty(cap, np.int64)
-    sl = np.empty(cap)
-    sr = np.empty(cap)
-    op = np.empty(cap, np.int64)
-    ol = np.empty(cap)
-    orr = np.empty(cap)
-    top = 0
-    for i in range(len(ip)):
-        sp[top], sl[top], sr[top] = ip[i], izl[i], izr[i]
-        top += 1
-    out = 0
-    ex, ey, sx, sy = np.empty(8), np.empty(8), np.empty(8), np.empty(8)
+def _ranges(b: Any, r: int, n: int) -> tuple[float, float, float, float, float, float]:
+    """Bernstein ranges of row ``r`` and of its first and second derivatives."""
+    lo = hi = b[r, 0]
+    for i in range(1, n + 1):
+        lo, hi = min(lo, b[r, i]), max(hi, b[r, i])
+    d1lo = d1hi = d2lo = d2hi = 0.0
+    for i in range(1, n + 1):
+        d = n * (b[r, i] - b[r, i - 1])
+        d1lo, d1hi = (d, d) if i == 1 else (min(d1lo, d), max(d1hi, d))
+    for i in range(2, n + 1):
+        d = n * (n - 1) * (b[r, i] - 2 * b[r, i - 1] + b[r, i - 2])
+        d2lo, d2hi = (d, d) if i == 2 else (min(d2lo, d), max(d2hi, d))
+    return lo, hi, d1lo, d1hi, d2lo, d2hi
+
+
+def _convexity(b: Any, base: int, ne: int, ns: int, kappa: float, sign: Any) -> float:
+    """Lower bound of (d²/2)'' on a node where d is smooth, else −inf.
+
+    Each axis must be either 0 throughout (``sign`` 0) or ``±e − κ√S > 0``
+    with sign-definite e (``sign`` ±1); then d_a'' = ±e'' − κ(√S)'' and
+    (d²/2)'' = Σ d_a'² + d_a d_a'', bounded by interval arithmetic.
+    """
+    total = 0.0
+    for a in range(2):
+        elo, ehi, e1lo, e1hi, e2lo, e2hi = _ranges(b, base + a, ne)
+        slo, shi, s1lo, s1hi, s2lo, s2hi = _ranges(b, base + 2 + a, ns)
+        sig_lo, sig_hi = math.sqrt(max(slo, 0.0)), math.sqrt(max(shi, 0.0))
+        dhi = max(0.0, max(abs(elo), abs(ehi)) - kappa * sig_lo)
+        if dhi <= 0:
+            sign[a] = 0
+            continue
+        if not (elo > 0 or ehi < 0):
+            return -math.inf
+        sg = 1.0 if elo > 0 else -1.0
+        dlo = min(abs(elo), abs(ehi)) - kappa * sig_hi
+        if dlo <= 0:
+            return -math.inf
+        sign[a] = sg
+        if sg > 0:
+            a1lo, a1hi, a2lo, a2hi = e1lo, e1hi, e2lo, e2hi
+        else:
+            a1lo, a1hi, a2lo, a2hi = -e1hi, -e1lo, -e2hi, -e2lo
+        if kappa > 0:
+            if sig_lo <= 0:
+                return -math.inf
+            # S'/(2√S), S''/(2√S) and S'²/(4 S^1.5) as intervals
+            i1, i2 = 0.5 / sig_hi, 0.5 / sig_lo
+            c = (s1lo * i1, s1lo * i2, s1hi * i1, s1hi * i2)
+            r1lo, r1hi = min(c), max(c)
+            c = (s2lo * i1, s2lo * i2, s2hi * i1, s2hi * i2)
+            qlo, qhi = min(c), max(c)
+            sq_lo = 0.0 if s1lo <= 0 <= s1hi else min(s1lo * s1lo, s1hi * s1hi)
+            sq_hi = max(s1lo * s1lo, s1hi * s1hi)
+            plo = sq_lo / (4 * shi * sig_hi)
+            phi = sq_hi / (4 * slo * sig_lo)
+            a1lo, a1hi = a1lo - kappa * r1hi, a1hi - kappa * r1lo
+            a2lo, a2hi = a2lo - kappa * (qhi - plo), a2hi - kappa * (qlo - phi)
+        slope2 = 0.0 if a1lo <= 0 <= a1hi else min(a1lo * a1lo, a1hi * a1hi)
+        total += slope2 + (dlo * a2lo if a2lo >= 0 else dhi * a2lo)
+    return total
+
+
+def _slope(pe: Any, ps: Any, ne: int, ns: int, sign: Any, z: float, kappa: float) -> float:
+    """(d²/2)' = Σ d_a d_a' at ``z`` on the axes ``sign`` marks smooth (piece units)."""
+    total = 0.0
+    for a in range(2):
+        if sign[a] == 0:
+            continue
+        e = de = s = ds = 0.0
+        for j in range(ne, -1, -1):
+            de = de * z + e
+            e = e * z + pe[a, j]
+        for j in range(ns, -1, -1):
+            ds = ds * z + s
+            s = s * z + ps[a, j]
+        root = math.sqrt(max(s, 0.0))
+        d = sign[a] * e - kappa * root
+        d1 = sign[a] * de - (kappa * ds / (2 * root) if kappa > 0 else 0.0)
+        total += d * d1
+    return total
+
+
+def _valley(
+    pe: Any, ps: Any, ne: int, ns: int, sign: Any, kappa: float, a: float, b: float, tol: float
+) -> float:
+    """Where convex d² is least on [a, b]: an end, or the root of its slope (Illinois)."""
+    fa = _slope(pe, ps, ne, ns, sign, a, kappa)
+    if fa >= 0:
+        return a
+    fb = _slope(pe, ps, ne, ns, sign, b, kappa)
+    if fb <= 0:
+        return b
+    side = 0
+    for _ in range(200):
+        if b - a <= tol:
+            break
+        c = (a * fb - b * fa) / (fb - fa)
+        if not (a < c < b):
+            c = 0.5 * (a + b)
+        fc = _slope(pe, ps, ne, ns, sign, c, kappa)
+        if fc < 0:
+            a, fa = c, fc
+            if side == -1:
+                fb *= 0.5
+            side = -1
+        else:
+            b, fb = c, fc
+            if side == 1:
+                fa *= 0.5
+            side = 1
+    return 0.5 * (a + b)
+
+
+# --- interval lists -------------------------------------------------------------
+
+
+def _append(buf: Any, count: Any, k: int, a: float, b: float) -> bool:
+    """Append [a, b] to sorted list ``k``, merging with the last one; False when full."""
+    n = count[k]
+    if n > 0 and a <= buf[k, n - 1, 1]:
+        if b > buf[k, n - 1, 1]:
+            buf[k, n - 1, 1] = b
+        return True
+    if n >= buf.shape[1]:
+        return False
+    buf[k, n, 0], buf[k, n, 1] = a, b
+    count[k] = n + 1
+    return True
+
+
+# --- searches on one piece ------------------------------------------------------
+# The stack ``st`` holds node k in rows 4k … 4k + 3 (e_x, e_y, S_x, S_y; an axis
+# search uses rows 4k and 4k + 1). Splitting node k in place leaves its right
+# half in block k and its left half in block k + 1, so the left half is next.
+
+
+def _push(st: Any, sl: Any, sr: Any, top: int, rows: int, ne: int, ns: int) -> int:
+    base = 4 * top
+    for r in range(rows):
+        n = ne if (r < 2 and rows == 4) or (r == 0 and rows == 2) else ns
+        _split(st, base + r, base + 4 + r, n, 0.5)
+    zl, zr = sl[top], sr[top]
+    zm = 0.5 * (zl + zr)
+    sl[top], sr[top] = zm, zr
+    sl[top + 1], sr[top + 1] = zl, zm
+    return top + 2
+
+
+def _axis_set(
+    pe: Any, ps: Any, b0: Any, ne: int, ns: int, axis: int, kappa: float, lim: float,
+    eps_z: float, tol_z: float, zbuf: Any, zcount: Any, st: Any, sl: Any, sr: Any,
+) -> bool:  # fmt: skip
+    """{z : d_axis ≤ lim} on the piece into list ``axis`` of ``zbuf``."""
+    for i in range(W):
+        st[0, i], st[1, i] = b0[axis, i], b0[2 + axis, i]
+    sl[0], sr[0] = 0.0, 1.0
+    top = 1
+    ok = True
     while top > 0:
         top -= 1
-        p, zl, zr = sp[top], sl[top], sr[top]
-        h = zr - zl
-        _load(e, s, p, zl, h, ex, ey, sx, sy)
-        lo, hi, _ = _bounds(ex, ey, sx, sy, kappa, m)
+        zl, zr = sl[top], sr[top]
+        dlo, dhi, _, h_lo, h_hi, definite = _axis(st, 4 * top, 4 * top + 1, ne, ns, 0.0, 0.0, kappa)
+        if dlo > lim:
+            continue
+        if dhi <= lim:
+            ok &= _append(zbuf, zcount, axis, zl, zr)
+            continue
+        if definite and (h_lo > 0 or h_hi < 0):
+            fl = _value(pe, ps, ne, ns, axis, zl, kappa) - lim
+            fr = _value(pe, ps, ne, ns, axis, zr, kappa) - lim
+            if fl <= 0 and fr <= 0:
+                ok &= _append(zbuf, zcount, axis, zl, zr)
+            elif fl <= 0:
+                z = _cross(pe, ps, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
+                ok &= _append(zbuf, zcount, axis, zl, z)
+            elif fr <= 0:
+                z = _cross(pe, ps, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
+                ok &= _append(zbuf, zcount, axis, z, zr)
+            continue
+        if zr - zl < eps_z or top + 2 > CAP:
+            ok &= _append(zbuf, zcount, axis, zl, zr)
+            continue
+        top = _push(st, sl, sr, top, 2, ne, ns)
+    return ok
+
+
+def _euclid_set(
+    pe: Any, ps: Any, b0: Any, ne: int, ns: int, kappa: float, lim: float, za: float, zb: float,
+    eps_z: float, tol_z: float, zbuf: Any, zcount: Any, st: Any, sl: Any, sr: Any, mid: Any,
+    work: Any,
+) -> bool:  # fmt: skip
+    """{z ∈ [za, zb] : d ≤ lim} into list 3 of ``zbuf``."""
+    if zb <= za:
+        if _value(pe, ps, ne, ns, 2, za, kappa) <= lim:
+            return _append(zbuf, zcount, 3, za, za)
+        return True
+    for r in range(4):
+        _restrict(b0, r, ne if r < 2 else ns, za, zb, st, r, work)
+    sl[0], sr[0] = za, zb
+    top = 1
+    ok = True
+    while top > 0:
+        top -= 1
+        zl, zr = sl[top], sr[top]
+        _middle(pe, ps, ne, ns, 0.5 * (zl + zr), mid)
+        lo, hi, _, num_lo, num_hi = _joint(st, 4 * top, ne, ns, mid, kappa)
         if lo > lim:
             continue
-        if hi <= lim or h * width[p] < eps_t or top + 2 > cap:
-            if out < cap:
-                op[out], ol[out], orr[out] = p, zl, zr
-                out += 1
+        if hi <= lim:
+            ok &= _append(zbuf, zcount, 3, zl, zr)
             continue
-        zm = zl + 0.5 * h
-        sp[top], sl[top], sr[top] = p, zm, zr
-        sp[top + 1], sl[top + 1], sr[top + 1] = p, zl, zm
-        top += 2
-    return op, ol, orr, out
+        if num_lo > 0 or num_hi < 0:
+            fl = _value(pe, ps, ne, ns, 2, zl, kappa) - lim
+            fr = _value(pe, ps, ne, ns, 2, zr, kappa) - lim
+            if fl <= 0 and fr <= 0:
+                ok &= _append(zbuf, zcount, 3, zl, zr)
+            elif fl <= 0:
+                z = _cross(pe, ps, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
+                ok &= _append(zbuf, zcount, 3, zl, z)
+            elif fr <= 0:
+                z = _cross(pe, ps, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
+                ok &= _append(zbuf, zcount, 3, z, zr)
+            continue
+        if zr - zl < eps_z or top + 2 > CAP:
+            ok &= _append(zbuf, zcount, 3, zl, zr)
+            continue
+        top = _push(st, sl, sr, top, 4, ne, ns)
+    return ok
+
+
+def _minimum(
+    pe: Any, ps: Any, b0: Any, ne: int, ns: int, kappa: float, eps_z: float, tol: float,
+    best: float, best_z: float, st: Any, sl: Any, sr: Any, mid: Any, sign: Any, tol_z: float,
+) -> tuple[float, float]:  # fmt: skip
+    """Certified minimum of d on the piece, or ``best`` when nothing here is lower.
+
+    A node on which d is certified monotone, or d² convex, is settled exactly
+    (an end, or the root of the slope by ``_valley``) instead of split.
+    """
+    for g in range(9):
+        z = g / 8.0
+        d = _value(pe, ps, ne, ns, 2, z, kappa)
+        if d < best:
+            best, best_z = d, z + 2.0  # z + 2 marks "on this piece" for the caller
+    for r in range(4):
+        for i in range(W):
+            st[r, i] = b0[r, i]
+    sl[0], sr[0] = 0.0, 1.0
+    top = 1
+    while top > 0:
+        top -= 1
+        zl, zr = sl[top], sr[top]
+        zm = 0.5 * (zl + zr)
+        _middle(pe, ps, ne, ns, zm, mid)
+        lo, _, dm, num_lo, num_hi = _joint(st, 4 * top, ne, ns, mid, kappa)
+        if dm < best:
+            best, best_z = dm, zm + 2.0
+        if lo >= best - tol * (1.0 + best) or zr - zl < eps_z or top + 2 > CAP:
+            continue
+        if num_lo > 0 or num_hi < 0:  # monotone: the least value is at an end
+            z = zl if num_lo > 0 else zr
+            d = _value(pe, ps, ne, ns, 2, z, kappa)
+            if d < best:
+                best, best_z = d, z + 2.0
+            continue
+        if _convexity(st, 4 * top, ne, ns, kappa, sign) > 0:
+            z = _valley(pe, ps, ne, ns, sign, kappa, zl, zr, tol_z)
+            d = _value(pe, ps, ne, ns, 2, z, kappa)
+            if d < best:
+                best, best_z = d, z + 2.0
+            continue
+        top = _push(st, sl, sr, top, 4, ne, ns)
+    return best, best_z
+
+
+# --- all pairs ----------------------------------------------------------------
+
+
+def _at(a: float, b: float, z: float) -> float:
+    """Absolute time of z on [a, b]; the ends map exactly onto the breakpoints."""
+    if z <= 0.0:
+        return a
+    if z >= 1.0:
+        return b
+    return a + (b - a) * z
+
+
+def _check(
+    tk: Any, toff: Any, tmean: Any, tvar: Any, asof: Any,
+    pb: Any, poff: Any, qoff: Any, pcoef: Any,
+    pair_t: Any, pair_p: Any, h_lo: float, h_hi: float,
+    kappa: float, lim: float, eps_t: float, tol: float, room: int,
+    span: Any, best_d: Any, best_t: Any, rows: Any, bounds: Any,
+) -> tuple[int, int]:  # fmt: skip
+    """Every pair: span, the four interval lists and the minimum distance.
+
+    Tubes: knots ``tk[toff[i]:toff[i+1]]``, power coefficients ``tmean``/``tvar``
+    (K, 2, W) per knot. Paths: breakpoints ``pb[poff[j]:poff[j+1]]``, pieces
+    ``pcoef[qoff[j]:qoff[j+1]]`` (2, W). Output rows ``(pair, kind, a, b)``
+    (kind 0 x, 1 y, 2 box, 3 Euclidean) go to ``rows``/``bounds``; returns
+    (status, row count).
+    """
+    m = TABLES
+    out = 0
+    zbuf = np.empty((4, room, 2))
+    zcount = np.zeros(4, np.int64)
+    tbuf = np.empty((4, room, 2))
+    tcount = np.zeros(4, np.int64)
+    pe, ps, tmp = np.empty((2, W)), np.empty((2, W)), np.empty((1, W))
+    raw = np.empty((3, W))
+    b0, work = np.empty((4, W)), np.empty((2, W))
+    st, sl, sr = np.empty((4 * CAP + 4, W)), np.empty(CAP + 1), np.empty(CAP + 1)
+    mid, sign = np.empty(4), np.zeros(2)
+    for k in range(len(pair_t)):
+        ti, pj = pair_t[k], pair_p[k]
+        k0, k1 = toff[ti], toff[ti + 1]
+        j0, j1 = poff[pj], poff[pj + 1]
+        lo = max(pb[j0], asof[ti], h_lo)
+        hi = min(pb[j1 - 1], h_hi)
+        span[k, 0], span[k, 1] = lo, hi
+        best_d[k], best_t[k] = math.inf, math.nan
+        if hi < lo:
+            continue
+        for kind in range(4):
+            tcount[kind] = 0
+        kt = k0
+        while kt + 1 < k1 and tk[kt + 1] <= lo:
+            kt += 1
+        kp = j0
+        while kp + 1 < j1 - 1 and pb[kp + 1] <= lo:
+            kp += 1
+        a = lo
+        while True:
+            nt = tk[kt + 1] if kt + 1 < k1 else math.inf
+            np_ = pb[kp + 1] if kp + 1 < j1 - 1 else math.inf
+            b = min(nt, np_, hi)
+            w = b - a
+            q = qoff[pj] + (kp - j0)
+            ne = ns = 0
+            for ax in range(2):
+                for i in range(W):
+                    raw[0, i], raw[1, i], raw[2, i] = (
+                        pcoef[q, ax, i],
+                        tmean[kt, ax, i],
+                        tvar[kt, ax, i],
+                    )
+                _shift(raw, 0, _degree(raw, 0), a - pb[kp], w, pe, ax)
+                _shift(raw, 1, _degree(raw, 1), a - tk[kt], w, tmp, 0)
+                for i in range(W):
+                    pe[ax, i] -= tmp[0, i]
+                _shift(raw, 2, _degree(raw, 2), a - tk[kt], w, ps, ax)
+                ne, ns = max(ne, _degree(pe, ax)), max(ns, _degree(ps, ax))
+            if w <= 0.0:  # a single instant
+                for ax in range(3):
+                    if _value(pe, ps, ne, ns, ax, 0.0, kappa) <= lim:
+                        _append(tbuf, tcount, ax if ax < 2 else 3, a, a)
+                if tcount[0] > 0 and tcount[1] > 0:
+                    _append(tbuf, tcount, 2, a, a)
+                best_d[k], best_t[k] = _value(pe, ps, ne, ns, 2, 0.0, kappa), a
+                break
+            for ax in range(2):
+                _to_bernstein(pe, ax, ne, m, b0, ax)
+                _to_bernstein(ps, ax, ns, m, b0, 2 + ax)
+            eps_z, tol_z = eps_t / w, max(1e-13 / w, 4e-16)
+            for kind in range(4):
+                zcount[kind] = 0
+            ok = True
+            for ax in range(2):
+                ok &= _axis_set(
+                    pe, ps, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, zbuf, zcount, st, sl, sr
+                )
+            ix = iy = 0
+            while ix < zcount[0] and iy < zcount[1]:
+                za = max(zbuf[0, ix, 0], zbuf[1, iy, 0])
+                zb = min(zbuf[0, ix, 1], zbuf[1, iy, 1])
+                if za <= zb:
+                    ok &= _append(zbuf, zcount, 2, za, zb)
+                    ok &= _euclid_set(
+                        pe, ps, b0, ne, ns, kappa, lim, za, zb, eps_z, tol_z, zbuf, zcount,
+                        st, sl, sr, mid, work,
+                    )  # fmt: skip
+                if zbuf[0, ix, 1] < zbuf[1, iy, 1]:
+                    ix += 1
+                else:
+                    iy += 1
+            if not ok:
+                return STATUS_OVERFLOW, out
+            d, z = _minimum(
+                pe, ps, b0, ne, ns, kappa, eps_z, tol, best_d[k], -1.0, st, sl, sr, mid, sign,
+                tol_z,
+            )  # fmt: skip
+            if z >= 2.0:
+                best_d[k], best_t[k] = d, _at(a, b, z - 2.0)
+            for kind in range(4):
+                for i in range(zcount[kind]):
+                    ta, tb = _at(a, b, zbuf[kind, i, 0]), _at(a, b, zbuf[kind, i, 1])
+                    if not _append(tbuf, tcount, kind, ta, tb):
+                        return STATUS_OVERFLOW, out
+            if b >= hi:
+                break
+            if b == nt:
+                kt += 1
+            if b == np_:
+                kp += 1
+            a = b
+        for kind in range(4):
+            for i in range(tcount[kind]):
+                if out >= len(rows):
+                    return STATUS_OVERFLOW, out
+                rows[out, 0], rows[out, 1] = k, kind
+                bounds[out, 0], bounds[out, 1] = tbuf[kind, i, 0], tbuf[kind, i, 1]
+                out += 1
+    return STATUS_OK, out
 
 
 if njit is not None:
-    _shift = njit(cache=True)(_shift)
-    _load = njit(cache=True)(_load)
-    _range = njit(cache=True)(_range)
-    _bounds = njit(cache=True)(_bounds)
-    _dist_at = njit(cache=True)(_dist_at)
-    min_distance: Any = njit(cache=True)(_min_distance)
-    euclidean: Any = njit(cache=True)(_euclidean)
+    _leaf = njit(cache=True, error_model="numpy")
+    _fn = njit(cache=True, error_model="numpy")
+    _degree = _leaf(_degree)
+    _shift = _leaf(_shift)
+    _to_bernstein = _leaf(_to_bernstein)
+    _split = _leaf(_split)
+    _restrict = _leaf(_restrict)
+    _horner = _leaf(_horner)
+    _axis = _leaf(_axis)
+    _joint = _leaf(_joint)
+    _middle = _leaf(_middle)
+    _value = _leaf(_value)
+    _cross = _fn(_cross)
+    _append = _leaf(_append)
+    _ranges = _leaf(_ranges)
+    _convexity = _fn(_convexity)
+    _slope = _leaf(_slope)
+    _valley = _fn(_valley)
+    _push = _leaf(_push)
+    _axis_set = _fn(_axis_set)
+    _euclid_set = _fn(_euclid_set)
+    _minimum = _fn(_minimum)
+    _at = _leaf(_at)
+    check: Any = _fn(_check)
 else:  # pragma: no cover - the same code, interpreted (slow but exact)
-    min_distance = _min_distance
-    euclidean = _euclidean
+    check = _check

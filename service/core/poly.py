@@ -26,6 +26,17 @@ def from_ppoly(c: np.ndarray, width: int = DEG + 1) -> np.ndarray:
     return out
 
 
+def ascending_pieces(c: np.ndarray, width: int = DEG + 1) -> np.ndarray:
+    """Two-axis PPoly blocks (2, k + 1, m) → (m, 2, width) ascending, zero-padded."""
+    c = np.asarray(c, dtype=float)
+    _, k1, m = c.shape
+    if k1 > width:
+        raise ValueError(f"expected degree ≤ {width - 1}, got {k1 - 1}")
+    out = np.zeros((m, 2, width))
+    out[:, :, :k1] = c[:, ::-1, :].transpose(2, 0, 1)
+    return out
+
+
 @cache
 def _binomial(n: int) -> np.ndarray:
     b = np.zeros((n, n))

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from math import comb
 from typing import Any
 
 import numpy as np
 
-from .poly import DEG
+from .poly import DEG, ascending_pieces
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,11 @@ class Path:
             )
         if c.shape[1] > DEG + 1:
             raise ValueError(f"expected degree ≤ {DEG}, got {c.shape[1] - 1}")
+
+    @cached_property
+    def ascending(self) -> np.ndarray:
+        """Coefficients as ascending powers, (m, 2, 8), for ``bnb``."""
+        return ascending_pieces(self.coef)
 
     @property
     def t0(self) -> float:

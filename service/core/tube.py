@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import statespace
+from . import poly, statespace
 from .hyper import AxisHyper, Hyper
 
 USE_COMPILED = True
@@ -87,6 +88,11 @@ class TubeModel:
     @property
     def t_a(self) -> float:
         return float(self.knots[0])
+
+    @cached_property
+    def ascending(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and variance as ascending power coefficients, each (n, 2, 8), for ``bnb``."""
+        return poly.ascending_pieces(self.mean), poly.ascending_pieces(self.var)
 
     def _locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)

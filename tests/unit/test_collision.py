@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -279,20 +285,38 @@ def test_box_contains_the_euclidean_set(seed, kappa) -> None:
         assert any(c <= a and b <= d for c, d in res.axis_y)
 
 
-def test_compiled_branch_and_bound_equals_the_interpreted_one() -> None:
-    from tubecast.service.core import bnb
-    from tubecast.service.core.collision import EPS_T, build_pieces, checked_span
+def test_compiled_search_equals_the_interpreted_one() -> None:
+    """The numba kernel and the same code run by the interpreter give the same answers."""
+    script = textwrap.dedent(
+        """
+        import json, sys
+        import numpy as np
+        from tests.unit.test_collision import random_path, window
+        from tubecast.service.core.collision import check_pairs
+        from tubecast.service.core.tube import build_tube
 
-    rng = np.random.default_rng(5)
-    data = window(rng, True)
-    tube = build_tube(*data[:5], intention=data[5])
-    path, _ = random_path(rng, tube, data[0][-1], data[0][-1] + 2.0, "bernstein")
-    span = checked_span(tube, path, None)
-    pc = build_pieces([tube], [path], [span], [(0, 0)])
-    args = (pc.e, pc.s, pc.pair, pc.width, 1, 2.0, EPS_T, MIN_TOL)
-    fast, slow = bnb.min_distance(*args), bnb._min_distance(*args)
-    assert fast[0][0] == pytest.approx(slow[0][0], abs=1e-12)
-    ip = np.arange(len(pc.left))
-    e_args = (pc.e, pc.s, pc.width, ip, np.zeros(len(ip)), np.ones(len(ip)), 2.0, 3.0, EPS_T)
-    f, s = bnb.euclidean(*e_args), bnb._euclidean(*e_args)
-    assert f[3] == s[3] and np.allclose(f[1][: f[3]], s[1][: s[3]])
+        rng = np.random.default_rng(5)
+        out = []
+        for seed in range(3):
+            data = window(rng, True)
+            tube = build_tube(*data[:5], intention=data[5])
+            path, _ = random_path(rng, tube, data[0][-1], data[0][-1] + 2.0, "bernstein")
+            (r,) = check_pairs([tube], [path], [(0, 0)], 2.5)
+            out.append([r.axis_x, r.axis_y, r.box, r.intervals, r.min_distance])
+        json.dump(out, sys.stdout)
+        """
+    )
+    runs = []
+    for disable in ("0", "1"):
+        env = {**os.environ, "NUMBA_DISABLE_JIT": disable}
+        done = subprocess.run(
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+        )
+        assert done.returncode == 0, done.stderr
+        runs.append(json.loads(done.stdout))
+    fast, slow = runs
+    assert any(row[0] for row in fast), "the worlds should have axis sets to compare"
+    for f, s in zip(fast, slow, strict=True):
+        for kind in range(4):
+            assert np.allclose(np.ravel(f[kind]), np.ravel(s[kind]), atol=1e-12), kind
+        assert f[4] == pytest.approx(s[4], abs=1e-12)
