@@ -143,7 +143,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--requests", type=int, default=400)
     ap.add_argument("--agents", type=int, default=16)
-    ap.add_argument("--per-agent", type=int, default=40)
+    ap.add_argument("--per-agent", type=int, default=200)
     args = ap.parse_args()
     ep = free_endpoint()
     serve = start_service(ep)

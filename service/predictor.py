@@ -15,7 +15,6 @@ from typing import Any, Literal
 import numpy as np
 
 from tubecast.schemas import (
-    AxisIntervals,
     CheckRequest,
     CheckResult,
     IngestReply,
@@ -24,9 +23,7 @@ from tubecast.schemas import (
     Intention,
     InvalidRequest,
     Observation,
-    ObstacleResult,
     Rejection,
-    TrajectoryResult,
     Tube,
     TubecastError,
     UnknownObstacle,
@@ -250,6 +247,14 @@ class Predictor:
 
     def check(self, request: CheckRequest) -> CheckResult:
         """SPEC §3 for every candidate against every requested obstacle."""
+        return CheckResult.model_validate(self.check_wire(request))
+
+    def check_wire(self, request: CheckRequest) -> dict[str, Any]:
+        """``check`` as plain wire data: what ``codec.encode`` of its ``CheckResult`` holds.
+
+        The service encodes this directly; building ~2 models per pair was
+        most of a check's cost.
+        """
         names = request.obstacles if request.obstacles is not None else self.obstacles
         names = list(dict.fromkeys(names))
         unknown = [n for n in names if n not in self.store]
@@ -284,42 +289,46 @@ class Predictor:
                     f"observation {tubes[i].as_of!r} or outside the horizon",
                     details={"trajectory": j, "obstacle": names[i]},
                 )
-        out: list[TrajectoryResult] = []
+        out: list[dict[str, Any]] = []
         for j, path in enumerate(paths):
-            per = [(tubes[i], results[j * len(tubes) + i]) for i in range(len(tubes))]
+            per = results[j * len(tubes) : (j + 1) * len(tubes)]
             obstacles = [
-                ObstacleResult.model_construct(
-                    obstacle=t.obstacle,
-                    version=t.version,
-                    as_of=t.as_of,
-                    kappa=kappa,
-                    collision=r.collision,
-                    intervals=r.intervals,
-                    box_intervals=r.box,
-                    axis_intervals=AxisIntervals.model_construct(x=r.axis_x, y=r.axis_y),
-                    min_distance=r.min_distance,
-                    min_distance_time=r.min_distance_time,
-                    span=r.span,
-                )
-                for t, r in per
+                {
+                    "obstacle": t.obstacle,
+                    "version": t.version,
+                    "as_of": t.as_of,
+                    "kappa": kappa,
+                    "collision": bool(r.intervals),
+                    "intervals": r.intervals,
+                    "box_intervals": r.box,
+                    "axis_intervals": {"x": r.axis_x, "y": r.axis_y},
+                    "min_distance": r.min_distance,
+                    "min_distance_time": r.min_distance_time,
+                    "span": r.span,
+                }
+                for t, r in zip(tubes, per, strict=True)
             ]
-            starts = [r.intervals[0][0] for _, r in per if r.intervals]
-            closest = min(per, key=lambda tr: tr[1].min_distance, default=None)
-            out.append(
-                TrajectoryResult.model_construct(
-                    trajectory=path.name,
-                    safe=not starts,
-                    first_collision=min(starts) if starts else None,
-                    min_distance=closest[1].min_distance if closest else None,
-                    min_distance_time=closest[1].min_distance_time if closest else None,
-                    obstacles=obstacles,
-                )
-            )
-        tubes_out = None
+            trajectory: dict[str, Any] = {"trajectory": path.name, "safe": True}
+            starts = [r.intervals[0][0] for r in per if r.intervals]
+            if starts:
+                trajectory["safe"] = False
+                trajectory["first_collision"] = min(starts)
+            if per:
+                closest = min(per, key=lambda r: r.min_distance)
+                trajectory["min_distance"] = closest.min_distance
+                trajectory["min_distance_time"] = closest.min_distance_time
+            trajectory["obstacles"] = obstacles
+            out.append(trajectory)
+        wire: dict[str, Any] = {"results": out}
         if request.include_tubes:
             end = max((r.span[1] for r in results if r.span), default=None)
-            tubes_out = [t.to_wire(max(end or 0.0, self.default_until(t)), kappa) for t in tubes]
-        return CheckResult.model_construct(results=out, tubes=tubes_out)
+            wire["tubes"] = [
+                t.to_wire(max(end or 0.0, self.default_until(t)), kappa).model_dump(
+                    mode="json", exclude_none=True
+                )
+                for t in tubes
+            ]
+        return wire
 
 
 __all__ = ["Predictor", "PredictorConfig", "axis_kappa", "kappa_for"]

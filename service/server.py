@@ -350,11 +350,12 @@ class Server:
     def _check(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
         start = time.perf_counter()
         req = codec.decode(CheckRequest, _payload(query), _request_encoding(query))
-        result = self.predictor.check(req)
-        data = codec.encode(result, enc)
+        result = self.predictor.check_wire(req)
+        data = codec.dumps(result, enc)
         self.metrics.observe_latency(time.perf_counter() - start)
         self.metrics.inc("checks")
-        self.metrics.inc("checks.pairs", len(req.trajectories) * len(result.results[0].obstacles))
+        pairs = len(req.trajectories) * len(result["results"][0]["obstacles"])
+        self.metrics.inc("checks.pairs", pairs)
         return data, []
 
     def _unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:

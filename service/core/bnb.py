@@ -691,6 +691,6 @@ if njit is not None:
     _euclid_set = _fn(_euclid_set)
     _minimum = _fn(_minimum)
     _at = _leaf(_at)
-    check: Any = _fn(_check)
+    check: Any = njit(cache=True, error_model="numpy", nogil=True)(_check)
 else:  # pragma: no cover - the same code, interpreted (slow but exact)
     check = _check

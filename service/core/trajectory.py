@@ -24,9 +24,9 @@ class Path:
         bp, c = self.breakpoints, self.coef
         if bp.ndim != 1 or len(bp) < 2:
             raise ValueError(f"expected at least 2 breakpoints, got {len(bp)}")
-        if not np.all(np.isfinite(bp)) or not np.all(np.isfinite(c)):
+        if not (np.isfinite(bp).all() and np.isfinite(c).all()):
             raise ValueError("expected finite breakpoints and coefficients")
-        if not np.all(np.diff(bp) > 0):
+        if not (bp[1:] > bp[:-1]).all():
             raise ValueError("expected strictly increasing breakpoints")
         if c.ndim != 3 or c.shape[0] != 2 or c.shape[2] != len(bp) - 1:
             raise ValueError(
@@ -99,7 +99,7 @@ def from_waypoints(t: Any, position: Any, velocity: Any | None = None, name: str
     p = np.asarray(position, dtype=float)
     if p.shape != (len(t), 2):
         raise ValueError(f"expected positions of shape ({len(t)}, 2), got {p.shape}")
-    if t.ndim != 1 or len(t) < 2 or not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
+    if t.ndim != 1 or len(t) < 2 or not np.isfinite(t).all() or not (t[1:] > t[:-1]).all():
         raise ValueError("expected at least 2 finite, strictly increasing waypoint times")
     h = np.diff(t)
     if velocity is None:

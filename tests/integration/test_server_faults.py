@@ -31,13 +31,13 @@ def codes(replies: list[zenoh.Reply]) -> list[str]:
 def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
     a, b = session_pair
     predictor = Predictor()
-    real = predictor.check
+    real = predictor.check_wire
 
     def slow(req):
         time.sleep(0.3)
         return real(req)
 
-    predictor.check = slow  # type: ignore[method-assign]
+    predictor.check_wire = slow  # type: ignore[method-assign]
     with Server(predictor, a, ServerConfig(workers=1, queue_size=1)):
         wait_for(lambda: bool(ask(b)), what="the check queryable")
         results: list[list[str]] = []
@@ -56,14 +56,14 @@ def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
 def test_internal_errors_are_answered_and_serving_goes_on(session_pair) -> None:
     a, b = session_pair
     predictor = Predictor()
-    real = predictor.check
-    predictor.check = lambda req: 1 / 0  # type: ignore[method-assign,assignment,return-value]
+    real = predictor.check_wire
+    predictor.check_wire = lambda req: 1 / 0  # type: ignore[method-assign,assignment,return-value]
     with Server(predictor, a) as server:
         wait_for(lambda: bool(ask(b)), what="the check queryable")
         replies = ask(b)
         assert codes(replies) == ["internal"]
         assert "ZeroDivisionError" in codec.decode(Error, replies[0].err.payload.to_bytes()).message
-        predictor.check = real  # type: ignore[method-assign]
+        predictor.check_wire = real  # type: ignore[method-assign]
         assert codes(ask(b)) == ["ok"]
         assert server.status().counters["errors.internal"] >= 1
 
