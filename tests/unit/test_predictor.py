@@ -142,6 +142,21 @@ def test_check_reports_every_field() -> None:
     assert {o.obstacle for o in everything.results[0].obstacles} == {"car", "far"}
 
 
+def test_wire_data_is_exactly_what_the_model_would_encode() -> None:
+    """The service sends ``check_wire`` as is: no field may be missing, extra or different."""
+    from tubecast.schemas import CheckResult, codec
+
+    p = Predictor()
+    feed(p, "car")
+    feed(p, "far")
+    p.set_intention(intention())
+    for req in (request(include_tubes=True), request(kappa=0.5), request(obstacles=[])):
+        wire = p.check_wire(req)
+        model = CheckResult.model_validate(wire)
+        assert codec.loads(codec.dumps(wire)) == codec.loads(codec.encode(model))
+    assert not p.check_wire(request(obstacles=[]))["results"][0]["obstacles"]
+
+
 def test_past_trajectory_is_an_error_not_safe() -> None:
     p = Predictor()
     feed(p)
