@@ -244,6 +244,21 @@ def test_intervals_touch_the_span_ends_and_cross_pieces() -> None:
     assert_same(res.intervals, oracle["d"], "ends")
 
 
+def test_hundreds_of_intervals_are_all_reported() -> None:
+    """More intervals than the kernel's first buffers hold: it must grow them, not drop any."""
+    tube, data = paper_tube()
+    ts = np.linspace(1.0, 4.0, 601)  # in and out of the tube every 5 ms
+    off = np.where(np.arange(len(ts)) % 2 == 0, 0.0, 9.0)
+    pts = tube.mean_at(ts) + off[:, None] * np.array([0.0, 1.0])
+    path = from_waypoints(ts, pts)
+    fn = lambda q: np.stack([np.interp(q, ts, pts[:, 0]), np.interp(q, ts, pts[:, 1])], axis=1)  # noqa: E731
+    (res,) = check_pairs([tube], [path], [(0, 0)], 1.0)
+    assert len(res.intervals) > 250
+    oracle = DenseWorld(data, fn).sets(1.0, 4.0, 1.0, 2.0)
+    assert_same(res.intervals, oracle["d"], "many")
+    assert_same(res.axis_y, oracle["y"], "many y")
+
+
 def test_horizon_and_past_trajectories() -> None:
     tube, _ = paper_tube(intention=False)
     ts = np.array([1.0, 4.0])
