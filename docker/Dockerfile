@@ -18,15 +18,19 @@ FROM ${BASE}
 LABEL org.opencontainers.image.title="tubecast" \
       org.opencontainers.image.description="Intent-aware GP tubes and exact collision checks over zenoh"
 COPY --from=build /opt/tubecast /opt/tubecast
-RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin tubecast
-USER 10001
 ENV PATH=/opt/tubecast/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     TUBECAST_LISTEN=tcp/0.0.0.0:7447 \
     TUBECAST_ZID_FILE=/tmp/tubecast.zid \
-    NUMBA_CACHE_DIR=/tmp/numba-cache
+    NUMBA_CACHE_DIR=/opt/numba-cache
+# Compile the numba kernels once here (≈ 15 s), not at every start; the cache
+# stays writable for a host whose CPU needs its own build.
+RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin tubecast \
+    && python3 -c "from tubecast.service.core.collision import warm_up; warm_up()" \
+    && chown -R 10001 /opt/numba-cache
+USER 10001
 EXPOSE 7447
 # Ask the service itself: succeed only when this replica answers Status.
-HEALTHCHECK --interval=10s --timeout=8s --start-period=15s --retries=3 \
+HEALTHCHECK --interval=10s --timeout=8s --start-period=30s --retries=3 \
     CMD ["tubecast", "status", "--self", "--timeout", "3"]
 ENTRYPOINT ["tubecast", "serve"]
