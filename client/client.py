@@ -239,7 +239,9 @@ class Client:
             def on_done() -> None:
                 inbox.put((key, None))
 
-            self.session.get(selector, zenoh.handlers.Callback(on_reply, on_done), **kwargs)
+            # direct: the callbacks only enqueue, so a Python thread per query is not worth it
+            handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)
+            self.session.get(selector, handler, **kwargs)
 
         launch()
         while pending:
@@ -260,6 +262,8 @@ class Client:
                     if todo:
                         launch()
                 continue
+            if reply.err is not None and _zenoh_timeout(reply.err):
+                continue  # zenoh's own "no reply in time": silence, not an answer
             answered.add(key)
             if reply.ok is not None:
                 return reply.ok
@@ -348,6 +352,11 @@ class Client:
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
         self._publisher(self.keys.intention(obstacle)).delete()
+
+
+def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
+    """zenoh answers a query that outlived its timeout with this error, not with silence."""
+    return err.payload.to_bytes() == b"Timeout"
 
 
 def _error_from(err: zenoh.ReplyError) -> TubecastError:

@@ -64,6 +64,15 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"
     )
+    p.add_argument(
+        "--hyper", default=None, metavar="FILE", help="service θ from `tubecast fit` (paper's)"
+    )
+    p.add_argument(
+        "--hyper-mode",
+        choices=("fixed", "fitted"),
+        default=None,
+        help="fixed θ, or refit each obstacle's θ to its window in the background (fixed)",
+    )
     p.add_argument("--log-level", default=None, help="python log level (default INFO)")
     p.add_argument(
         "--zenoh-log",
@@ -154,6 +163,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", default=None, metavar="PNG", help="latency histogram ([plot])")
     p.set_defaults(run=_command_module("loadtest"), needs_service=True)
+
+    p = sub.add_parser("fit", help="fit class-level θ offline to a recording (JSON Lines)")
+    p.add_argument("recording", help="JSON Lines file, one Observation message per line")
+    p.add_argument("--out", default=None, help="write the θ file here (for serve --hyper)")
+    p.add_argument("--window", type=int, default=10, help="observations per window (10)")
+    p.add_argument("--step", type=int, default=None, help="rows between windows (= window)")
+    p.add_argument("--max-speed", type=float, default=None, help="physical bound, m/s")
+    p.add_argument("--max-accel", type=float, default=None, help="physical bound, m/s²")
+    p.set_defaults(run=_command("fit"), needs_service=True)
 
     p = sub.add_parser("router", help="a zenoh router in Python (where no zenohd is at hand)")
     _add_network(p)

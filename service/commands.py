@@ -60,6 +60,39 @@ def _self_network(args: argparse.Namespace) -> str | None:
     return open(path, encoding="utf-8").read().strip()
 
 
+def fit(args: argparse.Namespace) -> int:
+    """``tubecast fit``: class-level θ from a recording, printed and optionally written."""
+    from .core.fit import Bounds
+    from .hyperfit import fit_recording, save_hyper
+
+    bounds = None
+    if args.max_speed is not None or args.max_accel is not None:
+        if args.max_speed is None or args.max_accel is None:
+            print("tubecast fit: give both --max-speed and --max-accel", file=sys.stderr)
+            return 2
+        bounds = Bounds.physical(args.max_speed, args.max_accel)
+    try:
+        hyper, summary = fit_recording(
+            args.recording,
+            window=args.window,
+            step=args.step,
+            bounds=bounds,
+            progress=lambda line: print(f"tubecast fit: {line}", file=sys.stderr),
+        )
+    except (OSError, ValueError) as e:
+        print(f"tubecast fit: {e}", file=sys.stderr)
+        return 1
+    data = {name: vars(axis) for name, axis in (("x", hyper.x), ("y", hyper.y))}
+    print(json.dumps({**data, "fit": summary}, indent=2))
+    if args.out:
+        save_hyper(hyper, args.out, summary)
+        print(
+            f"tubecast fit: wrote {args.out} (use: tubecast serve --hyper {args.out})",
+            file=sys.stderr,
+        )
+    return 0
+
+
 def status(args: argparse.Namespace) -> int:
     me = _self_network(args) if args.self_check else None
     if args.self_check and me is None:

@@ -65,6 +65,13 @@ class PredictorConfig:
     """Default measurement variance of velocities when an observation omits it, (m/s)²."""
     horizon: float = 5.0
     """Default tube length after the last data time (newest observation or intention), s."""
+    hyper_mode: Literal["fixed", "fitted"] = "fixed"
+    """``fixed``: the service's (or a per-obstacle) θ, as the paper. ``fitted``: each obstacle's
+    θ are refitted to its window (``refit``), warm-started from its last fit."""
+    refit_every: int = 5
+    """In ``fitted`` mode, refit after this many new observations of an obstacle."""
+    fit_bounds: Bounds | None = None
+    """Search box of fits (e.g. ``Bounds.physical(max_speed, max_accel)``); None: loose."""
 
 
 class Predictor:
@@ -86,7 +93,8 @@ class Predictor:
 
     # --- writes ---------------------------------------------------------------
 
-    def _row(self, obs: Observation) -> Row:
+    def row(self, obs: Observation) -> Row:
+        """The stored row of an observation: (t, p, v, σ²_p, σ²_v), defaults filled in."""
         pv = obs.position_variance or self.config.position_variance
         vv = obs.velocity_variance or self.config.velocity_variance
         return (
@@ -106,7 +114,7 @@ class Predictor:
                 f"observation.obstacle: {obs.obstacle!r} does not match the key's {obstacle!r}"
             )
         try:
-            return self.store.add(name, self._row(obs))
+            return self.store.add(name, self.row(obs))
         except StaleObservation as e:
             raise InvalidRequest(f"observation.t: {e}") from None
 
@@ -179,6 +187,25 @@ class Predictor:
         """Per-obstacle kernel hyperparameters (None restores the service's)."""
         self.store.set_hyper(obstacle, hyper)
 
+    def refit(self, limit: int | None = None) -> int:
+        """In ``fitted`` mode, fit the obstacles that have ``refit_every`` new observations.
+
+        The service calls this from a background thread, so checks never wait
+        for a fit. Returns how many obstacles were fitted (0 in ``fixed`` mode).
+        """
+        if self.config.hyper_mode != "fitted":
+            return 0
+        min_window = min(3, self.config.store.window)
+        due = self.store.due_for_fit(self.config.refit_every, min_window)[:limit]
+        done = 0
+        for name in due:
+            try:
+                self.fit_hyper(name, self.config.fit_bounds)
+                done += 1
+            except (UnknownObstacle, InsufficientData):  # evicted meanwhile
+                pass
+        return done
+
     def fit_hyper(self, obstacle: str, bounds: Bounds | None = None) -> Hyper:
         """Fit the obstacle's hyperparameters to its window (maximum marginal likelihood).
 
@@ -209,7 +236,7 @@ class Predictor:
             for k in (0, 1)
         ]
         hyper = Hyper(axes[0], axes[1])
-        self.store.set_hyper(obstacle, hyper)
+        self.store.set_hyper(obstacle, hyper, fitted=snap.added)
         return hyper
 
     # --- reads ----------------------------------------------------------------

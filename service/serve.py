@@ -7,6 +7,7 @@ import logging
 import os
 import signal
 import threading
+from typing import Literal
 
 import zenoh
 
@@ -28,6 +29,8 @@ ENV = {
     "window": "TUBECAST_WINDOW",
     "max_obstacles": "TUBECAST_MAX_OBSTACLES",
     "ttl": "TUBECAST_TTL",
+    "hyper": "TUBECAST_HYPER",
+    "hyper_mode": "TUBECAST_HYPER_MODE",
     "log_level": "TUBECAST_LOG",
 }
 """Environment equivalents of the options; a command-line value wins."""
@@ -72,6 +75,18 @@ def run(args: argparse.Namespace) -> int:
     ttl = args.ttl if args.ttl is not None else os.environ.get(ENV["ttl"])
     if ttl is not None:
         store.ttl = float(ttl) if float(ttl) > 0 else None
+    hyper_file = args.hyper or os.environ.get(ENV["hyper"])
+    if hyper_file:
+        from .hyperfit import load_hyper
+
+        try:
+            store.hyper = load_hyper(hyper_file)
+        except ValueError as e:
+            raise SystemExit(f"tubecast serve: --hyper: {e}") from None
+    choice = args.hyper_mode or os.environ.get(ENV["hyper_mode"]) or "fixed"
+    if choice not in ("fixed", "fitted"):
+        raise SystemExit(f"tubecast serve: hyper mode must be fixed or fitted, got {choice!r}")
+    hyper_mode: Literal["fixed", "fitted"] = "fitted" if choice == "fitted" else "fixed"
     server_config = ServerConfig(
         namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
         workers=args.workers or int(os.environ.get(ENV["workers"], 4)),
@@ -85,7 +100,9 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     with zenoh.open(conf) as session:
-        with Server(Predictor(PredictorConfig(store=store)), session, server_config) as server:
+        with Server(
+            Predictor(PredictorConfig(store=store, hyper_mode=hyper_mode)), session, server_config
+        ) as server:
             log.info(
                 "tubecast %s ready: mode=%s listen=%s connect=%s", server.zid, mode, listen, connect
             )

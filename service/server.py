@@ -145,6 +145,8 @@ class Server:
             )
         self._token = self.session.liveliness().declare_token(k.replica(self.zid))
         threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
+        if self.predictor.config.hyper_mode == "fitted":
+            threading.Thread(target=self._fit_loop, name="tubecast-fit", daemon=True).start()
         log.info("serving namespace %r as replica %s", self.config.namespace, self.zid)
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -273,6 +275,19 @@ class Server:
             gone = self.predictor.store.evict_expired()
             if gone:
                 self.metrics.inc("evictions.ttl", gone)
+
+    def _fit_loop(self) -> None:
+        """``fitted`` mode: refit obstacles with new data, off the query path."""
+        while not self._stop.is_set():
+            try:
+                done = self.predictor.refit(limit=32)
+            except Exception:  # a fit failing must not stop the others
+                log.exception("refit failed")
+                done = 0
+            if done:
+                self.metrics.inc("fits", done)
+            else:
+                self._stop.wait(0.2)
 
     # --- subscriptions --------------------------------------------------------------
 

@@ -45,6 +45,10 @@ class Track:
     hyper: Hyper | None = None
     last_seen: float = 0.0
     tube: TubeModel | None = None
+    added: int = 0
+    """Observations accepted so far (the window keeps only the last ``window``)."""
+    fitted: int = 0
+    """``added`` when the hyperparameters were last fitted to the window."""
 
 
 @dataclass
@@ -57,6 +61,7 @@ class Snapshot:
     version: int
     hyper: Hyper | None
     tube: TubeModel | None
+    added: int = 0
 
 
 @dataclass
@@ -128,6 +133,7 @@ class ObstacleStore:
                     )
             track = self._track(obstacle)
             track.window.append(row)
+            track.added += 1
             if track.intention is not None and track.intention[0] <= row[0]:
                 track.intention = None  # its time has passed: the data speaks for itself now
             track.version += 1
@@ -158,13 +164,27 @@ class ObstacleStore:
             track.tube = None
             return True
 
-    def set_hyper(self, obstacle: str, hyper: Hyper | None) -> None:
-        """Per-obstacle hyperparameters (None: the service's)."""
+    def set_hyper(self, obstacle: str, hyper: Hyper | None, fitted: int | None = None) -> None:
+        """Per-obstacle hyperparameters (None: the service's).
+
+        ``fitted``: the ``added`` count of the snapshot they were fitted to.
+        """
         with self._lock:
             track = self._track(obstacle)
             track.hyper = hyper
+            if fitted is not None:
+                track.fitted = fitted
             track.version += 1
             track.tube = None
+
+    def due_for_fit(self, every: int, min_window: int) -> list[str]:
+        """Obstacles with ``every`` new observations since their last fit and enough data."""
+        with self._lock:
+            return [
+                name
+                for name, track in self._tracks.items()
+                if track.added - track.fitted >= every and len(track.window) >= min_window
+            ]
 
     def evict_expired(self) -> int:
         """Drop obstacles not updated within the TTL; returns how many went."""
@@ -207,6 +227,7 @@ class ObstacleStore:
                 track.version,
                 track.hyper,
                 track.tube,
+                track.added,
             )
 
     def tube(self, obstacle: str) -> TubeModel | None:

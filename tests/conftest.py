@@ -12,6 +12,13 @@ import zenoh
 from tubecast.client import zenoh_config
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile (or load) the numba kernels once, so no test's timeout pays for it."""
+    from tubecast.service.core.collision import warm_up
+
+    warm_up()
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

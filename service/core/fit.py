@@ -84,6 +84,10 @@ class Bounds:
         )
 
 
+Window = tuple[Data, Data, Data, Data, Data]
+"""One axis's (s, p, v, rp, rv) arrays, as ``log_likelihood`` takes them."""
+
+
 def fit_axis(
     s: Data,
     p: Data,
@@ -94,9 +98,24 @@ def fit_axis(
     start: AxisHyper | None = None,
     bounds: Bounds | None = None,
 ) -> AxisHyper:
-    """Maximum-likelihood hyperparameters of one axis (L-BFGS-B in log space, warm-startable)."""
+    """Maximum-likelihood hyperparameters of one axis of one window (warm-startable)."""
+    return fit_axis_windows([(s, p, v, rp, rv)], start=start, bounds=bounds)
+
+
+def fit_axis_windows(
+    windows: Sequence[Window],
+    *,
+    start: AxisHyper | None = None,
+    bounds: Bounds | None = None,
+) -> AxisHyper:
+    """One set for many windows (a class of obstacles): the summed log likelihood is maximised.
+
+    L-BFGS-B in log space, inside ``bounds``, from ``start``.
+    """
     from scipy.optimize import minimize
 
+    if not windows:
+        raise ValueError("expected at least one window to fit, got none")
     bounds = bounds or Bounds()
     start = start or AxisHyper()
     box = [tuple(math.log(x) for x in b) for b in (bounds.theta_f, bounds.theta_v, bounds.tau)]
@@ -106,7 +125,8 @@ def fit_axis(
 
     def cost(x: np.ndarray) -> float:
         tf, tv, tau = np.exp(x)
-        ll = log_likelihood(s, p, v, rp, rv, AxisHyper(float(tf), float(tv), float(tau)))
+        hyper = AxisHyper(float(tf), float(tv), float(tau))
+        ll = sum(log_likelihood(*w, hyper) for w in windows)
         return 1e300 if not math.isfinite(ll) else -ll
 
     res = minimize(cost, x0, method="L-BFGS-B", bounds=box, options={"maxiter": 200})

@@ -76,7 +76,12 @@ def table(scenario: Scenario, result: CheckResult) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
+    from ..core.collision import warm_up
+
     names = list(SCENARIOS) if args.scenario == "all" else [args.scenario]
+    if not args.json:
+        print("loading the compiled kernels (the first run compiles, ≈ 15 s) ...", file=sys.stderr)
+    warm_up()
     endpoint = _free_endpoint()
     results: dict[str, CheckResult] = {}
     with (

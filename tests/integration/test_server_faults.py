@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
 import zenoh
 
 from tests.conftest import wait_for
@@ -80,3 +81,26 @@ def test_ttl_evictions_are_counted_once(session_pair) -> None:
         wait_for(lambda: server.status().obstacles == 0, what="the TTL sweep")
         counters = server.status().counters
     assert counters["evictions"] == 3 == counters["evictions.ttl"]
+
+
+def test_a_slow_service_is_a_timeout_not_an_internal_error(session_pair) -> None:
+    """zenoh answers an expired query with an error of its own; the client must say Timeout."""
+    from tubecast.client import Client
+    from tubecast.schemas import Timeout
+
+    a, b = session_pair
+    predictor = Predictor()
+    real = predictor.check_wire
+
+    def slow(req):
+        time.sleep(1.0)
+        return real(req)
+
+    predictor.check_wire = slow  # type: ignore[method-assign]
+    request = codec.decode(CheckRequest, REQ)
+    with Server(predictor, a), Client(session=b, timeout=0.3, retries=1) as client:
+        wait_for(lambda: bool(client.replicas), what="the replica's token")
+        start = time.monotonic()
+        with pytest.raises(Timeout):
+            client.check(request)
+        assert time.monotonic() - start < 3.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import subprocess
 import threading
 import time
 
@@ -12,7 +13,7 @@ import zenoh
 
 from tests.conftest import wait_for
 from tests.data import paper_intention as intention
-from tests.integration.conftest import Service
+from tests.integration.conftest import Service, tubecast_exe
 from tubecast.client import Client
 from tubecast.schemas import (
     BernsteinTrajectory,
@@ -307,3 +308,33 @@ def test_check_and_status_commands(service: Service, tmp_path) -> None:
     assert done.returncode == 0, done.stderr
     (st,) = json.loads(done.stdout)
     assert st["replica"] == service.zid and st["obstacles"] == 1
+
+
+def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:
+    """``--hyper FILE`` sets the service's θ; ``--hyper-mode fitted`` refits in the background."""
+    from tubecast.service import PredictorConfig, StoreConfig
+    from tubecast.service.core.hyper import Hyper
+    from tubecast.service.hyperfit import load_hyper, save_hyper
+
+    path = tmp_path / "class.json"
+    save_hyper(Hyper.same(2.0, 2.0, 3.0), path)
+    fixed = spawn("--hyper", str(path))
+    fitted = spawn("--hyper", str(path), "--hyper-mode", "fitted")
+    local = Predictor(PredictorConfig(store=StoreConfig(hyper=load_hyper(path))))
+    local.observe(window("car"))
+    with client(fixed) as a, client(fitted) as b:
+        a.ingest(IngestRequest(observations=window("car")))
+        b.ingest(IngestRequest(observations=window("car")))
+        want = local.tube("car", until=3.0)
+        np.testing.assert_allclose(a.tube("car", until=3.0).var_x, want.var_x, rtol=1e-12)
+        wait_for(lambda: b.status()[0].counters.get("fits", 0) >= 1, what="a background fit")
+        local.fit_hyper("car")
+        refit = b.tube("car", until=3.0)
+        np.testing.assert_allclose(refit.var_x, local.tube("car", until=3.0).var_x, rtol=1e-6)
+        assert not np.allclose(refit.var_x, want.var_x, rtol=1e-3)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    done = subprocess.run(
+        [*tubecast_exe(), "serve", "--hyper", str(bad)], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode != 0 and "--hyper" in done.stderr

@@ -7,7 +7,7 @@ import pytest
 from scipy.stats import multivariate_normal
 
 from tests.reference import _blocks
-from tubecast.service.core.fit import Bounds, fit_axis, log_likelihood
+from tubecast.service.core.fit import Bounds, fit_axis, fit_axis_windows, log_likelihood
 from tubecast.service.core.hyper import AxisHyper
 
 
@@ -65,3 +65,28 @@ def test_kernel_module_matches_the_reference_and_is_psd() -> None:
     k = gram(s, np.zeros(12), np.zeros(12), h)
     np.testing.assert_allclose(k, k.T, rtol=1e-14)
     assert np.linalg.eigvalsh(k).min() > -1e-9 * np.abs(k).max()
+
+
+def sample_windows(rng, truth: AxisHyper, count: int, n: int = 10):
+    """``count`` windows of n observations drawn from the kernel itself (dense, exact)."""
+    s = np.linspace(0.0, 0.9, n)
+    noise = np.full(n, 0.01)
+    cov = dense_cov(s, noise, noise, truth)
+    return [
+        (s, *np.split(rng.multivariate_normal(np.zeros(2 * n), cov), 2), noise, noise)
+        for _ in range(count)
+    ]
+
+
+def test_class_fit_of_many_windows_recovers_what_one_window_cannot() -> None:
+    rng = np.random.default_rng(8)
+    truth = AxisHyper(4.0, 2.0, 3.0)
+    many = sample_windows(rng, truth, 60)
+    fit = fit_axis_windows(many, bounds=Bounds())
+    np.testing.assert_allclose([fit.theta_f, fit.theta_v], [truth.theta_f, truth.theta_v], rtol=0.2)
+    total = lambda h: sum(log_likelihood(*w, h) for w in many)  # noqa: E731
+    assert total(fit) >= total(truth) >= total(AxisHyper())
+    one = fit_axis(*many[0], bounds=Bounds())
+    assert one == fit_axis_windows(many[:1], bounds=Bounds())
+    with pytest.raises(ValueError, match="at least one window"):
+        fit_axis_windows([])

@@ -1,0 +1,121 @@
+"""Class-level hyperparameters fitted offline to a recording, and their file.
+
+A recording is JSON Lines, one ``Observation`` message per line (what sensors
+publish). Each obstacle's track is cut into windows of ``window`` observations
+(as the service sees them) and one set of θ per axis maximises the summed log
+marginal likelihood of all windows. ``tubecast fit`` writes the result; ``tubecast
+serve --hyper FILE`` loads it as the service's default.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tubecast.schemas import InvalidRequest, Observation, codec
+
+from .core.fit import Bounds, Window, fit_axis_windows, log_likelihood
+from .core.hyper import AxisHyper, Hyper
+from .predictor import Predictor, PredictorConfig
+
+
+def read_recording(
+    path: str | Path, config: PredictorConfig | None = None
+) -> dict[str, np.ndarray]:
+    """Rows per obstacle, (n, 9) sorted by time, exact duplicates dropped.
+
+    Raises ``ValueError`` naming the line of the first bad record.
+    """
+    rows = Predictor(config).row
+    tracks: dict[str, list[tuple[float, ...]]] = {}
+    with open(path, encoding="utf-8") as f:
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                obs = codec.decode(Observation, line.encode(), codec.JSON)
+            except InvalidRequest as e:
+                raise ValueError(f"{path}:{number}: {e.message}") from None
+            if obs.obstacle is None:
+                raise ValueError(f"{path}:{number}: expected the observation to name its obstacle")
+            tracks.setdefault(obs.obstacle, []).append(rows(obs))
+    out = {}
+    for name, items in tracks.items():
+        a = np.unique(np.array(items, dtype=float), axis=0)
+        a = a[np.argsort(a[:, 0], kind="stable")]
+        keep = np.r_[True, np.diff(a[:, 0]) > 0]  # one observation per time
+        out[name] = a[keep]
+    return out
+
+
+def windows(track: np.ndarray, window: int, step: int | None = None) -> list[tuple[Window, Window]]:
+    """(x, y) windows of ``window`` consecutive rows every ``step`` rows (default: disjoint)."""
+    step = step or window
+    out = []
+    for start in range(0, len(track) - window + 1, step):
+        w = track[start : start + window]
+        s = w[:, 0] - w[0, 0]
+        out.append(tuple((s, w[:, 1 + k], w[:, 3 + k], w[:, 5 + k], w[:, 7 + k]) for k in (0, 1)))
+    return out  # type: ignore[return-value]
+
+
+def fit_recording(
+    path: str | Path,
+    *,
+    window: int = 10,
+    step: int | None = None,
+    bounds: Bounds | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[Hyper, dict[str, Any]]:
+    """Fit one θ set per axis to every window of the recording; returns it and a summary."""
+    tracks = read_recording(path)
+    cut = [w for track in tracks.values() for w in windows(track, window, step)]
+    if not cut:
+        raise ValueError(f"{path}: no track has {window} observations; nothing to fit")
+    if progress:
+        progress(f"{len(tracks)} tracks, {len(cut)} windows of {window} observations")
+    axes = []
+    for k, name in enumerate("xy"):
+        axis = fit_axis_windows([w[k] for w in cut], bounds=bounds)
+        if progress:
+            progress(
+                f"axis {name}: θ_f = {axis.theta_f:.4g}, θ_v = {axis.theta_v:.4g}, "
+                f"τ = {axis.tau:.4g}"
+            )
+        axes.append(axis)
+    hyper = Hyper(axes[0], axes[1])
+    summary = {
+        "tracks": len(tracks),
+        "windows": len(cut),
+        "window": window,
+        "log_likelihood": {
+            name: sum(log_likelihood(*w[k], axes[k]) for w in cut) for k, name in enumerate("xy")
+        },
+    }
+    return hyper, summary
+
+
+def save_hyper(hyper: Hyper, path: str | Path, summary: dict[str, Any] | None = None) -> None:
+    data = {name: vars(axis) for name, axis in (("x", hyper.x), ("y", hyper.y))}
+    if summary:
+        data["fit"] = summary
+    Path(path).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+
+
+def load_hyper(path: str | Path) -> Hyper:
+    """Read a file written by ``save_hyper``; ``ValueError`` says what is wrong with it."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        axes = [
+            AxisHyper(**{k: float(data[a][k]) for k in ("theta_f", "theta_v", "tau")})
+            for a in ("x", "y")
+        ]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(
+            f"{path}: expected {{'x': {{theta_f, theta_v, tau}}, 'y': {{...}}}}, got {e}"
+        ) from None
+    return Hyper(axes[0], axes[1])

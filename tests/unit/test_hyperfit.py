@@ -1,0 +1,110 @@
+"""Offline class-level fitting (`tubecast fit`) and the online ``fitted`` mode."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.integration.conftest import tubecast_exe
+from tests.unit.test_fit import sample_windows
+from tubecast.schemas import Observation
+from tubecast.service import Predictor, PredictorConfig
+from tubecast.service.core.hyper import AxisHyper, Hyper
+from tubecast.service.hyperfit import load_hyper, read_recording, save_hyper
+
+TRUTH = Hyper(AxisHyper(4.0, 2.0, 3.0), AxisHyper(1.5, 6.0, 2.0))
+
+
+def record(path: Path, tracks: int = 60, seed: int = 4) -> Path:
+    """A recording of obstacles that really move like the kernel with ``TRUTH``."""
+    rng = np.random.default_rng(seed)
+    xs, ys = sample_windows(rng, TRUTH.x, tracks), sample_windows(rng, TRUTH.y, tracks)
+    with path.open("w") as f:
+        for k, (wx, wy) in enumerate(zip(xs, ys, strict=True)):
+            epoch = 1.7e9 + 10.0 * k
+            for i, s in enumerate(wx[0]):
+                obs = Observation(
+                    obstacle=f"car-{k}",
+                    t=epoch + s,
+                    position=(wx[1][i], wy[1][i]),
+                    velocity=(wx[2][i], wy[2][i]),
+                    position_variance=(0.01, 0.01),
+                    velocity_variance=(0.01, 0.01),
+                )
+                f.write(obs.model_dump_json() + "\n")
+                if i == 3:  # recordings repeat themselves; a duplicate is not new data
+                    f.write(obs.model_dump_json() + "\n")
+    return path
+
+
+def test_tubecast_fit_recovers_the_class_and_serve_can_load_it(tmp_path: Path) -> None:
+    rec = record(tmp_path / "cars.jsonl")
+    out = tmp_path / "cars-hyper.json"
+    done = subprocess.run(
+        [*tubecast_exe(), "fit", str(rec), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "60 tracks, 60 windows" in done.stderr
+    printed = json.loads(done.stdout)
+    hyper = load_hyper(out)
+    assert printed["x"] == vars(hyper.x) and printed["fit"]["windows"] == 60
+    for got, want in ((hyper.x, TRUTH.x), (hyper.y, TRUTH.y)):
+        np.testing.assert_allclose(
+            [got.theta_f, got.theta_v], [want.theta_f, want.theta_v], rtol=0.25
+        )
+
+
+def test_recordings_are_validated_line_by_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.jsonl"
+    ok = Observation(obstacle="a", t=0.0, position=(0, 0), velocity=(0, 0)).model_dump_json()
+    bad.write_text(ok + "\n\n" + '{"obstacle": "a", "t": 1.0}\n')
+    with pytest.raises(ValueError, match=r"bad.jsonl:3: .*position"):
+        read_recording(bad)
+    done = subprocess.run(
+        [*tubecast_exe(), "fit", str(bad)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 1 and "bad.jsonl:3" in done.stderr
+    short = tmp_path / "short.jsonl"
+    short.write_text(ok + "\n")
+    done = subprocess.run(
+        [*tubecast_exe(), "fit", str(short)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 1 and "nothing to fit" in done.stderr
+
+
+def test_hyper_files_round_trip_and_bad_ones_are_named(tmp_path: Path) -> None:
+    path = tmp_path / "h.json"
+    save_hyper(TRUTH, path, {"windows": 1})
+    assert load_hyper(path) == TRUTH
+    path.write_text('{"x": {"theta_f": 1}}')
+    with pytest.raises(ValueError, match=r"h\.json: expected"):
+        load_hyper(path)
+
+
+def observe(p: Predictor, name: str, times) -> None:
+    for t in times:
+        p.observe(Observation(obstacle=name, t=t, position=(3 * t, 0.5 * t), velocity=(3, 0.5)))
+
+
+def test_fitted_mode_refits_after_enough_new_observations() -> None:
+    p = Predictor(PredictorConfig(hyper_mode="fitted", refit_every=5))
+    observe(p, "car", np.linspace(0, 0.9, 10))
+    before = p.model("car")
+    assert p.refit() == 1 and p.refit() == 0
+    snap = p.store.snapshot("car")
+    assert snap is not None and snap.hyper is not None and snap.hyper != Hyper()
+    assert p.model("car").version > before.version
+    observe(p, "car", [1.0, 1.1, 1.2, 1.3])
+    assert p.refit() == 0, "4 new observations are fewer than refit_every"
+    observe(p, "car", [1.4])
+    assert p.refit() == 1
+    fixed = Predictor()
+    observe(fixed, "car", np.linspace(0, 0.9, 10))
+    assert fixed.refit() == 0 and fixed.store.snapshot("car").hyper is None  # type: ignore[union-attr]
