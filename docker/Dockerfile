@@ -23,7 +23,7 @@ ENV PATH=/opt/tubecast/bin:$PATH \
     TUBECAST_LISTEN=tcp/0.0.0.0:7447 \
     TUBECAST_ZID_FILE=/tmp/tubecast.zid \
     NUMBA_CACHE_DIR=/opt/numba-cache
-# Compile the numba kernels once here (≈ 15 s), not at every start; the cache
+# Compile the numba kernels once here (≈ 25 s), not at every start; the cache
 # stays writable for a host whose CPU needs its own build.
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin tubecast \
     && python3 -c "from tubecast.service.core.collision import warm_up; warm_up()" \

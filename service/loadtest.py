@@ -147,7 +147,7 @@ def agent(
     results.put({"agent": index, "latencies": latencies, "errors": dict(errors)})
 
 
-def start_service(listen: str, *args: str, timeout: float = 30.0) -> subprocess.Popen[str]:
+def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess.Popen[str]:
     """``tubecast serve --listen LISTEN ARGS`` as a subprocess, returned once it is ready."""
     proc = subprocess.Popen(
         [
@@ -193,6 +193,10 @@ def run(args: argparse.Namespace) -> int:
     service = None
     connect = list(args.connect)
     if not connect:
+        from .core.collision import warm_up
+
+        print("loading the compiled kernels (the first run compiles, ≈ 30 s) ...", file=sys.stderr)
+        warm_up()  # here, so the embedded service finds them in the on-disk cache
         endpoint = free_endpoint()
         service = start_service(endpoint)
         connect = [endpoint]

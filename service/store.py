@@ -236,6 +236,12 @@ class ObstacleStore:
         None when the obstacle is unknown; ``ValueError`` when it has no
         usable observation.
         """
+        with self._lock:  # the common case: cached, no copy of the window
+            track = self._tracks.get(obstacle)
+            if track is None:
+                return None
+            if track.tube is not None:
+                return track.tube
         snap = self.snapshot(obstacle)
         if snap is None:
             return None

@@ -112,13 +112,6 @@ def _restrict(src: Any, r: int, n: int, zl: float, zr: float, out: Any, ro: int,
         out[ro, i] = work[1, i]
 
 
-def _horner(c: Any, r: int, n: int, z: float) -> float:
-    v = 0.0
-    for j in range(n, -1, -1):
-        v = v * z + c[r, j]
-    return v
-
-
 # --- bounds -------------------------------------------------------------------
 
 
@@ -170,15 +163,16 @@ def _axis(
 
 
 def _joint(
-    b: Any, base: int, ne: int, ns: int, mid: Any, kappa: float
+    b: Any, base: int, ne: int, ns: int, pw: Any, zm: float, kappa: float
 ) -> tuple[float, float, float, float, float]:
-    """Bounds of d on a node (rows e_x, e_y, S_x, S_y from ``base``), d(½), bounds of d·d'."""
+    """Bounds of d on a node (rows e_x, e_y, S_x, S_y from ``base``), d at its middle ``zm``
+    (piece units), and bounds of d·d'."""
+    ex, ey, sx, sy = _middle(pw, ne, ns, zm)
     sq_lo = sq_hi = sq_mid = 0.0
     num_lo = num_hi = 0.0
     for a in range(2):
-        dlo, dhi, dmid, h_lo, h_hi, _ = _axis(
-            b, base + a, base + 2 + a, ne, ns, mid[a], mid[2 + a], kappa
-        )
+        em, sm = (ex, sx) if a == 0 else (ey, sy)
+        dlo, dhi, dmid, h_lo, h_hi, _ = _axis(b, base + a, base + 2 + a, ne, ns, em, sm, kappa)
         sq_lo += dlo * dlo
         sq_hi += dhi * dhi
         sq_mid += dmid * dmid
@@ -204,30 +198,32 @@ def _joint(
     return lo, max(hi, lo), dm, num_lo, num_hi
 
 
-def _middle(pe: Any, ps: Any, ne: int, ns: int, z: float, out: Any) -> None:
-    """e_x, e_y, S_x, S_y at ``z`` (piece units) into ``out``."""
-    for a in range(2):
-        out[a] = _horner(pe, a, ne, z)
-        out[2 + a] = _horner(ps, a, ns, z)
+def _middle(pw: Any, ne: int, ns: int, z: float) -> tuple[float, float, float, float]:
+    """e_x, e_y, S_x, S_y at ``z`` (piece units); loops inline, no array views or calls."""
+    ex = ey = sx = sy = 0.0
+    for j in range(ne, -1, -1):
+        ex = ex * z + pw[0, j]
+        ey = ey * z + pw[1, j]
+    for j in range(ns, -1, -1):
+        sx = sx * z + pw[2, j]
+        sy = sy * z + pw[3, j]
+    return ex, ey, sx, sy
 
 
-def _value(pe: Any, ps: Any, ne: int, ns: int, mode: int, z: float, kappa: float) -> float:
+def _value(pw: Any, ne: int, ns: int, mode: int, z: float, kappa: float) -> float:
     """d_x (mode 0), d_y (mode 1) or d (mode 2) at ``z`` from the piece's power coefficients."""
-    total = 0.0
-    for a in range(2):
-        if mode == 2 or mode == a:
-            d = max(
-                0.0,
-                abs(_horner(pe, a, ne, z)) - kappa * math.sqrt(max(_horner(ps, a, ns, z), 0.0)),
-            )
-            if mode != 2:
-                return d
-            total += d * d
-    return math.sqrt(total)
+    ex, ey, sx, sy = _middle(pw, ne, ns, z)
+    dx = max(0.0, abs(ex) - kappa * math.sqrt(max(sx, 0.0)))
+    if mode == 0:
+        return dx
+    dy = max(0.0, abs(ey) - kappa * math.sqrt(max(sy, 0.0)))
+    if mode == 1:
+        return dy
+    return math.sqrt(dx * dx + dy * dy)
 
 
 def _cross(
-    pe: Any, ps: Any, ne: int, ns: int, mode: int, kappa: float, lim: float,
+    pw: Any, ne: int, ns: int, mode: int, kappa: float, lim: float,
     a: float, b: float, fa: float, fb: float, tol: float,
 ) -> float:  # fmt: skip
     """Illinois on the one crossing of ``lim`` in [a, b]; returns the bracket end outside."""
@@ -238,7 +234,7 @@ def _cross(
         c = (a * fb - b * fa) / (fb - fa)
         if not (a < c < b):
             c = 0.5 * (a + b)
-        fc = _value(pe, ps, ne, ns, mode, c, kappa) - lim
+        fc = _value(pw, ne, ns, mode, c, kappa) - lim
         if (fc <= 0) == (fa <= 0):
             a, fa = c, fc
             if side == -1:
@@ -267,36 +263,40 @@ def _ranges(b: Any, r: int, n: int) -> tuple[float, float, float, float, float, 
     return lo, hi, d1lo, d1hi, d2lo, d2hi
 
 
-def _convexity(b: Any, base: int, ne: int, ns: int, kappa: float, sign: Any) -> float:
+def _convexity(b: Any, base: int, ne: int, ns: int, kappa: float) -> tuple[float, float, float]:
     """Lower bound of (d²/2)'' on a node where d is smooth, else −inf.
 
-    Each axis must be either 0 throughout (``sign`` 0) or ``±e − κ√S > 0``
-    with sign-definite e (``sign`` ±1); then d_a'' = ±e'' − κ(√S)'' and
-    (d²/2)'' = Σ d_a'² + d_a d_a'', bounded by interval arithmetic.
+    Each axis must be either 0 throughout (sign 0) or ``±e − κ√S > 0``
+    with sign-definite e (sign ±1); then d_a'' = ±e'' − κ(√S)'' and
+    (d²/2)'' = Σ d_a'² + d_a d_a'', bounded by interval arithmetic. Returns the
+    bound and the two signs.
     """
     total = 0.0
+    gx = gy = 0.0
     for a in range(2):
         elo, ehi, e1lo, e1hi, e2lo, e2hi = _ranges(b, base + a, ne)
         slo, shi, s1lo, s1hi, s2lo, s2hi = _ranges(b, base + 2 + a, ns)
         sig_lo, sig_hi = math.sqrt(max(slo, 0.0)), math.sqrt(max(shi, 0.0))
         dhi = max(0.0, max(abs(elo), abs(ehi)) - kappa * sig_lo)
         if dhi <= 0:
-            sign[a] = 0
             continue
         if not (elo > 0 or ehi < 0):
-            return -math.inf
+            return -math.inf, 0.0, 0.0
         sg = 1.0 if elo > 0 else -1.0
         dlo = min(abs(elo), abs(ehi)) - kappa * sig_hi
         if dlo <= 0:
-            return -math.inf
-        sign[a] = sg
+            return -math.inf, 0.0, 0.0
+        if a == 0:
+            gx = sg
+        else:
+            gy = sg
         if sg > 0:
             a1lo, a1hi, a2lo, a2hi = e1lo, e1hi, e2lo, e2hi
         else:
             a1lo, a1hi, a2lo, a2hi = -e1hi, -e1lo, -e2hi, -e2lo
         if kappa > 0:
             if sig_lo <= 0:
-                return -math.inf
+                return -math.inf, 0.0, 0.0
             # S'/(2√S), S''/(2√S) and S'²/(4 S^1.5) as intervals
             i1, i2 = 0.5 / sig_hi, 0.5 / sig_lo
             c = (s1lo * i1, s1lo * i2, s1hi * i1, s1hi * i2)
@@ -311,37 +311,38 @@ def _convexity(b: Any, base: int, ne: int, ns: int, kappa: float, sign: Any) -> 
             a2lo, a2hi = a2lo - kappa * (qhi - plo), a2hi - kappa * (qlo - phi)
         slope2 = 0.0 if a1lo <= 0 <= a1hi else min(a1lo * a1lo, a1hi * a1hi)
         total += slope2 + (dlo * a2lo if a2lo >= 0 else dhi * a2lo)
-    return total
+    return total, gx, gy
 
 
-def _slope(pe: Any, ps: Any, ne: int, ns: int, sign: Any, z: float, kappa: float) -> float:
-    """(d²/2)' = Σ d_a d_a' at ``z`` on the axes ``sign`` marks smooth (piece units)."""
+def _slope(pw: Any, ne: int, ns: int, gx: float, gy: float, z: float, kappa: float) -> float:
+    """(d²/2)' = Σ d_a d_a' at ``z`` on the axes whose sign ``g`` is ±1 (piece units)."""
     total = 0.0
     for a in range(2):
-        if sign[a] == 0:
+        sign = gx if a == 0 else gy
+        if sign == 0:
             continue
         e = de = s = ds = 0.0
         for j in range(ne, -1, -1):
             de = de * z + e
-            e = e * z + pe[a, j]
+            e = e * z + pw[a, j]
         for j in range(ns, -1, -1):
             ds = ds * z + s
-            s = s * z + ps[a, j]
+            s = s * z + pw[2 + a, j]
         root = math.sqrt(max(s, 0.0))
-        d = sign[a] * e - kappa * root
-        d1 = sign[a] * de - (kappa * ds / (2 * root) if kappa > 0 else 0.0)
+        d = sign * e - kappa * root
+        d1 = sign * de - (kappa * ds / (2 * root) if kappa > 0 else 0.0)
         total += d * d1
     return total
 
 
 def _valley(
-    pe: Any, ps: Any, ne: int, ns: int, sign: Any, kappa: float, a: float, b: float, tol: float
+    pw: Any, ne: int, ns: int, gx: float, gy: float, kappa: float, a: float, b: float, tol: float
 ) -> float:
     """Where convex d² is least on [a, b]: an end, or the root of its slope (Illinois)."""
-    fa = _slope(pe, ps, ne, ns, sign, a, kappa)
+    fa = _slope(pw, ne, ns, gx, gy, a, kappa)
     if fa >= 0:
         return a
-    fb = _slope(pe, ps, ne, ns, sign, b, kappa)
+    fb = _slope(pw, ne, ns, gx, gy, b, kappa)
     if fb <= 0:
         return b
     side = 0
@@ -351,7 +352,7 @@ def _valley(
         c = (a * fb - b * fa) / (fb - fa)
         if not (a < c < b):
             c = 0.5 * (a + b)
-        fc = _slope(pe, ps, ne, ns, sign, c, kappa)
+        fc = _slope(pw, ne, ns, gx, gy, c, kappa)
         if fc < 0:
             a, fa = c, fc
             if side == -1:
@@ -389,10 +390,17 @@ def _append(buf: Any, count: Any, k: int, a: float, b: float) -> bool:
 
 
 def _push(st: Any, sl: Any, sr: Any, top: int, rows: int, ne: int, ns: int) -> int:
+    """Split node ``top`` at ½ (de Casteljau, as ``_split``, inline): right half stays, left
+    half goes to block top + 1."""
     base = 4 * top
     for r in range(rows):
         n = ne if (r < 2 and rows == 4) or (r == 0 and rows == 2) else ns
-        _split(st, base + r, base + 4 + r, n, 0.5)
+        rs, rl = base + r, base + 4 + r
+        st[rl, 0] = st[rs, 0]
+        for k in range(1, n + 1):
+            for i in range(n - k + 1):
+                st[rs, i] = 0.5 * (st[rs, i] + st[rs, i + 1])
+            st[rl, k] = st[rs, 0]
     zl, zr = sl[top], sr[top]
     zm = 0.5 * (zl + zr)
     sl[top], sr[top] = zm, zr
@@ -401,7 +409,7 @@ def _push(st: Any, sl: Any, sr: Any, top: int, rows: int, ne: int, ns: int) -> i
 
 
 def _axis_set(
-    pe: Any, ps: Any, b0: Any, ne: int, ns: int, axis: int, kappa: float, lim: float,
+    pw: Any, b0: Any, ne: int, ns: int, axis: int, kappa: float, lim: float,
     eps_z: float, tol_z: float, zbuf: Any, zcount: Any, st: Any, sl: Any, sr: Any,
 ) -> bool:  # fmt: skip
     """{z : d_axis ≤ lim} on the piece into list ``axis`` of ``zbuf``."""
@@ -420,15 +428,15 @@ def _axis_set(
             ok &= _append(zbuf, zcount, axis, zl, zr)
             continue
         if definite and (h_lo > 0 or h_hi < 0):
-            fl = _value(pe, ps, ne, ns, axis, zl, kappa) - lim
-            fr = _value(pe, ps, ne, ns, axis, zr, kappa) - lim
+            fl = _value(pw, ne, ns, axis, zl, kappa) - lim
+            fr = _value(pw, ne, ns, axis, zr, kappa) - lim
             if fl <= 0 and fr <= 0:
                 ok &= _append(zbuf, zcount, axis, zl, zr)
             elif fl <= 0:
-                z = _cross(pe, ps, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
+                z = _cross(pw, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
                 ok &= _append(zbuf, zcount, axis, zl, z)
             elif fr <= 0:
-                z = _cross(pe, ps, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
+                z = _cross(pw, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
                 ok &= _append(zbuf, zcount, axis, z, zr)
             continue
         if zr - zl < eps_z or top + 2 > CAP:
@@ -439,13 +447,12 @@ def _axis_set(
 
 
 def _euclid_set(
-    pe: Any, ps: Any, b0: Any, ne: int, ns: int, kappa: float, lim: float, za: float, zb: float,
-    eps_z: float, tol_z: float, zbuf: Any, zcount: Any, st: Any, sl: Any, sr: Any, mid: Any,
-    work: Any,
+    pw: Any, b0: Any, ne: int, ns: int, kappa: float, lim: float, za: float, zb: float,
+    eps_z: float, tol_z: float, zbuf: Any, zcount: Any, st: Any, sl: Any, sr: Any, work: Any,
 ) -> bool:  # fmt: skip
     """{z ∈ [za, zb] : d ≤ lim} into list 3 of ``zbuf``."""
     if zb <= za:
-        if _value(pe, ps, ne, ns, 2, za, kappa) <= lim:
+        if _value(pw, ne, ns, 2, za, kappa) <= lim:
             return _append(zbuf, zcount, 3, za, za)
         return True
     for r in range(4):
@@ -456,23 +463,22 @@ def _euclid_set(
     while top > 0:
         top -= 1
         zl, zr = sl[top], sr[top]
-        _middle(pe, ps, ne, ns, 0.5 * (zl + zr), mid)
-        lo, hi, _, num_lo, num_hi = _joint(st, 4 * top, ne, ns, mid, kappa)
+        lo, hi, _, num_lo, num_hi = _joint(st, 4 * top, ne, ns, pw, 0.5 * (zl + zr), kappa)
         if lo > lim:
             continue
         if hi <= lim:
             ok &= _append(zbuf, zcount, 3, zl, zr)
             continue
         if num_lo > 0 or num_hi < 0:
-            fl = _value(pe, ps, ne, ns, 2, zl, kappa) - lim
-            fr = _value(pe, ps, ne, ns, 2, zr, kappa) - lim
+            fl = _value(pw, ne, ns, 2, zl, kappa) - lim
+            fr = _value(pw, ne, ns, 2, zr, kappa) - lim
             if fl <= 0 and fr <= 0:
                 ok &= _append(zbuf, zcount, 3, zl, zr)
             elif fl <= 0:
-                z = _cross(pe, ps, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
+                z = _cross(pw, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
                 ok &= _append(zbuf, zcount, 3, zl, z)
             elif fr <= 0:
-                z = _cross(pe, ps, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
+                z = _cross(pw, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
                 ok &= _append(zbuf, zcount, 3, z, zr)
             continue
         if zr - zl < eps_z or top + 2 > CAP:
@@ -483,8 +489,8 @@ def _euclid_set(
 
 
 def _minimum(
-    pe: Any, ps: Any, b0: Any, ne: int, ns: int, kappa: float, eps_z: float, tol: float,
-    best: float, best_z: float, st: Any, sl: Any, sr: Any, mid: Any, sign: Any, tol_z: float,
+    pw: Any, b0: Any, ne: int, ns: int, kappa: float, eps_z: float, tol: float,
+    best: float, best_z: float, st: Any, sl: Any, sr: Any, tol_z: float,
 ) -> tuple[float, float]:  # fmt: skip
     """Certified minimum of d on the piece, or ``best`` when nothing here is lower.
 
@@ -493,7 +499,7 @@ def _minimum(
     """
     for g in range(9):
         z = g / 8.0
-        d = _value(pe, ps, ne, ns, 2, z, kappa)
+        d = _value(pw, ne, ns, 2, z, kappa)
         if d < best:
             best, best_z = d, z + 2.0  # z + 2 marks "on this piece" for the caller
     for r in range(4):
@@ -505,21 +511,21 @@ def _minimum(
         top -= 1
         zl, zr = sl[top], sr[top]
         zm = 0.5 * (zl + zr)
-        _middle(pe, ps, ne, ns, zm, mid)
-        lo, _, dm, num_lo, num_hi = _joint(st, 4 * top, ne, ns, mid, kappa)
+        lo, _, dm, num_lo, num_hi = _joint(st, 4 * top, ne, ns, pw, zm, kappa)
         if dm < best:
             best, best_z = dm, zm + 2.0
         if lo >= best - tol * (1.0 + best) or zr - zl < eps_z or top + 2 > CAP:
             continue
         if num_lo > 0 or num_hi < 0:  # monotone: the least value is at an end
             z = zl if num_lo > 0 else zr
-            d = _value(pe, ps, ne, ns, 2, z, kappa)
+            d = _value(pw, ne, ns, 2, z, kappa)
             if d < best:
                 best, best_z = d, z + 2.0
             continue
-        if _convexity(st, 4 * top, ne, ns, kappa, sign) > 0:
-            z = _valley(pe, ps, ne, ns, sign, kappa, zl, zr, tol_z)
-            d = _value(pe, ps, ne, ns, 2, z, kappa)
+        curvature, gx, gy = _convexity(st, 4 * top, ne, ns, kappa)
+        if curvature > 0:
+            z = _valley(pw, ne, ns, gx, gy, kappa, zl, zr, tol_z)
+            d = _value(pw, ne, ns, 2, z, kappa)
             if d < best:
                 best, best_z = d, z + 2.0
             continue
@@ -560,11 +566,10 @@ def _check(
     zcount = np.zeros(4, np.int64)
     tbuf = np.empty((4, room, 2))
     tcount = np.zeros(4, np.int64)
-    pe, ps, tmp = np.empty((2, W)), np.empty((2, W)), np.empty((1, W))
+    pw, tmp = np.empty((4, W)), np.empty((1, W))  # rows e_x, e_y, S_x, S_y (powers)
     raw = np.empty((3, W))
     b0, work = np.empty((4, W)), np.empty((2, W))
     st, sl, sr = np.empty((4 * CAP + 4, W)), np.empty(CAP + 1), np.empty(CAP + 1)
-    mid, sign = np.empty(4), np.zeros(2)
     for k in range(len(pair_t)):
         ti, pj = pair_t[k], pair_p[k]
         k0, k1 = toff[ti], toff[ti + 1]
@@ -598,30 +603,30 @@ def _check(
                         tmean[kt, ax, i],
                         tvar[kt, ax, i],
                     )
-                _shift(raw, 0, _degree(raw, 0), a - pb[kp], w, pe, ax)
+                _shift(raw, 0, _degree(raw, 0), a - pb[kp], w, pw, ax)
                 _shift(raw, 1, _degree(raw, 1), a - tk[kt], w, tmp, 0)
                 for i in range(W):
-                    pe[ax, i] -= tmp[0, i]
-                _shift(raw, 2, _degree(raw, 2), a - tk[kt], w, ps, ax)
-                ne, ns = max(ne, _degree(pe, ax)), max(ns, _degree(ps, ax))
+                    pw[ax, i] -= tmp[0, i]
+                _shift(raw, 2, _degree(raw, 2), a - tk[kt], w, pw, 2 + ax)
+                ne, ns = max(ne, _degree(pw, ax)), max(ns, _degree(pw, 2 + ax))
             if w <= 0.0:  # a single instant
                 for ax in range(3):
-                    if _value(pe, ps, ne, ns, ax, 0.0, kappa) <= lim:
+                    if _value(pw, ne, ns, ax, 0.0, kappa) <= lim:
                         _append(tbuf, tcount, ax if ax < 2 else 3, a, a)
                 if tcount[0] > 0 and tcount[1] > 0:
                     _append(tbuf, tcount, 2, a, a)
-                best_d[k], best_t[k] = _value(pe, ps, ne, ns, 2, 0.0, kappa), a
+                best_d[k], best_t[k] = _value(pw, ne, ns, 2, 0.0, kappa), a
                 break
             for ax in range(2):
-                _to_bernstein(pe, ax, ne, m, b0, ax)
-                _to_bernstein(ps, ax, ns, m, b0, 2 + ax)
+                _to_bernstein(pw, ax, ne, m, b0, ax)
+                _to_bernstein(pw, 2 + ax, ns, m, b0, 2 + ax)
             eps_z, tol_z = eps_t / w, max(1e-13 / w, 4e-16)
             for kind in range(4):
                 zcount[kind] = 0
             ok = True
             for ax in range(2):
                 ok &= _axis_set(
-                    pe, ps, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, zbuf, zcount, st, sl, sr
+                    pw, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, zbuf, zcount, st, sl, sr
                 )
             ix = iy = 0
             while ix < zcount[0] and iy < zcount[1]:
@@ -630,8 +635,8 @@ def _check(
                 if za <= zb:
                     ok &= _append(zbuf, zcount, 2, za, zb)
                     ok &= _euclid_set(
-                        pe, ps, b0, ne, ns, kappa, lim, za, zb, eps_z, tol_z, zbuf, zcount,
-                        st, sl, sr, mid, work,
+                        pw, b0, ne, ns, kappa, lim, za, zb, eps_z, tol_z, zbuf, zcount,
+                        st, sl, sr, work,
                     )  # fmt: skip
                 if zbuf[0, ix, 1] < zbuf[1, iy, 1]:
                     ix += 1
@@ -640,8 +645,7 @@ def _check(
             if not ok:
                 return STATUS_OVERFLOW, out
             d, z = _minimum(
-                pe, ps, b0, ne, ns, kappa, eps_z, tol, best_d[k], -1.0, st, sl, sr, mid, sign,
-                tol_z,
+                pw, b0, ne, ns, kappa, eps_z, tol, best_d[k], -1.0, st, sl, sr, tol_z,
             )  # fmt: skip
             if z >= 2.0:
                 best_d[k], best_t[k] = d, _at(a, b, z - 2.0)
@@ -668,29 +672,17 @@ def _check(
 
 
 if njit is not None:
-    _leaf = njit(cache=True, error_model="numpy")
+    # Every array handed to a compiled call is reference-counted with atomic
+    # instructions; helpers called per node are inlined so numba can drop those
+    # counts (they were 30 % of the time). Per-piece work stays in functions.
     _fn = njit(cache=True, error_model="numpy")
-    _degree = _leaf(_degree)
-    _shift = _leaf(_shift)
-    _to_bernstein = _leaf(_to_bernstein)
-    _split = _leaf(_split)
-    _restrict = _leaf(_restrict)
-    _horner = _leaf(_horner)
-    _axis = _leaf(_axis)
-    _joint = _leaf(_joint)
-    _middle = _leaf(_middle)
-    _value = _leaf(_value)
-    _cross = _fn(_cross)
-    _append = _leaf(_append)
-    _ranges = _leaf(_ranges)
-    _convexity = _fn(_convexity)
-    _slope = _leaf(_slope)
-    _valley = _fn(_valley)
-    _push = _leaf(_push)
-    _axis_set = _fn(_axis_set)
-    _euclid_set = _fn(_euclid_set)
-    _minimum = _fn(_minimum)
-    _at = _leaf(_at)
+    _inline = njit(cache=True, error_model="numpy", inline="always")
+    for _name in ("_axis", "_joint", "_middle", "_value", "_append", "_ranges", "_convexity",
+                  "_slope", "_push"):  # fmt: skip
+        globals()[_name] = _inline(globals()[_name])
+    for _name in ("_degree", "_shift", "_to_bernstein", "_split", "_restrict", "_at",
+                  "_cross", "_valley", "_axis_set", "_euclid_set", "_minimum"):  # fmt: skip
+        globals()[_name] = _fn(globals()[_name])
     check: Any = njit(cache=True, error_model="numpy", nogil=True)(_check)
 else:  # pragma: no cover - the same code, interpreted (slow but exact)
     check = _check
