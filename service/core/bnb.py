@@ -678,10 +678,11 @@ if njit is not None:
     _fn = njit(cache=True, error_model="numpy")
     _inline = njit(cache=True, error_model="numpy", inline="always")
     for _name in ("_axis", "_joint", "_middle", "_value", "_append", "_ranges", "_convexity",
-                  "_slope", "_push"):  # fmt: skip
+                  "_slope", "_push", "_degree", "_shift", "_to_bernstein", "_cross",
+                  "_valley"):  # fmt: skip
         globals()[_name] = _inline(globals()[_name])
-    for _name in ("_degree", "_shift", "_to_bernstein", "_split", "_restrict", "_at",
-                  "_cross", "_valley", "_axis_set", "_euclid_set", "_minimum"):  # fmt: skip
+    for _name in ("_split", "_restrict", "_at", "_axis_set", "_euclid_set",
+                  "_minimum"):  # fmt: skip
         globals()[_name] = _fn(globals()[_name])
     check: Any = njit(cache=True, error_model="numpy", nogil=True)(_check)
 else:  # pragma: no cover - the same code, interpreted (slow but exact)

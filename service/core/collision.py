@@ -17,12 +17,13 @@ at most ``EPS_T``, on the safe side, and no interval can be missed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import bnb
-from .intervals import Intervals, merge
+from .intervals import Interval, merge
 from .trajectory import Path
 from .tube import TubeModel
 
@@ -34,17 +35,26 @@ MIN_TOL = 1e-7
 """Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
 
 
+NONE: tuple[()] = ()
+"""The interval list of a set that is empty (shared and immutable: most sets are)."""
+
+
 @dataclass(slots=True)
 class PairResult:
-    """Everything SPEC §3 asks for, for one path against one tube (absolute times)."""
+    """Everything SPEC §3 asks for, for one path against one tube (absolute times).
+
+    Interval lists are sorted, disjoint and closed; an empty one is ``NONE``,
+    so a check of many far-apart pairs does not allocate four lists per pair
+    (the garbage collector then cost more than the search).
+    """
 
     span: tuple[float, float] | None
     min_distance: float = float("inf")
     min_distance_time: float = float("nan")
-    axis_x: Intervals = field(default_factory=list)
-    axis_y: Intervals = field(default_factory=list)
-    box: Intervals = field(default_factory=list)
-    intervals: Intervals = field(default_factory=list)
+    axis_x: Sequence[Interval] = NONE
+    axis_y: Sequence[Interval] = NONE
+    box: Sequence[Interval] = NONE
+    intervals: Sequence[Interval] = NONE
 
     @property
     def collision(self) -> bool:
@@ -61,13 +71,16 @@ def checked_span(
     return (lo, hi) if hi >= lo else None
 
 
-def _stack(blocks: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenated rows and their (n + 1,) offsets (plain Python: these lists are short)."""
-    offsets = [0]
+def _cat(blocks: list[np.ndarray]) -> np.ndarray:
+    return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+
+
+def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
+    """(n + 1,) row offsets of ``_cat(blocks)`` (plain Python: these lists are short)."""
+    out = [0]
     for b in blocks:
-        offsets.append(offsets[-1] + len(b))
-    rows = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-    return rows, np.array(offsets, dtype=np.int64)
+        out.append(out[-1] + len(b))
+    return np.array(out, dtype=np.int64)
 
 
 def check_pairs(
@@ -85,12 +98,14 @@ def check_pairs(
         raise ValueError(f"expected kappa ≥ 0, got {kappa!r}")
     if not pairs:
         return []
-    tk, toff = _stack([t.knots for t in tubes])
-    tmean, _ = _stack([t.ascending[0] for t in tubes])
-    tvar, _ = _stack([t.ascending[1] for t in tubes])
+    knots = [t.knots for t in tubes]
+    tk, toff = _cat(knots), _offsets(knots)
+    tmean, tvar = _cat([t.ascending[0] for t in tubes]), _cat([t.ascending[1] for t in tubes])
     asof = np.array([t.as_of for t in tubes])
-    pb, poff = _stack([p.breakpoints for p in paths])
-    pcoef, qoff = _stack([p.ascending for p in paths])
+    bps = [p.breakpoints for p in paths]
+    pb, poff = _cat(bps), _offsets(bps)
+    qoff = poff - np.arange(len(paths) + 1)  # a path has one piece fewer than breakpoints
+    pcoef = _cat([p.ascending for p in paths])
     idx = np.array(pairs, dtype=np.int64).reshape(-1, 2)
     h_lo, h_hi = horizon if horizon is not None else (-np.inf, np.inf)
     lim = delta * (1.0 + TOUCH)
@@ -114,7 +129,12 @@ def check_pairs(
     ]
     kinds = ("axis_x", "axis_y", "box", "intervals")
     for (k, kind), (a, b) in zip(rows[:count].tolist(), ends[:count].tolist(), strict=True):
-        getattr(results[k], kinds[kind]).append((a, b))
+        r, name = results[k], kinds[kind]
+        found = getattr(r, name)
+        if found:
+            found.append((a, b))
+        else:
+            setattr(r, name, [(a, b)])
     for r, d in zip(results, least, strict=True):
         if d <= lim and not r.intervals:
             # the minimum search touched Δ where the set search found nothing: report it

@@ -203,7 +203,7 @@ def test_graze_just_outside_is_not(direction) -> None:
     tube, _ = paper_tube()
     path, _ = graze_path(tube, 1.9, 2.0, -1e-6, direction)
     (res,) = check_pairs([tube], [path], [(0, 0)], 2.0)
-    assert not res.collision and res.intervals == []
+    assert not res.collision and not res.intervals
     assert 2.0 + 0.9e-6 <= res.min_distance <= 2.0 + 1.1e-6
 
 
@@ -267,7 +267,7 @@ def test_horizon_and_past_trajectories() -> None:
     assert res.span == (2.0, 2.5) and res.intervals == [(2.0, 2.5)]
     past = from_waypoints([0.0, 0.5], [[0, 0], [1, 1]])
     (res,) = check_pairs([tube], [past], [(0, 0)], 1.0)
-    assert res.span is None and res.intervals == []
+    assert res.span is None and not res.intervals
 
 
 @pytest.mark.parametrize(
