@@ -7,7 +7,9 @@ without intention. For each horizon it reports per-axis coverage of the 2σ band
 (nominal 95.45 %), joint coverage of the box (nominal 91.1 % for independent
 axes), the mean negative log predictive density of the truth per axis, and the
 mean band width 2κσ, for: the GP with the paper's hyperparameters, the GP with
-hyperparameters fitted to each window, and a constant-velocity Kalman filter
+hyperparameters fitted to each window, the GP with one class-level set fitted
+to the *other* half of the tracks (what `tubecast fit` + `serve --hyper` give,
+evaluated out of sample), and a constant-velocity Kalman filter
 with its process noise fitted to each window (the classical peer: the
 cubic-spline kernel is the integrated Wiener process).
 
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from tubecast.service.core.fit import fit_axis
+from tubecast.service.core.fit import fit_axis, fit_axis_windows
 from tubecast.service.core.hyper import AxisHyper, Hyper
 from tubecast.service.core.tube import build_tube
 
@@ -143,10 +145,25 @@ def fit_q(t, p, v, rp, rv) -> float:
     return math.exp(res.x)
 
 
-def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
-    methods = ["GP paper", "GP fitted", "KF (fitted q)"] if fit else ["GP paper", "KF (fitted q)"]
-    stats = {(m, h): [] for m in methods for h in HORIZONS}
+def class_fit(tracks) -> Hyper:
+    """One θ set per axis for the whole class, as ``tubecast fit`` computes it."""
+    wins: dict[int, list] = {0: [], 1: []}
     for t, pos, vel, rp, rv in tracks:
+        for i in range(0, len(t) - N + 1, N):
+            w = slice(i, i + N)
+            s = t[w] - t[w][0]
+            for a in (0, 1):
+                wins[a].append((s, pos[w, a], vel[w, a], np.full(N, rp), np.full(N, rv)))
+    return Hyper(*(fit_axis_windows(wins[a], start=AxisHyper(3, 3, 5)) for a in (0, 1)))
+
+
+def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
+    methods = ["GP paper", "GP fitted", "GP class", "KF (fitted q)"]
+    methods = methods if fit else ["GP paper", "KF (fitted q)"]
+    stats = {(m, h): [] for m in methods for h in HORIZONS}
+    # two-fold: each track is predicted with the class θ fitted to the other half
+    folds = [class_fit(tracks[1::2]), class_fit(tracks[0::2])] if fit else []
+    for k, (t, pos, vel, rp, rv) in enumerate(tracks):
         for i in range(0, len(t) - N, step):
             w = slice(i, i + N)
             tw = t[w]
@@ -171,6 +188,7 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
                         for a in (0, 1)
                     )
                 )
+                hypers["GP class"] = folds[k % 2]
             for name, hy in hypers.items():
                 tube = build_tube(tw, pos[w], vel[w], pv, vv, hyper=hy)
                 for h, (dh, truth) in targets.items():

@@ -120,24 +120,8 @@ def _axis(
 ) -> tuple[float, float, float, float, float, bool]:
     """Bounds of d_axis on a node (e in row ``re``, S in ``rs``), its value at ½, slope
     bounds of |e| − κσ, and whether e is sign-definite."""
-    elo = ehi = b[re, 0]
-    e1lo = e1hi = 0.0
-    for i in range(1, ne + 1):
-        elo, ehi = min(elo, b[re, i]), max(ehi, b[re, i])
-        d = ne * (b[re, i] - b[re, i - 1])
-        if i == 1:
-            e1lo = e1hi = d
-        else:
-            e1lo, e1hi = min(e1lo, d), max(e1hi, d)
-    slo = shi = b[rs, 0]
-    s1lo = s1hi = 0.0
-    for i in range(1, ns + 1):
-        slo, shi = min(slo, b[rs, i]), max(shi, b[rs, i])
-        d = ns * (b[rs, i] - b[rs, i - 1])
-        if i == 1:
-            s1lo = s1hi = d
-        else:
-            s1lo, s1hi = min(s1lo, d), max(s1hi, d)
+    elo, ehi, e1lo, e1hi = _range1(b, re, ne)
+    slo, shi, s1lo, s1hi = _range1(b, rs, ns)
     sig_lo, sig_hi = math.sqrt(max(slo, 0.0)), math.sqrt(max(shi, 0.0))
     pos, neg = elo > 0, ehi < 0
     abs_lo = min(abs(elo), abs(ehi)) if (pos or neg) else 0.0
@@ -226,7 +210,20 @@ def _cross(
     pw: Any, ne: int, ns: int, mode: int, kappa: float, lim: float,
     a: float, b: float, fa: float, fb: float, tol: float,
 ) -> float:  # fmt: skip
-    """Illinois on the one crossing of ``lim`` in [a, b]; returns the bracket end outside."""
+    """The one crossing of ``lim`` in [a, b]; returns the bracket end outside the set."""
+    a, b, fa = _illinois(pw, ne, ns, mode, 0.0, 0.0, kappa, lim, a, b, fa, fb, tol)
+    return b if fa <= 0 else a
+
+
+def _illinois(
+    pw: Any, ne: int, ns: int, mode: int, gx: float, gy: float, kappa: float, lim: float,
+    a: float, b: float, fa: float, fb: float, tol: float,
+) -> tuple[float, float, float]:  # fmt: skip
+    """Illinois (regula falsi that halves a stale end) on f(a) ≤ 0 < f(b) or the reverse.
+
+    f is d_x, d_y or d minus ``lim`` (``mode`` 0, 1, 2) or the slope of d²/2
+    (``mode`` 3, axes signed ``gx``, ``gy``). Returns the final bracket and f(a).
+    """
     side = 0
     for _ in range(200):
         if b - a <= tol:
@@ -234,7 +231,10 @@ def _cross(
         c = (a * fb - b * fa) / (fb - fa)
         if not (a < c < b):
             c = 0.5 * (a + b)
-        fc = _value(pw, ne, ns, mode, c, kappa) - lim
+        if mode == 3:
+            fc = _slope(pw, ne, ns, gx, gy, c, kappa)
+        else:
+            fc = _value(pw, ne, ns, mode, c, kappa) - lim
         if (fc <= 0) == (fa <= 0):
             a, fa = c, fc
             if side == -1:
@@ -245,18 +245,24 @@ def _cross(
             if side == 1:
                 fa *= 0.5
             side = 1
-    return b if fa <= 0 else a
+    return a, b, fa
+
+
+def _range1(b: Any, r: int, n: int) -> tuple[float, float, float, float]:
+    """Bernstein ranges of row ``r`` (degree n) and of its derivative."""
+    lo = hi = b[r, 0]
+    d1lo = d1hi = 0.0
+    for i in range(1, n + 1):
+        lo, hi = min(lo, b[r, i]), max(hi, b[r, i])
+        d = n * (b[r, i] - b[r, i - 1])
+        d1lo, d1hi = (d, d) if i == 1 else (min(d1lo, d), max(d1hi, d))
+    return lo, hi, d1lo, d1hi
 
 
 def _ranges(b: Any, r: int, n: int) -> tuple[float, float, float, float, float, float]:
     """Bernstein ranges of row ``r`` and of its first and second derivatives."""
-    lo = hi = b[r, 0]
-    for i in range(1, n + 1):
-        lo, hi = min(lo, b[r, i]), max(hi, b[r, i])
-    d1lo = d1hi = d2lo = d2hi = 0.0
-    for i in range(1, n + 1):
-        d = n * (b[r, i] - b[r, i - 1])
-        d1lo, d1hi = (d, d) if i == 1 else (min(d1lo, d), max(d1hi, d))
+    lo, hi, d1lo, d1hi = _range1(b, r, n)
+    d2lo = d2hi = 0.0
     for i in range(2, n + 1):
         d = n * (n - 1) * (b[r, i] - 2 * b[r, i - 1] + b[r, i - 2])
         d2lo, d2hi = (d, d) if i == 2 else (min(d2lo, d), max(d2hi, d))
@@ -345,24 +351,7 @@ def _valley(
     fb = _slope(pw, ne, ns, gx, gy, b, kappa)
     if fb <= 0:
         return b
-    side = 0
-    for _ in range(200):
-        if b - a <= tol:
-            break
-        c = (a * fb - b * fa) / (fb - fa)
-        if not (a < c < b):
-            c = 0.5 * (a + b)
-        fc = _slope(pw, ne, ns, gx, gy, c, kappa)
-        if fc < 0:
-            a, fa = c, fc
-            if side == -1:
-                fb *= 0.5
-            side = -1
-        else:
-            b, fb = c, fc
-            if side == 1:
-                fa *= 0.5
-            side = 1
+    a, b, _ = _illinois(pw, ne, ns, 3, gx, gy, kappa, 0.0, a, b, fa, fb, tol)
     return 0.5 * (a + b)
 
 
@@ -677,9 +666,9 @@ if njit is not None:
     # counts (they were 30 % of the time). Per-piece work stays in functions.
     _fn = njit(cache=True, error_model="numpy")
     _inline = njit(cache=True, error_model="numpy", inline="always")
-    for _name in ("_axis", "_joint", "_middle", "_value", "_append", "_ranges", "_convexity",
-                  "_slope", "_push", "_degree", "_shift", "_to_bernstein", "_cross",
-                  "_valley"):  # fmt: skip
+    for _name in ("_range1", "_axis", "_joint", "_middle", "_value", "_append", "_ranges",
+                  "_convexity", "_slope", "_push", "_degree", "_shift", "_to_bernstein",
+                  "_cross", "_valley", "_illinois"):  # fmt: skip
         globals()[_name] = _inline(globals()[_name])
     for _name in ("_split", "_restrict", "_at", "_axis_set", "_euclid_set",
                   "_minimum"):  # fmt: skip

@@ -29,16 +29,22 @@ def codes(replies: list[zenoh.Reply]) -> list[str]:
     return [codec.decode(Error, r.err.payload.to_bytes()).code if r.err else "ok" for r in replies]
 
 
-def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
-    a, b = session_pair
+def slowed(seconds: float) -> Predictor:
+    """A predictor whose checks take at least ``seconds``."""
     predictor = Predictor()
     real = predictor.check_wire
 
     def slow(req):
-        time.sleep(0.3)
+        time.sleep(seconds)
         return real(req)
 
     predictor.check_wire = slow  # type: ignore[method-assign]
+    return predictor
+
+
+def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
+    a, b = session_pair
+    predictor = slowed(0.3)
     with Server(predictor, a, ServerConfig(workers=1, queue_size=1)):
         wait_for(lambda: bool(ask(b)), what="the check queryable")
         results: list[list[str]] = []
@@ -89,14 +95,7 @@ def test_a_slow_service_is_a_timeout_not_an_internal_error(session_pair) -> None
     from tubecast.schemas import Timeout
 
     a, b = session_pair
-    predictor = Predictor()
-    real = predictor.check_wire
-
-    def slow(req):
-        time.sleep(1.0)
-        return real(req)
-
-    predictor.check_wire = slow  # type: ignore[method-assign]
+    predictor = slowed(1.0)
     request = codec.decode(CheckRequest, REQ)
     with Server(predictor, a), Client(session=b, timeout=0.3, retries=1) as client:
         wait_for(lambda: bool(client.replicas), what="the replica's token")
