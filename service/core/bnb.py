@@ -32,6 +32,9 @@ W = 8
 CAP = 160
 """Depth-first stack size; deeper nodes are settled on the safe side."""
 
+SEEDS = 8
+"""Grid intervals per piece that seed the minimum search (so pruning starts early)."""
+
 STATUS_OK = 0
 STATUS_OVERFLOW = 1
 """A pair produced more intervals than the buffers hold (the caller retries bigger)."""
@@ -486,15 +489,18 @@ def _minimum(
     A node on which d is certified monotone, or d² convex, is settled exactly
     (an end, or the root of the slope by ``_valley``) instead of split.
     """
-    for g in range(9):
-        z = g / 8.0
-        d = _value(pw, ne, ns, 2, z, kappa)
-        if d < best:
-            best, best_z = d, z + 2.0  # z + 2 marks "on this piece" for the caller
     for r in range(4):
         for i in range(W):
             st[r, i] = b0[r, i]
     sl[0], sr[0] = 0.0, 1.0
+    lo, _, _, _, _ = _joint(st, 0, ne, ns, pw, 0.5, kappa)
+    if lo >= best - tol * (1.0 + best):
+        return best, best_z  # an earlier piece is already as close: nothing to seed here
+    for g in range(SEEDS + 1):
+        z = g / SEEDS
+        d = _value(pw, ne, ns, 2, z, kappa)
+        if d < best:
+            best, best_z = d, z + 2.0  # z + 2 marks "on this piece" for the caller
     top = 1
     while top > 0:
         top -= 1
