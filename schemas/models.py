@@ -22,7 +22,7 @@ from pydantic import (
     model_validator,
 )
 
-from .keys import OBSTACLE_ID_PATTERN, is_obstacle_id
+from .keys import OBSTACLE_ID_PATTERN
 
 MAX_TRAJECTORIES: Final = 64
 """Candidate trajectories in one ``CheckRequest``."""
@@ -46,7 +46,8 @@ Interval = tuple[float, float]
 
 
 def _check_id(value: str) -> str:
-    if not is_obstacle_id(value):
+    # the pattern itself is checked by pydantic-core (StringConstraints) before this runs
+    if ".." in value:
         raise ValueError(f"expected an obstacle id matching {OBSTACLE_ID_PATTERN} without '..'")
     return value
 
