@@ -103,12 +103,19 @@ def agent(
 ) -> None:
     """Check ``candidates`` trajectories against all M obstacles, as fast as ``rate`` allows."""
     from tubecast.client import Client
-    from tubecast.schemas import CheckRequest, TubecastError, WaypointsTrajectory
+    from tubecast.schemas import (
+        CheckRequest,
+        NoReplica,
+        Timeout,
+        TubecastError,
+        WaypointsTrajectory,
+    )
 
     rng = np.random.default_rng(index)
     names = _names(m)
     latencies: list[float] = []
     errors: Counter[str] = Counter()
+    examples: dict[str, str] = {}
     with Client(connect=connect, namespace=namespace, timeout=5.0) as client:
         deadline = time.monotonic() + 10.0
         while not client.replicas and time.monotonic() < deadline:
@@ -134,17 +141,17 @@ def agent(
                 client.check(req)
                 latencies.append(time.perf_counter() - start)
             except TubecastError as e:
-                errors[
-                    e.code
-                    if not type(e).__name__.startswith(("Timeout", "NoReplica"))
-                    else type(e).__name__
-                ] += 1
+                code = e.code if not isinstance(e, (Timeout, NoReplica)) else type(e).__name__
+                errors[code] += 1
+                examples.setdefault(code, f"{e.message} (after {time.time() - now:.2f} s)")
             n += 1
             with done.get_lock():
                 done.value += 1
             if period:
                 time.sleep(max(0.0, period - (time.perf_counter() - start)))
-    results.put({"agent": index, "latencies": latencies, "errors": dict(errors)})
+    results.put(
+        {"agent": index, "latencies": latencies, "errors": dict(errors), "examples": examples}
+    )
 
 
 def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess.Popen[str]:
@@ -300,8 +307,11 @@ def _report(
 ) -> dict[str, Any]:
     lat = np.array([x for r in collected for x in r["latencies"]], dtype=float)
     errors: Counter[str] = Counter()
+    examples: dict[str, str] = {}
     for r in collected:
         errors.update(r["errors"])
+        for code, text in r.get("examples", {}).items():
+            examples.setdefault(code, text)
     ok = int(lat.size)
     pct = (lambda q: float(np.percentile(lat, q) * 1e3)) if ok else (lambda q: float("nan"))
     accepted = sum(s.counters.get("observations.accepted", 0) for s in after) - sum(
@@ -323,6 +333,7 @@ def _report(
             "max": float(lat.max() * 1e3) if ok else float("nan"),
         },
         "errors": dict(errors),
+        "error_examples": examples,
         "observations_sent_per_s": observations / elapsed if elapsed > 0 else 0.0,
         "observations_accepted_per_s": accepted / elapsed if elapsed > 0 else 0.0,
         "replicas": [s.replica for s in after],
@@ -348,6 +359,8 @@ def _print(r: dict[str, Any]) -> None:
         f"{r['observations_accepted_per_s']:.0f}/s"
     )
     print(f"  errors        {r['errors'] or 'none'}")
+    for code, text in r["error_examples"].items():
+        print(f"    {code}: {text}")
 
 
 def _plot(collected: list[dict[str, Any]], path: str) -> None:

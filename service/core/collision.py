@@ -106,7 +106,9 @@ def check_pairs(
     pb, poff = _cat(bps), _offsets(bps)
     qoff = poff - np.arange(len(paths) + 1)  # a path has one piece fewer than breakpoints
     pcoef = _cat([p.ascending for p in paths])
-    idx = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    # one contiguous array per column: a strided view would be another compiled signature
+    # (with one pair numpy calls the view contiguous, so warm-up would not have built it)
+    idx = np.array(pairs, dtype=np.int64).reshape(-1, 2).T.copy()
     h_lo, h_hi = horizon if horizon is not None else (-np.inf, np.inf)
     lim = delta * (1.0 + TOUCH)
     n = len(pairs)
@@ -115,7 +117,7 @@ def check_pairs(
     while True:
         rows, ends = np.empty((cap, 2), np.int64), np.empty((cap, 2))
         status, count = bnb.check(
-            tk, toff, tmean, tvar, asof, pb, poff, qoff, pcoef, idx[:, 0], idx[:, 1],
+            tk, toff, tmean, tvar, asof, pb, poff, qoff, pcoef, idx[0], idx[1],
             float(h_lo), float(h_hi), float(kappa), lim, EPS_T, MIN_TOL, room,
             span, best, where, rows, ends,
         )  # fmt: skip

@@ -335,3 +335,19 @@ def test_compiled_search_equals_the_interpreted_one() -> None:
         for kind in range(4):
             assert np.allclose(np.ravel(f[kind]), np.ravel(s[kind]), atol=1e-12), kind
         assert f[4] == pytest.approx(s[4], abs=1e-12)
+
+
+def test_warm_up_compiles_what_real_checks_run() -> None:
+    """One compiled signature serves every check: none compiles on a live query."""
+    from tubecast.service.core import bnb
+    from tubecast.service.core.collision import warm_up
+
+    if not hasattr(bnb.check, "signatures"):
+        pytest.skip("numba is not installed")
+    warm_up()
+    rng = np.random.default_rng(2)
+    tubes = [build_tube(*window(rng, bool(k % 2))[:5]) for k in range(3)]
+    t_b = max(t.as_of for t in tubes)
+    paths = [from_waypoints([t_b, t_b + 2.0], rng.normal(0, 5, (2, 2))) for _ in range(2)]
+    check_pairs(tubes, paths, [(i, j) for j in range(2) for i in range(3)], 1.0, horizon=(0, 9))
+    assert len(bnb.check.signatures) == 1, bnb.check.signatures
