@@ -13,7 +13,9 @@ at grazes.
   as inside: endpoints err by at most ``eps_t`` on the safe side and no set is
   ever missed. The Euclidean search runs only inside the box set.
 * Minimum distance: depth-first branch and bound on the same bounds to
-  ``tol`` (absolute plus relative), seeded from a grid.
+  ``tol`` (absolute plus relative), seeded from a grid. A node on which d is
+  certified monotone, or d² convex (interval bounds on d''), is settled
+  exactly: at an end, or at the root of the slope.
 
 Without numba the same code runs interpreted: exact, only slower.
 """
