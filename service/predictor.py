@@ -187,16 +187,24 @@ class Predictor:
         """Per-obstacle kernel hyperparameters (None restores the service's)."""
         self.store.set_hyper(obstacle, hyper)
 
+    def set_hyper_mode(self, obstacle: str, mode: Literal["fixed", "fitted"] | None) -> None:
+        """``fitted``: refit this obstacle's θ as its data grows (``refit``); ``fixed``: keep its
+        θ even in a ``fitted`` service; None: follow the service's ``hyper_mode``."""
+        if mode not in ("fixed", "fitted", None):
+            raise ValueError(f"expected mode 'fixed', 'fitted' or None, got {mode!r}")
+        self.store.set_mode(obstacle, mode)
+
     def refit(self, limit: int | None = None) -> int:
-        """In ``fitted`` mode, fit the obstacles that have ``refit_every`` new observations.
+        """Fit the obstacles in ``fitted`` mode that have ``refit_every`` new observations.
 
         The service calls this from a background thread, so checks never wait
-        for a fit. Returns how many obstacles were fitted (0 in ``fixed`` mode).
+        for a fit. Returns how many obstacles were fitted.
         """
-        if self.config.hyper_mode != "fitted":
+        if self.config.hyper_mode != "fitted" and not self.store.modes_set:
             return 0
         min_window = min(3, self.config.store.window)
-        due = self.store.due_for_fit(self.config.refit_every, min_window)[:limit]
+        due = self.store.due_for_fit(self.config.refit_every, min_window, self.config.hyper_mode)
+        due = due[:limit]
         done = 0
         for name in due:
             try:

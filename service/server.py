@@ -145,8 +145,8 @@ class Server:
             )
         self._token = self.session.liveliness().declare_token(k.replica(self.zid))
         threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
-        if self.predictor.config.hyper_mode == "fitted":
-            threading.Thread(target=self._fit_loop, name="tubecast-fit", daemon=True).start()
+        # cheap when nothing is in fitted mode (see Predictor.refit)
+        threading.Thread(target=self._fit_loop, name="tubecast-fit", daemon=True).start()
         log.info("serving namespace %r as replica %s", self.config.namespace, self.zid)
 
     def stop(self, timeout: float = 5.0) -> None:

@@ -49,6 +49,8 @@ class Track:
     """Observations accepted so far (the window keeps only the last ``window``)."""
     fitted: int = 0
     """``added`` when the hyperparameters were last fitted to the window."""
+    mode: str | None = None
+    """``fixed`` or ``fitted`` for this obstacle; None: the service's mode."""
 
 
 @dataclass
@@ -99,6 +101,8 @@ class ObstacleStore:
         self._lock = threading.Lock()
         self._tracks: OrderedDict[str, Track] = OrderedDict()
         self.evictions = 0
+        self.modes_set = False
+        """Whether any obstacle ever got its own mode (else a fixed service never fits)."""
 
     # --- writes ---------------------------------------------------------------
 
@@ -177,13 +181,21 @@ class ObstacleStore:
             track.version += 1
             track.tube = None
 
-    def due_for_fit(self, every: int, min_window: int) -> list[str]:
-        """Obstacles with ``every`` new observations since their last fit and enough data."""
+    def set_mode(self, obstacle: str, mode: str | None) -> None:
+        """This obstacle's hyperparameter mode (``fixed``, ``fitted``; None: the service's)."""
+        with self._lock:
+            self._track(obstacle).mode = mode
+            self.modes_set = True
+
+    def due_for_fit(self, every: int, min_window: int, default: str = "fixed") -> list[str]:
+        """Obstacles in ``fitted`` mode with ``every`` new observations since their last fit."""
         with self._lock:
             return [
                 name
                 for name, track in self._tracks.items()
-                if track.added - track.fitted >= every and len(track.window) >= min_window
+                if (track.mode or default) == "fitted"
+                and track.added - track.fitted >= every
+                and len(track.window) >= min_window
             ]
 
     def evict_expired(self) -> int:

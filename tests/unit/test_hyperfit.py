@@ -108,3 +108,22 @@ def test_fitted_mode_refits_after_enough_new_observations() -> None:
     fixed = Predictor()
     observe(fixed, "car", np.linspace(0, 0.9, 10))
     assert fixed.refit() == 0 and fixed.store.snapshot("car").hyper is None  # type: ignore[union-attr]
+
+
+def test_the_mode_is_selectable_per_obstacle() -> None:
+    fixed_service = Predictor()
+    for name in ("car", "bus"):
+        observe(fixed_service, name, np.linspace(0, 0.9, 10))
+    fixed_service.set_hyper_mode("car", "fitted")
+    assert fixed_service.refit() == 1
+    assert fixed_service.store.snapshot("car").hyper is not None  # type: ignore[union-attr]
+    assert fixed_service.store.snapshot("bus").hyper is None  # type: ignore[union-attr]
+
+    fitted_service = Predictor(PredictorConfig(hyper_mode="fitted"))
+    for name in ("car", "bus"):
+        observe(fitted_service, name, np.linspace(0, 0.9, 10))
+    fitted_service.set_hyper_mode("bus", "fixed")
+    assert fitted_service.refit() == 1
+    assert fitted_service.store.snapshot("bus").hyper is None  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="expected mode"):
+        fitted_service.set_hyper_mode("bus", "sometimes")  # type: ignore[arg-type]
