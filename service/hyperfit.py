@@ -80,7 +80,8 @@ def fit_recording(
         progress(f"{len(tracks)} tracks, {len(cut)} windows of {window} observations")
     axes = []
     for k, name in enumerate("xy"):
-        axis = fit_axis_windows([w[k] for w in cut], bounds=bounds)
+        tick = _every_fifth(progress, name) if progress is not None else None
+        axis = fit_axis_windows([w[k] for w in cut], bounds=bounds, progress=tick)
         if progress:
             progress(
                 f"axis {name}: θ_f = {axis.theta_f:.4g}, θ_v = {axis.theta_v:.4g}, "
@@ -97,6 +98,14 @@ def fit_recording(
         },
     }
     return hyper, summary
+
+
+def _every_fifth(progress: Callable[[str], None], axis: str) -> Callable[[int, float], None]:
+    def tick(iteration: int, log_likelihood: float) -> None:
+        if iteration % 5 == 0:
+            progress(f"axis {axis}: iteration {iteration}, log likelihood {log_likelihood:.6g}")
+
+    return tick
 
 
 def save_hyper(hyper: Hyper, path: str | Path, summary: dict[str, Any] | None = None) -> None:

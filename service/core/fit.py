@@ -8,7 +8,7 @@ last term undoing the scaling of observations into state units.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,10 +107,12 @@ def fit_axis_windows(
     *,
     start: AxisHyper | None = None,
     bounds: Bounds | None = None,
+    progress: Callable[[int, float], None] | None = None,
 ) -> AxisHyper:
     """One set for many windows (a class of obstacles): the summed log likelihood is maximised.
 
-    L-BFGS-B in log space, inside ``bounds``, from ``start``.
+    L-BFGS-B in log space, inside ``bounds``, from ``start``; ``progress(iteration,
+    log_likelihood)`` is called after every iteration.
     """
     from scipy.optimize import minimize
 
@@ -129,6 +131,15 @@ def fit_axis_windows(
         ll = sum(log_likelihood(*w, hyper) for w in windows)
         return 1e300 if not math.isfinite(ll) else -ll
 
-    res = minimize(cost, x0, method="L-BFGS-B", bounds=box, options={"maxiter": 200})
+    step = [0]
+
+    def report(x: np.ndarray) -> None:
+        step[0] += 1
+        if progress is not None:
+            progress(step[0], -cost(x))
+
+    res = minimize(
+        cost, x0, method="L-BFGS-B", bounds=box, options={"maxiter": 200}, callback=report
+    )
     tf, tv, tau = np.exp(res.x)
     return AxisHyper(float(tf), float(tv), float(tau))

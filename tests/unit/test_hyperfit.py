@@ -52,6 +52,7 @@ def test_tubecast_fit_recovers_the_class_and_serve_can_load_it(tmp_path: Path) -
     )
     assert done.returncode == 0, done.stderr
     assert "60 tracks, 60 windows" in done.stderr
+    assert "axis x: iteration 5, log likelihood" in done.stderr, "long fits show progress"
     printed = json.loads(done.stdout)
     hyper = load_hyper(out)
     assert printed["x"] == vars(hyper.x) and printed["fit"]["windows"] == 60
