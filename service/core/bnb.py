@@ -384,22 +384,32 @@ def _append(buf: Any, count: Any, k: int, a: float, b: float) -> bool:
 
 
 def _push(st: Any, sl: Any, sr: Any, top: int, rows: int, ne: int, ns: int) -> int:
-    """Split node ``top`` at ½ (de Casteljau, as ``_split``, inline): right half stays, left
-    half goes to block top + 1."""
+    """Split node ``top`` at ½: its right half stays in block top, the left goes to top + 1."""
     base = 4 * top
     for r in range(rows):
         n = ne if (r < 2 and rows == 4) or (r == 0 and rows == 2) else ns
-        rs, rl = base + r, base + 4 + r
-        st[rl, 0] = st[rs, 0]
-        for k in range(1, n + 1):
-            for i in range(n - k + 1):
-                st[rs, i] = 0.5 * (st[rs, i] + st[rs, i + 1])
-            st[rl, k] = st[rs, 0]
+        _split(st, base + r, base + 4 + r, n, 0.5)
     zl, zr = sl[top], sr[top]
     zm = 0.5 * (zl + zr)
     sl[top], sr[top] = zm, zr
     sl[top + 1], sr[top + 1] = zl, zm
     return top + 2
+
+
+def _monotone(
+    pw: Any, ne: int, ns: int, mode: int, kind: int, kappa: float, lim: float,
+    zl: float, zr: float, tol_z: float, zbuf: Any, zcount: Any,
+) -> bool:  # fmt: skip
+    """The part of [zl, zr] where the distance (``mode`` as ``_value``), monotone there, is ≤
+    ``lim``, into list ``kind``: all, none, or up to the one crossing."""
+    fl = _value(pw, ne, ns, mode, zl, kappa) - lim
+    fr = _value(pw, ne, ns, mode, zr, kappa) - lim
+    if fl <= 0 and fr <= 0:
+        return _append(zbuf, zcount, kind, zl, zr)
+    if fl > 0 and fr > 0:
+        return True
+    z = _cross(pw, ne, ns, mode, kappa, lim, zl, zr, fl, fr, tol_z)
+    return _append(zbuf, zcount, kind, zl, z) if fl <= 0 else _append(zbuf, zcount, kind, z, zr)
 
 
 def _axis_set(
@@ -422,16 +432,7 @@ def _axis_set(
             ok &= _append(zbuf, zcount, axis, zl, zr)
             continue
         if definite and (h_lo > 0 or h_hi < 0):
-            fl = _value(pw, ne, ns, axis, zl, kappa) - lim
-            fr = _value(pw, ne, ns, axis, zr, kappa) - lim
-            if fl <= 0 and fr <= 0:
-                ok &= _append(zbuf, zcount, axis, zl, zr)
-            elif fl <= 0:
-                z = _cross(pw, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
-                ok &= _append(zbuf, zcount, axis, zl, z)
-            elif fr <= 0:
-                z = _cross(pw, ne, ns, axis, kappa, lim, zl, zr, fl, fr, tol_z)
-                ok &= _append(zbuf, zcount, axis, z, zr)
+            ok &= _monotone(pw, ne, ns, axis, axis, kappa, lim, zl, zr, tol_z, zbuf, zcount)
             continue
         if zr - zl < eps_z or top + 2 > CAP:
             ok &= _append(zbuf, zcount, axis, zl, zr)
@@ -464,16 +465,7 @@ def _euclid_set(
             ok &= _append(zbuf, zcount, 3, zl, zr)
             continue
         if num_lo > 0 or num_hi < 0:
-            fl = _value(pw, ne, ns, 2, zl, kappa) - lim
-            fr = _value(pw, ne, ns, 2, zr, kappa) - lim
-            if fl <= 0 and fr <= 0:
-                ok &= _append(zbuf, zcount, 3, zl, zr)
-            elif fl <= 0:
-                z = _cross(pw, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
-                ok &= _append(zbuf, zcount, 3, zl, z)
-            elif fr <= 0:
-                z = _cross(pw, ne, ns, 2, kappa, lim, zl, zr, fl, fr, tol_z)
-                ok &= _append(zbuf, zcount, 3, z, zr)
+            ok &= _monotone(pw, ne, ns, 2, 3, kappa, lim, zl, zr, tol_z, zbuf, zcount)
             continue
         if zr - zl < eps_z or top + 2 > CAP:
             ok &= _append(zbuf, zcount, 3, zl, zr)
@@ -676,9 +668,9 @@ if njit is not None:
     _inline = njit(cache=True, error_model="numpy", inline="always")
     for _name in ("_range1", "_axis", "_joint", "_middle", "_value", "_append", "_ranges",
                   "_convexity", "_slope", "_push", "_degree", "_shift", "_to_bernstein",
-                  "_cross", "_valley", "_illinois"):  # fmt: skip
+                  "_cross", "_valley", "_illinois", "_split", "_monotone"):  # fmt: skip
         globals()[_name] = _inline(globals()[_name])
-    for _name in ("_split", "_restrict", "_at", "_axis_set", "_euclid_set",
+    for _name in ("_restrict", "_at", "_axis_set", "_euclid_set",
                   "_minimum"):  # fmt: skip
         globals()[_name] = _fn(globals()[_name])
     check: Any = njit(cache=True, error_model="numpy", nogil=True)(_check)
