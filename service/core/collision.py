@@ -61,16 +61,6 @@ class PairResult:
         return bool(self.intervals)
 
 
-def checked_span(
-    tube: TubeModel, path: Path, horizon: tuple[float, float] | None
-) -> tuple[float, float] | None:
-    """Trajectory domain ∩ [t_b, ∞) ∩ horizon, or None when empty."""
-    lo, hi = max(path.t0, tube.as_of), path.t1
-    if horizon is not None:
-        lo, hi = max(lo, horizon[0]), min(hi, horizon[1])
-    return (lo, hi) if hi >= lo else None
-
-
 def _cat(blocks: list[np.ndarray]) -> np.ndarray:
     return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
 
