@@ -63,7 +63,7 @@ def _self_network(args: argparse.Namespace) -> str | None:
 def fit(args: argparse.Namespace) -> int:
     """``tubecast fit``: class-level θ from a recording, printed and optionally written."""
     from .core.fit import Bounds
-    from .hyperfit import fit_recording, save_hyper
+    from .hyperfit import fit_recording, hyper_json, save_hyper
 
     bounds = None
     if args.max_speed is not None or args.max_accel is not None:
@@ -82,8 +82,7 @@ def fit(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as e:
         print(f"tubecast fit: {e}", file=sys.stderr)
         return 1
-    data = {name: vars(axis) for name, axis in (("x", hyper.x), ("y", hyper.y))}
-    print(json.dumps({**data, "fit": summary}, indent=2))
+    print(hyper_json(hyper, summary), end="")
     if args.out:
         save_hyper(hyper, args.out, summary)
         print(

@@ -108,11 +108,16 @@ def _every_fifth(progress: Callable[[str], None], axis: str) -> Callable[[int, f
     return tick
 
 
-def save_hyper(hyper: Hyper, path: str | Path, summary: dict[str, Any] | None = None) -> None:
-    data = {name: vars(axis) for name, axis in (("x", hyper.x), ("y", hyper.y))}
+def hyper_json(hyper: Hyper, summary: dict[str, Any] | None = None) -> str:
+    """The θ file's text: ``{"x": {theta_f, theta_v, tau}, "y": {...}, "fit": summary}``."""
+    data: dict[str, Any] = {name: vars(axis) for name, axis in (("x", hyper.x), ("y", hyper.y))}
     if summary:
         data["fit"] = summary
-    Path(path).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    return json.dumps(data, indent=2) + "\n"
+
+
+def save_hyper(hyper: Hyper, path: str | Path, summary: dict[str, Any] | None = None) -> None:
+    Path(path).write_text(hyper_json(hyper, summary), encoding="utf-8")
 
 
 def load_hyper(path: str | Path) -> Hyper:
