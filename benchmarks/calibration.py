@@ -34,6 +34,7 @@ from scipy.optimize import minimize_scalar
 from tubecast.service.core.fit import fit_axis, fit_axis_windows
 from tubecast.service.core.hyper import AxisHyper, Hyper
 from tubecast.service.core.tube import build_tube
+from tubecast.service.hyperfit import windows
 
 HORIZONS = (0.5, 1.0, 2.0, 3.0)
 KAPPA = 2.0
@@ -146,15 +147,12 @@ def fit_q(t, p, v, rp, rv) -> float:
 
 
 def class_fit(tracks) -> Hyper:
-    """One θ set per axis for the whole class, as ``tubecast fit`` computes it."""
-    wins: dict[int, list] = {0: [], 1: []}
+    """One θ set per axis for the whole class, cut into windows as ``tubecast fit`` does."""
+    cut = []
     for t, pos, vel, rp, rv in tracks:
-        for i in range(0, len(t) - N + 1, N):
-            w = slice(i, i + N)
-            s = t[w] - t[w][0]
-            for a in (0, 1):
-                wins[a].append((s, pos[w, a], vel[w, a], np.full(N, rp), np.full(N, rv)))
-    return Hyper(*(fit_axis_windows(wins[a], start=AxisHyper(3, 3, 5)) for a in (0, 1)))
+        noise = np.ones((len(t), 2))
+        cut += windows(np.column_stack([t, pos, vel, rp * noise, rv * noise]), N)
+    return Hyper(*(fit_axis_windows([w[a] for w in cut], start=AxisHyper(3, 3, 5)) for a in (0, 1)))
 
 
 def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
