@@ -114,7 +114,7 @@ def fit_axis_windows(
     L-BFGS-B in log space, inside ``bounds``, from ``start``; ``progress(iteration,
     log_likelihood)`` is called after every iteration.
     """
-    from scipy.optimize import minimize
+    from scipy.optimize import OptimizeResult, minimize
 
     if not windows:
         raise ValueError("expected at least one window to fit, got none")
@@ -131,12 +131,13 @@ def fit_axis_windows(
         ll = sum(log_likelihood(*w, hyper) for w in windows)
         return 1e300 if not math.isfinite(ll) else -ll
 
-    step = [0]
+    report = None
+    if progress is not None:
+        step = [0]
 
-    def report(x: np.ndarray) -> None:
-        step[0] += 1
-        if progress is not None:
-            progress(step[0], -cost(x))
+        def report(intermediate_result: OptimizeResult) -> None:  # scipy passes the value
+            step[0] += 1
+            progress(step[0], -float(intermediate_result.fun))
 
     res = minimize(
         cost, x0, method="L-BFGS-B", bounds=box, options={"maxiter": 200}, callback=report
