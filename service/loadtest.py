@@ -200,10 +200,11 @@ def run(args: argparse.Namespace) -> int:
     service = None
     connect = list(args.connect)
     if not connect:
-        from .core.collision import warm_up
-
-        print("loading the compiled kernels (the first run compiles, ≈ 30 s) ...", file=sys.stderr)
-        warm_up()  # here, so the embedded service finds them in the on-disk cache
+        # `tubecast serve` warms its kernels before it says ready; start_service waits for that
+        print(
+            "starting an embedded service (its first run compiles the kernels, ≈ 30 s) ...",
+            file=sys.stderr,
+        )
         endpoint = free_endpoint()
         service = start_service(endpoint)
         connect = [endpoint]
