@@ -22,7 +22,7 @@ from pydantic import (
     model_validator,
 )
 
-from .keys import OBSTACLE_ID_PATTERN
+from .keys import OBSTACLE_ID_PATTERN, is_obstacle_id
 
 MAX_TRAJECTORIES: Final = 64
 """Candidate trajectories in one ``CheckRequest``."""
@@ -46,8 +46,7 @@ Interval = tuple[float, float]
 
 
 def _check_id(value: str) -> str:
-    # the pattern itself is checked by pydantic-core (StringConstraints) before this runs
-    if ".." in value:
+    if not is_obstacle_id(value):
         raise ValueError(f"expected an obstacle id matching {OBSTACLE_ID_PATTERN} without '..'")
     return value
 
