@@ -81,6 +81,7 @@ class Client:
         self.keys = Keys(namespace)
         self.timeout = float(timeout)
         self.encoding = encoding
+        self._encoding = zenoh.Encoding(encoding)
         self.retries = max(0, int(retries))
         self.hedge_after = float(hedge_after)
         self._cache = max(1, int(cache))
@@ -176,7 +177,7 @@ class Client:
             kwargs["consolidation"] = zenoh.ConsolidationMode.NONE
         if payload is not None:
             kwargs["payload"] = payload
-            kwargs["encoding"] = zenoh.Encoding(self.encoding)
+            kwargs["encoding"] = self._encoding
         return list(self.session.get(selector, **kwargs))
 
     def _query(
@@ -184,14 +185,30 @@ class Client:
     ) -> M:
         """First good reply among ``keys``, hedged, with bounded retries.
 
-        The first key is asked at once; when it has not answered within
-        ``hedge_after`` seconds the next key is asked too (a hung replica
-        then costs ``hedge_after``, not the whole timeout), and so on. The
-        first successful reply wins. Empty answers are retried with backoff.
+        The first key is asked at once. When it has not answered within
+        ``hedge_after`` seconds (a hung replica then costs ``hedge_after``, not
+        the whole timeout) the other keys are asked, hedged: each next one
+        joins when the previous has been silent for ``hedge_after``, the first
+        key last. The first successful reply wins. Empty answers are retried
+        with backoff.
         """
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         last: TubecastError | None = None
-        for attempt in range(self.retries + 1):
+        outcome = self._first(keys[0], payload, params)
+        if isinstance(outcome, zenoh.Sample):
+            return codec.decode(
+                model, outcome.payload.to_bytes(), codec.media_type(outcome.encoding)
+            )
+        start = 0
+        if isinstance(outcome, TubecastError):
+            if outcome.code not in errors.RETRYABLE_CODES:
+                raise outcome
+            last, start = outcome, 1
+            time.sleep(0.1)
+        else:  # silent for hedge_after: hedge, the others first and this key again
+            self._mark_suspect(keys[0])
+            keys = [*keys[1:], keys[0]]
+        for attempt in range(start, self.retries + 1):
             outcome = self._hedged(keys, payload, params, deadline)
             if isinstance(outcome, zenoh.Sample):
                 return codec.decode(
@@ -212,6 +229,25 @@ class Client:
             )
         raise NoReplica(f"no tubecast service answered on {list(keys)}")
 
+    def _first(
+        self, key: str, payload: bytes | None, params: str
+    ) -> zenoh.Sample | TubecastError | None:
+        """The common case: ``key`` answers within ``hedge_after``.
+
+        zenoh's own channel, so no Python callback runs per reply (that costs
+        ~0.1 ms of CPU per query); when it is silent, ``_hedged`` takes over.
+        """
+        kwargs: dict[str, Any] = {"timeout": min(self.hedge_after, self.timeout)}
+        if payload is not None:
+            kwargs["payload"] = payload
+            kwargs["encoding"] = self._encoding
+        for reply in self.session.get(f"{key}?{params}" if params else key, **kwargs):
+            if reply.ok is not None:
+                return reply.ok
+            if reply.err is not None and not _zenoh_timeout(reply.err):
+                return _error_from(reply.err)
+        return None
+
     def _hedged(
         self, keys: Sequence[str], payload: bytes | None, params: str, deadline: float
     ) -> zenoh.Sample | TubecastError | None:
@@ -230,7 +266,7 @@ class Client:
             }
             if payload is not None:
                 kwargs["payload"] = payload
-                kwargs["encoding"] = zenoh.Encoding(self.encoding)
+                kwargs["encoding"] = self._encoding
             selector = f"{key}?{params}" if params else key
 
             def on_reply(reply: zenoh.Reply) -> None:

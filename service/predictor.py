@@ -29,7 +29,7 @@ from tubecast.schemas import (
     UnknownObstacle,
 )
 
-from .core.collision import check_pairs
+from .core.collision import solve
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
@@ -314,49 +314,61 @@ class Predictor:
             except ValueError as e:
                 raise InvalidRequest(f"trajectories.{i}: {e}") from None
         kappa = kappa_for(request.kappa, request.confidence)
-        pairs = [(i, j) for j in range(len(paths)) for i in range(len(tubes))]
-        results = check_pairs(tubes, paths, pairs, request.safety_distance, kappa, request.horizon)
-        for (i, j), r in zip(pairs, results, strict=True):
-            if r.span is None:
-                raise InvalidRequest(
-                    f"trajectories.{j}: nothing to check against obstacle {names[i]!r}: the "
-                    f"trajectory [{paths[j].t0!r}, {paths[j].t1!r}] ends before its newest "
-                    f"observation {tubes[i].as_of!r} or outside the horizon",
-                    details={"trajectory": j, "obstacle": names[i]},
-                )
+        n = len(tubes)
+        pairs = [(i, j) for j in range(len(paths)) for i in range(n)]
+        sol = solve(tubes, paths, pairs, request.safety_distance, kappa, request.horizon)
+        if None in sol.spans:
+            k = sol.spans.index(None)
+            i, j = pairs[k]
+            raise InvalidRequest(
+                f"trajectories.{j}: nothing to check against obstacle {names[i]!r}: the "
+                f"trajectory [{paths[j].t0!r}, {paths[j].t1!r}] ends before its newest "
+                f"observation {tubes[i].as_of!r} or outside the horizon",
+                details={"trajectory": j, "obstacle": names[i]},
+            )
         out: list[dict[str, Any]] = []
+        least, where, spans, c, e = sol.least, sol.where, sol.spans, sol.cuts, sol.ends
         for j, path in enumerate(paths):
-            per = results[j * len(tubes) : (j + 1) * len(tubes)]
-            obstacles = [
-                {
-                    "obstacle": t.obstacle,
-                    "version": t.version,
-                    "as_of": t.as_of,
-                    "kappa": kappa,
-                    "collision": bool(r.intervals),
-                    "intervals": r.intervals,
-                    "box_intervals": r.box,
-                    "axis_intervals": {"x": r.axis_x, "y": r.axis_y},
-                    "min_distance": r.min_distance,
-                    "min_distance_time": r.min_distance_time,
-                    "span": r.span,
-                }
-                for t, r in zip(tubes, per, strict=True)
-            ]
-            trajectory: dict[str, Any] = {"trajectory": path.name, "safe": True}
-            starts = [r.intervals[0][0] for r in per if r.intervals]
-            if starts:
-                trajectory["safe"] = False
-                trajectory["first_collision"] = min(starts)
-            if per:
-                closest = min(per, key=lambda r: r.min_distance)
-                trajectory["min_distance"] = closest.min_distance
-                trajectory["min_distance_time"] = closest.min_distance_time
+            obstacles = []
+            first = math.inf
+            for i, t in enumerate(tubes):
+                k = j * n + i
+                if k in sol.touched:
+                    ax, ay, box, hit = sol.touched[k]
+                else:  # sol.sets(k), inlined: this loop runs per pair
+                    q = 4 * k
+                    ax, ay = e[c[q] : c[q + 1]], e[c[q + 1] : c[q + 2]]
+                    box, hit = e[c[q + 2] : c[q + 3]], e[c[q + 3] : c[q + 4]]
+                if hit and hit[0][0] < first:
+                    first = hit[0][0]
+                obstacles.append(
+                    {
+                        "obstacle": t.obstacle,
+                        "version": t.version,
+                        "as_of": t.as_of,
+                        "kappa": kappa,
+                        "collision": bool(hit),
+                        "intervals": hit,
+                        "box_intervals": box,
+                        "axis_intervals": {"x": ax, "y": ay},
+                        "min_distance": least[k],
+                        "min_distance_time": where[k],
+                        "span": spans[k],
+                    }
+                )
+            trajectory: dict[str, Any] = {"trajectory": path.name, "safe": first == math.inf}
+            if first != math.inf:
+                trajectory["first_collision"] = first
+            if n:
+                row = least[j * n : (j + 1) * n]
+                k = j * n + row.index(min(row))
+                trajectory["min_distance"] = least[k]
+                trajectory["min_distance_time"] = where[k]
             trajectory["obstacles"] = obstacles
             out.append(trajectory)
         wire: dict[str, Any] = {"results": out}
         if request.include_tubes:
-            end = max((r.span[1] for r in results if r.span), default=None)
+            end = max((span[1] for span in spans if span), default=None)
             wire["tubes"] = [
                 t.to_wire(max(end or 0.0, self.default_until(t)), kappa).model_dump(
                     mode="json", exclude_none=True

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import bnb
-from .intervals import Interval, merge
+from .intervals import Interval, Intervals, merge
 from .trajectory import Path
 from .tube import TubeModel
 
@@ -73,21 +73,58 @@ def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
-def check_pairs(
+@dataclass(slots=True)
+class Solution:
+    """One compiled pass over ``n`` pairs, as plain Python data that is cheap to slice.
+
+    The sets of pair ``k`` are ``ends[cuts[4k + s] : cuts[4k + s + 1]]`` for
+    ``s`` = 0 (x), 1 (y), 2 (box), 3 (Euclidean); ``ends`` is a tuple, so an
+    empty slice is the shared empty tuple and far-apart pairs allocate nothing.
+    """
+
+    spans: list[tuple[float, float] | None]
+    """(n,) checked spans, None where the span is empty."""
+    least: list[float]
+    """(n,) minimum distances (inf on an empty span)."""
+    where: list[float]
+    """(n,) their times."""
+    cuts: list[int]
+    """(4n + 1,) offsets into ``ends``."""
+    ends: tuple[Interval, ...]
+    """Every interval of every set, in pair then set order."""
+    touched: dict[int, tuple[Intervals, Intervals, Intervals, Intervals]]
+    """Pairs whose minimum reached Δ where the set search found nothing, their sets with it."""
+
+    def sets(self, k: int) -> tuple[Sequence[Interval], ...]:
+        """(x, y, box, Euclidean) intervals of pair ``k``."""
+        fixed = self.touched.get(k)
+        if fixed is not None:
+            return fixed
+        c, e, i = self.cuts, self.ends, 4 * k
+        return (
+            e[c[i] : c[i + 1]],
+            e[c[i + 1] : c[i + 2]],
+            e[c[i + 2] : c[i + 3]],
+            e[c[i + 3] : c[i + 4]],
+        )
+
+
+def solve(
     tubes: list[TubeModel],
     paths: list[Path],
     pairs: list[tuple[int, int]],
     delta: float,
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
-) -> list[PairResult]:
-    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``."""
+) -> Solution:
+    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, in one compiled pass."""
     if not delta > 0:
         raise ValueError(f"expected a safety distance > 0, got {delta!r}")
     if not kappa >= 0:
         raise ValueError(f"expected kappa ≥ 0, got {kappa!r}")
-    if not pairs:
-        return []
+    n = len(pairs)
+    if not n:
+        return Solution([], [], [], [0], (), {})
     knots = [t.knots for t in tubes]
     tk, toff = _cat(knots), _offsets(knots)
     tmean, tvar = _cat([t.ascending[0] for t in tubes]), _cat([t.ascending[1] for t in tubes])
@@ -101,7 +138,6 @@ def check_pairs(
     idx = np.array(pairs, dtype=np.int64).reshape(-1, 2).T.copy()
     h_lo, h_hi = horizon if horizon is not None else (-np.inf, np.inf)
     lim = delta * (1.0 + TOUCH)
-    n = len(pairs)
     span, best, where = np.empty((n, 2)), np.empty(n), np.empty(n)
     room, cap = 64, 16 * n + 64
     while True:
@@ -114,26 +150,39 @@ def check_pairs(
         if status == bnb.STATUS_OK:
             break
         room, cap = room * 8, cap * 8
-    least = best.tolist()
-    results = [
-        PairResult((lo, hi) if hi >= lo else None, d, t)
-        for (lo, hi), d, t in zip(span.tolist(), least, where.tolist(), strict=True)
+    # rows come sorted by (pair, set): offsets are a running count
+    per = np.bincount(rows[:count, 0] * 4 + rows[:count, 1], minlength=4 * n)
+    cuts = np.zeros(4 * n + 1, np.int64)
+    np.cumsum(per, out=cuts[1:])
+    sol = Solution(
+        [(lo, hi) if hi >= lo else None for lo, hi in span.tolist()],
+        best.tolist(),
+        where.tolist(),
+        cuts.tolist(),
+        tuple(zip(ends[:count, 0].tolist(), ends[:count, 1].tolist(), strict=True)),
+        {},
+    )
+    for k in np.flatnonzero((best <= lim) & (per[3::4] == 0)).tolist():
+        # the minimum search touched Δ where the set search found nothing: report it
+        t = sol.where[k]
+        sol.touched[k] = tuple(merge([*s, (t, t)]) for s in sol.sets(k))  # type: ignore[assignment]
+    return sol
+
+
+def check_pairs(
+    tubes: list[TubeModel],
+    paths: list[Path],
+    pairs: list[tuple[int, int]],
+    delta: float,
+    kappa: float = 2.0,
+    horizon: tuple[float, float] | None = None,
+) -> list[PairResult]:
+    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each."""
+    sol = solve(tubes, paths, pairs, delta, kappa, horizon)
+    return [
+        PairResult(span, d, t, *(list(s) if s else NONE for s in sol.sets(k)))
+        for k, (span, d, t) in enumerate(zip(sol.spans, sol.least, sol.where, strict=True))
     ]
-    kinds = ("axis_x", "axis_y", "box", "intervals")
-    for (k, kind), (a, b) in zip(rows[:count].tolist(), ends[:count].tolist(), strict=True):
-        r, name = results[k], kinds[kind]
-        found = getattr(r, name)
-        if found:
-            found.append((a, b))
-        else:
-            setattr(r, name, [(a, b)])
-    for r, d in zip(results, least, strict=True):
-        if d <= lim and not r.intervals:
-            # the minimum search touched Δ where the set search found nothing: report it
-            t = r.min_distance_time
-            for kind in kinds:
-                setattr(r, kind, merge([*getattr(r, kind), (t, t)]))
-    return results
 
 
 def warm_up() -> None:

@@ -35,6 +35,25 @@ class Path:
         if c.shape[1] > DEG + 1:
             raise ValueError(f"expected degree ≤ {DEG}, got {c.shape[1] - 1}")
 
+    @classmethod
+    def _checked(
+        cls, breakpoints: np.ndarray, ascending: np.ndarray, k1: int, name: str | int
+    ) -> Path:
+        """From pieces (m, 2, DEG + 1) ascending, validated by the caller (one finiteness test).
+
+        Builders make the search layout directly; ``coef`` is a view of it.
+        """
+        if not np.isfinite(ascending).all():
+            raise ValueError("expected finite breakpoints and coefficients")
+        path = object.__new__(cls)  # frozen: fill __dict__ (the cached_property's slot too)
+        path.__dict__.update(
+            breakpoints=breakpoints,
+            coef=ascending[:, :, k1 - 1 :: -1].transpose(1, 2, 0),
+            name=name,
+            ascending=ascending,
+        )
+        return path
+
     @cached_property
     def ascending(self) -> np.ndarray:
         """Coefficients as ascending powers, (m, 2, 8), for ``bnb``."""
@@ -101,18 +120,28 @@ def from_waypoints(t: Any, position: Any, velocity: Any | None = None, name: str
         raise ValueError(f"expected positions of shape ({len(t)}, 2), got {p.shape}")
     if t.ndim != 1 or len(t) < 2 or not np.isfinite(t).all() or not (t[1:] > t[:-1]).all():
         raise ValueError("expected at least 2 finite, strictly increasing waypoint times")
-    h = np.diff(t)
-    if velocity is None:
-        coef = np.stack([np.diff(p, axis=0).T / h, p[:-1].T], axis=1)  # (2, 2, m)
-        return Path(t, coef, name)
-    v = np.asarray(velocity, dtype=float)
-    if v.shape != (len(t), 2):
-        raise ValueError(f"expected velocities of shape ({len(t)}, 2), got {v.shape}")
-    p0, p1, v0, v1 = p[:-1].T, p[1:].T, v[:-1].T, v[1:].T
-    dp = p1 - p0
-    c3 = (v0 + v1) / h**2 - 2 * dp / h**3
-    c2 = 3 * dp / h**2 - (2 * v0 + v1) / h
-    return Path(t, np.stack([c3, c2, v0, p0], axis=1), name)
+    v = None
+    if velocity is not None:
+        v = np.asarray(velocity, dtype=float)
+        if v.shape != (len(t), 2):
+            raise ValueError(f"expected velocities of shape ({len(t)}, 2), got {v.shape}")
+    return _waypoints(t, p, v, name)
+
+
+def _waypoints(t: np.ndarray, p: np.ndarray, v: np.ndarray | None, name: str | int) -> Path:
+    """``from_waypoints`` on arrays of checked shapes and increasing times."""
+    h = (t[1:] - t[:-1])[:, None]
+    dp = p[1:] - p[:-1]
+    asc = np.zeros((len(h), 2, DEG + 1))
+    asc[:, :, 0] = p[:-1]
+    if v is None:
+        asc[:, :, 1] = dp / h
+        return Path._checked(t, asc, 2, name)
+    v0, v1 = v[:-1], v[1:]
+    asc[:, :, 1] = v0
+    asc[:, :, 2] = 3 * dp / h**2 - (2 * v0 + v1) / h
+    asc[:, :, 3] = (v0 + v1) / h**2 - 2 * dp / h**3
+    return Path._checked(t, asc, 4, name)
 
 
 def from_model(model: Any, index: int) -> Path:
@@ -122,6 +151,9 @@ def from_model(model: Any, index: int) -> Path:
         return from_ppoly(model.breakpoints, model.x, model.y, name)
     if model.kind == "bernstein":
         return from_bernstein(model.t0, model.t1, model.control_points, name)
-    if model.kind == "waypoints":
-        return from_waypoints(model.t, model.position, model.velocity, name)
+    if model.kind == "waypoints":  # the model checked times and lengths
+        v = None if model.velocity is None else np.array(model.velocity, dtype=float)
+        return _waypoints(
+            np.array(model.t, dtype=float), np.array(model.position, dtype=float), v, name
+        )
     raise ValueError(f"expected kind ppoly, bernstein or waypoints, got {model.kind!r}")
