@@ -103,7 +103,7 @@ def one(ep: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(a), np.array(b)
 
 
-def hammer(ep: str, target: str, n: int, go, out) -> None:
+def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
     import zenoh
 
     from tubecast.client import Client, zenoh_config
@@ -114,6 +114,9 @@ def hammer(ep: str, target: str, n: int, go, out) -> None:
     with Client(connect=[ep]) as c, zenoh.open(zenoh_config(mode="peer", connect=[ep])) as s:
         while not c.replicas:
             time.sleep(0.05)
+        for _ in range(3):  # connected and warm before the clock starts
+            c.check(req) if target == "check" else list(s.get("bench/empty", payload=payload))
+        ready.put(1)
         go.wait()
         for _ in range(n):
             if target == "check":
@@ -125,11 +128,14 @@ def hammer(ep: str, target: str, n: int, go, out) -> None:
 
 def throughput(ep: str, target: str, agents: int, n: int) -> float:
     ctx = mp.get_context("spawn")
-    go, out = ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=hammer, args=(ep, target, n, go, out)) for _ in range(agents)]
+    ready, go, out = ctx.Queue(), ctx.Event(), ctx.Queue()
+    procs = [
+        ctx.Process(target=hammer, args=(ep, target, n, ready, go, out)) for _ in range(agents)
+    ]
     for p in procs:
         p.start()
-    time.sleep(3.0)
+    for _ in procs:  # every agent imported, connected and warm: start-up is not measured
+        ready.get(timeout=300)
     start = time.perf_counter()
     go.set()
     total = sum(out.get(timeout=600) for _ in procs)

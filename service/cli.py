@@ -58,7 +58,12 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _serve_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, default=None, help="query worker threads (default 4)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="check worker threads (default 1; another answers the other queries)",
+    )
     p.add_argument("--window", type=int, default=None, help="observations per obstacle (10)")
     p.add_argument("--max-obstacles", type=int, default=None, help="tracked obstacles cap")
     p.add_argument(

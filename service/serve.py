@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     hyper_mode: Literal["fixed", "fitted"] = "fitted" if choice == "fitted" else "fixed"
     server_config = ServerConfig(
         namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
-        workers=args.workers or int(os.environ.get(ENV["workers"], 4)),
+        workers=args.workers or int(os.environ.get(ENV["workers"], 1)),
         history=store.window,
     )
     from .core.collision import warm_up

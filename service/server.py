@@ -1,9 +1,15 @@
 """The zenoh server: a thin layer over ``Predictor`` (SPEC §4).
 
-Queries arrive through callbacks that only enqueue them into one bounded
-queue; a pool of worker threads answers them (numpy and zenoh release the
-GIL, so checks run in parallel). A full queue is answered at once with
-``overloaded`` instead of letting callers wait out their timeouts.
+Queries arrive through callbacks that only enqueue them, into one of two
+bounded lanes: checks, and everything else (ingest, tubes, status, state),
+so a burst of checks never starves writes or health probes. Worker threads
+answer each lane; a full lane is answered at once with ``overloaded``
+instead of letting callers wait out their timeouts.
+
+One check worker is the default, and on a small machine it is the fastest:
+the check kernel releases the GIL, but the Python around it does not, and
+with four workers their contention for the GIL cost 0.15–0.2 ms of CPU per
+check (1,400 vs 1,900 checks/s for 16 agents on 2 cores).
 """
 
 from __future__ import annotations
@@ -52,10 +58,10 @@ class ServerConfig:
     """Knobs of the network layer (documented in the README)."""
 
     namespace: str = "tubecast"
-    workers: int = 4
-    """Threads answering queries."""
+    workers: int = 1
+    """Threads answering checks (one more answers the other queries)."""
     queue_size: int = 256
-    """Queries waiting for a worker before new ones get ``overloaded``."""
+    """Queries waiting in a lane before new ones get ``overloaded``."""
     history: int = 10
     """Samples per observation key asked from advanced publishers' caches on start."""
     evict_every: float = 5.0
@@ -65,6 +71,7 @@ class ServerConfig:
 
 
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
+Lane = queue.Queue[tuple[zenoh.Query, Handler] | None]
 
 
 class Server:
@@ -79,10 +86,10 @@ class Server:
         self.keys = Keys(self.config.namespace)
         self.zid = str(session.info.zid())
         self.metrics = Metrics()
-        self._queue: queue.Queue[tuple[zenoh.Query, Handler, float] | None] = queue.Queue(
-            self.config.queue_size
-        )
-        self._workers: list[threading.Thread] = []
+        self._lanes: dict[str, Lane] = {
+            name: queue.Queue(self.config.queue_size) for name in ("check", "control")
+        }
+        self._workers: list[tuple[threading.Thread, Lane]] = []
         self._declared: list[Any] = []
         self._subscribers: list[Any] = []
         self._token: Any = None
@@ -121,10 +128,13 @@ class Server:
                 subscriber_detection=True,
             ),
         ]
-        for _ in range(max(1, self.config.workers)):
-            t = threading.Thread(target=self._work, name="tubecast-worker", daemon=True)
+        lanes = [self._lanes["check"]] * max(1, self.config.workers) + [self._lanes["control"]]
+        for lane in lanes:
+            t = threading.Thread(
+                target=self._work, args=(lane,), name="tubecast-worker", daemon=True
+            )
             t.start()
-            self._workers.append(t)
+            self._workers.append((t, lane))
         self.sync_report = self._sync()
         self.synced = True
         routes: list[tuple[str, Handler, bool]] = [
@@ -140,8 +150,9 @@ class Server:
         for other in ("@v0", "@v2", "@v3"):
             routes.append((f"{self.config.namespace}/{other}/**", self._unsupported, False))
         for key, handler, complete in routes:
+            lane = self._lanes["check" if handler == self._check else "control"]
             self._declared.append(
-                self.session.declare_queryable(key, self._enqueue(handler), complete=complete)
+                self.session.declare_queryable(key, self._enqueue(handler, lane), complete=complete)
             )
         self._token = self.session.liveliness().declare_token(k.replica(self.zid))
         threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
@@ -158,10 +169,10 @@ class Server:
             self._token.undeclare()
         for q in self._declared:
             q.undeclare()
-        for _ in self._workers:
-            self._queue.put(None)
+        for _, lane in self._workers:
+            lane.put(None)
         deadline = time.monotonic() + timeout
-        for t in self._workers:
+        for t, _ in self._workers:
             t.join(max(0.0, deadline - time.monotonic()))
         for s in self._subscribers:
             s.undeclare()
@@ -210,10 +221,10 @@ class Server:
 
     # --- plumbing -----------------------------------------------------------------
 
-    def _enqueue(self, handler: Handler) -> Callable[[zenoh.Query], None]:
+    def _enqueue(self, handler: Handler, lane: Lane) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
             try:
-                self._queue.put_nowait((query, handler, time.perf_counter()))
+                lane.put_nowait((query, handler))
             except queue.Full:
                 self.metrics.inc("errors.overloaded")
                 enc = codec.media_type(query.encoding)
@@ -231,12 +242,12 @@ class Server:
 
         return on_query
 
-    def _work(self) -> None:
+    def _work(self, lane: Lane) -> None:
         while True:
-            item = self._queue.get()
+            item = lane.get()
             if item is None:
                 return
-            query, handler, _queued = item
+            query, handler = item
             key = "?"
             try:
                 key = str(query.key_expr)
