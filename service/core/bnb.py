@@ -539,18 +539,21 @@ def _check(
     pb: Any, poff: Any, qoff: Any, pcoef: Any,
     pair_t: Any, pair_p: Any, h_lo: float, h_hi: float,
     kappa: float, lim: float, eps_t: float, tol: float, room: int,
-    span: Any, best_d: Any, best_t: Any, rows: Any, bounds: Any,
-) -> tuple[int, int]:  # fmt: skip
+    span: Any, best_d: Any, best_t: Any, rows: Any, bounds: Any, cuts: Any, touched: Any,
+) -> tuple[int, int, int]:  # fmt: skip
     """Every pair: span, the four interval lists and the minimum distance.
 
     Tubes: knots ``tk[toff[i]:toff[i+1]]``, power coefficients ``tmean``/``tvar``
     (K, 2, W) per knot. Paths: breakpoints ``pb[poff[j]:poff[j+1]]``, pieces
     ``pcoef[qoff[j]:qoff[j+1]]`` (2, W). Output rows ``(pair, kind, a, b)``
-    (kind 0 x, 1 y, 2 box, 3 Euclidean) go to ``rows``/``bounds``; returns
-    (status, row count).
+    (kind 0 x, 1 y, 2 box, 3 Euclidean) go to ``rows``/``bounds``, pair k's
+    set s in rows ``cuts[4k + s] : cuts[4k + s + 1]``. Pairs whose minimum is
+    ≤ ``lim`` with no Euclidean row go to ``touched``. Returns (status, row
+    count, touched count).
     """
     m = TABLES
-    out = 0
+    out = n_touched = 0
+    cuts[0] = 0
     zbuf = np.empty((4, room, 2))
     zcount = np.zeros(4, np.int64)
     tbuf = np.empty((4, room, 2))
@@ -568,6 +571,8 @@ def _check(
         span[k, 0], span[k, 1] = lo, hi
         best_d[k], best_t[k] = math.inf, math.nan
         if hi < lo:
+            for kind in range(4):
+                cuts[4 * k + kind + 1] = out
             continue
         for kind in range(4):
             tcount[kind] = 0
@@ -632,7 +637,7 @@ def _check(
                 else:
                     iy += 1
             if not ok:
-                return STATUS_OVERFLOW, out
+                return STATUS_OVERFLOW, out, n_touched
             d, z = _minimum(
                 pw, b0, ne, ns, kappa, eps_z, tol, best_d[k], -1.0, st, sl, sr, tol_z,
             )  # fmt: skip
@@ -642,7 +647,7 @@ def _check(
                 for i in range(zcount[kind]):
                     ta, tb = _at(a, b, zbuf[kind, i, 0]), _at(a, b, zbuf[kind, i, 1])
                     if not _append(tbuf, tcount, kind, ta, tb):
-                        return STATUS_OVERFLOW, out
+                        return STATUS_OVERFLOW, out, n_touched
             if b >= hi:
                 break
             if b == nt:
@@ -653,11 +658,15 @@ def _check(
         for kind in range(4):
             for i in range(tcount[kind]):
                 if out >= len(rows):
-                    return STATUS_OVERFLOW, out
+                    return STATUS_OVERFLOW, out, n_touched
                 rows[out, 0], rows[out, 1] = k, kind
                 bounds[out, 0], bounds[out, 1] = tbuf[kind, i, 0], tbuf[kind, i, 1]
                 out += 1
-    return STATUS_OK, out
+            cuts[4 * k + kind + 1] = out
+        if best_d[k] <= lim and tcount[3] == 0:
+            touched[n_touched] = k
+            n_touched += 1
+    return STATUS_OK, out, n_touched
 
 
 if njit is not None:

@@ -139,30 +139,28 @@ def solve(
     h_lo, h_hi = horizon if horizon is not None else (-np.inf, np.inf)
     lim = delta * (1.0 + TOUCH)
     span, best, where = np.empty((n, 2)), np.empty(n), np.empty(n)
+    cuts, touched = np.empty(4 * n + 1, np.int64), np.empty(n, np.int64)
     room, cap = 64, 16 * n + 64
     while True:
         rows, ends = np.empty((cap, 2), np.int64), np.empty((cap, 2))
-        status, count = bnb.check(
+        status, count, n_touched = bnb.check(
             tk, toff, tmean, tvar, asof, pb, poff, qoff, pcoef, idx[0], idx[1],
             float(h_lo), float(h_hi), float(kappa), lim, EPS_T, MIN_TOL, room,
-            span, best, where, rows, ends,
+            span, best, where, rows, ends, cuts, touched,
         )  # fmt: skip
         if status == bnb.STATUS_OK:
             break
         room, cap = room * 8, cap * 8
-    # rows come sorted by (pair, set): offsets are a running count
-    per = np.bincount(rows[:count, 0] * 4 + rows[:count, 1], minlength=4 * n)
-    cuts = np.zeros(4 * n + 1, np.int64)
-    np.cumsum(per, out=cuts[1:])
+    e = ends[:count]
     sol = Solution(
         [(lo, hi) if hi >= lo else None for lo, hi in span.tolist()],
         best.tolist(),
         where.tolist(),
         cuts.tolist(),
-        tuple(zip(ends[:count, 0].tolist(), ends[:count, 1].tolist(), strict=True)),
+        tuple(zip(e[:, 0].tolist(), e[:, 1].tolist(), strict=True)),
         {},
     )
-    for k in np.flatnonzero((best <= lim) & (per[3::4] == 0)).tolist():
+    for k in touched[:n_touched].tolist():
         # the minimum search touched Δ where the set search found nothing: report it
         t = sol.where[k]
         sol.touched[k] = tuple(merge([*s, (t, t)]) for s in sol.sets(k))  # type: ignore[assignment]
