@@ -58,6 +58,15 @@ ObstacleId = Annotated[
     Field(description="Obstacle id: letters, digits, '_', '.', '-'; at most 64 characters."),
 ]
 
+EchoedId = Annotated[
+    str,
+    StringConstraints(pattern=OBSTACLE_ID_PATTERN),
+    Field(description="Obstacle id: letters, digits, '_', '.', '-'; at most 64 characters."),
+]
+"""An id the service echoes back: the pattern only (checked in pydantic's core), so
+decoding a result runs no Python per obstacle; the service accepted it as an
+``ObstacleId``."""
+
 
 class WireModel(BaseModel):
     """Base of every message: one config for the whole protocol."""
@@ -326,7 +335,7 @@ class AxisIntervals(WireModel):
 class ObstacleResult(WireModel):
     """One candidate against one obstacle."""
 
-    obstacle: ObstacleId
+    obstacle: EchoedId
     """Obstacle id."""
     version: int
     """Version of the obstacle's data the answer used."""

@@ -97,6 +97,7 @@ def agent(
     candidates: int,
     rate: float,
     duration: float,
+    joined: Any,
     go: Any,
     done: Any,
     results: Any,
@@ -120,7 +121,9 @@ def agent(
         deadline = time.monotonic() + 10.0
         while not client.replicas and time.monotonic() < deadline:
             time.sleep(0.02)
-        go.wait(30.0)
+        with joined.get_lock():
+            joined.value += 1
+        go.wait(90.0)
         period = 1.0 / rate if rate > 0 else 0.0
         end = time.monotonic() + duration
         n = 0
@@ -210,7 +213,7 @@ def run(args: argparse.Namespace) -> int:
         connect = [endpoint]
     ctx = mp.get_context("spawn")
     ready, stop, go = ctx.Event(), ctx.Event(), ctx.Event()
-    sent, done = ctx.Value("q", 0), ctx.Value("q", 0)
+    sent, done, joined = ctx.Value("q", 0), ctx.Value("q", 0), ctx.Value("q", 0)
     results: Any = ctx.Queue()
     try:
         before = _status(connect, namespace)
@@ -239,6 +242,7 @@ def run(args: argparse.Namespace) -> int:
                     args.candidates,
                     args.rate,
                     duration,
+                    joined,
                     go,
                     done,
                     results,
@@ -249,7 +253,13 @@ def run(args: argparse.Namespace) -> int:
         ]
         for p in agents:
             p.start()
-        time.sleep(1.0)  # sessions up and replicas discovered before the clock starts
+        # the clock starts when every agent has imported, connected and found a replica
+        # (spawned interpreters take seconds to start on a small machine)
+        deadline = time.monotonic() + 60.0
+        while joined.value < len(agents) and time.monotonic() < deadline:
+            if any(p.exitcode is not None for p in agents):
+                break
+            time.sleep(0.05)
         sent0 = sent.value
         start = time.monotonic()
         go.set()
