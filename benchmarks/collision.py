@@ -3,6 +3,9 @@
     python benchmarks/collision.py
 
 Both run on the same tubes and candidates, in the same process, interleaved.
+"exact" is ``solve``: every pair's span, minimum distance and time and all
+four interval sets, as Python lists (what the service encodes); "as objects"
+is ``check_pairs``, which wraps each pair in a ``PairResult`` as well.
 The sampled baseline evaluates tube and path every millisecond and can miss
 grazes shorter than that; the exact engine cannot.
 """
@@ -13,7 +16,7 @@ import time
 
 import numpy as np
 
-from tubecast.service.core.collision import check_pairs
+from tubecast.service.core.collision import check_pairs, solve
 from tubecast.service.core.trajectory import from_bernstein
 from tubecast.service.core.tube import build_tube
 
@@ -61,16 +64,20 @@ def rate(fn, pairs: int, budget: float = 1.0) -> float:
 
 def main() -> None:
     print(
-        f"{'obstacles':>9} {'cands':>5} {'exact pairs/s':>14} {'sampled pairs/s':>16} "
-        f"{'exact/sampled':>13}"
+        f"{'obstacles':>9} {'cands':>5} {'exact pairs/s':>14} {'as objects':>11} "
+        f"{'sampled pairs/s':>16} {'exact/sampled':>13}"
     )
     for n_obs in (1, 10, 100):
         for n_c in (1, 2, 8):
             tubes, paths = world(n_obs, n_c)
             pairs = [(i, j) for j in range(n_c) for i in range(n_obs)]
-            exact = rate(lambda: check_pairs(tubes, paths, pairs, 2.0), len(pairs))  # noqa: B023
+            exact = rate(lambda: solve(tubes, paths, pairs, 2.0), len(pairs))  # noqa: B023
+            objects = rate(lambda: check_pairs(tubes, paths, pairs, 2.0), len(pairs))  # noqa: B023
             samp = rate(lambda: sampled(tubes, paths, 2.0), len(pairs))  # noqa: B023
-            print(f"{n_obs:>9} {n_c:>5} {exact:>14,.0f} {samp:>16,.0f} {exact / samp:>13.2f}")
+            print(
+                f"{n_obs:>9} {n_c:>5} {exact:>14,.0f} {objects:>11,.0f} {samp:>16,.0f} "
+                f"{exact / samp:>13.2f}"
+            )
 
 
 if __name__ == "__main__":

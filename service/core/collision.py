@@ -177,10 +177,13 @@ def check_pairs(
 ) -> list[PairResult]:
     """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each."""
     sol = solve(tubes, paths, pairs, delta, kappa, horizon)
-    return [
-        PairResult(span, d, t, *(list(s) if s else NONE for s in sol.sets(k)))
-        for k, (span, d, t) in enumerate(zip(sol.spans, sol.least, sol.where, strict=True))
-    ]
+    c, out = sol.cuts, []
+    for k, (span, d, t) in enumerate(zip(sol.spans, sol.least, sol.where, strict=True)):
+        if c[4 * k] == c[4 * k + 4] and k not in sol.touched:
+            out.append(PairResult(span, d, t))  # far apart: every set empty
+        else:
+            out.append(PairResult(span, d, t, *(list(s) if s else NONE for s in sol.sets(k))))
+    return out
 
 
 def warm_up() -> None:
