@@ -14,6 +14,7 @@ import queue
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -101,6 +102,10 @@ class Client:
         self._suspect: dict[str, float] = {}
         self._rr = itertools.count()
         self._closed = False
+        self._closing = threading.Event()
+        self._hedge_lock = threading.Lock()
+        self._rounds: set[_Round] = set()
+        self._hedger: threading.Thread | None = None
         self._liveliness = session.liveliness().declare_subscriber(
             self.keys.all_replicas, self._on_replica, history=True
         )
@@ -119,6 +124,7 @@ class Client:
             if self._closed:
                 return
             self._closed = True
+            self._closing.set()
             pubs = list(self._publishers.values())
             self._publishers.clear()
         for p in pubs:
@@ -185,31 +191,15 @@ class Client:
     ) -> M:
         """First good reply among ``keys``, hedged, with bounded retries.
 
-        The first key is asked at once. When it has not answered within
-        ``hedge_after`` seconds (a hung replica then costs ``hedge_after``, not
-        the whole timeout) the other keys are asked, hedged: each next one
-        joins when the previous has been silent for ``hedge_after``, the first
-        key last. The first successful reply wins. Empty answers are retried
-        with backoff.
+        The first key is asked at once; when it has not answered within
+        ``hedge_after`` seconds the next key is asked too (a hung replica
+        then costs ``hedge_after``, not the whole timeout), and so on. The
+        first successful reply wins. Empty answers are retried with backoff.
         """
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         last: TubecastError | None = None
-        outcome = self._first(keys[0], payload, params)
-        if isinstance(outcome, zenoh.Sample):
-            return codec.decode(
-                model, outcome.payload.to_bytes(), codec.media_type(outcome.encoding)
-            )
-        start = 0
-        if isinstance(outcome, TubecastError):
-            if outcome.code not in errors.RETRYABLE_CODES:
-                raise outcome
-            last, start = outcome, 1
-            time.sleep(0.1)
-        else:  # silent for hedge_after: hedge, the others first and this key again
-            self._mark_suspect(keys[0])
-            keys = [*keys[1:], keys[0]]
-        for attempt in range(start, self.retries + 1):
-            outcome = self._hedged(keys, payload, params, deadline)
+        for attempt in range(self.retries + 1):
+            outcome = self._round(keys, payload, params, deadline)
             if isinstance(outcome, zenoh.Sample):
                 return codec.decode(
                     model, outcome.payload.to_bytes(), codec.media_type(outcome.encoding)
@@ -229,78 +219,94 @@ class Client:
             )
         raise NoReplica(f"no tubecast service answered on {list(keys)}")
 
-    def _first(
-        self, key: str, payload: bytes | None, params: str
-    ) -> zenoh.Sample | TubecastError | None:
-        """The common case: ``key`` answers within ``hedge_after``.
-
-        zenoh's own channel, so no Python callback runs per reply (that costs
-        ~0.1 ms of CPU per query); when it is silent, ``_hedged`` takes over.
-        """
-        kwargs: dict[str, Any] = {"timeout": min(self.hedge_after, self.timeout)}
-        if payload is not None:
-            kwargs["payload"] = payload
-            kwargs["encoding"] = self._encoding
-        for reply in self.session.get(f"{key}?{params}" if params else key, **kwargs):
-            if reply.ok is not None:
-                return reply.ok
-            if reply.err is not None and not _zenoh_timeout(reply.err):
-                return _error_from(reply.err)
-        return None
-
-    def _hedged(
+    def _round(
         self, keys: Sequence[str], payload: bytes | None, params: str, deadline: float
     ) -> zenoh.Sample | TubecastError | None:
-        """One round over ``keys``: a Sample, the first error reply, or None (silence)."""
-        inbox: queue.Queue[tuple[str, zenoh.Reply | None]] = queue.Queue()
-        pending: set[str] = set()
-        answered: set[str] = set()
-        first_error: TubecastError | None = None
-        todo = list(keys)
+        """One round over ``keys``: a Sample, the first error reply, or None (silence).
 
-        def launch() -> None:
-            key = todo.pop(0)
-            pending.add(key)
-            kwargs: dict[str, Any] = {
-                "timeout": max(0.01, min(self.timeout, deadline - time.monotonic()))
-            }
-            if payload is not None:
-                kwargs["payload"] = payload
-                kwargs["encoding"] = self._encoding
-            selector = f"{key}?{params}" if params else key
+        The first key is asked on zenoh's own channel, so no Python callback
+        runs per reply (that cost ~0.1 ms of CPU per query). While it is
+        silent the hedger thread asks the next keys; the first good reply
+        wins, and a winning hedge cancels the wait on the first key.
+        """
+        r = _Round(list(keys[1:]), payload, params, deadline, time.monotonic() + self.hedge_after)
+        watched = bool(r.todo)
+        if watched:
+            self._watch(r)
+        replied, error = False, None
+        try:
+            for reply in self.session.get(
+                _selector(keys[0], params), cancellation_token=r.token, **self._get_args(r)
+            ):
+                if reply.ok is not None:
+                    return reply.ok
+                if reply.err is not None and not _zenoh_timeout(reply.err):
+                    replied, error = True, _error_from(reply.err)
+                    if error.code not in errors.RETRYABLE_CODES:
+                        return error
+        finally:
+            if watched:
+                self._unwatch(r)
+        if r.won is not None:
+            return r.won
+        if not replied:
+            self._mark_suspect(keys[0])
+        return self._hedged(r, error)
 
-            def on_reply(reply: zenoh.Reply) -> None:
-                inbox.put((key, reply))
+    def _get_args(self, r: _Round) -> dict[str, Any]:
+        kwargs: dict[str, Any] = {
+            "timeout": max(0.01, min(self.timeout, r.deadline - time.monotonic()))
+        }
+        if r.payload is not None:
+            kwargs["payload"] = r.payload
+            kwargs["encoding"] = self._encoding
+        return kwargs
 
-            def on_done() -> None:
-                inbox.put((key, None))
+    def _launch(self, r: _Round) -> None:
+        """Ask the next key of ``r``; its replies go to ``r.inbox``."""
+        key = r.todo.pop(0)
+        r.pending.add(key)
 
-            # direct: the callbacks only enqueue, so a Python thread per query is not worth it
-            handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)
-            self.session.get(selector, handler, **kwargs)
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None and r.won is None:
+                r.won = reply.ok
+                r.token.cancel()  # the first key's wait ends; this reply is the answer
+            r.inbox.put((key, reply))
 
-        launch()
-        while pending:
-            wait = deadline - time.monotonic()
-            if todo:
+        def on_done() -> None:
+            r.inbox.put((key, None))
+
+        # direct: the callbacks only enqueue, so a Python thread per query is not worth it
+        handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)
+        self.session.get(_selector(key, r.params), handler, **self._get_args(r))
+
+    def _hedged(
+        self, r: _Round, first_error: TubecastError | None
+    ) -> zenoh.Sample | TubecastError | None:
+        """The rest of a round once its first key is done: the hedges, here on this thread."""
+        if r.todo and not r.pending:
+            self._launch(r)
+        while r.pending:
+            wait = r.deadline - time.monotonic()
+            if r.todo:
                 wait = min(wait, self.hedge_after)
             try:
-                key, reply = inbox.get(timeout=max(wait, 0.0))
+                key, reply = r.inbox.get(timeout=max(wait, 0.0))
             except queue.Empty:
-                if todo and time.monotonic() < deadline:
-                    launch()
+                if r.todo and time.monotonic() < r.deadline:
+                    self._launch(r)
                     continue
                 return first_error
             if reply is None:  # that query is finished
-                pending.discard(key)
-                if key not in answered:
+                r.pending.discard(key)
+                if key not in r.answered:
                     self._mark_suspect(key)
-                    if todo:
-                        launch()
+                    if r.todo:
+                        self._launch(r)
                 continue
             if reply.err is not None and _zenoh_timeout(reply.err):
                 continue  # zenoh's own "no reply in time": silence, not an answer
-            answered.add(key)
+            r.answered.add(key)
             if reply.ok is not None:
                 return reply.ok
             if reply.err is not None and first_error is None:
@@ -308,6 +314,34 @@ class Client:
                 if first_error.code not in errors.RETRYABLE_CODES:
                     return first_error
         return first_error
+
+    def _watch(self, r: _Round) -> None:
+        with self._hedge_lock:
+            self._rounds.add(r)
+            if self._hedger is None:
+                self._hedger = threading.Thread(
+                    target=self._hedge_loop, name="tubecast-hedger", daemon=True
+                )
+                self._hedger.start()
+
+    def _unwatch(self, r: _Round) -> None:
+        with self._hedge_lock:  # after this the hedger no longer touches r
+            self._rounds.discard(r)
+
+    def _hedge_loop(self) -> None:
+        """Launch the hedges of rounds whose first key has been silent for ``hedge_after``.
+
+        Polling (every ``hedge_after`` / 10, 5–50 ms) instead of a timer per
+        query keeps the common case free of thread hand-offs.
+        """
+        tick = min(0.05, max(0.005, self.hedge_after / 10))
+        while not self._closing.wait(tick):
+            now = time.monotonic()
+            with self._hedge_lock:
+                for r in list(self._rounds):
+                    if r.todo and now >= r.due and now < r.deadline:
+                        r.due = now + self.hedge_after
+                        self._launch(r)
 
     def check(self, request: CheckRequest) -> CheckResult:
         """Check candidate trajectories against the tubes (SPEC §3)."""
@@ -388,6 +422,28 @@ class Client:
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
         self._publisher(self.keys.intention(obstacle)).delete()
+
+
+@dataclass(eq=False)
+class _Round:
+    """One query round: its remaining keys, and the hedges in flight."""
+
+    todo: list[str]
+    payload: bytes | None
+    params: str
+    deadline: float
+    due: float
+    """When the hedger asks the next key."""
+    token: zenoh.CancellationToken = field(default_factory=zenoh.CancellationToken)
+    """Cancels the wait on the first key (a hedge won)."""
+    inbox: queue.Queue[tuple[str, zenoh.Reply | None]] = field(default_factory=queue.Queue)
+    pending: set[str] = field(default_factory=set)
+    answered: set[str] = field(default_factory=set)
+    won: zenoh.Sample | None = None
+
+
+def _selector(key: str, params: str) -> str:
+    return f"{key}?{params}" if params else key
 
 
 def _zenoh_timeout(err: zenoh.ReplyError) -> bool:

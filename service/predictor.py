@@ -29,7 +29,7 @@ from tubecast.schemas import (
     UnknownObstacle,
 )
 
-from .core.collision import solve
+from .core.collision import Sets, solve
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
@@ -314,8 +314,8 @@ class Predictor:
             except ValueError as e:
                 raise InvalidRequest(f"trajectories.{i}: {e}") from None
         kappa = kappa_for(request.kappa, request.confidence)
-        n = len(tubes)
-        pairs = [(i, j) for j in range(len(paths)) for i in range(n)]
+        width = len(tubes)
+        pairs = [(i, j) for j in range(len(paths)) for i in range(width)]
         sol = solve(tubes, paths, pairs, request.safety_distance, kappa, request.horizon)
         if None in sol.spans:
             k = sol.spans.index(None)
@@ -327,18 +327,24 @@ class Predictor:
                 details={"trajectory": j, "obstacle": names[i]},
             )
         out: list[dict[str, Any]] = []
-        least, where, spans, c, e = sol.least, sol.where, sol.spans, sol.cuts, sol.ends
+        least, where, spans, cuts, ends = sol.least, sol.where, sol.spans, sol.cuts, sol.ends
         for j, path in enumerate(paths):
             obstacles = []
             first = math.inf
             for i, t in enumerate(tubes):
-                k = j * n + i
+                k = j * width + i
+                sets: Sets
                 if k in sol.touched:
-                    ax, ay, box, hit = sol.touched[k]
+                    sets = sol.touched[k]
                 else:  # sol.sets(k), inlined: this loop runs per pair
                     q = 4 * k
-                    ax, ay = e[c[q] : c[q + 1]], e[c[q + 1] : c[q + 2]]
-                    box, hit = e[c[q + 2] : c[q + 3]], e[c[q + 3] : c[q + 4]]
+                    sets = (
+                        ends[cuts[q] : cuts[q + 1]],
+                        ends[cuts[q + 1] : cuts[q + 2]],
+                        ends[cuts[q + 2] : cuts[q + 3]],
+                        ends[cuts[q + 3] : cuts[q + 4]],
+                    )
+                ax, ay, box, hit = sets
                 if hit and hit[0][0] < first:
                     first = hit[0][0]
                 obstacles.append(
@@ -359,9 +365,9 @@ class Predictor:
             trajectory: dict[str, Any] = {"trajectory": path.name, "safe": first == math.inf}
             if first != math.inf:
                 trajectory["first_collision"] = first
-            if n:
-                row = least[j * n : (j + 1) * n]
-                k = j * n + row.index(min(row))
+            if width:
+                row = least[j * width : (j + 1) * width]
+                k = j * width + row.index(min(row))
                 trajectory["min_distance"] = least[k]
                 trajectory["min_distance_time"] = where[k]
             trajectory["obstacles"] = obstacles

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import bnb
-from .intervals import Interval, Intervals, merge
+from .intervals import Interval, merge
 from .trajectory import Path
 from .tube import TubeModel
 
@@ -73,6 +73,10 @@ def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+Sets = tuple[Sequence[Interval], Sequence[Interval], Sequence[Interval], Sequence[Interval]]
+"""One pair's (x, y, box, Euclidean) intervals."""
+
+
 @dataclass(slots=True)
 class Solution:
     """One compiled pass over ``n`` pairs, as plain Python data that is cheap to slice.
@@ -92,10 +96,10 @@ class Solution:
     """(4n + 1,) offsets into ``ends``."""
     ends: tuple[Interval, ...]
     """Every interval of every set, in pair then set order."""
-    touched: dict[int, tuple[Intervals, Intervals, Intervals, Intervals]]
+    touched: dict[int, Sets]
     """Pairs whose minimum reached Δ where the set search found nothing, their sets with it."""
 
-    def sets(self, k: int) -> tuple[Sequence[Interval], ...]:
+    def sets(self, k: int) -> Sets:
         """(x, y, box, Euclidean) intervals of pair ``k``."""
         fixed = self.touched.get(k)
         if fixed is not None:
@@ -163,7 +167,8 @@ def solve(
     for k in touched[:n_touched].tolist():
         # the minimum search touched Δ where the set search found nothing: report it
         t = sol.where[k]
-        sol.touched[k] = tuple(merge([*s, (t, t)]) for s in sol.sets(k))  # type: ignore[assignment]
+        x, y, box, hit = (merge([*s, (t, t)]) for s in sol.sets(k))
+        sol.touched[k] = (x, y, box, hit)
     return sol
 
 

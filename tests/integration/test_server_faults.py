@@ -103,3 +103,29 @@ def test_a_slow_service_is_a_timeout_not_an_internal_error(session_pair) -> None
         with pytest.raises(Timeout):
             client.check(request)
         assert time.monotonic() - start < 3.0
+
+
+def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_session) -> None:
+    """The first key waits on zenoh's channel; a hedge that wins must end that wait at once."""
+    from tubecast.client import Client
+
+    slow_s, fast_s, client_s = (
+        open_session(listen=[endpoint]),
+        open_session(connect=[endpoint]),
+        open_session(connect=[endpoint]),
+    )
+    request = codec.decode(CheckRequest, REQ)
+    with (
+        Server(slowed(1.2), slow_s) as slow,
+        Server(Predictor(), fast_s) as fast,
+        Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
+    ):
+        wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
+        worst = 0.0
+        for _ in range(2):
+            client._mark_suspect(client.keys.replica_check(fast.zid))  # the slow one is asked first
+            assert client._check_targets()[0] == client.keys.replica_check(slow.zid)
+            start = time.monotonic()
+            assert client.check(request).results[0].safe
+            worst = max(worst, time.monotonic() - start)
+        assert 0.2 <= worst < 1.0, f"the hedge should win after 0.2 s, the call took {worst:.2f} s"
