@@ -266,15 +266,18 @@ class Client:
         """Ask the next key of ``r``; its replies go to ``r.inbox``."""
         key = r.todo.pop(0)
         r.pending.add(key)
+        if r.inbox is None:
+            r.inbox = queue.Queue()
+        inbox = r.inbox
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None and r.won is None:
                 r.won = reply.ok
                 r.token.cancel()  # the first key's wait ends; this reply is the answer
-            r.inbox.put((key, reply))
+            inbox.put((key, reply))
 
         def on_done() -> None:
-            r.inbox.put((key, None))
+            inbox.put((key, None))
 
         # direct: the callbacks only enqueue, so a Python thread per query is not worth it
         handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)
@@ -290,6 +293,7 @@ class Client:
             wait = r.deadline - time.monotonic()
             if r.todo:
                 wait = min(wait, self.hedge_after)
+            assert r.inbox is not None  # made by the launch that filled r.pending
             try:
                 key, reply = r.inbox.get(timeout=max(wait, 0.0))
             except queue.Empty:
@@ -436,7 +440,8 @@ class _Round:
     """When the hedger asks the next key."""
     token: zenoh.CancellationToken = field(default_factory=zenoh.CancellationToken)
     """Cancels the wait on the first key (a hedge won)."""
-    inbox: queue.Queue[tuple[str, zenoh.Reply | None]] = field(default_factory=queue.Queue)
+    inbox: queue.Queue[tuple[str, zenoh.Reply | None]] | None = None
+    """Replies of the hedges (made with the first hedge: most rounds have none)."""
     pending: set[str] = field(default_factory=set)
     answered: set[str] = field(default_factory=set)
     won: zenoh.Sample | None = None
