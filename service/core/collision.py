@@ -17,8 +17,11 @@ at most ``EPS_T``, on the safe side, and no interval can be missed.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -113,6 +116,39 @@ class Solution:
         )
 
 
+_PACKED: OrderedDict[tuple[int, ...], tuple[Any, ...]] = OrderedDict()
+_PACKED_SIZE = 32
+_PACKED_LOCK = threading.Lock()
+
+
+def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
+    """Tubes concatenated for ``bnb`` (knots, offsets, mean, variance, t_b).
+
+    Agents of one fleet ask about the same obstacles between observations, so
+    the last few packings are kept, keyed by the tubes' identities (the entry
+    holds the tubes, so no id is reused while it lives).
+    """
+    key = tuple(map(id, tubes))
+    with _PACKED_LOCK:
+        hit = _PACKED.get(key)
+        if hit is not None:
+            _PACKED.move_to_end(key)
+            return hit[1:]
+    knots = [t.knots for t in tubes]
+    out = (
+        _cat(knots),
+        _offsets(knots),
+        _cat([t.ascending[0] for t in tubes]),
+        _cat([t.ascending[1] for t in tubes]),
+        np.array([t.as_of for t in tubes]),
+    )
+    with _PACKED_LOCK:
+        _PACKED[key] = (tuple(tubes), *out)
+        while len(_PACKED) > _PACKED_SIZE:
+            _PACKED.popitem(last=False)
+    return out
+
+
 def solve(
     tubes: list[TubeModel],
     paths: list[Path],
@@ -129,10 +165,7 @@ def solve(
     n = len(pairs)
     if not n:
         return Solution([], [], [], [0], (), {})
-    knots = [t.knots for t in tubes]
-    tk, toff = _cat(knots), _offsets(knots)
-    tmean, tvar = _cat([t.ascending[0] for t in tubes]), _cat([t.ascending[1] for t in tubes])
-    asof = np.array([t.as_of for t in tubes])
+    tk, toff, tmean, tvar, asof = _packed(tubes)
     bps = [p.breakpoints for p in paths]
     pb, poff = _cat(bps), _offsets(bps)
     qoff = poff - np.arange(len(paths) + 1)  # a path has one piece fewer than breakpoints

@@ -351,3 +351,21 @@ def test_warm_up_compiles_what_real_checks_run() -> None:
     paths = [from_waypoints([t_b, t_b + 2.0], rng.normal(0, 5, (2, 2))) for _ in range(2)]
     check_pairs(tubes, paths, [(i, j) for j in range(2) for i in range(3)], 1.0, horizon=(0, 9))
     assert len(bnb.check.signatures) == 1, bnb.check.signatures
+
+
+def test_packed_tubes_are_reused_only_for_the_same_tubes() -> None:
+    """Any order, subset or repeat of tubes answers as each tube alone (the packing cache)."""
+    rng = np.random.default_rng(5)
+    tubes = [build_tube(*window(rng, bool(k % 2))[:5]) for k in range(3)]
+    t_b = max(t.as_of for t in tubes)
+    path = from_waypoints([t_b, t_b + 3.0], rng.normal(0, 3, (2, 2)))
+    alone = [check_pairs([t], [path], [(0, 0)], 2.0)[0] for t in tubes]
+    for order in ([0, 1, 2], [2, 0, 1], [1], [0, 1, 2], [2, 1]):
+        got = check_pairs(
+            [tubes[i] for i in order], [path], [(k, 0) for k in range(len(order))], 2.0
+        )
+        for k, i in enumerate(order):
+            assert got[k].intervals == alone[i].intervals, (order, k)
+            assert got[k].axis_x == alone[i].axis_x and got[k].axis_y == alone[i].axis_y
+            assert got[k].min_distance == alone[i].min_distance
+    assert any(r.axis_x or r.axis_y for r in alone), "the world should have sets to compare"
