@@ -53,13 +53,17 @@ def sampled(tubes, paths, delta: float, kappa: float = 2.0, step: float = 1e-3):
     return out
 
 
-def rate(fn, pairs: int, budget: float = 1.0) -> float:
+def rate(fn, pairs: int, budget: float = 0.4, repeats: int = 3) -> float:
+    """Pairs per second, the best of ``repeats`` runs (the machine is shared: noise only slows)."""
     fn()
-    n, start = 0, time.perf_counter()
-    while time.perf_counter() - start < budget:
-        fn()
-        n += 1
-    return pairs * n / (time.perf_counter() - start)
+    best = 0.0
+    for _ in range(repeats):
+        n, start = 0, time.perf_counter()
+        while time.perf_counter() - start < budget:
+            fn()
+            n += 1
+        best = max(best, pairs * n / (time.perf_counter() - start))
+    return best
 
 
 def main() -> None:
@@ -71,7 +75,7 @@ def main() -> None:
         for n_c in (1, 2, 8):
             tubes, paths = world(n_obs, n_c)
             pairs = [(i, j) for j in range(n_c) for i in range(n_obs)]
-            exact = rate(lambda: solve(tubes, paths, pairs, 2.0), len(pairs))  # noqa: B023
+            exact = rate(lambda: solve(tubes, paths, None, 2.0), len(pairs))  # noqa: B023
             objects = rate(lambda: check_pairs(tubes, paths, pairs, 2.0), len(pairs))  # noqa: B023
             samp = rate(lambda: sampled(tubes, paths, 2.0), len(pairs))  # noqa: B023
             print(

@@ -315,11 +315,10 @@ class Predictor:
                 raise InvalidRequest(f"trajectories.{i}: {e}") from None
         kappa = kappa_for(request.kappa, request.confidence)
         width = len(tubes)
-        pairs = [(i, j) for j in range(len(paths)) for i in range(width)]
-        sol = solve(tubes, paths, pairs, request.safety_distance, kappa, request.horizon)
-        if None in sol.spans:
-            k = sol.spans.index(None)
-            i, j = pairs[k]
+        sol = solve(tubes, paths, None, request.safety_distance, kappa, request.horizon)
+        if sol.empty:
+            k = next(k for k, (lo, hi) in enumerate(sol.spans) if hi < lo)
+            j, i = divmod(k, width)
             raise InvalidRequest(
                 f"trajectories.{j}: nothing to check against obstacle {names[i]!r}: the "
                 f"trajectory [{paths[j].t0!r}, {paths[j].t1!r}] ends before its newest "
@@ -374,7 +373,7 @@ class Predictor:
             out.append(trajectory)
         wire: dict[str, Any] = {"results": out}
         if request.include_tubes:
-            end = max((span[1] for span in spans if span), default=None)
+            end = max((hi for lo, hi in spans if hi >= lo), default=None)
             wire["tubes"] = [
                 t.to_wire(max(end or 0.0, self.default_until(t)), kappa).model_dump(
                     mode="json", exclude_none=True

@@ -540,7 +540,7 @@ def _check(
     pair_t: Any, pair_p: Any, h_lo: float, h_hi: float,
     kappa: float, lim: float, eps_t: float, tol: float, room: int,
     span: Any, best_d: Any, best_t: Any, rows: Any, bounds: Any, cuts: Any, touched: Any,
-) -> tuple[int, int, int]:  # fmt: skip
+) -> tuple[int, int, int, int]:  # fmt: skip
     """Every pair: span, the four interval lists and the minimum distance.
 
     Tubes: knots ``tk[toff[i]:toff[i+1]]``, power coefficients ``tmean``/``tvar``
@@ -549,10 +549,10 @@ def _check(
     (kind 0 x, 1 y, 2 box, 3 Euclidean) go to ``rows``/``bounds``, pair k's
     set s in rows ``cuts[4k + s] : cuts[4k + s + 1]``. Pairs whose minimum is
     ≤ ``lim`` with no Euclidean row go to ``touched``. Returns (status, row
-    count, touched count).
+    count, touched count, count of pairs with an empty span).
     """
     m = TABLES
-    out = n_touched = 0
+    out = n_touched = n_empty = 0
     cuts[0] = 0
     zbuf = np.empty((4, room, 2))
     zcount = np.zeros(4, np.int64)
@@ -571,6 +571,7 @@ def _check(
         span[k, 0], span[k, 1] = lo, hi
         best_d[k], best_t[k] = math.inf, math.nan
         if hi < lo:
+            n_empty += 1
             for kind in range(4):
                 cuts[4 * k + kind + 1] = out
             continue
@@ -637,7 +638,7 @@ def _check(
                 else:
                     iy += 1
             if not ok:
-                return STATUS_OVERFLOW, out, n_touched
+                return STATUS_OVERFLOW, out, n_touched, n_empty
             d, z = _minimum(
                 pw, b0, ne, ns, kappa, eps_z, tol, best_d[k], -1.0, st, sl, sr, tol_z,
             )  # fmt: skip
@@ -647,7 +648,7 @@ def _check(
                 for i in range(zcount[kind]):
                     ta, tb = _at(a, b, zbuf[kind, i, 0]), _at(a, b, zbuf[kind, i, 1])
                     if not _append(tbuf, tcount, kind, ta, tb):
-                        return STATUS_OVERFLOW, out, n_touched
+                        return STATUS_OVERFLOW, out, n_touched, n_empty
             if b >= hi:
                 break
             if b == nt:
@@ -658,7 +659,7 @@ def _check(
         for kind in range(4):
             for i in range(tcount[kind]):
                 if out >= len(rows):
-                    return STATUS_OVERFLOW, out, n_touched
+                    return STATUS_OVERFLOW, out, n_touched, n_empty
                 rows[out, 0], rows[out, 1] = k, kind
                 bounds[out, 0], bounds[out, 1] = tbuf[kind, i, 0], tbuf[kind, i, 1]
                 out += 1
@@ -666,7 +667,7 @@ def _check(
         if best_d[k] <= lim and tcount[3] == 0:
             touched[n_touched] = k
             n_touched += 1
-    return STATUS_OK, out, n_touched
+    return STATUS_OK, out, n_touched, n_empty
 
 
 if njit is not None:

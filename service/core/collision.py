@@ -89,8 +89,10 @@ class Solution:
     empty slice is the shared empty tuple and far-apart pairs allocate nothing.
     """
 
-    spans: list[tuple[float, float] | None]
-    """(n,) checked spans, None where the span is empty."""
+    spans: list[list[float]]
+    """(n,) checked spans ``[lo, hi]``; ``hi < lo`` where the span is empty."""
+    empty: int
+    """How many spans are empty."""
     least: list[float]
     """(n,) minimum distances (inf on an empty span)."""
     where: list[float]
@@ -149,30 +151,53 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
     return out
 
 
+_ALL_PAIRS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _every_pair(n_tubes: int, n_paths: int) -> np.ndarray:
+    """(2, n_tubes · n_paths): tube and path index of every pair, path-major."""
+    idx = _ALL_PAIRS.get((n_tubes, n_paths))
+    if idx is None:
+        idx = np.stack(
+            [np.tile(np.arange(n_tubes), n_paths), np.repeat(np.arange(n_paths), n_tubes)]
+        ).astype(np.int64)
+        if len(_ALL_PAIRS) < 4096:  # shapes of requests: few, but bounded all the same
+            _ALL_PAIRS[(n_tubes, n_paths)] = idx
+    return idx
+
+
 def solve(
     tubes: list[TubeModel],
     paths: list[Path],
-    pairs: list[tuple[int, int]],
+    pairs: list[tuple[int, int]] | None,
     delta: float,
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> Solution:
-    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, in one compiled pass."""
+    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, in one compiled pass.
+
+    ``pairs=None`` means every pair, path-major: pair ``j · len(tubes) + i`` is
+    tube i against path j.
+    """
     if not delta > 0:
         raise ValueError(f"expected a safety distance > 0, got {delta!r}")
     if not kappa >= 0:
         raise ValueError(f"expected kappa ≥ 0, got {kappa!r}")
-    n = len(pairs)
+    if pairs is None:
+        idx = _every_pair(len(tubes), len(paths))
+    else:
+        # one contiguous array per column: a strided view would be another compiled
+        # signature (with one pair numpy calls the view contiguous, so warm-up would
+        # not have built it)
+        idx = np.array(pairs, dtype=np.int64).reshape(-1, 2).T.copy()
+    n = idx.shape[1]
     if not n:
-        return Solution([], [], [], [0], (), {})
+        return Solution([], 0, [], [], [0], (), {})
     tk, toff, tmean, tvar, asof = _packed(tubes)
     bps = [p.breakpoints for p in paths]
     pb, poff = _cat(bps), _offsets(bps)
     qoff = poff - np.arange(len(paths) + 1)  # a path has one piece fewer than breakpoints
     pcoef = _cat([p.ascending for p in paths])
-    # one contiguous array per column: a strided view would be another compiled signature
-    # (with one pair numpy calls the view contiguous, so warm-up would not have built it)
-    idx = np.array(pairs, dtype=np.int64).reshape(-1, 2).T.copy()
     h_lo, h_hi = horizon if horizon is not None else (-np.inf, np.inf)
     lim = delta * (1.0 + TOUCH)
     span, best, where = np.empty((n, 2)), np.empty(n), np.empty(n)
@@ -180,7 +205,7 @@ def solve(
     room, cap = 64, 16 * n + 64
     while True:
         rows, ends = np.empty((cap, 2), np.int64), np.empty((cap, 2))
-        status, count, n_touched = bnb.check(
+        status, count, n_touched, n_empty = bnb.check(
             tk, toff, tmean, tvar, asof, pb, poff, qoff, pcoef, idx[0], idx[1],
             float(h_lo), float(h_hi), float(kappa), lim, EPS_T, MIN_TOL, room,
             span, best, where, rows, ends, cuts, touched,
@@ -190,7 +215,8 @@ def solve(
         room, cap = room * 8, cap * 8
     e = ends[:count]
     sol = Solution(
-        [(lo, hi) if hi >= lo else None for lo, hi in span.tolist()],
+        span.tolist(),
+        n_empty,
         best.tolist(),
         where.tolist(),
         cuts.tolist(),
@@ -216,7 +242,8 @@ def check_pairs(
     """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each."""
     sol = solve(tubes, paths, pairs, delta, kappa, horizon)
     c, out = sol.cuts, []
-    for k, (span, d, t) in enumerate(zip(sol.spans, sol.least, sol.where, strict=True)):
+    for k, ((lo, hi), d, t) in enumerate(zip(sol.spans, sol.least, sol.where, strict=True)):
+        span = (lo, hi) if hi >= lo else None
         if c[4 * k] == c[4 * k + 4] and k not in sol.touched:
             out.append(PairResult(span, d, t))  # far apart: every set empty
         else:
