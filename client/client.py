@@ -10,6 +10,7 @@ liveliness tokens, failing over to the others.
 from __future__ import annotations
 
 import itertools
+import logging
 import queue
 import threading
 import time
@@ -44,6 +45,7 @@ from tubecast.schemas import (
 from .config import DEFAULT_ENDPOINT, zenoh_config
 
 M = TypeVar("M", bound=BaseModel)
+log = logging.getLogger("tubecast.client")
 
 
 class Client:
@@ -265,7 +267,6 @@ class Client:
     def _launch(self, r: _Round) -> None:
         """Ask the next key of ``r``; its replies go to ``r.inbox``."""
         key = r.todo.pop(0)
-        r.pending.add(key)
         if r.inbox is None:
             r.inbox = queue.Queue()
         inbox = r.inbox
@@ -281,7 +282,13 @@ class Client:
 
         # direct: the callbacks only enqueue, so a Python thread per query is not worth it
         handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)
-        self.session.get(_selector(key, r.params), handler, **self._get_args(r))
+        r.pending.add(key)
+        try:
+            self.session.get(_selector(key, r.params), handler, **self._get_args(r))
+        except Exception:
+            r.pending.discard(key)
+            r.todo.insert(0, key)  # not asked after all
+            raise
 
     def _hedged(
         self, r: _Round, first_error: TubecastError | None
@@ -345,7 +352,10 @@ class Client:
                 for r in list(self._rounds):
                     if r.todo and now >= r.due and now < r.deadline:
                         r.due = now + self.hedge_after
-                        self._launch(r)
+                        try:
+                            self._launch(r)
+                        except Exception:  # e.g. closing: the caller hedges on its own
+                            log.debug("hedge not sent", exc_info=True)
 
     def check(self, request: CheckRequest) -> CheckResult:
         """Check candidate trajectories against the tubes (SPEC §3)."""

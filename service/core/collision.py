@@ -161,7 +161,7 @@ def _every_pair(n_tubes: int, n_paths: int) -> np.ndarray:
         idx = np.stack(
             [np.tile(np.arange(n_tubes), n_paths), np.repeat(np.arange(n_paths), n_tubes)]
         ).astype(np.int64)
-        if len(_ALL_PAIRS) < 4096:  # shapes of requests: few, but bounded all the same
+        if n_tubes * n_paths <= 1024 and len(_ALL_PAIRS) < 256:  # ≤ 4 MB, whatever is asked
             _ALL_PAIRS[(n_tubes, n_paths)] = idx
     return idx
 
