@@ -129,3 +129,27 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
             assert client.check(request).results[0].safe
             worst = max(worst, time.monotonic() - start)
         assert 0.2 <= worst < 1.0, f"the hedge should win after 0.2 s, the call took {worst:.2f} s"
+
+
+def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None:
+    """Checks have their own lane: a backlog of slow checks does not hold up the other keys."""
+    from tubecast.schemas import IngestRequest, Observation
+
+    a, b = session_pair
+    with Server(slowed(0.5), a, ServerConfig(workers=1)):
+        wait_for(lambda: bool(ask(b)), what="the check queryable")
+        backlog = [threading.Thread(target=ask, args=(b,)) for _ in range(4)]
+        for t in backlog:
+            t.start()
+        time.sleep(0.1)  # the check worker is busy, three checks wait behind it
+        start = time.monotonic()
+        (status,) = b.get("tubecast/@v1/status", timeout=5.0)
+        assert status.ok is not None
+        obs = Observation(obstacle="o", t=0.0, position=(0, 0), velocity=(1, 0))
+        ingest = IngestRequest(observations=[obs])
+        (reply,) = b.get("tubecast/@v1/ingest", payload=codec.encode(ingest), timeout=5.0)
+        assert reply.ok is not None
+        waited = time.monotonic() - start
+        for t in backlog:
+            t.join(10)
+    assert waited < 0.4, f"status and ingest waited {waited:.2f} s behind the checks"
