@@ -106,6 +106,7 @@ class Client:
         self._closed = False
         self._closing = threading.Event()
         self._hedge_lock = threading.Lock()
+        self._hedge_cv = threading.Condition(self._hedge_lock)
         self._rounds: set[_Round] = set()
         self._hedger: threading.Thread | None = None
         self._liveliness = session.liveliness().declare_subscriber(
@@ -129,6 +130,10 @@ class Client:
             self._closing.set()
             pubs = list(self._publishers.values())
             self._publishers.clear()
+        with self._hedge_lock:
+            hedger = self._hedger
+        if hedger is not None:
+            hedger.join(1.0)
         for p in pubs:
             p.undeclare()
         self._liveliness.undeclare()
@@ -229,21 +234,24 @@ class Client:
         The first key is asked on zenoh's own channel, so no Python callback
         runs per reply (that cost ~0.1 ms of CPU per query). While it is
         silent the hedger thread asks the next keys; the first good reply
-        wins, and a winning hedge cancels the wait on the first key.
+        wins, and a hedge that wins, or fails for good, ends the wait on the
+        first key (its cancellation token).
         """
         r = _Round(list(keys[1:]), payload, params, deadline, time.monotonic() + self.hedge_after)
+        replies = self.session.get(
+            _selector(keys[0], params), cancellation_token=r.token, **self._get_args(r)
+        )
         watched = bool(r.todo)
-        if watched:
+        if watched:  # only now: a hedge must not cancel a query not yet asked
             self._watch(r)
         replied, error = False, None
         try:
-            for reply in self.session.get(
-                _selector(keys[0], params), cancellation_token=r.token, **self._get_args(r)
-            ):
+            for reply in replies:
                 if reply.ok is not None:
                     return reply.ok
                 if reply.err is not None and not _zenoh_timeout(reply.err):
-                    replied, error = True, _error_from(reply.err)
+                    replied = True
+                    error = error or _error_from(reply.err)
                     if error.code not in errors.RETRYABLE_CODES:
                         return error
         finally:
@@ -264,27 +272,40 @@ class Client:
             kwargs["encoding"] = self._encoding
         return kwargs
 
-    def _launch(self, r: _Round) -> None:
-        """Ask the next key of ``r``; its replies go to ``r.inbox``."""
+    def _claim(self, r: _Round) -> tuple[str, zenoh.handlers.Callback]:
+        """Take the next key of ``r`` and the handler its replies go through (to ``r.inbox``)."""
         key = r.todo.pop(0)
         if r.inbox is None:
             r.inbox = queue.Queue()
         inbox = r.inbox
 
         def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None and r.won is None:
-                r.won = reply.ok
-                r.token.cancel()  # the first key's wait ends; this reply is the answer
+            if r.won is None:
+                if reply.ok is not None:
+                    r.won = reply.ok
+                    r.token.cancel()  # the first key's wait ends; this reply is the answer
+                elif reply.err is not None and not _zenoh_timeout(reply.err):
+                    error = _error_from(reply.err)
+                    if error.code not in errors.RETRYABLE_CODES:
+                        r.won = error  # an answer too: retrying elsewhere would not change it
+                        r.token.cancel()
             inbox.put((key, reply))
 
         def on_done() -> None:
             inbox.put((key, None))
 
-        # direct: the callbacks only enqueue, so a Python thread per query is not worth it
-        handler = zenoh.handlers.Callback(on_reply, on_done, indirect=False)
         r.pending.add(key)
+        # direct: the callbacks only enqueue, so a Python thread per query is not worth it
+        return key, zenoh.handlers.Callback(on_reply, on_done, indirect=False)
+
+    def _send(self, r: _Round, key: str, handler: zenoh.handlers.Callback) -> None:
+        self.session.get(_selector(key, r.params), handler, **self._get_args(r))
+
+    def _launch(self, r: _Round) -> None:
+        """Ask the next key of ``r`` (from the caller's thread)."""
+        key, handler = self._claim(r)
         try:
-            self.session.get(_selector(key, r.params), handler, **self._get_args(r))
+            self._send(r, key, handler)
         except Exception:
             r.pending.discard(key)
             r.todo.insert(0, key)  # not asked after all
@@ -336,26 +357,51 @@ class Client:
                 self._hedger.start()
 
     def _unwatch(self, r: _Round) -> None:
-        with self._hedge_lock:  # after this the hedger no longer touches r
+        """After this the hedger no longer touches ``r`` (it waits for a hedge being sent)."""
+        with self._hedge_cv:
             self._rounds.discard(r)
+            while r.sending:
+                self._hedge_cv.wait()
 
     def _hedge_loop(self) -> None:
         """Launch the hedges of rounds whose first key has been silent for ``hedge_after``.
 
         Polling (every ``hedge_after`` / 10, 5–50 ms) instead of a timer per
-        query keeps the common case free of thread hand-offs.
+        query keeps the common case free of thread hand-offs. Queries are
+        sent outside the lock, so a congested link stalls only its own
+        round; after 5 s without rounds the thread ends (``_watch`` starts
+        another).
         """
         tick = min(0.05, max(0.005, self.hedge_after / 10))
+        idle = 0.0
         while not self._closing.wait(tick):
             now = time.monotonic()
+            due: list[tuple[_Round, str, zenoh.handlers.Callback]] = []
             with self._hedge_lock:
-                for r in list(self._rounds):
+                if not self._rounds:
+                    idle += tick
+                    if idle >= 5.0:
+                        self._hedger = None
+                        return
+                    continue
+                idle = 0.0
+                for r in self._rounds:
                     if r.todo and now >= r.due and now < r.deadline:
                         r.due = now + self.hedge_after
-                        try:
-                            self._launch(r)
-                        except Exception:  # e.g. closing: the caller hedges on its own
-                            log.debug("hedge not sent", exc_info=True)
+                        r.sending += 1
+                        due.append((r, *self._claim(r)))
+            for r, key, handler in due:
+                try:
+                    self._send(r, key, handler)
+                except Exception:  # e.g. closing: the caller hedges on its own
+                    log.debug("hedge to %s not sent", key, exc_info=True)
+                    with self._hedge_lock:
+                        r.pending.discard(key)
+                        r.todo.insert(0, key)
+                finally:
+                    with self._hedge_cv:
+                        r.sending -= 1
+                        self._hedge_cv.notify_all()
 
     def check(self, request: CheckRequest) -> CheckResult:
         """Check candidate trajectories against the tubes (SPEC §3)."""
@@ -454,7 +500,10 @@ class _Round:
     """Replies of the hedges (made with the first hedge: most rounds have none)."""
     pending: set[str] = field(default_factory=set)
     answered: set[str] = field(default_factory=set)
-    won: zenoh.Sample | None = None
+    won: zenoh.Sample | TubecastError | None = None
+    """A hedge's good reply, or its error that no retry would change."""
+    sending: int = 0
+    """Hedges the hedger thread is sending right now (outside its lock)."""
 
 
 def _selector(key: str, params: str) -> str:

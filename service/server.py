@@ -169,9 +169,12 @@ class Server:
             self._token.undeclare()
         for q in self._declared:
             q.undeclare()
-        for _, lane in self._workers:
-            lane.put(None)
         deadline = time.monotonic() + timeout
+        for _, lane in self._workers:
+            try:  # a full lane: its workers are daemons, the deadline still holds
+                lane.put(None, timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Full:
+                pass
         for t, _ in self._workers:
             t.join(max(0.0, deadline - time.monotonic()))
         for s in self._subscribers:

@@ -120,22 +120,26 @@ class Solution:
 
 _PACKED: OrderedDict[tuple[int, ...], tuple[Any, ...]] = OrderedDict()
 _PACKED_SIZE = 32
+_PACKED_BYTES = 16 * 2**20
+"""The packings kept (and the tubes they hold alive) stay under this."""
 _PACKED_LOCK = threading.Lock()
+_packed_bytes = 0
 
 
 def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
     """Tubes concatenated for ``bnb`` (knots, offsets, mean, variance, t_b).
 
     Agents of one fleet ask about the same obstacles between observations, so
-    the last few packings are kept, keyed by the tubes' identities (the entry
-    holds the tubes, so no id is reused while it lives).
+    the last few packings are kept (at most 32 and 16 MB), keyed by the
+    tubes' identities (the entry holds the tubes, so no id is reused while it
+    lives).
     """
     key = tuple(map(id, tubes))
     with _PACKED_LOCK:
         hit = _PACKED.get(key)
         if hit is not None:
             _PACKED.move_to_end(key)
-            return hit[1:]
+            return hit[2:]
     knots = [t.knots for t in tubes]
     out = (
         _cat(knots),
@@ -144,10 +148,15 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
         _cat([t.ascending[1] for t in tubes]),
         np.array([t.as_of for t in tubes]),
     )
+    size = sum(a.nbytes for a in out)
+    if size > _PACKED_BYTES // 4:
+        return out  # a huge check: packing it again costs little next to its search
     with _PACKED_LOCK:
-        _PACKED[key] = (tuple(tubes), *out)
-        while len(_PACKED) > _PACKED_SIZE:
-            _PACKED.popitem(last=False)
+        global _packed_bytes
+        _PACKED[key] = (size, tuple(tubes), *out)
+        _packed_bytes += size
+        while len(_PACKED) > _PACKED_SIZE or _packed_bytes > _PACKED_BYTES:
+            _packed_bytes -= _PACKED.popitem(last=False)[1][0]
     return out
 
 

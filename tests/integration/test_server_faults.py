@@ -153,3 +153,29 @@ def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None
         for t in backlog:
             t.join(10)
     assert waited < 0.4, f"status and ingest waited {waited:.2f} s behind the checks"
+
+
+def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -> None:
+    """A non-retryable error from the hedge is the answer: no waiting for the slow replica."""
+    from tubecast.client import Client
+    from tubecast.schemas import UnknownObstacle
+
+    slow_s, fast_s, client_s = (
+        open_session(listen=[endpoint]),
+        open_session(connect=[endpoint]),
+        open_session(connect=[endpoint]),
+    )
+    ghost = codec.decode(CheckRequest, REQ).model_copy(update={"obstacles": ["ghost"]})
+    with (
+        Server(slowed(1.2), slow_s) as slow,
+        Server(Predictor(), fast_s) as fast,
+        Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
+    ):
+        wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
+        client._mark_suspect(client.keys.replica_check(fast.zid))  # the slow one is asked first
+        assert client._check_targets()[0] == client.keys.replica_check(slow.zid)
+        start = time.monotonic()
+        with pytest.raises(UnknownObstacle):
+            client.check(ghost)
+        took = time.monotonic() - start
+    assert took < 1.0, f"the hedge's error came at 0.2 s, but the call took {took:.2f} s"

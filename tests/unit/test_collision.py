@@ -369,3 +369,19 @@ def test_packed_tubes_are_reused_only_for_the_same_tubes() -> None:
             assert got[k].axis_x == alone[i].axis_x and got[k].axis_y == alone[i].axis_y
             assert got[k].min_distance == alone[i].min_distance
     assert any(r.axis_x or r.axis_y for r in alone), "the world should have sets to compare"
+
+
+def test_the_packing_cache_stays_bounded() -> None:
+    from tubecast.service.core import collision
+
+    rng = np.random.default_rng(6)
+    tubes = [build_tube(*window(rng, False)[:5]) for _ in range(40)]
+    for t in tubes:  # 40 different tube lists
+        collision._packed([t])
+    assert len(collision._PACKED) <= collision._PACKED_SIZE
+    big = tubes * 200  # 8,000 tubes: several MB packed
+    before = dict(collision._PACKED)
+    collision._packed(big)
+    assert dict(collision._PACKED).keys() == before.keys(), "a huge packing is not kept"
+    held = sum(entry[0] for entry in collision._PACKED.values())
+    assert held == collision._packed_bytes <= collision._PACKED_BYTES
