@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import subprocess
 import sys
 import time
@@ -118,15 +119,27 @@ def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
             c.check(req) if target == "check" else list(s.get("bench/empty", payload=payload))
         ready.put(1)
         go.wait()
+        cpu = time.process_time()
         for _ in range(n):
             if target == "check":
                 c.check(req)
             else:
                 list(s.get("bench/empty", payload=payload))
-    out.put(n)
+        out.put((n, time.process_time() - cpu))
 
 
-def throughput(ep: str, target: str, agents: int, n: int) -> float:
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU of a process so far (Linux /proc; NaN elsewhere)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+def throughput(ep: str, target: str, agents: int, n: int, server: int) -> tuple[float, ...]:
+    """(queries/s, server CPU per query, agent CPU per query), seconds."""
     ctx = mp.get_context("spawn")
     ready, go, out = ctx.Queue(), ctx.Event(), ctx.Queue()
     procs = [
@@ -136,13 +149,14 @@ def throughput(ep: str, target: str, agents: int, n: int) -> float:
         p.start()
     for _ in procs:  # every agent imported, connected and warm: start-up is not measured
         ready.get(timeout=300)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), cpu_seconds(server)
     go.set()
-    total = sum(out.get(timeout=600) for _ in procs)
-    elapsed = time.perf_counter() - start
+    done = [out.get(timeout=600) for _ in procs]
+    elapsed, cpu = time.perf_counter() - start, cpu_seconds(server) - cpu
     for p in procs:
         p.join()
-    return total / elapsed
+    total = sum(k for k, _ in done)
+    return total / elapsed, cpu / total, sum(c for _, c in done) / total
 
 
 def main() -> None:
@@ -169,11 +183,15 @@ def main() -> None:
                 f"{np.percentile(x, 99) * 1e3:7.3f} ms"
             )
         print(f"  ratio p50 check/empty = {np.median(a) / np.median(b):.1f}  (target ≤ 2)")
-        tc = throughput(ep, "check", args.agents, args.per_agent)
-        te = throughput(ep, "empty", args.agents, args.per_agent * 10)
+        tc, sc, ac = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
+        te, se, ae = throughput(ep, "empty", args.agents, args.per_agent * 10, empty.pid)
         print(
             f"{args.agents} agent processes: check {tc:,.0f}/s, empty {te:,.0f}/s, "
             f"ratio {tc / te:.3f}  (target ≥ 0.5)"
+        )
+        print(
+            f"  CPU per query: check {sc * 1e3:.3f} ms in the service + {ac * 1e3:.3f} ms in "
+            f"the agent; empty {se * 1e3:.3f} + {ae * 1e3:.3f} ms"
         )
     finally:
         for p in (serve, empty):
