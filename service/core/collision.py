@@ -121,7 +121,7 @@ class Solution:
 _PACKED: OrderedDict[tuple[int, ...], tuple[Any, ...]] = OrderedDict()
 _PACKED_SIZE = 32
 _PACKED_BYTES = 16 * 2**20
-"""The packings kept (and the tubes they hold alive) stay under this."""
+"""The packings kept stay under this; the tubes they hold alive are about as large again."""
 _PACKED_LOCK = threading.Lock()
 _packed_bytes = 0
 
