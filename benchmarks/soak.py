@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import signal
 import subprocess
+import sys
 import time
 from collections import Counter
 
@@ -42,13 +44,24 @@ def main() -> None:
     ap.add_argument("--agents", type=int, default=4)
     ap.add_argument("--obstacles", type=int, default=20)
     args = ap.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # so the cleanup below runs
     duration = min(args.minutes * 60, loadtest.MAX_DURATION)
     eps = [loadtest.free_endpoint(), loadtest.free_endpoint()]
-    reps = [serve(eps[0]), None]
-    reps[1] = serve(eps[1], eps[0])
+    reps: list[subprocess.Popen[str] | None] = [serve(eps[0]), None]
+    try:
+        reps[1] = serve(eps[1], eps[0])
+        run(args, duration, eps, reps)
+    finally:  # the replicas are processes of their own: never leave them behind
+        for r in reps:
+            if r is not None and r.poll() is None:
+                r.terminate()
+                r.wait(10)
+
+
+def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -> None:
     ctx = mp.get_context("spawn")
     ready, stop, go = ctx.Event(), ctx.Event(), ctx.Event()
-    sent, done = ctx.Value("q", 0), ctx.Value("q", 0)
+    sent, done, joined = ctx.Value("q", 0), ctx.Value("q", 0), ctx.Value("q", 0)
     results = ctx.Queue()
     feed = ctx.Process(
         target=loadtest.feeder,
@@ -60,13 +73,15 @@ def main() -> None:
     agents = [
         ctx.Process(
             target=loadtest.agent,
-            args=(i, eps, "tubecast", args.obstacles, 2, 5.0, duration, go, done, results),
+            args=(i, eps, "tubecast", args.obstacles, 2, 5.0, duration, joined, go, done, results),
         )
         for i in range(args.agents)
     ]
     for p in agents:
         p.start()
-    time.sleep(2.0)
+    deadline = time.monotonic() + 60.0
+    while joined.value < len(agents) and time.monotonic() < deadline:
+        time.sleep(0.05)
     go.set()
     start = time.monotonic()
     next_restart, next_report, which, restarts = args.restart_every, 0.0, 0, 0
@@ -100,10 +115,6 @@ def main() -> None:
     stop.set()
     for p in [*agents, feed]:
         p.join(10)
-    for r in reps:
-        if r is not None:
-            r.terminate()
-            r.wait(10)
     print(f"done: {checks} checks, {restarts} restarts, errors {dict(errors) or 'none'}")
 
 
