@@ -128,7 +128,9 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
             start = time.monotonic()
             assert client.check(request).results[0].safe
             worst = max(worst, time.monotonic() - start)
+        hedger = client._hedger
         assert 0.2 <= worst < 1.0, f"the hedge should win after 0.2 s, the call took {worst:.2f} s"
+    assert hedger is not None and not hedger.is_alive(), "close() ends the hedger thread"
 
 
 def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None:
