@@ -153,6 +153,8 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
         return out  # a huge check: packing it again costs little next to its search
     with _PACKED_LOCK:
         global _packed_bytes
+        if key in _PACKED:  # another worker packed the same tubes meanwhile: keep its entry
+            return out
         _PACKED[key] = (size, tuple(tubes), *out)
         _packed_bytes += size
         while len(_PACKED) > _PACKED_SIZE or _packed_bytes > _PACKED_BYTES:
