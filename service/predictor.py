@@ -29,7 +29,7 @@ from tubecast.schemas import (
     UnknownObstacle,
 )
 
-from .core.collision import Sets, solve
+from .core.collision import solve
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
@@ -326,24 +326,13 @@ class Predictor:
                 details={"trajectory": j, "obstacle": names[i]},
             )
         out: list[dict[str, Any]] = []
-        least, where, spans, cuts, ends = sol.least, sol.where, sol.spans, sol.cuts, sol.ends
+        least, where, spans = sol.least, sol.where, sol.spans
         for j, path in enumerate(paths):
             obstacles = []
             first = math.inf
             for i, t in enumerate(tubes):
                 k = j * width + i
-                sets: Sets
-                if k in sol.touched:
-                    sets = sol.touched[k]
-                else:  # sol.sets(k), inlined: this loop runs per pair
-                    q = 4 * k
-                    sets = (
-                        ends[cuts[q] : cuts[q + 1]],
-                        ends[cuts[q + 1] : cuts[q + 2]],
-                        ends[cuts[q + 2] : cuts[q + 3]],
-                        ends[cuts[q + 3] : cuts[q + 4]],
-                    )
-                ax, ay, box, hit = sets
+                ax, ay, box, hit = sol.sets(k)
                 if hit and hit[0][0] < first:
                     first = hit[0][0]
                 obstacles.append(
