@@ -247,12 +247,12 @@ class Client:
         replied, error = False, None
         try:
             for reply in replies:
-                if reply.ok is not None:
-                    return reply.ok
-                if reply.err is not None and not _zenoh_timeout(reply.err):
-                    replied = True
-                    error = error or _error_from(reply.err)
-                    if error.code not in errors.RETRYABLE_CODES:
+                answer = _answer(reply)
+                if isinstance(answer, zenoh.Sample):
+                    return answer
+                if answer is not None:
+                    replied, error = True, error or answer
+                    if _final(error):
                         return error
         finally:
             if watched:
@@ -281,14 +281,11 @@ class Client:
 
         def on_reply(reply: zenoh.Reply) -> None:
             if r.won is None:
-                if reply.ok is not None:
-                    r.won = reply.ok
-                    r.token.cancel()  # the first key's wait ends; this reply is the answer
-                elif reply.err is not None and not _zenoh_timeout(reply.err):
-                    error = _error_from(reply.err)
-                    if error.code not in errors.RETRYABLE_CODES:
-                        r.won = error  # an answer too: retrying elsewhere would not change it
-                        r.token.cancel()
+                answer = _answer(reply)
+                # a good reply, or an error no retry would change: the first key's wait ends
+                if isinstance(answer, zenoh.Sample) or _final(answer):
+                    r.won = answer
+                    r.token.cancel()
             inbox.put((key, reply))
 
         def on_done() -> None:
@@ -307,8 +304,7 @@ class Client:
         try:
             self._send(r, key, handler)
         except Exception:
-            r.pending.discard(key)
-            r.todo.insert(0, key)  # not asked after all
+            _unclaim(r, key)
             raise
 
     def _hedged(
@@ -336,14 +332,15 @@ class Client:
                     if r.todo:
                         self._launch(r)
                 continue
-            if reply.err is not None and _zenoh_timeout(reply.err):
-                continue  # zenoh's own "no reply in time": silence, not an answer
+            answer = _answer(reply)
+            if answer is None:
+                continue
             r.answered.add(key)
-            if reply.ok is not None:
-                return reply.ok
-            if reply.err is not None and first_error is None:
-                first_error = _error_from(reply.err)
-                if first_error.code not in errors.RETRYABLE_CODES:
+            if isinstance(answer, zenoh.Sample):
+                return answer
+            if first_error is None:
+                first_error = answer
+                if _final(first_error):
                     return first_error
         return first_error
 
@@ -396,8 +393,7 @@ class Client:
                 except Exception:  # e.g. closing: the caller hedges on its own
                     log.debug("hedge to %s not sent", key, exc_info=True)
                     with self._hedge_lock:
-                        r.pending.discard(key)
-                        r.todo.insert(0, key)
+                        _unclaim(r, key)
                 finally:
                     with self._hedge_cv:
                         r.sending -= 1
@@ -423,9 +419,10 @@ class Client:
     def status(self) -> list[Status]:
         """``Status`` of every replica that answers within the timeout."""
         params = "encoding=json" if self.encoding == codec.JSON else ""
-        selector = f"{self.keys.status}?{params}" if params else self.keys.status
         out = []
-        for reply in self._get_once(selector, None, self.timeout, every=True):
+        for reply in self._get_once(
+            _selector(self.keys.status, params), None, self.timeout, every=True
+        ):
             if reply.ok is not None:
                 out.append(
                     codec.decode(
@@ -508,6 +505,26 @@ class _Round:
 
 def _selector(key: str, params: str) -> str:
     return f"{key}?{params}" if params else key
+
+
+def _unclaim(r: _Round, key: str) -> None:
+    """``key`` of ``r`` was not asked after all: it is next again."""
+    r.pending.discard(key)
+    r.todo.insert(0, key)
+
+
+def _answer(reply: zenoh.Reply) -> zenoh.Sample | TubecastError | None:
+    """A reply as the service's answer or error; None for zenoh's own timeout (silence)."""
+    if reply.ok is not None:
+        return reply.ok
+    if reply.err is None or _zenoh_timeout(reply.err):
+        return None
+    return _error_from(reply.err)
+
+
+def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
+    """An error that asking again, or elsewhere, would not change."""
+    return isinstance(answer, TubecastError) and answer.code not in errors.RETRYABLE_CODES
 
 
 def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
