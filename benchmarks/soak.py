@@ -79,9 +79,7 @@ def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -
     ]
     for p in agents:
         p.start()
-    deadline = time.monotonic() + 60.0
-    while joined.value < len(agents) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    loadtest.wait_joined(joined, agents)
     go.set()
     start = time.monotonic()
     next_restart, next_report, which, restarts = args.restart_every, 0.0, 0, 0

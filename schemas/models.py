@@ -51,13 +51,6 @@ def _check_id(value: str) -> str:
     return value
 
 
-ObstacleId = Annotated[
-    str,
-    StringConstraints(pattern=OBSTACLE_ID_PATTERN),
-    AfterValidator(_check_id),
-    Field(description="Obstacle id: letters, digits, '_', '.', '-'; at most 64 characters."),
-]
-
 EchoedId = Annotated[
     str,
     StringConstraints(pattern=OBSTACLE_ID_PATTERN),
@@ -66,6 +59,9 @@ EchoedId = Annotated[
 """An id the service echoes back: the pattern only (checked in pydantic's core), so
 decoding a result runs no Python per obstacle; the service accepted it as an
 ``ObstacleId``."""
+
+ObstacleId = Annotated[EchoedId, AfterValidator(_check_id)]
+"""An id the service accepts: the pattern, and no ``..``."""
 
 
 class WireModel(BaseModel):

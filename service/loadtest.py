@@ -157,6 +157,19 @@ def agent(
     )
 
 
+def wait_joined(joined: Any, agents: list[Any], timeout: float = 60.0) -> None:
+    """Until every ``agent`` process has counted itself into ``joined`` (or one has died).
+
+    The clock starts when every agent has imported, connected and found a
+    replica: spawned interpreters take seconds to start on a small machine.
+    """
+    deadline = time.monotonic() + timeout
+    while joined.value < len(agents) and time.monotonic() < deadline:
+        if any(p.exitcode is not None for p in agents):
+            return
+        time.sleep(0.05)
+
+
 def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess.Popen[str]:
     """``tubecast serve --listen LISTEN ARGS`` as a subprocess, returned once it is ready."""
     proc = subprocess.Popen(
@@ -253,13 +266,7 @@ def run(args: argparse.Namespace) -> int:
         ]
         for p in agents:
             p.start()
-        # the clock starts when every agent has imported, connected and found a replica
-        # (spawned interpreters take seconds to start on a small machine)
-        deadline = time.monotonic() + 60.0
-        while joined.value < len(agents) and time.monotonic() < deadline:
-            if any(p.exitcode is not None for p in agents):
-                break
-            time.sleep(0.05)
+        wait_joined(joined, agents)
         sent0 = sent.value
         start = time.monotonic()
         go.set()
