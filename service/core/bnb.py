@@ -153,15 +153,21 @@ def _axis(
 
 def _joint(
     b: Any, base: int, ne: int, ns: int, pw: Any, zm: float, kappa: float
-) -> tuple[float, float, float, float, float]:
+) -> tuple[float, float, float, float, float, bool]:
     """Bounds of d on a node (rows e_x, e_y, S_x, S_y from ``base``), d at its middle ``zm``
-    (piece units), and bounds of d·d'."""
+    (piece units), bounds of d·d', and whether d can be smooth there (each axis 0
+    throughout, or sign-definite e with d_a > 0: what ``_convexity`` needs)."""
     ex, ey, sx, sy = _middle(pw, ne, ns, zm)
     sq_lo = sq_hi = sq_mid = 0.0
     num_lo = num_hi = 0.0
+    smooth = True
     for a in range(2):
         em, sm = (ex, sx) if a == 0 else (ey, sy)
-        dlo, dhi, dmid, h_lo, h_hi, _ = _axis(b, base + a, base + 2 + a, ne, ns, em, sm, kappa)
+        dlo, dhi, dmid, h_lo, h_hi, definite = _axis(
+            b, base + a, base + 2 + a, ne, ns, em, sm, kappa
+        )
+        if dhi > 0 and not (definite and dlo > 0):
+            smooth = False
         sq_lo += dlo * dlo
         sq_hi += dhi * dhi
         sq_mid += dmid * dmid
@@ -184,7 +190,7 @@ def _joint(
         if mv == mv and mv < math.inf:
             lo = max(lo, dm - 0.5 * mv)
             hi = min(hi, dm + 0.5 * mv)
-    return lo, max(hi, lo), dm, num_lo, num_hi
+    return lo, max(hi, lo), dm, num_lo, num_hi, smooth
 
 
 def _middle(pw: Any, ne: int, ns: int, z: float) -> tuple[float, float, float, float]:
@@ -458,7 +464,7 @@ def _euclid_set(
     while top > 0:
         top -= 1
         zl, zr = sl[top], sr[top]
-        lo, hi, _, num_lo, num_hi = _joint(st, 4 * top, ne, ns, pw, 0.5 * (zl + zr), kappa)
+        lo, hi, _, num_lo, num_hi, _ = _joint(st, 4 * top, ne, ns, pw, 0.5 * (zl + zr), kappa)
         if lo > lim:
             continue
         if hi <= lim:
@@ -487,7 +493,7 @@ def _minimum(
         for i in range(W):
             st[r, i] = b0[r, i]
     sl[0], sr[0] = 0.0, 1.0
-    lo, _, _, _, _ = _joint(st, 0, ne, ns, pw, 0.5, kappa)
+    lo, _, dm, num_lo, num_hi, smooth = _joint(st, 0, ne, ns, pw, 0.5, kappa)
     if lo >= best - tol * (1.0 + best):
         return best, best_z  # an earlier piece is already as close: nothing to seed here
     for g in range(SEEDS + 1):
@@ -496,11 +502,15 @@ def _minimum(
         if d < best:
             best, best_z = d, z + 2.0  # z + 2 marks "on this piece" for the caller
     top = 1
+    root = True
     while top > 0:
         top -= 1
         zl, zr = sl[top], sr[top]
         zm = 0.5 * (zl + zr)
-        lo, _, dm, num_lo, num_hi = _joint(st, 4 * top, ne, ns, pw, zm, kappa)
+        if root:  # the root's bounds are the ones computed above
+            root = False
+        else:
+            lo, _, dm, num_lo, num_hi, smooth = _joint(st, 4 * top, ne, ns, pw, zm, kappa)
         if dm < best:
             best, best_z = dm, zm + 2.0
         if lo >= best - tol * (1.0 + best) or zr - zl < eps_z or top + 2 > CAP:
@@ -510,6 +520,9 @@ def _minimum(
             d = _value(pw, ne, ns, 2, z, kappa)
             if d < best:
                 best, best_z = d, z + 2.0
+            continue
+        if not smooth:  # _convexity would say -inf
+            top = _push(st, sl, sr, top, 4, ne, ns)
             continue
         curvature, gx, gy = _convexity(st, 4 * top, ne, ns, kappa)
         if curvature > 0:
@@ -535,23 +548,26 @@ def _at(a: float, b: float, z: float) -> float:
 
 
 def _check(
-    tk: Any, toff: Any, tmean: Any, tvar: Any, asof: Any,
-    pb: Any, poff: Any, qoff: Any, pcoef: Any,
+    tk: Any, toff: Any, tmean: Any, tvar: Any, asof: Any, pb: Any, poff: Any, pcoef: Any,
     pair_t: Any, pair_p: Any, h_lo: float, h_hi: float,
     kappa: float, lim: float, eps_t: float, tol: float, room: int,
-    span: Any, best_d: Any, best_t: Any, rows: Any, bounds: Any, cuts: Any, touched: Any,
+    res: Any, bounds: Any, cuts: Any,
 ) -> tuple[int, int, int, int]:  # fmt: skip
     """Every pair: span, the four interval lists and the minimum distance.
 
     Tubes: knots ``tk[toff[i]:toff[i+1]]``, power coefficients ``tmean``/``tvar``
     (K, 2, W) per knot. Paths: breakpoints ``pb[poff[j]:poff[j+1]]``, pieces
-    ``pcoef[qoff[j]:qoff[j+1]]`` (2, W). Output rows ``(pair, kind, a, b)``
-    (kind 0 x, 1 y, 2 box, 3 Euclidean) go to ``rows``/``bounds``, pair k's
-    set s in rows ``cuts[4k + s] : cuts[4k + s + 1]``. Pairs whose minimum is
-    ≤ ``lim`` with no Euclidean row go to ``touched``. Returns (status, row
-    count, touched count, count of pairs with an empty span).
+    ``pcoef[poff[j] - j : poff[j + 1] - j - 1]`` (2, W) (a path has one piece
+    fewer than breakpoints). ``res`` (4, n) gets each pair's span start and
+    end, minimum distance and its time. Intervals ``[a, b]`` go to ``bounds``,
+    pair k's set s (0 x, 1 y, 2 box, 3 Euclidean) in rows ``cuts[4k + s] :
+    cuts[4k + s + 1]``; after those 4n + 1 offsets ``cuts`` lists the pairs whose
+    minimum is ≤ ``lim`` with no Euclidean interval. Returns (status, interval
+    count, count of those pairs, count of pairs with an empty span).
     """
     m = TABLES
+    span_lo, span_hi, best_d, best_t = res[0], res[1], res[2], res[3]
+    n_pairs = len(pair_t)
     out = n_touched = n_empty = 0
     cuts[0] = 0
     zbuf = np.empty((4, room, 2))
@@ -568,7 +584,7 @@ def _check(
         j0, j1 = poff[pj], poff[pj + 1]
         lo = max(pb[j0], asof[ti], h_lo)
         hi = min(pb[j1 - 1], h_hi)
-        span[k, 0], span[k, 1] = lo, hi
+        span_lo[k], span_hi[k] = lo, hi
         best_d[k], best_t[k] = math.inf, math.nan
         if hi < lo:
             n_empty += 1
@@ -589,7 +605,7 @@ def _check(
             np_ = pb[kp + 1] if kp + 1 < j1 - 1 else math.inf
             b = min(nt, np_, hi)
             w = b - a
-            q = qoff[pj] + (kp - j0)
+            q = kp - pj
             ne = ns = 0
             for ax in range(2):
                 for i in range(W):
@@ -658,14 +674,13 @@ def _check(
             a = b
         for kind in range(4):
             for i in range(tcount[kind]):
-                if out >= len(rows):
+                if out >= len(bounds):
                     return STATUS_OVERFLOW, out, n_touched, n_empty
-                rows[out, 0], rows[out, 1] = k, kind
                 bounds[out, 0], bounds[out, 1] = tbuf[kind, i, 0], tbuf[kind, i, 1]
                 out += 1
             cuts[4 * k + kind + 1] = out
         if best_d[k] <= lim and tcount[3] == 0:
-            touched[n_touched] = k
+            cuts[4 * n_pairs + 1 + n_touched] = k
             n_touched += 1
     return STATUS_OK, out, n_touched, n_empty
 

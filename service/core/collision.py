@@ -68,12 +68,19 @@ def _cat(blocks: list[np.ndarray]) -> np.ndarray:
     return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
 
 
+_OFFSETS: dict[tuple[int, ...], np.ndarray] = {}
+
+
 def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
-    """(n + 1,) row offsets of ``_cat(blocks)`` (plain Python: these lists are short)."""
-    out = [0]
-    for b in blocks:
-        out.append(out[-1] + len(b))
-    return np.array(out, dtype=np.int64)
+    """(n + 1,) row offsets of ``_cat(blocks)`` (kept for the few shapes asked: never write
+    to them; a read-only flag would be another compiled signature)."""
+    key = tuple(map(len, blocks))
+    out = _OFFSETS.get(key)
+    if out is None:
+        out = np.cumsum((0, *key), dtype=np.int64)
+        if len(key) <= 64 and len(_OFFSETS) < 4096:
+            _OFFSETS[key] = out
+    return out
 
 
 Sets = tuple[Sequence[Interval], Sequence[Interval], Sequence[Interval], Sequence[Interval]]
@@ -89,8 +96,8 @@ class Solution:
     empty slice is the shared empty tuple and far-apart pairs allocate nothing.
     """
 
-    spans: list[list[float]]
-    """(n,) checked spans ``[lo, hi]``; ``hi < lo`` where the span is empty."""
+    spans: list[Interval]
+    """(n,) checked spans ``(lo, hi)``; ``hi < lo`` where the span is empty."""
     empty: int
     """How many spans are empty."""
     least: list[float]
@@ -98,7 +105,7 @@ class Solution:
     where: list[float]
     """(n,) their times."""
     cuts: list[int]
-    """(4n + 1,) offsets into ``ends``."""
+    """(4n + 1,) offsets into ``ends`` (and scratch after them)."""
     ends: tuple[Interval, ...]
     """Every interval of every set, in pair then set order."""
     touched: dict[int, Sets]
@@ -135,11 +142,13 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
     lives).
     """
     key = tuple(map(id, tubes))
-    with _PACKED_LOCK:
-        hit = _PACKED.get(key)
-        if hit is not None:
+    hit = _PACKED.get(key)  # lookups need no lock: each OrderedDict call is atomic
+    if hit is not None:
+        try:
             _PACKED.move_to_end(key)
-            return hit[2:]
+        except KeyError:  # evicted by another thread just now: it was still valid
+            pass
+        return hit[2]
     knots = [t.knots for t in tubes]
     out = (
         _cat(knots),
@@ -155,12 +164,15 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
         global _packed_bytes
         if key in _PACKED:  # another worker packed the same tubes meanwhile: keep its entry
             return out
-        _PACKED[key] = (size, tuple(tubes), *out)
+        _PACKED[key] = (size, tuple(tubes), out)
         _packed_bytes += size
         while len(_PACKED) > _PACKED_SIZE or _packed_bytes > _PACKED_BYTES:
             _packed_bytes -= _PACKED.popitem(last=False)[1][0]
     return out
 
+
+_EVER = (-np.inf, np.inf)
+"""No horizon."""
 
 _ALL_PAIRS: dict[tuple[int, int], np.ndarray] = {}
 
@@ -205,36 +217,38 @@ def solve(
     if not n:
         return Solution([], 0, [], [], [0], (), {})
     tk, toff, tmean, tvar, asof = _packed(tubes)
-    bps = [p.breakpoints for p in paths]
-    pb, poff = _cat(bps), _offsets(bps)
-    qoff = poff - np.arange(len(paths) + 1)  # a path has one piece fewer than breakpoints
-    pcoef = _cat([p.ascending for p in paths])
-    h_lo, h_hi = horizon if horizon is not None else (-np.inf, np.inf)
+    if len(paths) == 1:
+        pb, pcoef = paths[0].breakpoints, paths[0].ascending
+        poff = _offsets([pb])
+    else:
+        bps = [p.breakpoints for p in paths]
+        pb, poff, pcoef = _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])
+    h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     lim = delta * (1.0 + TOUCH)
-    span, best, where = np.empty((n, 2)), np.empty(n), np.empty(n)
-    cuts, touched = np.empty(4 * n + 1, np.int64), np.empty(n, np.int64)
+    res, cuts = np.empty((4, n)), np.empty(5 * n + 1, np.int64)
     room, cap = 64, 16 * n + 64
     while True:
-        rows, ends = np.empty((cap, 2), np.int64), np.empty((cap, 2))
+        ends = np.empty((cap, 2))
         status, count, n_touched, n_empty = bnb.check(
-            tk, toff, tmean, tvar, asof, pb, poff, qoff, pcoef, idx[0], idx[1],
-            float(h_lo), float(h_hi), float(kappa), lim, EPS_T, MIN_TOL, room,
-            span, best, where, rows, ends, cuts, touched,
+            tk, toff, tmean, tvar, asof, pb, poff, pcoef, idx[0], idx[1],
+            h_lo, h_hi, float(kappa), lim, EPS_T, MIN_TOL, room, res, ends, cuts,
         )  # fmt: skip
         if status == bnb.STATUS_OK:
             break
         room, cap = room * 8, cap * 8
-    e = ends[:count]
+    lo, hi, least, where = res.tolist()
+    offsets = cuts.tolist()
     sol = Solution(
-        span.tolist(),
+        list(zip(lo, hi, strict=True)),
         n_empty,
-        best.tolist(),
-        where.tolist(),
-        cuts.tolist(),
-        tuple(zip(e[:, 0].tolist(), e[:, 1].tolist(), strict=True)),
+        least,
+        where,
+        offsets,
+        tuple(map(tuple, ends[:count].tolist())) if count else NONE,
         {},
     )
-    for k in touched[:n_touched].tolist():
+    touched = offsets[4 * n + 1 : 4 * n + 1 + n_touched]
+    for k in touched:
         # the minimum search touched Δ where the set search found nothing: report it
         t = sol.where[k]
         x, y, box, hit = (merge([*s, (t, t)]) for s in sol.sets(k))
