@@ -193,6 +193,11 @@ def main() -> None:
             f"  CPU per query: check {sc * 1e3:.3f} ms in the service + {ac * 1e3:.3f} ms in "
             f"the agent; empty {se * 1e3:.3f} + {ae * 1e3:.3f} ms"
         )
+        # both runs are CPU-bound on the same cores, so throughput goes as 1 / CPU per query
+        print(
+            f"  ceiling set by the agents alone (a service costing nothing): ratio ≈ "
+            f"{(ae + se) / (ac + se):.2f}; by both sides as measured: {(ae + se) / (ac + sc):.2f}"
+        )
     finally:
         for p in (serve, empty):
             p.terminate()

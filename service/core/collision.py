@@ -71,6 +71,10 @@ def _cat(blocks: list[np.ndarray]) -> np.ndarray:
 _OFFSETS: dict[tuple[int, ...], np.ndarray] = {}
 
 
+_ONE: dict[int, np.ndarray] = {}
+"""``_offsets`` of one block, by its length (a lookup without building a key)."""
+
+
 def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
     """(n + 1,) row offsets of ``_cat(blocks)`` (kept for the few shapes asked: never write
     to them; a read-only flag would be another compiled signature)."""
@@ -80,6 +84,8 @@ def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
         out = np.cumsum((0, *key), dtype=np.int64)
         if len(key) <= 64 and len(_OFFSETS) < 4096:
             _OFFSETS[key] = out
+            if len(key) == 1:
+                _ONE[key[0]] = out
     return out
 
 
@@ -141,6 +147,8 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
     tubes' identities (the entry holds the tubes, so no id is reused while it
     lives).
     """
+    if len(tubes) == 1:
+        return tubes[0].packed
     key = tuple(map(id, tubes))
     hit = _PACKED.get(key)  # lookups need no lock: each OrderedDict call is atomic
     if hit is not None:
@@ -219,7 +227,9 @@ def solve(
     tk, toff, tmean, tvar, asof = _packed(tubes)
     if len(paths) == 1:
         pb, pcoef = paths[0].breakpoints, paths[0].ascending
-        poff = _offsets([pb])
+        poff = _ONE.get(len(pb))
+        if poff is None:
+            poff = _offsets([pb])
     else:
         bps = [p.breakpoints for p in paths]
         pb, poff, pcoef = _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])

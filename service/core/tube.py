@@ -94,6 +94,13 @@ class TubeModel:
         """Mean and variance as ascending power coefficients, each (n, 2, 8), for ``bnb``."""
         return poly.ascending_pieces(self.mean), poly.ascending_pieces(self.var)
 
+    @cached_property
+    def packed(self) -> tuple[np.ndarray, ...]:
+        """This tube alone in ``bnb``'s layout: knots, offsets, mean, variance, t_b."""
+        mean, var = self.ascending
+        offsets = np.array([0, len(self.knots)], dtype=np.int64)
+        return self.knots, offsets, mean, var, np.array([self.as_of], dtype=float)
+
     def _locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
         if np.any(t < self.knots[0]):
