@@ -82,7 +82,10 @@ def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
     out = _OFFSETS.get(key)
     if out is None:
         out = np.cumsum((0, *key), dtype=np.int64)
-        if len(key) <= 64 and len(_OFFSETS) < 4096:
+        if len(_OFFSETS) >= 4096:  # many shapes asked: start over rather than stop caching
+            _OFFSETS.clear()
+            _ONE.clear()
+        if len(key) <= 64:
             _OFFSETS[key] = out
             if len(key) == 1:
                 _ONE[key[0]] = out
@@ -111,7 +114,7 @@ class Solution:
     where: list[float]
     """(n,) their times."""
     cuts: list[int]
-    """(4n + 1,) offsets into ``ends`` (and scratch after them)."""
+    """(4n + 1,) offsets into ``ends``."""
     ends: tuple[Interval, ...]
     """Every interval of every set, in pair then set order."""
     touched: dict[int, Sets]
@@ -150,7 +153,7 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
     if len(tubes) == 1:
         return tubes[0].packed
     key = tuple(map(id, tubes))
-    hit = _PACKED.get(key)  # lookups need no lock: each OrderedDict call is atomic
+    hit = _PACKED.get(key)  # no lock: with the GIL each OrderedDict call is atomic
     if hit is not None:
         try:
             _PACKED.move_to_end(key)
@@ -160,7 +163,7 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
     knots = [t.knots for t in tubes]
     out = (
         _cat(knots),
-        _offsets(knots),
+        np.cumsum([0, *map(len, knots)], dtype=np.int64),  # the packing itself is cached
         _cat([t.ascending[0] for t in tubes]),
         _cat([t.ascending[1] for t in tubes]),
         np.array([t.as_of for t in tubes]),
@@ -247,17 +250,16 @@ def solve(
             break
         room, cap = room * 8, cap * 8
     lo, hi, least, where = res.tolist()
-    offsets = cuts.tolist()
     sol = Solution(
         list(zip(lo, hi, strict=True)),
         n_empty,
         least,
         where,
-        offsets,
+        cuts[: 4 * n + 1].tolist(),
         tuple(map(tuple, ends[:count].tolist())) if count else NONE,
         {},
     )
-    touched = offsets[4 * n + 1 : 4 * n + 1 + n_touched]
+    touched = cuts[4 * n + 1 : 4 * n + 1 + n_touched].tolist()
     for k in touched:
         # the minimum search touched Δ where the set search found nothing: report it
         t = sol.where[k]

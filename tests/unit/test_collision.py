@@ -376,9 +376,9 @@ def test_the_packing_cache_stays_bounded() -> None:
 
     rng = np.random.default_rng(6)
     tubes = [build_tube(*window(rng, False)[:5]) for _ in range(40)]
-    for t in tubes:  # 40 different tube lists
-        collision._packed([t])
-    assert len(collision._PACKED) <= collision._PACKED_SIZE
+    for t in tubes:  # 40 different tube lists (one tube alone is its own packing)
+        collision._packed([t, tubes[0]])
+    assert len(collision._PACKED) == collision._PACKED_SIZE, "the cache should fill and evict"
     big = tubes * 200  # 8,000 tubes: several MB packed
     before = dict(collision._PACKED)
     collision._packed(big)
