@@ -156,8 +156,8 @@ def _joint(
 ) -> tuple[float, float, float, float, float, bool]:
     """Bounds of d on a node (rows e_x, e_y, S_x, S_y from ``base``), d at its middle ``zm``
     (piece units), bounds of d·d', and whether d can be smooth there (each axis 0
-    throughout, or sign-definite e with d_a > 0: what ``_convexity`` needs first; when
-    this is False it would return -inf)."""
+    throughout, or sign-definite e, d_a > 0 and σ_a > 0: what ``_convexity`` needs first;
+    when this is False it would return -inf)."""
     ex, ey, sx, sy = _middle(pw, ne, ns, zm)
     sq_lo = sq_hi = sq_mid = 0.0
     num_lo = num_hi = 0.0
@@ -167,7 +167,7 @@ def _joint(
         dlo, dhi, dmid, h_lo, h_hi, definite = _axis(
             b, base + a, base + 2 + a, ne, ns, em, sm, kappa
         )
-        if dhi > 0 and not (definite and dlo > 0):
+        if dhi > 0 and (not (definite and dlo > 0) or h_lo == -math.inf):  # or σ = 0
             smooth = False
         sq_lo += dlo * dlo
         sq_hi += dhi * dhi
@@ -522,7 +522,7 @@ def _minimum(
             if d < best:
                 best, best_z = d, z + 2.0
             continue
-        if not smooth:  # _convexity would say -inf (it also does in a few other cases)
+        if not smooth:  # _convexity would say -inf
             top = _push(st, sl, sr, top, 4, ne, ns)
             continue
         curvature, gx, gy = _convexity(st, 4 * top, ne, ns, kappa)
