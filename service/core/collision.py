@@ -64,31 +64,25 @@ class PairResult:
         return bool(self.intervals)
 
 
-def _cat(blocks: list[np.ndarray]) -> np.ndarray:
+def _cat(blocks: Sequence[np.ndarray]) -> np.ndarray:
     return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
 
 
-_OFFSETS: dict[tuple[int, ...], np.ndarray] = {}
-
-
-_ONE: dict[int, np.ndarray] = {}
-"""``_offsets`` of one block, by its length (a lookup without building a key)."""
+_OFFSETS: dict[int | tuple[int, ...], np.ndarray] = {}
 
 
 def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
     """(n + 1,) row offsets of ``_cat(blocks)`` (kept for the few shapes asked: never write
     to them; a read-only flag would be another compiled signature)."""
-    key = tuple(map(len, blocks))
+    # one block, the common case, is keyed by its length alone: no tuple to build
+    key = len(blocks[0]) if len(blocks) == 1 else tuple(map(len, blocks))
     out = _OFFSETS.get(key)
     if out is None:
-        out = np.cumsum((0, *key), dtype=np.int64)
+        out = np.cumsum([0, *map(len, blocks)], dtype=np.int64)
         if len(_OFFSETS) >= 4096:  # many shapes asked: start over rather than stop caching
             _OFFSETS.clear()
-            _ONE.clear()
-        if len(key) <= 64:
+        if len(blocks) <= 64:
             _OFFSETS[key] = out
-            if len(key) == 1:
-                _ONE[key[0]] = out
     return out
 
 
@@ -143,7 +137,7 @@ _packed_bytes = 0
 
 
 def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
-    """Tubes concatenated for ``bnb`` (knots, offsets, mean, variance, t_b).
+    """Tubes concatenated for ``bnb``: their ``TubeModel.packed``, joined.
 
     Agents of one fleet ask about the same obstacles between observations, so
     the last few packings are kept (at most 32 and 16 MB), keyed by the
@@ -160,14 +154,9 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
         except KeyError:  # evicted by another thread just now: it was still valid
             pass
         return hit[2]
-    knots = [t.knots for t in tubes]
-    out = (
-        _cat(knots),
-        np.cumsum([0, *map(len, knots)], dtype=np.int64),  # the packing itself is cached
-        _cat([t.ascending[0] for t in tubes]),
-        _cat([t.ascending[1] for t in tubes]),
-        np.array([t.as_of for t in tubes]),
-    )
+    knots, _, mean, var, asof = zip(*(t.packed for t in tubes), strict=True)
+    offsets = np.cumsum([0, *map(len, knots)], dtype=np.int64)  # the packing itself is cached
+    out = (_cat(knots), offsets, _cat(mean), _cat(var), _cat(asof))
     size = sum(a.nbytes for a in out)
     if size > _PACKED_BYTES // 4:
         return out  # a huge check: packing it again costs little next to its search
@@ -228,14 +217,8 @@ def solve(
     if not n:
         return Solution([], 0, [], [], [0], (), {})
     tk, toff, tmean, tvar, asof = _packed(tubes)
-    if len(paths) == 1:
-        pb, pcoef = paths[0].breakpoints, paths[0].ascending
-        poff = _ONE.get(len(pb))
-        if poff is None:
-            poff = _offsets([pb])
-    else:
-        bps = [p.breakpoints for p in paths]
-        pb, poff, pcoef = _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])
+    bps = [p.breakpoints for p in paths]
+    pb, poff, pcoef = _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     lim = delta * (1.0 + TOUCH)
     res, cuts = np.empty((4, n)), np.empty(5 * n + 1, np.int64)
