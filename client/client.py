@@ -182,17 +182,6 @@ class Client:
 
     # --- queries ----------------------------------------------------------------------
 
-    def _get_once(
-        self, selector: str, payload: bytes | None, timeout: float, *, every: bool = False
-    ) -> list[zenoh.Reply]:
-        kwargs: dict[str, Any] = {"timeout": timeout}
-        if every:  # replicas reply on one key; the default consolidation would keep one
-            kwargs["consolidation"] = zenoh.ConsolidationMode.NONE
-        if payload is not None:
-            kwargs["payload"] = payload
-            kwargs["encoding"] = self._encoding
-        return list(self.session.get(selector, **kwargs))
-
     def _query(
         self, keys: Sequence[str], payload: bytes | None, model: type[M], params: str = ""
     ) -> M:
@@ -420,9 +409,13 @@ class Client:
         """``Status`` of every replica that answers within the timeout."""
         params = "encoding=json" if self.encoding == codec.JSON else ""
         out = []
-        for reply in self._get_once(
-            _selector(self.keys.status, params), None, self.timeout, every=True
-        ):
+        replies = self.session.get(
+            _selector(self.keys.status, params),
+            timeout=self.timeout,
+            # replicas reply on one key; the default consolidation would keep one
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        for reply in replies:
             if reply.ok is not None:
                 out.append(
                     codec.decode(
