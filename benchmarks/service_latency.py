@@ -104,6 +104,25 @@ def one(ep: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(a), np.array(b)
 
 
+def stages(ep: str) -> dict[str, dict[str, float]]:
+    """The service's own timing of its last checks (``Status.stages_ms``)."""
+    from tubecast.client import Client
+
+    with Client(connect=[ep]) as c:
+        while not c.replicas:
+            time.sleep(0.05)
+        return c.status()[0].stages_ms
+
+
+def breakdown(total_ms: float, st: dict[str, dict[str, float]]) -> str:
+    inside = sum(v["p50"] for v in st.values())
+    parts = ", ".join(f"{k} {v['p50']:.3f}" for k, v in st.items())
+    return (
+        f"  of the check's p50, in the service (p50 per stage, ms): {parts}; sum {inside:.3f}; "
+        f"the rest, {total_ms - inside:.3f} ms, is zenoh both ways and the client"
+    )
+
+
 def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
     import zenoh
 
@@ -183,7 +202,9 @@ def main() -> None:
                 f"{np.percentile(x, 99) * 1e3:7.3f} ms"
             )
         print(f"  ratio p50 check/empty = {np.median(a) / np.median(b):.1f}  (target ≤ 2)")
+        print(breakdown(np.median(a) * 1e3, stages(ep)))
         tc, sc, ac = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
+        loaded = stages(ep)
         te, se, ae = throughput(ep, "empty", args.agents, args.per_agent * 10, empty.pid)
         print(
             f"{args.agents} agent processes: check {tc:,.0f}/s, empty {te:,.0f}/s, "
@@ -198,6 +219,8 @@ def main() -> None:
             f"  ceiling set by the agents alone (a service costing nothing): ratio ≈ "
             f"{(ae + se) / (ac + se):.2f}; by both sides as measured: {(ae + se) / (ac + sc):.2f}"
         )
+        parts = ", ".join(f"{k} {v['p50']:.3f}" for k, v in loaded.items())
+        print(f"  in the service under load, p50 per stage (its last 4,096 checks), ms: {parts}")
     finally:
         for p in (serve, empty):
             p.terminate()

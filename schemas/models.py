@@ -402,7 +402,12 @@ class Status(WireModel):
     counters: dict[str, int] = Field(default_factory=dict)
     """Monotonic counters (observations accepted/rejected, checks, errors by code, evictions)."""
     latency_ms: dict[str, float] = Field(default_factory=dict)
-    """Check latency percentiles (p50, p95, p99, max), ms."""
+    """Service time of the last 4,096 checks (decoding, checking and encoding): p50, p95,
+    p99, max and the count ``n``, ms."""
+    stages_ms: dict[str, dict[str, float]] = Field(default_factory=dict)
+    """The same percentiles per stage of those checks: ``wait`` (in the service's queue,
+    for a worker), ``decode``, ``check``, ``encode``, ``reply`` (handing it to zenoh), ms;
+    empty before the first check."""
 
 
 class Error(WireModel):

@@ -355,6 +355,11 @@ def _report(
         "observations_sent_per_s": observations / elapsed if elapsed > 0 else 0.0,
         "observations_accepted_per_s": accepted / elapsed if elapsed > 0 else 0.0,
         "replicas": [s.replica for s in after],
+        # each replica's own timing of its last checks (Status keeps the last 4,096)
+        "service": [
+            {"replica": s.replica, "latency_ms": s.latency_ms, "stages_ms": s.stages_ms}
+            for s in after
+        ],
     }
 
 
@@ -376,6 +381,15 @@ def _print(r: dict[str, Any]) -> None:
         f"  observations  sent {r['observations_sent_per_s']:.0f}/s   accepted "
         f"{r['observations_accepted_per_s']:.0f}/s"
     )
+    for svc in r["service"]:
+        stages = svc["stages_ms"]
+        if not stages:
+            continue
+        parts = "  ".join(f"{name} {v['p50']:.2f}" for name, v in stages.items())
+        print(
+            f"  in the service p50 ms: {parts}  (replica {svc['replica'][:8]}, "
+            f"last {int(stages['check']['n'])} checks)"
+        )
     print(f"  errors        {r['errors'] or 'none'}")
     for code, text in r["error_examples"].items():
         print(f"    {code}: {text}")

@@ -42,7 +42,7 @@ from tubecast.schemas import (
 )
 from tubecast.schemas import errors as codes
 
-from .metrics import Metrics
+from .metrics import CHECK_STAGES, Metrics
 from .predictor import Predictor, axis_kappa
 
 log = logging.getLogger("tubecast.server")
@@ -71,7 +71,7 @@ class ServerConfig:
 
 
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
-Lane = queue.Queue[tuple[zenoh.Query, Handler] | None]
+Lane = queue.Queue[tuple[zenoh.Query, Handler, float] | None]
 
 
 class Server:
@@ -227,7 +227,7 @@ class Server:
     def _enqueue(self, handler: Handler, lane: Lane) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
             try:
-                lane.put_nowait((query, handler))
+                lane.put_nowait((query, handler, time.perf_counter()))
             except queue.Full:
                 self.metrics.inc("errors.overloaded")
                 enc = codec.media_type(query.encoding)
@@ -250,17 +250,18 @@ class Server:
             item = lane.get()
             if item is None:
                 return
-            query, handler = item
+            query, handler, enqueued = item
             key = "?"
             try:
                 key = str(query.key_expr)
                 with query:
-                    self._answer(query, handler)
+                    self._answer(query, handler, enqueued)
             except Exception:  # e.g. replying to a query whose caller is gone: keep the worker
                 self.metrics.inc("replies.failed")
                 log.warning("could not answer %s", key, exc_info=True)
 
-    def _answer(self, query: zenoh.Query, handler: Handler) -> None:
+    def _answer(self, query: zenoh.Query, handler: Handler, enqueued: float) -> None:
+        started = time.perf_counter()
         enc = _reply_encoding(query)
         try:
             payload, extra = handler(query, enc)
@@ -279,10 +280,13 @@ class Server:
                 encoding=enc,
             )
             return
+        handled = time.perf_counter()
         if payload is not None:
             query.reply(str(query.key_expr), payload, encoding=enc)
         for key, data in extra:
             query.reply(key, data, encoding=enc)
+        if handler == self._check:
+            self.metrics.observe(wait=started - enqueued, reply=time.perf_counter() - handled)
 
     def _evict_loop(self) -> None:
         while not self._stop.wait(self.config.evict_every):
@@ -379,9 +383,17 @@ class Server:
     def _check(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
         start = time.perf_counter()
         req = codec.decode(CheckRequest, _payload(query), _request_encoding(query))
+        decoded = time.perf_counter()
         result = self.predictor.check_wire(req)
+        checked = time.perf_counter()
         data = codec.dumps(result, enc)
-        self.metrics.observe_latency(time.perf_counter() - start)
+        end = time.perf_counter()
+        self.metrics.observe(
+            service=end - start,
+            decode=decoded - start,
+            check=checked - decoded,
+            encode=end - checked,
+        )
         self.metrics.inc("checks")
         pairs = len(req.trajectories) * len(result["results"][0]["obstacles"])
         self.metrics.inc("checks.pairs", pairs)
@@ -406,7 +418,8 @@ class Server:
             uptime_s=time.monotonic() - self._started,
             synced=self.synced,
             counters=counters,
-            latency_ms=self.metrics.latency_ms(),
+            latency_ms=self.metrics.summary_ms("service"),
+            stages_ms={n: s for n in CHECK_STAGES if (s := self.metrics.summary_ms(n))},
         )
 
     def _status(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:

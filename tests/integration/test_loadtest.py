@@ -8,6 +8,7 @@ import subprocess
 import pytest
 
 from tests.integration.conftest import tubecast_exe
+from tubecast.service.metrics import CHECK_STAGES
 
 
 def test_small_load_has_no_errors(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -39,7 +40,13 @@ def test_small_load_has_no_errors(tmp_path, capsys: pytest.CaptureFixture[str]) 
             f"{report['checks_per_s']:.1f}/s; latency p50 {lm['p50']:.1f} ms, "
             f"p99 {lm['p99']:.1f} ms; observations {report['observations_accepted_per_s']:.0f}/s"
         )
+        stages = report["service"][0]["stages_ms"]
+        parts = ", ".join(f"{k} {v['p50']:.2f}" for k, v in stages.items())
+        print(f"[loadtest] in the service, p50 ms: {parts}")
     assert report["errors"] == {}
     assert report["agents_reported"] == 8
     assert report["checks"] > 0
     assert report["observations_accepted_per_s"] > 0
+    (svc,) = report["service"]
+    assert list(svc["stages_ms"]) == list(CHECK_STAGES)
+    assert 0 < svc["stages_ms"]["check"]["n"] <= 4096

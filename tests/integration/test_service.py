@@ -30,6 +30,7 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.service import Predictor
+from tubecast.service.metrics import CHECK_STAGES
 
 
 def window(name: str, epoch: float = 0.0, n: int = 10, speed: float = 10.0) -> list[Observation]:
@@ -152,7 +153,14 @@ def test_many_agents_concurrently(service: Service) -> None:
         for t in threads:
             t.join(120)
         assert not failures, failures[:3]
-        assert c.status()[0].counters["checks"] == 800
+        st = c.status()[0]
+    assert st.counters["checks"] == 800
+    # every check timed in every stage; a check's service time covers its check stage
+    assert set(st.stages_ms) == set(CHECK_STAGES)
+    assert st.latency_ms["n"] == 800 and all(s["n"] == 800 for s in st.stages_ms.values())
+    assert st.latency_ms["p50"] >= st.stages_ms["check"]["p50"] > 0
+    for s in [st.latency_ms, *st.stages_ms.values()]:
+        assert 0 <= s["p50"] <= s["p95"] <= s["p99"] <= s["max"]
 
 
 def test_every_error_code_is_reachable(service: Service, open_session) -> None:
