@@ -78,6 +78,14 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="fixed θ, or refit each obstacle's θ to its window in the background (fixed)",
     )
+    p.add_argument(
+        "--cpu-latency",
+        type=int,
+        default=None,
+        metavar="US",
+        help="hold the CPUs' wake-up latency at ≤ US µs while serving (Linux PM QoS, "
+        "/dev/cpu_dma_latency; 0: idle cores poll instead of halting; needs the device)",
+    )
     p.add_argument("--log-level", default=None, help="python log level (default INFO)")
     p.add_argument(
         "--zenoh-log",

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
+import struct
 import threading
-from typing import Literal
+from typing import BinaryIO, Literal
 
 import zenoh
 
@@ -32,6 +34,7 @@ ENV = {
     "hyper": "TUBECAST_HYPER",
     "hyper_mode": "TUBECAST_HYPER_MODE",
     "log_level": "TUBECAST_LOG",
+    "cpu_latency": "TUBECAST_CPU_LATENCY",
 }
 """Environment equivalents of the options; a command-line value wins."""
 
@@ -45,6 +48,46 @@ def _write_zid(zid: str) -> None:
     if path:
         with open(path, "w", encoding="utf-8") as f:
             f.write(zid + "\n")
+
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+"""Linux PM QoS: a limit written here holds, system-wide, while the file stays open."""
+
+
+def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
+    """Keep the CPUs' wake-up latency ≤ ``us`` µs until the returned file is closed.
+
+    0 keeps idle cores polling instead of halting (what tuned's latency-performance
+    profile and cyclictest do): wake-ups are most of a round trip on a virtual
+    machine (see the README's performance section), at the price of the idle
+    cores' power. The kernel drops the request when the file closes, also when
+    the process dies.
+    """
+    if us < 0:
+        raise ValueError(f"expected a latency ≥ 0 µs, got {us}")
+    f = open(device, "wb", buffering=0)  # held while serving
+    try:
+        f.write(struct.pack("=i", us))
+    except OSError:
+        f.close()
+        raise
+    return f
+
+
+def _cpu_latency(args: argparse.Namespace) -> contextlib.AbstractContextManager[object]:
+    """``--cpu-latency`` held (or a warning when the device is missing or not ours)."""
+    raw = args.cpu_latency if args.cpu_latency is not None else os.environ.get(ENV["cpu_latency"])
+    if raw is None or raw == "":
+        return contextlib.nullcontext()
+    try:
+        held = hold_cpu_latency(int(raw))
+    except ValueError as e:
+        raise SystemExit(f"tubecast serve: --cpu-latency: {e}") from None
+    except OSError as e:  # not Linux, a container without the device, or no right to it
+        log.warning("--cpu-latency: %s; serving without it", e)
+        return contextlib.nullcontext()
+    log.info("holding the CPUs' wake-up latency at ≤ %s µs", raw)
+    return held
 
 
 def _env_list(name: str) -> list[str]:
@@ -92,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers or int(os.environ.get(ENV["workers"], 1)),
         history=store.window,
     )
+    latency = _cpu_latency(args)  # before the kernels' warm-up: a bad value fails at once
     from .core.collision import warm_up
 
     warm_up()  # compile (or load) the numba kernels before taking queries
@@ -99,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
-    with zenoh.open(conf) as session:
+    with latency, zenoh.open(conf) as session:
         with Server(
             Predictor(PredictorConfig(store=store, hyper_mode=hyper_mode)), session, server_config
         ) as server:

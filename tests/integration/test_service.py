@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import struct
 import subprocess
 import threading
 import time
@@ -31,6 +33,7 @@ from tubecast.schemas import (
 )
 from tubecast.service import Predictor
 from tubecast.service.metrics import CHECK_STAGES
+from tubecast.service.serve import CPU_LATENCY_DEVICE
 
 
 def window(name: str, epoch: float = 0.0, n: int = 10, speed: float = 10.0) -> list[Observation]:
@@ -346,3 +349,33 @@ def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:
         [*tubecast_exe(), "serve", "--hyper", str(bad)], capture_output=True, text=True, timeout=60
     )
     assert done.returncode != 0 and "--hyper" in done.stderr
+
+
+def _cpu_latency_now() -> int:
+    with open(CPU_LATENCY_DEVICE, "rb") as f:  # reads the limit in force, µs
+        return struct.unpack("=i", f.read(4))[0]
+
+
+@pytest.mark.skipif(
+    not os.access(CPU_LATENCY_DEVICE, os.R_OK | os.W_OK), reason="no PM QoS device to hold"
+)
+def test_cpu_latency_is_held_while_serving_and_released_after(spawn) -> None:
+    before = _cpu_latency_now()
+    assert before > 7, f"something else holds the CPU latency at {before} µs"
+    svc = spawn("--cpu-latency", "7")
+    assert _cpu_latency_now() == 7
+    assert "holding the CPUs' wake-up latency at ≤ 7 µs" in svc.log.read_text()
+    assert svc.stop(signal.SIGTERM) == 0
+    assert _cpu_latency_now() == before
+
+
+def test_cpu_latency_rejects_a_negative_limit(tmp_path) -> None:
+    done = subprocess.run(
+        [*tubecast_exe(), "serve", "--cpu-latency", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    assert done.returncode != 0
+    assert "--cpu-latency: expected a latency ≥ 0 µs, got -1" in done.stderr
