@@ -1,0 +1,63 @@
+"""What holding the CPUs' wake-up latency (``tubecast serve --cpu-latency 0``) buys, side by side.
+
+    python benchmarks/cpu_latency.py [--rounds 2] [--requests 400] [--agents 16]
+
+Runs `service_latency.py`'s one-agent latency and N-agent throughput against one
+service, alternating rounds with and without a PM QoS request of 0 µs on
+``/dev/cpu_dma_latency`` (held by this process: the limit is system-wide, so it
+covers the service and the agents alike). Needs the device and the right to
+write it (root on Linux).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+
+import numpy as np
+from service_latency import feed, one, throughput  # this folder is on sys.path
+
+from tubecast.service.loadtest import free_endpoint, start_service
+from tubecast.service.serve import CPU_LATENCY_DEVICE, hold_cpu_latency
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--requests", type=int, default=400)
+    ap.add_argument("--agents", type=int, default=16)
+    ap.add_argument("--per-agent", type=int, default=200)
+    args = ap.parse_args()
+    if not os.access(CPU_LATENCY_DEVICE, os.W_OK):
+        raise SystemExit(f"cpu_latency.py: needs write access to {CPU_LATENCY_DEVICE}")
+    ep = free_endpoint()
+    serve = start_service(ep)
+    rows: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    try:
+        feed(ep)
+        for r in range(args.rounds):
+            for held in (False, True):
+                with hold_cpu_latency(0) if held else contextlib.nullcontext():
+                    a, _ = one(ep, args.requests)
+                    rate, _, _ = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
+                rows[held].append((float(np.median(a)) * 1e3, rate))
+                label = "held at 0 µs" if held else "default     "
+                print(
+                    f"round {r + 1}, {label}: one agent p50 {rows[held][-1][0]:.3f} ms, "
+                    f"{args.agents} agents {rate:,.0f} checks/s",
+                    flush=True,
+                )
+    finally:
+        serve.terminate()
+        serve.wait(10)
+    off, on = np.array(rows[False]), np.array(rows[True])
+    print(
+        f"held / default: one agent's p50 × {np.median(on[:, 0] / off[:, 0]):.2f}, "
+        f"{args.agents} agents' throughput × {np.median(on[:, 1] / off[:, 1]):.2f} "
+        f"(median over {args.rounds} rounds)"
+    )
+
+
+if __name__ == "__main__":
+    main()
