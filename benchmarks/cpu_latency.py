@@ -16,7 +16,7 @@ import contextlib
 import os
 
 import numpy as np
-from service_latency import feed, one, throughput  # this folder is on sys.path
+from service_latency import feed, one, start_empty, throughput  # this folder is on sys.path
 
 from tubecast.service.loadtest import free_endpoint, start_service
 from tubecast.service.serve import CPU_LATENCY_DEVICE, hold_cpu_latency
@@ -33,29 +33,33 @@ def main() -> None:
         raise SystemExit(f"cpu_latency.py: needs write access to {CPU_LATENCY_DEVICE}")
     ep = free_endpoint()
     serve = start_service(ep)
-    rows: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    rows: dict[bool, list[tuple[float, float, float]]] = {False: [], True: []}
+    empty = start_empty(ep, feed(ep))
     try:
-        feed(ep)
         for r in range(args.rounds):
             for held in (False, True):
                 with hold_cpu_latency(0) if held else contextlib.nullcontext():
-                    a, _ = one(ep, args.requests)
+                    a, b = one(ep, args.requests)
                     rate, _, _ = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
-                rows[held].append((float(np.median(a)) * 1e3, rate))
+                check, nothing = float(np.median(a)) * 1e3, float(np.median(b)) * 1e3
+                rows[held].append((check, nothing, rate))
                 label = "held at 0 µs" if held else "default     "
                 print(
-                    f"round {r + 1}, {label}: one agent p50 {rows[held][-1][0]:.3f} ms, "
+                    f"round {r + 1}, {label}: one agent's check p50 {check:.3f} ms (empty "
+                    f"queryable {nothing:.3f} ms, ratio {check / nothing:.1f}), "
                     f"{args.agents} agents {rate:,.0f} checks/s",
                     flush=True,
                 )
     finally:
-        serve.terminate()
-        serve.wait(10)
+        for p in (serve, empty):
+            p.terminate()
+            p.wait(10)
     off, on = np.array(rows[False]), np.array(rows[True])
     print(
-        f"held / default: one agent's p50 × {np.median(on[:, 0] / off[:, 0]):.2f}, "
-        f"{args.agents} agents' throughput × {np.median(on[:, 1] / off[:, 1]):.2f} "
-        f"(median over {args.rounds} rounds)"
+        f"held / default (median over {args.rounds} rounds): one agent's check p50 × "
+        f"{np.median(on[:, 0] / off[:, 0]):.2f}, the empty queryable's × "
+        f"{np.median(on[:, 1] / off[:, 1]):.2f}, {args.agents} agents' throughput × "
+        f"{np.median(on[:, 2] / off[:, 2]):.2f}"
     )
 
 

@@ -178,6 +178,17 @@ def throughput(ep: str, target: str, agents: int, n: int, server: int) -> tuple[
     return total / elapsed, cpu / total, sum(c for _, c in done) / total
 
 
+def start_empty(ep: str, size: int) -> subprocess.Popen[str]:
+    """The empty queryable (replies of ``size`` bytes) connected to ``ep``, once it is ready."""
+    empty = subprocess.Popen(
+        [sys.executable, "-c", EMPTY, ep, str(size)], stdout=subprocess.PIPE, text=True
+    )
+    while "ready" not in (empty.stdout.readline() if empty.stdout else "ready"):
+        pass
+    time.sleep(0.5)
+    return empty
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--requests", type=int, default=400)
@@ -187,12 +198,7 @@ def main() -> None:
     ep = free_endpoint()
     serve = start_service(ep)
     size = feed(ep)
-    empty = subprocess.Popen(
-        [sys.executable, "-c", EMPTY, ep, str(size)], stdout=subprocess.PIPE, text=True
-    )
-    while "ready" not in (empty.stdout.readline() if empty.stdout else "ready"):
-        pass
-    time.sleep(0.5)
+    empty = start_empty(ep, size)
     try:
         a, b = one(ep, args.requests)
         print(f"one agent, 10 obstacles × 2 candidates, reply {size} bytes, {args.requests} each:")
