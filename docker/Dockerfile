@@ -26,7 +26,7 @@ ENV PATH=/opt/tubecast/bin:$PATH \
 # Compile the numba kernels once here (≈ 25 s), not at every start; the cache
 # stays writable for a host whose CPU needs its own build.
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin tubecast \
-    && python3 -c "from tubecast.service.core.collision import warm_up; warm_up()" \
+    && python3 -c "from tubecast.service.predictor import warm_up; warm_up()" \
     && chown -R 10001 /opt/numba-cache
 USER 10001
 EXPOSE 7447

@@ -407,7 +407,8 @@ class Status(WireModel):
     stages_ms: dict[str, dict[str, float]] = Field(default_factory=dict)
     """The same percentiles per stage of those checks: ``wait`` (in the service's queue,
     for a worker), ``decode``, ``check``, ``encode``, ``reply`` (handing it to zenoh), ms;
-    empty before the first check."""
+    empty before the first check. A msgpack reply is written by the check itself, so its
+    ``encode`` is 0."""
 
 
 class Error(WireModel):

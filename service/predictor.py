@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Any, Literal
 
+import msgpack
 import numpy as np
 
 from tubecast.schemas import (
@@ -29,7 +30,8 @@ from tubecast.schemas import (
     UnknownObstacle,
 )
 
-from .core.collision import solve
+from . import result_bytes
+from .core.collision import Solution, search, solution
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
@@ -290,6 +292,38 @@ class Predictor:
         The service encodes this directly; building ~2 models per pair was
         most of a check's cost.
         """
+        tubes, paths, kappa = self._inputs(request)
+        raw = search(tubes, paths, None, request.safety_distance, kappa, request.horizon)
+        return self._assemble(request, tubes, paths, kappa, solution(*raw))
+
+    def check_bytes(self, request: CheckRequest) -> bytes:
+        """``codec.dumps(self.check_wire(request))``, msgpack, without building the dicts.
+
+        The service's reply to a msgpack check (a third of its time went into
+        the dicts and their packing); identical bytes, held so by the tests.
+        """
+        tubes, paths, kappa = self._inputs(request)
+        raw = search(tubes, paths, None, request.safety_distance, kappa, request.horizon)
+        res, ends, count, cuts, n_touched, n_empty = raw
+        if n_empty or n_touched or request.include_tubes or not result_bytes.SUPPORTED:
+            # errors, mended sets and tubes are rare: the dicts say them once
+            wire = self._assemble(request, tubes, paths, kappa, solution(*raw))
+            return msgpack.packb(wire, use_bin_type=True)
+        heads, hoff = result_bytes.joined(
+            [result_bytes.head(t.obstacle, t.version, t.as_of) for t in tubes]
+        )
+        labels, loff = result_bytes.joined([msgpack.packb(p.name) for p in paths])
+        out = np.empty(
+            result_bytes.bound(len(paths), len(tubes), len(heads), len(labels), count), np.uint8
+        )
+        size = result_bytes.write(
+            res, ends, cuts, len(paths), len(tubes), heads, hoff, labels, loff, float(kappa), out
+        )
+        return result_bytes.PREFIX + out[:size].tobytes()
+
+    def _inputs(self, request: CheckRequest) -> tuple[list[TubeModel], list[Path], float]:
+        """The tubes (request order, each once), paths and κ of a check; unknown obstacles
+        and bad trajectories raise."""
         names = request.obstacles if request.obstacles is not None else self.obstacles
         names = list(dict.fromkeys(names))
         unknown = [n for n in names if n not in self.store]
@@ -313,17 +347,26 @@ class Predictor:
                 paths.append(from_model(traj, i))
             except ValueError as e:
                 raise InvalidRequest(f"trajectories.{i}: {e}") from None
-        kappa = kappa_for(request.kappa, request.confidence)
+        return tubes, paths, kappa_for(request.kappa, request.confidence)
+
+    def _assemble(
+        self,
+        request: CheckRequest,
+        tubes: list[TubeModel],
+        paths: list[Path],
+        kappa: float,
+        sol: Solution,
+    ) -> dict[str, Any]:
+        """The wire dicts of a solved check (or the error of a span left empty)."""
         width = len(tubes)
-        sol = solve(tubes, paths, None, request.safety_distance, kappa, request.horizon)
         if sol.empty:
             k = next(k for k, (lo, hi) in enumerate(sol.spans) if hi < lo)
             j, i = divmod(k, width)
             raise InvalidRequest(
-                f"trajectories.{j}: nothing to check against obstacle {names[i]!r}: the "
-                f"trajectory [{paths[j].t0!r}, {paths[j].t1!r}] ends before its newest "
+                f"trajectories.{j}: nothing to check against obstacle {tubes[i].obstacle!r}: "
+                f"the trajectory [{paths[j].t0!r}, {paths[j].t1!r}] ends before its newest "
                 f"observation {tubes[i].as_of!r} or outside the horizon",
-                details={"trajectory": j, "obstacle": names[i]},
+                details={"trajectory": j, "obstacle": tubes[i].obstacle},
             )
         out: list[dict[str, Any]] = []
         least, where, spans = sol.least, sol.where, sol.spans
@@ -372,4 +415,17 @@ class Predictor:
         return wire
 
 
-__all__ = ["Predictor", "PredictorConfig", "axis_kappa", "kappa_for"]
+def warm_up() -> None:
+    """Compile (or load from the on-disk cache) every numba kernel a check runs: the tube,
+    the search and the msgpack writer, with the argument types of a live query."""
+    from tubecast.schemas import WaypointsTrajectory
+
+    p = Predictor()
+    for t in (0.0, 0.5, 1.0):
+        p.observe(Observation(obstacle="warm", t=t, position=(t, 0.0), velocity=(1.0, 0.0)))
+    line = WaypointsTrajectory(t=[1.0, 2.0], position=[(0.0, 0.0), (2.0, 0.0)])
+    p.check_bytes(CheckRequest(trajectories=[line], safety_distance=1.0))
+    p.check_wire(CheckRequest(trajectories=[line], safety_distance=1.0))
+
+
+__all__ = ["Predictor", "PredictorConfig", "axis_kappa", "kappa_for", "warm_up"]

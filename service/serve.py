@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
         history=store.window,
     )
     latency = _cpu_latency(args)  # before the kernels' warm-up: a bad value fails at once
-    from .core.collision import warm_up
+    from .predictor import warm_up
 
     warm_up()  # compile (or load) the numba kernels before taking queries
     conf = zenoh_config(mode=mode, listen=listen, connect=connect, config=config_file)

@@ -384,10 +384,14 @@ class Server:
         start = time.perf_counter()
         req = codec.decode(CheckRequest, _payload(query), _request_encoding(query))
         decoded = time.perf_counter()
-        result = self.predictor.check_wire(req)
-        checked = time.perf_counter()
-        data = codec.dumps(result, enc)
-        end = time.perf_counter()
+        if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
+            data = self.predictor.check_bytes(req)
+            checked = end = time.perf_counter()
+        else:
+            result = self.predictor.check_wire(req)
+            checked = time.perf_counter()
+            data = codec.dumps(result, enc)
+            end = time.perf_counter()
         self.metrics.observe(
             service=end - start,
             decode=decoded - start,
@@ -395,8 +399,8 @@ class Server:
             encode=end - checked,
         )
         self.metrics.inc("checks")
-        pairs = len(req.trajectories) * len(result["results"][0]["obstacles"])
-        self.metrics.inc("checks.pairs", pairs)
+        names = self.predictor.obstacles if req.obstacles is None else dict.fromkeys(req.obstacles)
+        self.metrics.inc("checks.pairs", len(req.trajectories) * len(names))
         return data, []
 
     def _unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:

@@ -14,7 +14,7 @@ from tubecast.client import zenoh_config
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     """Compile (or load) the numba kernels once, so no test's timeout pays for it."""
-    from tubecast.service.core.collision import warm_up
+    from tubecast.service.predictor import warm_up
 
     warm_up()
 

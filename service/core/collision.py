@@ -189,19 +189,24 @@ def _every_pair(n_tubes: int, n_paths: int) -> np.ndarray:
     return idx
 
 
-def solve(
+Raw = tuple[np.ndarray, np.ndarray, int, np.ndarray, int, int]
+"""What the compiled pass wrote for ``n`` pairs (``bnb.check``): ``res`` (4, n) span
+start and end, minimum distance and its time; ``ends`` (≥ count, 2) every interval
+of every set in pair then set order; ``count`` rows of it in use; ``cuts`` (5n + 1,)
+the offsets of pair k's set s at ``4k + s``, then the touched pairs (minimum at Δ
+where the set search found nothing); how many are touched; how many spans are empty.
+A plain tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 check."""
+
+
+def search(
     tubes: list[TubeModel],
     paths: list[Path],
     pairs: list[tuple[int, int]] | None,
     delta: float,
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
-) -> Solution:
-    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, in one compiled pass.
-
-    ``pairs=None`` means every pair, path-major: pair ``j · len(tubes) + i`` is
-    tube i against path j.
-    """
+) -> Raw:
+    """The compiled pass of ``solve``, its arrays as written (for ``result_bytes``)."""
     if not delta > 0:
         raise ValueError(f"expected a safety distance > 0, got {delta!r}")
     if not kappa >= 0:
@@ -215,13 +220,13 @@ def solve(
         idx = np.array(pairs, dtype=np.int64).reshape(-1, 2).T.copy()
     n = idx.shape[1]
     if not n:
-        return Solution([], 0, [], [], [0], (), {})
+        return np.empty((4, 0)), np.empty((0, 2)), 0, np.zeros(1, np.int64), 0, 0
+    res, cuts = np.empty((4, n)), np.empty(5 * n + 1, np.int64)
     tk, toff, tmean, tvar, asof = _packed(tubes)
     bps = [p.breakpoints for p in paths]
     pb, poff, pcoef = _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     lim = delta * (1.0 + TOUCH)
-    res, cuts = np.empty((4, n)), np.empty(5 * n + 1, np.int64)
     room, cap = 64, 16 * n + 64
     while True:
         ends = np.empty((cap, 2))
@@ -230,8 +235,15 @@ def solve(
             h_lo, h_hi, float(kappa), lim, EPS_T, MIN_TOL, room, res, ends, cuts,
         )  # fmt: skip
         if status == bnb.STATUS_OK:
-            break
+            return res, ends, count, cuts, n_touched, n_empty
         room, cap = room * 8, cap * 8
+
+
+def solution(
+    res: np.ndarray, ends: np.ndarray, count: int, cuts: np.ndarray, n_touched: int, n_empty: int
+) -> Solution:
+    """A ``Raw`` as plain Python data, with the touched pairs' sets mended."""
+    n = res.shape[1]
     lo, hi, least, where = res.tolist()
     sol = Solution(
         list(zip(lo, hi, strict=True)),
@@ -242,13 +254,28 @@ def solve(
         tuple(map(tuple, ends[:count].tolist())) if count else NONE,
         {},
     )
-    touched = cuts[4 * n + 1 : 4 * n + 1 + n_touched].tolist()
-    for k in touched:
+    for k in cuts[4 * n + 1 : 4 * n + 1 + n_touched].tolist():
         # the minimum search touched Δ where the set search found nothing: report it
         t = sol.where[k]
         x, y, box, hit = (merge([*s, (t, t)]) for s in sol.sets(k))
         sol.touched[k] = (x, y, box, hit)
     return sol
+
+
+def solve(
+    tubes: list[TubeModel],
+    paths: list[Path],
+    pairs: list[tuple[int, int]] | None,
+    delta: float,
+    kappa: float = 2.0,
+    horizon: tuple[float, float] | None = None,
+) -> Solution:
+    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, in one compiled pass.
+
+    ``pairs=None`` means every pair, path-major: pair ``j · len(tubes) + i`` is
+    tube i against path j.
+    """
+    return solution(*search(tubes, paths, pairs, delta, kappa, horizon))
 
 
 def check_pairs(

@@ -76,7 +76,7 @@ def table(scenario: Scenario, result: CheckResult) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..core.collision import warm_up
+    from ..predictor import warm_up
 
     names = list(SCENARIOS) if args.scenario == "all" else [args.scenario]
     if not args.json:

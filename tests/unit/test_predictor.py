@@ -224,3 +224,84 @@ def test_fit_hyper_is_kept_per_obstacle() -> None:
     assert p.tube("other").var_x == before, "other obstacles keep the service's"
     with pytest.raises(UnknownObstacle):
         p.fit_hyper("ghost")
+
+
+def test_msgpack_reply_is_the_wire_dicts_packed_byte_for_byte() -> None:
+    """``check_bytes`` (the service's msgpack reply, written without dicts) equals
+    ``codec.dumps(check_wire(r))`` for small and large counts (1-, 2- and 3-byte
+    msgpack headers), names of every kind, collisions, κ, horizons and no obstacles."""
+    from tubecast.schemas import BernsteinTrajectory, codec
+
+    p = Predictor()
+    names = [f"o{i}" for i in range(20)] + ["x" * 64]
+    for i, name in enumerate(names):
+        for t in np.linspace(0.0, 1.0, 10):
+            lane = 2.0 * i - 20.0 if i < 20 else 0.0
+            p.observe(Observation(obstacle=name, t=t, position=(3 * i + 10 * t, lane),
+                                  velocity=(10 / 3, 0.0)))  # fmt: skip
+    rng = np.random.default_rng(11)
+
+    def line(j: int, name: str | None = None) -> WaypointsTrajectory:
+        a, b = rng.uniform(-25, 25, 2), rng.uniform(-25, 25, 2)
+        return WaypointsTrajectory(name=name, t=[1.0, 4.0], position=[a.tolist(), b.tolist()])
+
+    # 60 waypoints across the lane of the 64-character obstacle: many short crossings
+    zigzag = WaypointsTrajectory(
+        name="zigzag",
+        t=np.linspace(1.0, 4.0, 60).tolist(),
+        position=[[20.0 + 0.2 * k, 10.0 * (-1) ** k] for k in range(60)],
+    )
+    bezier = BernsteinTrajectory(t0=1.0, t1=4.0, control_points=[[0, -20], [30, 20], [60, -20]])
+    requests = [
+        CheckRequest(trajectories=[line(0), line(1)], safety_distance=2.0),
+        CheckRequest(
+            trajectories=[line(j, f"c{j}" if j % 3 else "ünï-é") for j in range(20)],
+            safety_distance=3.0,
+        ),
+        CheckRequest(trajectories=[zigzag, bezier], safety_distance=1.0, kappa=0.5),
+        CheckRequest(
+            trajectories=[zigzag], safety_distance=2.0, confidence=0.9, horizon=(1.5, 3.0)
+        ),
+        CheckRequest(
+            trajectories=[bezier, line(2)],
+            safety_distance=2.0,
+            obstacles=[names[-1], "o3", "o3", "o0"],
+        ),
+        CheckRequest(trajectories=[line(3)], safety_distance=2.0, obstacles=[]),
+        CheckRequest(trajectories=[line(4)], safety_distance=2.0, include_tubes=True),
+    ]
+    longest, collided = 0, 0
+    for req in requests:
+        wire = p.check_wire(req)
+        assert p.check_bytes(req) == codec.dumps(wire)
+        for r in wire["results"]:
+            for o in r["obstacles"]:
+                collided += o["collision"]
+                longest = max(longest, len(o["axis_intervals"]["y"]), len(o["intervals"]))
+    assert collided >= 5 and longest >= 16  # the cases above happened
+    past = CheckRequest(
+        trajectories=[WaypointsTrajectory(t=[0.0, 0.5], position=[[0, 0], [1, 1]])],
+        safety_distance=2.0,
+    )
+    with pytest.raises(InvalidRequest) as wire_error:
+        p.check_wire(past)
+    with pytest.raises(InvalidRequest) as bytes_error:
+        p.check_bytes(past)
+    assert bytes_error.value.message == wire_error.value.message
+
+
+def test_warm_up_compiles_the_writer_live_checks_use() -> None:
+    """After ``warm_up`` no msgpack reply compiles the writer again (a live query would
+    wait seconds)."""
+    from tubecast.service import result_bytes
+    from tubecast.service.predictor import warm_up
+
+    if not hasattr(result_bytes.write, "signatures"):
+        pytest.skip("numba is not installed")
+    warm_up()
+    p = Predictor()
+    feed(p, "car")
+    feed(p, "bus")
+    for req in (request(), request(kappa=1.0), request(obstacles=["bus"])):
+        p.check_bytes(req)
+    assert len(result_bytes.write.signatures) == 1, result_bytes.write.signatures
