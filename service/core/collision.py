@@ -254,7 +254,7 @@ def solution(
         tuple(map(tuple, ends[:count].tolist())) if count else NONE,
         {},
     )
-    for k in cuts[4 * n + 1 : 4 * n + 1 + n_touched].tolist():
+    for k in cuts[4 * n + 1 : 4 * n + 1 + n_touched].tolist() if n_touched else ():
         # the minimum search touched Δ where the set search found nothing: report it
         t = sol.where[k]
         x, y, box, hit = (merge([*s, (t, t)]) for s in sol.sets(k))
