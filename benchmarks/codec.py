@@ -103,6 +103,16 @@ def main() -> None:
         for path, fn in paths.items():
             cost = per_call(fn)
             print(f"{name:<28} {path:<26} {sizes[path]:>6} {cost * 1e6:>8.1f} {cost / base:>10.2f}")
+    wire = result().model_dump(mode="json", exclude_none=True)  # what the service encodes
+    base = per_call(lambda: codec.dumps(wire))
+    print("\nCheckResult (10 obstacles) from plain data, encoding only (µs, × msgpack):")
+    for path, fn in (
+        ("msgpack", lambda: codec.dumps(wire)),
+        ("JSON, codec (pydantic)", lambda: codec.dumps(wire, codec.JSON)),
+        ("JSON, json module", lambda: json.dumps(wire, separators=(",", ":")).encode()),
+    ):
+        cost = per_call(fn)
+        print(f"  {path:<26} {cost * 1e6:8.1f} {cost / base:8.2f}")
     raw = msgpack.packb(request().model_dump(mode="json"))
     parse = per_call(lambda: msgpack.unpackb(raw))
     print(f"\nmsgpack parsing alone: {parse * 1e6:.1f} µs of the request's msgpack path")

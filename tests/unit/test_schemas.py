@@ -287,3 +287,24 @@ def test_schema_command_writes_the_same_files(tmp_path: Path) -> None:
     assert main(["schema", "--out", str(tmp_path)]) == 0
     for path in (ROOT / "schemas" / "json").glob("*.schema.json"):
         assert (tmp_path / path.name).read_text() == path.read_text()
+
+
+def test_json_dumps_is_plain_json_and_refuses_non_finite_floats() -> None:
+    """``codec.dumps`` to JSON (pydantic's serializer) parses back to the same data as the
+    json module's output; a string that merely says NaN is fine, a NaN float is not."""
+    import math
+
+    data = {
+        "results": [
+            {"t": (1.7e9 + 0.1, 1e-7), "v": -0.0, "n": 2**40, "ok": True, "none": None},
+            {"name": "ünï-é \\" + '"quoted"', "list": [[1.5, 2.25]] * 3},
+        ],
+        "ids": ["NaN", "Infinity", "-Infinity"],
+    }
+    out = codec.dumps(data, codec.JSON)
+    assert json.loads(out) == json.loads(json.dumps(data))
+    assert math.copysign(1.0, json.loads(out)["results"][0]["v"]) == -1.0
+    assert json.loads(codec.dumps({"x": 1.25}, codec.JSON)) == {"x": 1.25}
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ValueError):
+            codec.dumps({"nested": [{"d": bad}]}, codec.JSON)
