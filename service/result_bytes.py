@@ -11,6 +11,7 @@ headers are written here.
 
 from __future__ import annotations
 
+import math
 import sys
 from functools import lru_cache
 from itertools import accumulate
@@ -48,10 +49,15 @@ SUPPORTED: Final = sys.byteorder == "little"
 """Floats are copied byte by byte, reversed into msgpack's big-endian order."""
 
 
-@lru_cache(maxsize=8192)
 def head(obstacle: str, version: int, as_of: float | None) -> bytes:
     """An ``ObstacleResult`` map's header and its first three entries, as ``check_wire``
     orders them (11 entries in all); kept per tube version, as fleets ask again."""
+    # 0.0 == -0.0 for the cache, not for the bytes: the sign is part of the key
+    return _head(obstacle, version, as_of, as_of is not None and math.copysign(1.0, as_of) < 0)
+
+
+@lru_cache(maxsize=8192)
+def _head(obstacle: str, version: int, as_of: float | None, negative: bool) -> bytes:
     three = msgpack.packb({"obstacle": obstacle, "version": version, "as_of": as_of})
     return b"\x8b" + three[1:]
 

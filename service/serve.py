@@ -7,6 +7,7 @@ import contextlib
 import logging
 import os
 import signal
+import stat
 import struct
 import threading
 from typing import BinaryIO, Literal
@@ -61,32 +62,47 @@ def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
     profile and cyclictest do): wake-ups are most of a round trip on a virtual
     machine (see the README's performance section), at the price of the idle
     cores' power. The kernel drops the request when the file closes, also when
-    the process dies.
+    the process dies. Only an existing character device is opened (never created).
     """
-    if us < 0:
-        raise ValueError(f"expected a latency ≥ 0 µs, got {us}")
-    f = open(device, "wb", buffering=0)  # held while serving
+    if not 0 <= us <= 2**31 - 1:
+        raise ValueError(f"expected a latency from 0 to {2**31 - 1} µs, got {us}")
+    fd = os.open(device, os.O_WRONLY)
     try:
-        f.write(struct.pack("=i", us))
+        if not stat.S_ISCHR(os.fstat(fd).st_mode):
+            raise OSError(f"{device} is not a character device")
+        os.write(fd, struct.pack("=i", us))
     except OSError:
-        f.close()
+        os.close(fd)
         raise
-    return f
+    return os.fdopen(fd, "wb", buffering=0)
 
 
-def _cpu_latency(args: argparse.Namespace) -> contextlib.AbstractContextManager[object]:
-    """``--cpu-latency`` held (or a warning when the device is missing or not ours)."""
+def _cpu_latency_us(args: argparse.Namespace) -> int | None:
+    """``--cpu-latency`` (or its environment variable), checked; None when not asked."""
     raw = args.cpu_latency if args.cpu_latency is not None else os.environ.get(ENV["cpu_latency"])
     if raw is None or raw == "":
+        return None
+    try:
+        us = int(raw)
+    except ValueError:
+        raise SystemExit(f"tubecast serve: --cpu-latency: expected µs, got {raw!r}") from None
+    if not 0 <= us <= 2**31 - 1:
+        raise SystemExit(
+            f"tubecast serve: --cpu-latency: expected a latency from 0 to {2**31 - 1} µs, got {us}"
+        )
+    return us
+
+
+def _cpu_latency(us: int | None) -> contextlib.AbstractContextManager[object]:
+    """The limit held (or a warning when the device is missing or not ours)."""
+    if us is None:
         return contextlib.nullcontext()
     try:
-        held = hold_cpu_latency(int(raw))
-    except ValueError as e:
-        raise SystemExit(f"tubecast serve: --cpu-latency: {e}") from None
+        held = hold_cpu_latency(us)
     except OSError as e:  # not Linux, a container without the device, or no right to it
         log.warning("--cpu-latency: %s; serving without it", e)
         return contextlib.nullcontext()
-    log.info("holding the CPUs' wake-up latency at ≤ %s µs", raw)
+    log.info("holding the CPUs' wake-up latency at ≤ %s µs", us)
     return held
 
 
@@ -135,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers or int(os.environ.get(ENV["workers"], 1)),
         history=store.window,
     )
-    latency = _cpu_latency(args)  # before the kernels' warm-up: a bad value fails at once
+    latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
     from .predictor import warm_up
 
     warm_up()  # compile (or load) the numba kernels before taking queries
@@ -143,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
-    with latency, zenoh.open(conf) as session:
+    with _cpu_latency(latency_us), zenoh.open(conf) as session:
         with Server(
             Predictor(PredictorConfig(store=store, hyper_mode=hyper_mode)), session, server_config
         ) as server:

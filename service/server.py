@@ -262,6 +262,8 @@ class Server:
 
     def _answer(self, query: zenoh.Query, handler: Handler, enqueued: float) -> None:
         started = time.perf_counter()
+        if handler == self._check:
+            self.metrics.observe(wait=started - enqueued)
         enc = _reply_encoding(query)
         try:
             payload, extra = handler(query, enc)
@@ -286,7 +288,7 @@ class Server:
         for key, data in extra:
             query.reply(key, data, encoding=enc)
         if handler == self._check:
-            self.metrics.observe(wait=started - enqueued, reply=time.perf_counter() - handled)
+            self.metrics.observe(reply=time.perf_counter() - handled)
 
     def _evict_loop(self) -> None:
         while not self._stop.wait(self.config.evict_every):
@@ -399,8 +401,8 @@ class Server:
             encode=end - checked,
         )
         self.metrics.inc("checks")
-        names = self.predictor.obstacles if req.obstacles is None else dict.fromkeys(req.obstacles)
-        self.metrics.inc("checks.pairs", len(req.trajectories) * len(names))
+        width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
+        self.metrics.inc("checks.pairs", len(req.trajectories) * width)
         return data, []
 
     def _unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:

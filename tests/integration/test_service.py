@@ -156,6 +156,11 @@ def test_many_agents_concurrently(service: Service) -> None:
         for t in threads:
             t.join(120)
         assert not failures, failures[:3]
+        # the reply stage is timed once zenoh has the reply, so the caller may be first
+        wait_for(
+            lambda: c.status()[0].stages_ms.get("reply", {}).get("n") == 800,
+            what="the last reply's timing",
+        )
         st = c.status()[0]
     assert st.counters["checks"] == 800
     # every check timed in every stage; a check's service time covers its check stage
@@ -360,8 +365,10 @@ def _cpu_latency_now() -> int:
     not os.access(CPU_LATENCY_DEVICE, os.R_OK | os.W_OK), reason="no PM QoS device to hold"
 )
 def test_cpu_latency_is_held_while_serving_and_released_after(spawn) -> None:
+    """(Sets the machine's wake-up limit to 7 µs for the service's few seconds.)"""
     before = _cpu_latency_now()
-    assert before > 7, f"something else holds the CPU latency at {before} µs"
+    if before <= 7:
+        pytest.skip(f"something else holds the CPU latency at {before} µs")
     svc = spawn("--cpu-latency", "7")
     assert _cpu_latency_now() == 7
     assert "holding the CPUs' wake-up latency at ≤ 7 µs" in svc.log.read_text()
@@ -369,13 +376,29 @@ def test_cpu_latency_is_held_while_serving_and_released_after(spawn) -> None:
     assert _cpu_latency_now() == before
 
 
-def test_cpu_latency_rejects_a_negative_limit(tmp_path) -> None:
+@pytest.mark.parametrize("value", ["-1", str(2**31), "fast"])
+def test_cpu_latency_rejects_a_bad_limit_before_starting(tmp_path, value: str) -> None:
     done = subprocess.run(
-        [*tubecast_exe(), "serve", "--cpu-latency", "-1"],
+        [*tubecast_exe(), "serve"],
         capture_output=True,
         text=True,
         timeout=60,
         cwd=tmp_path,
+        env={**os.environ, "TUBECAST_CPU_LATENCY": value},
     )
     assert done.returncode != 0
-    assert "--cpu-latency: expected a latency ≥ 0 µs, got -1" in done.stderr
+    assert "tubecast serve: --cpu-latency: expected" in done.stderr
+    assert repr(value) in done.stderr or value in done.stderr
+
+
+def test_cpu_latency_opens_only_an_existing_character_device(tmp_path) -> None:
+    from tubecast.service.serve import hold_cpu_latency
+
+    missing = tmp_path / "cpu_dma_latency"
+    with pytest.raises(FileNotFoundError):
+        hold_cpu_latency(0, device=str(missing))
+    assert not missing.exists()  # not created
+    missing.write_bytes(b"")
+    with pytest.raises(OSError, match="not a character device"):
+        hold_cpu_latency(0, device=str(missing))
+    assert missing.read_bytes() == b""

@@ -305,3 +305,18 @@ def test_warm_up_compiles_the_writer_live_checks_use() -> None:
     for req in (request(), request(kappa=1.0), request(obstacles=["bus"])):
         p.check_bytes(req)
     assert len(result_bytes.write.signatures) == 1, result_bytes.write.signatures
+
+
+def test_msgpack_reply_keeps_the_sign_of_a_zero_time() -> None:
+    """Obstacle heads are cached by value, and 0.0 == -0.0: the sign must still come out."""
+    from tubecast.schemas import codec
+
+    req = CheckRequest(
+        trajectories=[WaypointsTrajectory(t=[0.5, 2.0], position=[(0, 5), (2, 5)])],
+        safety_distance=1.0,
+    )
+    for last in (0.0, -0.0, 0.0):  # the same obstacle, version and as_of == 0 each time
+        p = Predictor()
+        for t in (-2.0, -1.0, last):
+            p.observe(Observation(obstacle="car", t=t, position=(t, 0.0), velocity=(1.0, 0.0)))
+        assert p.check_bytes(req) == codec.dumps(p.check_wire(req))

@@ -299,12 +299,13 @@ def test_json_dumps_is_plain_json_and_refuses_non_finite_floats() -> None:
             {"t": (1.7e9 + 0.1, 1e-7), "v": -0.0, "n": 2**40, "ok": True, "none": None},
             {"name": "ünï-é \\" + '"quoted"', "list": [[1.5, 2.25]] * 3},
         ],
-        "ids": ["NaN", "Infinity", "-Infinity"],
     }
-    out = codec.dumps(data, codec.JSON)
+    out = codec.dumps(data, codec.JSON)  # pydantic's serializer (no NaN text to fall back on)
+    assert out != json.dumps(data, separators=(",", ":")).encode()  # raw UTF-8, no ASCII escapes
     assert json.loads(out) == json.loads(json.dumps(data))
     assert math.copysign(1.0, json.loads(out)["results"][0]["v"]) == -1.0
-    assert json.loads(codec.dumps({"x": 1.25}, codec.JSON)) == {"x": 1.25}
+    named = {"ids": ["NaN", "Infinity", "-Infinity"], "x": 1.25}  # text, not numbers
+    assert json.loads(codec.dumps(named, codec.JSON)) == named
     for bad in (math.nan, math.inf, -math.inf):
         with pytest.raises(ValueError):
             codec.dumps({"nested": [{"d": bad}]}, codec.JSON)
