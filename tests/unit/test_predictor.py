@@ -320,3 +320,65 @@ def test_msgpack_reply_keeps_the_sign_of_a_zero_time() -> None:
         for t in (-2.0, -1.0, last):
             p.observe(Observation(obstacle="car", t=t, position=(t, 0.0), velocity=(1.0, 0.0)))
         assert p.check_bytes(req) == codec.dumps(p.check_wire(req))
+
+
+def test_msgpack_reply_equals_the_dicts_on_random_worlds() -> None:
+    """A seeded differential run: random fleets and requests of every trajectory kind give
+    the same bytes, or the same error, both ways (a review ran 26,000 such cases)."""
+    from tubecast.schemas import BernsteinTrajectory, PPolyTrajectory, TubecastError, codec
+
+    rng = np.random.default_rng(2026)
+
+    def point(scale: float = 30.0) -> tuple[float, float]:
+        return (float(rng.uniform(-scale, scale)), float(rng.uniform(-scale, scale)))
+
+    def trajectory(i: int, t0: float, t1: float):
+        name = [None, f"t{i}", "ü" * int(rng.integers(1, 40))][int(rng.integers(3))]
+        kind = int(rng.integers(4))
+        if kind < 2:  # waypoints, linear or Hermite
+            t = np.linspace(t0, t1, int(rng.choice([2, 3, 7, 20]))).tolist()
+            vel = [point(10) for _ in t] if kind else None
+            return WaypointsTrajectory(name=name, t=t, position=[point() for _ in t], velocity=vel)
+        if kind == 2:
+            cps = [point() for _ in range(int(rng.integers(1, 9)))]
+            return BernsteinTrajectory(name=name, t0=t0, t1=t1, control_points=cps)
+        m, k = int(rng.integers(1, 5)), int(rng.integers(1, 9))
+        bps = np.linspace(t0, t1, m + 1).tolist()
+        rows = lambda: rng.uniform(-3, 3, (k, m)).tolist()  # noqa: E731
+        return PPolyTrajectory(name=name, breakpoints=bps, x=rows(), y=rows())
+
+    cases = errors = 0
+    for _ in range(60):
+        p = Predictor()
+        names = [f"o{i}" for i in range(int(rng.choice([0, 1, 3, 17])))]
+        for name in names:
+            x, y, vx, vy = *point(), *point(10)
+            for t in np.linspace(0.0, 1.0, int(rng.integers(3, 12))):
+                p.observe(Observation(obstacle=name, t=t, position=(x + vx * t, y + vy * t),
+                                      velocity=(vx, vy)))  # fmt: skip
+            if rng.random() < 0.3:
+                p.set_intention(intention(name, t=float(rng.uniform(1.5, 4.0))))
+        for _ in range(10):
+            t0 = float(rng.choice([-3.0, 0.5, 1.0, 1.0, 2.0]))  # -3: ends before the data
+            kw: dict = {"safety_distance": float(rng.uniform(0.2, 6.0))}
+            if rng.random() < 0.3:
+                kw["kappa"] = float(rng.uniform(0.1, 3.0))
+            if rng.random() < 0.3 and names:
+                kw["obstacles"] = [str(rng.choice(names)) for _ in range(3)]
+                if rng.random() < 0.3:
+                    kw["obstacles"].append("ghost")  # unknown: an error, never safe
+            if rng.random() < 0.2:
+                kw["horizon"] = (t0 + 0.5, t0 + 2.0)
+            n = int(rng.choice([1, 2, 5, 17]))
+            req = CheckRequest(trajectories=[trajectory(j, t0, t0 + 3.0) for j in range(n)], **kw)
+            try:
+                expected: bytes | str = codec.dumps(p.check_wire(req))
+            except TubecastError as e:
+                expected, errors = f"{e.code}: {e.message}", errors + 1
+            try:
+                got: bytes | str = p.check_bytes(req)
+            except TubecastError as e:
+                got = f"{e.code}: {e.message}"
+            assert got == expected, req
+            cases += 1
+    assert cases == 600 and 0 < errors < cases  # both outcomes were compared
