@@ -29,17 +29,28 @@ def codes(replies: list[zenoh.Reply]) -> list[str]:
     return [codec.decode(Error, r.err.payload.to_bytes()).code if r.err else "ok" for r in replies]
 
 
+def wrap_checks(predictor: Predictor, wrap) -> Predictor:
+    """Both ways the server answers a check (msgpack bytes, or dicts for JSON) through
+    ``wrap(real)``; ``wrap(None)`` puts the real ones back."""
+    for name in ("check_bytes", "check_wire"):
+        if wrap is None:
+            predictor.__dict__.pop(name, None)
+        else:
+            setattr(predictor, name, wrap(getattr(type(predictor), name).__get__(predictor)))
+    return predictor
+
+
 def slowed(seconds: float) -> Predictor:
     """A predictor whose checks take at least ``seconds``."""
-    predictor = Predictor()
-    real = predictor.check_wire
 
-    def slow(req):
-        time.sleep(seconds)
-        return real(req)
+    def slow(real):
+        def call(req):
+            time.sleep(seconds)
+            return real(req)
 
-    predictor.check_wire = slow  # type: ignore[method-assign]
-    return predictor
+        return call
+
+    return wrap_checks(Predictor(), slow)
 
 
 def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
@@ -62,15 +73,13 @@ def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
 
 def test_internal_errors_are_answered_and_serving_goes_on(session_pair) -> None:
     a, b = session_pair
-    predictor = Predictor()
-    real = predictor.check_wire
-    predictor.check_wire = lambda req: 1 / 0  # type: ignore[method-assign,assignment,return-value]
+    predictor = wrap_checks(Predictor(), lambda real: lambda req: 1 / 0)
     with Server(predictor, a) as server:
         wait_for(lambda: bool(ask(b)), what="the check queryable")
         replies = ask(b)
         assert codes(replies) == ["internal"]
         assert "ZeroDivisionError" in codec.decode(Error, replies[0].err.payload.to_bytes()).message
-        predictor.check_wire = real  # type: ignore[method-assign]
+        wrap_checks(predictor, None)
         assert codes(ask(b)) == ["ok"]
         assert server.status().counters["errors.internal"] >= 1
 
