@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from math import comb
@@ -10,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from .poly import DEG, ascending_pieces
+from .statespace import njit
 
 
 @dataclass(frozen=True)
@@ -37,13 +39,19 @@ class Path:
 
     @classmethod
     def _checked(
-        cls, breakpoints: np.ndarray, ascending: np.ndarray, k1: int, name: str | int
+        cls,
+        breakpoints: np.ndarray,
+        ascending: np.ndarray,
+        k1: int,
+        name: str | int,
+        finite: bool = False,
     ) -> Path:
-        """From pieces (m, 2, DEG + 1) ascending, validated by the caller (one finiteness test).
+        """From pieces (m, 2, DEG + 1) ascending, validated by the caller (one finiteness test,
+        skipped when the caller has made it: ``finite``).
 
         Builders make the search layout directly; ``coef`` is a view of it.
         """
-        if not np.isfinite(ascending).all():
+        if not (finite or np.isfinite(ascending).all()):
             raise ValueError("expected finite breakpoints and coefficients")
         path = object.__new__(cls)  # frozen: fill __dict__ (the cached_property's slot too)
         path.__dict__.update(
@@ -114,34 +122,60 @@ def from_bernstein(t0: float, t1: float, control_points: Any, name: str | int = 
 
 def from_waypoints(t: Any, position: Any, velocity: Any | None = None, name: str | int = 0) -> Path:
     """Linear between waypoints, or cubic Hermite when velocities are given."""
-    t = np.asarray(t, dtype=float)
-    p = np.asarray(position, dtype=float)
+    t = np.ascontiguousarray(t, dtype=float)
+    p = np.ascontiguousarray(position, dtype=float)
     if p.shape != (len(t), 2):
         raise ValueError(f"expected positions of shape ({len(t)}, 2), got {p.shape}")
     if t.ndim != 1 or len(t) < 2 or not np.isfinite(t).all() or not (t[1:] > t[:-1]).all():
         raise ValueError("expected at least 2 finite, strictly increasing waypoint times")
     v = None
     if velocity is not None:
-        v = np.asarray(velocity, dtype=float)
+        v = np.ascontiguousarray(velocity, dtype=float)
         if v.shape != (len(t), 2):
             raise ValueError(f"expected velocities of shape ({len(t)}, 2), got {v.shape}")
     return _waypoints(t, p, v, name)
 
 
+_NO_VELOCITY = np.empty((0, 2))
+
+
 def _waypoints(t: np.ndarray, p: np.ndarray, v: np.ndarray | None, name: str | int) -> Path:
-    """``from_waypoints`` on arrays of checked shapes and increasing times."""
-    h = (t[1:] - t[:-1])[:, None]
-    dp = p[1:] - p[:-1]
-    asc = np.zeros((len(h), 2, DEG + 1))
-    asc[:, :, 0] = p[:-1]
-    if v is None:
-        asc[:, :, 1] = dp / h
-        return Path._checked(t, asc, 2, name)
-    v0, v1 = v[:-1], v[1:]
-    asc[:, :, 1] = v0
-    asc[:, :, 2] = 3 * dp / h**2 - (2 * v0 + v1) / h
-    asc[:, :, 3] = (v0 + v1) / h**2 - 2 * dp / h**3
-    return Path._checked(t, asc, 4, name)
+    """``from_waypoints`` on contiguous arrays of checked shapes and increasing times."""
+    asc, finite = _pieces(t, p, _NO_VELOCITY if v is None else v)
+    if not finite:
+        raise ValueError("expected finite breakpoints and coefficients")
+    return Path._checked(t, asc, 2 if v is None else 4, name, finite=True)
+
+
+def _pieces(t: Any, p: Any, v: Any) -> tuple[Any, bool]:
+    """Ascending power coefficients (m, 2, DEG + 1) of the pieces between waypoints: linear
+    when ``v`` has no rows, else cubic Hermite; and whether all of them are finite.
+
+    Scalar loops, compiled: a request's candidates are built here, and numpy's dozen
+    small array operations per path cost more than the search of a pair.
+    """
+    m = len(t) - 1
+    asc = np.zeros((m, 2, DEG + 1))
+    finite = True
+    for i in range(m):
+        h = t[i + 1] - t[i]
+        for a in range(2):
+            dp = p[i + 1, a] - p[i, a]
+            asc[i, a, 0] = p[i, a]
+            if v.shape[0] == 0:
+                asc[i, a, 1] = dp / h
+            else:
+                v0, v1 = v[i, a], v[i + 1, a]
+                asc[i, a, 1] = v0
+                asc[i, a, 2] = 3 * dp / (h * h) - (2 * v0 + v1) / h
+                asc[i, a, 3] = (v0 + v1) / (h * h) - 2 * dp / (h * h * h)
+            for j in range(4):
+                finite = finite and math.isfinite(asc[i, a, j])
+    return asc, finite
+
+
+if njit is not None:
+    _pieces = njit(cache=True, nogil=True)(_pieces)
 
 
 def from_model(model: Any, index: int) -> Path:

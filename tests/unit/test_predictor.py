@@ -291,9 +291,11 @@ def test_msgpack_reply_is_the_wire_dicts_packed_byte_for_byte() -> None:
 
 
 def test_warm_up_compiles_the_writer_live_checks_use() -> None:
-    """After ``warm_up`` no msgpack reply compiles the writer again (a live query would
-    wait seconds)."""
+    """After ``warm_up`` no check compiles the msgpack writer or the waypoint builder
+    again (a live query would wait seconds)."""
     from tubecast.service import result_bytes
+    from tubecast.service.core import trajectory
+    from tubecast.service.core.trajectory import from_waypoints
     from tubecast.service.predictor import warm_up
 
     if not hasattr(result_bytes.write, "signatures"):
@@ -302,9 +304,14 @@ def test_warm_up_compiles_the_writer_live_checks_use() -> None:
     p = Predictor()
     feed(p, "car")
     feed(p, "bus")
+    hermite = WaypointsTrajectory(t=[1.0, 2.0, 4.0], position=[(0, 0), (9, 1), (30, 0)],
+                                  velocity=[(9, 0), (9, 1), (9, 0)])  # fmt: skip
     for req in (request(), request(kappa=1.0), request(obstacles=["bus"])):
         p.check_bytes(req)
+    p.check_bytes(CheckRequest(trajectories=[hermite], safety_distance=2.0))
+    from_waypoints([0, 1, 2], [[0, 0], [1, 1], [2, 0]], np.ones((3, 2))[:, ::-1])  # a view
     assert len(result_bytes.write.signatures) == 1, result_bytes.write.signatures
+    assert len(trajectory._pieces.signatures) == 1, trajectory._pieces.signatures
 
 
 def test_msgpack_reply_keeps_the_sign_of_a_zero_time() -> None:

@@ -38,3 +38,30 @@ def test_bezier_endpoints_and_scipy_splines() -> None:
     np.testing.assert_allclose(path.at(q), np.c_[sx(q), sy(q)], atol=1e-12)
     with pytest.raises(ValueError, match="same breakpoints"):
         tr.from_scipy(sx, CubicSpline(ts * 2, ts))
+
+
+@pytest.mark.parametrize("hermite", [False, True])
+def test_waypoint_paths_match_scipy_densely(hermite: bool) -> None:
+    """The compiled waypoint builder against numpy's linear interpolation and scipy's cubic
+    Hermite spline, at 2,000 times across uneven waypoints."""
+    from scipy.interpolate import CubicHermiteSpline
+
+    from tubecast.service.core.trajectory import from_waypoints
+
+    rng = np.random.default_rng(4)
+    for n in (2, 3, 17, 200):
+        t = 1.7e3 + np.cumsum(rng.uniform(0.01, 1.0, n))
+        p = rng.normal(0, 20, (n, 2))
+        v = rng.normal(0, 5, (n, 2)) if hermite else None
+        path = from_waypoints(t, p, v)
+        q = np.linspace(t[0], t[-1], 2000)
+        if hermite:
+            ref = np.c_[
+                CubicHermiteSpline(t, p[:, 0], v[:, 0])(q),
+                CubicHermiteSpline(t, p[:, 1], v[:, 1])(q),
+            ]
+        else:
+            ref = np.c_[np.interp(q, t, p[:, 0]), np.interp(q, t, p[:, 1])]
+        np.testing.assert_allclose(path.at(q), ref, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="finite"):  # a coefficient overflows
+        from_waypoints([0.0, 1e-300], [[0.0, 0.0], [1e10, 0.0]])
