@@ -56,7 +56,7 @@ def head(obstacle: str, version: int, as_of: float | None) -> bytes:
     return _head(obstacle, version, as_of, as_of is not None and math.copysign(1.0, as_of) < 0)
 
 
-@lru_cache(maxsize=8192)
+@lru_cache(maxsize=8192, typed=True)  # typed: an int 0 and 0.0 pack differently
 def _head(obstacle: str, version: int, as_of: float | None, negative: bool) -> bytes:
     three = msgpack.packb({"obstacle": obstacle, "version": version, "as_of": as_of})
     return b"\x8b" + three[1:]
