@@ -208,13 +208,16 @@ def _middle(pw: Any, ne: int, ns: int, z: float) -> tuple[float, float, float, f
 
 def _value(pw: Any, ne: int, ns: int, mode: int, z: float, kappa: float) -> float:
     """d_x (mode 0), d_y (mode 1) or d (mode 2) at ``z`` from the piece's power coefficients."""
+    if mode < 2:  # one axis: its two rows only (most calls come from its crossings)
+        e = s = 0.0
+        for j in range(ne, -1, -1):
+            e = e * z + pw[mode, j]
+        for j in range(ns, -1, -1):
+            s = s * z + pw[2 + mode, j]
+        return max(0.0, abs(e) - kappa * math.sqrt(max(s, 0.0)))
     ex, ey, sx, sy = _middle(pw, ne, ns, z)
     dx = max(0.0, abs(ex) - kappa * math.sqrt(max(sx, 0.0)))
-    if mode == 0:
-        return dx
     dy = max(0.0, abs(ey) - kappa * math.sqrt(max(sy, 0.0)))
-    if mode == 1:
-        return dy
     return math.sqrt(dx * dx + dy * dy)
 
 
