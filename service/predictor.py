@@ -28,6 +28,7 @@ from tubecast.schemas import (
     Tube,
     TubecastError,
     UnknownObstacle,
+    codec,
 )
 
 from . import result_bytes
@@ -307,8 +308,7 @@ class Predictor:
         res, ends, count, cuts, n_touched, n_empty = raw
         if n_empty or n_touched or request.include_tubes or not result_bytes.SUPPORTED:
             # errors, mended sets and tubes are rare: the dicts say them once
-            wire = self._assemble(request, tubes, paths, kappa, solution(*raw))
-            return msgpack.packb(wire, use_bin_type=True)
+            return codec.dumps(self._assemble(request, tubes, paths, kappa, solution(*raw)))
         heads, hoff = result_bytes.joined(
             [result_bytes.head(t.obstacle, t.version, t.as_of) for t in tubes]
         )
