@@ -1,6 +1,6 @@
 """Check latency and throughput over zenoh against an empty queryable, measured side by side.
 
-    python benchmarks/service_latency.py [--requests 400] [--agents 16]
+    python benchmarks/service_latency.py [--requests 400] [--agents 16] [--plot PNG]
 
 Starts `tubecast serve` and an "empty" queryable (a subprocess that answers
 every query at once with a reply of the same size as a CheckResult) on
@@ -123,6 +123,35 @@ def breakdown(total_ms: float, st: dict[str, dict[str, float]]) -> str:
     )
 
 
+def plot(path: str, check_ms: float, empty_ms: float, st: dict[str, dict[str, float]]) -> None:
+    """One bar per round trip: the empty queryable's, and the check's split by stage."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("--plot needs matplotlib: pip install 'tubecast[plot]'", file=sys.stderr)
+        return
+    parts = [(k, v["p50"]) for k, v in st.items() if v["p50"] > 0]
+    parts.append(("zenoh both ways + client", check_ms - sum(v for _, v in parts)))
+    fig, ax = plt.subplots(figsize=(8, 2.6))
+    ax.barh([1], [empty_ms], color="0.6")
+    ax.text(empty_ms, 1, f"  {empty_ms:.2f} ms", va="center")
+    left = 0.0
+    for (name, ms), color in zip(parts, plt.cm.tab10.colors, strict=False):
+        ax.barh([0], [ms], left=left, color=color, label=f"{name} {ms:.3f}")
+        left += ms
+    ax.text(left, 0, f"  {check_ms:.2f} ms", va="center")
+    ax.set_yticks([0, 1], ["tubecast check\n(10 × 2)", "empty queryable\n(same reply size)"])
+    ax.set_xlabel("p50 of one agent's round trip, ms (service stages: its own p50s)")
+    ax.set_xlim(0, left * 1.25)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.35))
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    print(f"  figure: {path}")
+
+
 def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
     import zenoh
 
@@ -194,6 +223,7 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=400)
     ap.add_argument("--agents", type=int, default=16)
     ap.add_argument("--per-agent", type=int, default=200)
+    ap.add_argument("--plot", default=None, metavar="PNG", help="figure of the one-agent split")
     args = ap.parse_args()
     ep = free_endpoint()
     serve = start_service(ep)
@@ -208,7 +238,10 @@ def main() -> None:
                 f"{np.percentile(x, 99) * 1e3:7.3f} ms"
             )
         print(f"  ratio p50 check/empty = {np.median(a) / np.median(b):.1f}  (target ≤ 2)")
-        print(breakdown(np.median(a) * 1e3, stages(ep)))
+        one_stages = stages(ep)
+        print(breakdown(np.median(a) * 1e3, one_stages))
+        if args.plot:
+            plot(args.plot, np.median(a) * 1e3, np.median(b) * 1e3, one_stages)
         tc, sc, ac = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
         loaded = stages(ep)
         te, se, ae = throughput(ep, "empty", args.agents, args.per_agent * 10, empty.pid)
