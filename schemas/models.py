@@ -408,7 +408,7 @@ class Status(WireModel):
     """The same percentiles per stage of those checks: ``wait`` (in the service's queue,
     for a worker), ``decode``, ``check``, ``encode``, ``reply`` (handing it to zenoh), ms;
     empty before the first check. A msgpack reply is written by the check itself, so its
-    ``encode`` is 0."""
+    ``encode`` is 0; a check that fails has its ``wait`` timed only."""
 
 
 class Error(WireModel):

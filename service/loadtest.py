@@ -386,10 +386,8 @@ def _print(r: dict[str, Any]) -> None:
         if not stages:
             continue
         parts = "  ".join(f"{name} {v['p50']:.2f}" for name, v in stages.items())
-        print(
-            f"  in the service p50 ms: {parts}  (replica {svc['replica'][:8]}, "
-            f"last {int(stages['check']['n'])} checks)"
-        )
+        n = max(int(v["n"]) for v in stages.values())  # failed checks have no later stages
+        print(f"  in the service p50 ms: {parts}  (replica {svc['replica'][:8]}, last {n} checks)")
     print(f"  errors        {r['errors'] or 'none'}")
     for code, text in r["error_examples"].items():
         print(f"    {code}: {text}")
