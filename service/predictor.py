@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Any, Literal
 
-import msgpack
 import numpy as np
 
 from tubecast.schemas import (
@@ -293,8 +292,7 @@ class Predictor:
         The service encodes this directly; building ~2 models per pair was
         most of a check's cost.
         """
-        tubes, paths, kappa = self._inputs(request)
-        raw = search(tubes, paths, None, request.safety_distance, kappa, request.horizon)
+        tubes, paths, kappa, raw = self._search(request)
         return self._assemble(request, tubes, paths, kappa, solution(*raw))
 
     def check_bytes(self, request: CheckRequest) -> bytes:
@@ -303,23 +301,20 @@ class Predictor:
         The service's reply to a msgpack check (a third of its time went into
         the dicts and their packing); identical bytes, held so by the tests.
         """
-        tubes, paths, kappa = self._inputs(request)
-        raw = search(tubes, paths, None, request.safety_distance, kappa, request.horizon)
+        tubes, paths, kappa, raw = self._search(request)
         res, ends, count, cuts, n_touched, n_empty = raw
         if n_empty or n_touched or request.include_tubes or not result_bytes.SUPPORTED:
             # errors, mended sets and tubes are rare: the dicts say them once
             return codec.dumps(self._assemble(request, tubes, paths, kappa, solution(*raw)))
-        heads, hoff = result_bytes.joined(
-            [result_bytes.head(t.obstacle, t.version, t.as_of) for t in tubes]
-        )
-        labels, loff = result_bytes.joined([msgpack.packb(p.name) for p in paths])
-        out = np.empty(
-            result_bytes.bound(len(paths), len(tubes), len(heads), len(labels), count), np.uint8
-        )
-        size = result_bytes.write(
-            res, ends, cuts, len(paths), len(tubes), heads, hoff, labels, loff, float(kappa), out
-        )
-        return result_bytes.PREFIX + out[:size].tobytes()
+        return result_bytes.pack(tubes, paths, kappa, res, ends, count, cuts)
+
+    def _search(
+        self, request: CheckRequest
+    ) -> tuple[list[TubeModel], list[Path], float, tuple[Any, ...]]:
+        """A check's tubes, paths and κ (``_inputs``) and the compiled pass over them."""
+        tubes, paths, kappa = self._inputs(request)
+        raw = search(tubes, paths, None, request.safety_distance, kappa, request.horizon)
+        return tubes, paths, kappa, raw
 
     def _inputs(self, request: CheckRequest) -> tuple[list[TubeModel], list[Path], float]:
         """The tubes (request order, each once), paths and κ of a check; unknown obstacles
@@ -425,7 +420,6 @@ def warm_up() -> None:
         p.observe(Observation(obstacle="warm", t=t, position=(t, 0.0), velocity=(1.0, 0.0)))
     line = WaypointsTrajectory(t=[1.0, 2.0], position=[(0.0, 0.0), (2.0, 0.0)])
     p.check_bytes(CheckRequest(trajectories=[line], safety_distance=1.0))
-    p.check_wire(CheckRequest(trajectories=[line], safety_distance=1.0))
 
 
 __all__ = ["Predictor", "PredictorConfig", "axis_kappa", "kappa_for", "warm_up"]

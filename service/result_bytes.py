@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Sequence
 from functools import lru_cache
 from itertools import accumulate
 from typing import Any, Final
@@ -66,6 +67,21 @@ def joined(parts: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
     """``parts`` as one uint8 array and their (len + 1,) offsets, for the writer."""
     offsets = np.fromiter(accumulate(map(len, parts), initial=0), np.int64, len(parts) + 1)
     return np.frombuffer(b"".join(parts), np.uint8), offsets
+
+
+def pack(
+    tubes: Sequence[Any], paths: Sequence[Any], kappa: float,
+    res: Any, ends: Any, count: int, cuts: Any,
+) -> bytes:  # fmt: skip
+    """The msgpack ``CheckResult`` of a search (``collision.search``'s arrays) of every
+    path against every tube, path-major, with no touched pair and no empty span."""
+    heads, hoff = joined([head(t.obstacle, t.version, t.as_of) for t in tubes])
+    labels, loff = joined([msgpack.packb(p.name) for p in paths])
+    out = np.empty(bound(len(paths), len(tubes), len(heads), len(labels), count), np.uint8)
+    size = write(
+        res, ends, cuts, len(paths), len(tubes), heads, hoff, labels, loff, float(kappa), out
+    )
+    return PREFIX + out[:size].tobytes()
 
 
 def bound(n_paths: int, width: int, heads: int, names: int, count: int) -> int:
