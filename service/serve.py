@@ -64,8 +64,7 @@ def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
     cores' power. The kernel drops the request when the file closes, also when
     the process dies. Only an existing character device is opened (never created).
     """
-    if not 0 <= us <= 2**31 - 1:
-        raise ValueError(f"expected a latency from 0 to {2**31 - 1} µs, got {us}")
+    _check_latency(us)
     fd = os.open(device, os.O_WRONLY)
     try:
         if not stat.S_ISCHR(os.fstat(fd).st_mode):
@@ -77,6 +76,12 @@ def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
     return os.fdopen(fd, "wb", buffering=0)
 
 
+def _check_latency(us: int) -> None:
+    """What the kernel takes: a signed 32-bit count of µs, not negative."""
+    if not 0 <= us <= 2**31 - 1:
+        raise ValueError(f"expected a latency from 0 to {2**31 - 1} µs, got {us}")
+
+
 def _cpu_latency_us(args: argparse.Namespace) -> int | None:
     """``--cpu-latency`` (or its environment variable), checked; None when not asked."""
     raw = args.cpu_latency if args.cpu_latency is not None else os.environ.get(ENV["cpu_latency"])
@@ -86,10 +91,10 @@ def _cpu_latency_us(args: argparse.Namespace) -> int | None:
         us = int(raw)
     except ValueError:
         raise SystemExit(f"tubecast serve: --cpu-latency: expected µs, got {raw!r}") from None
-    if not 0 <= us <= 2**31 - 1:
-        raise SystemExit(
-            f"tubecast serve: --cpu-latency: expected a latency from 0 to {2**31 - 1} µs, got {us}"
-        )
+    try:
+        _check_latency(us)
+    except ValueError as e:
+        raise SystemExit(f"tubecast serve: --cpu-latency: {e}") from None
     return us
 
 
