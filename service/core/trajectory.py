@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from math import comb
 from typing import Any
 
 import numpy as np
@@ -114,7 +113,7 @@ def from_bernstein(t0: float, t1: float, control_points: Any, name: str | int = 
     asc = np.zeros((n + 1, 2))
     for i in range(n + 1):
         for k in range(i, n + 1):
-            asc[k] += comb(n, i) * comb(n - i, k - i) * (-1) ** (k - i) * p[i]
+            asc[k] += math.comb(n, i) * math.comb(n - i, k - i) * (-1) ** (k - i) * p[i]
     asc /= (width ** np.arange(n + 1))[:, None]  # w = (t − t0)/width
     coef = asc[::-1].T[:, :, None]  # (2, n + 1, 1)
     return Path(np.array([t0, t1], dtype=float), coef, name)
