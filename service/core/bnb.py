@@ -551,11 +551,15 @@ def _at(a: float, b: float, z: float) -> float:
     return a + (b - a) * z
 
 
+def scratch_size(room: int) -> int:
+    """Floats of the scratch ``check`` needs when a piece's lists hold ``room`` intervals."""
+    return 16 * room + (4 * CAP + 18) * W + 2 * (CAP + 1)
+
+
 def _check(
     tk: Any, toff: Any, tmean: Any, tvar: Any, asof: Any, pb: Any, poff: Any, pcoef: Any,
-    pair_t: Any, pair_p: Any, h_lo: float, h_hi: float,
-    kappa: float, lim: float, eps_t: float, tol: float, room: int,
-    res: Any, bounds: Any, cuts: Any,
+    pairs: Any, h_lo: float, h_hi: float, kappa: float, lim: float, eps_t: float, tol: float,
+    room: int, scratch: Any, res: Any, bounds: Any, cuts: Any,
 ) -> tuple[int, int, int, int]:  # fmt: skip
     """Every pair: span, the four interval lists and the minimum distance.
 
@@ -566,24 +570,30 @@ def _check(
     end, minimum distance and its time. Intervals ``[a, b]`` go to ``bounds``,
     pair k's set s (0 x, 1 y, 2 box, 3 Euclidean) in rows ``cuts[4k + s] :
     cuts[4k + s + 1]``; after those 4n + 1 offsets ``cuts`` lists the pairs whose
-    minimum is ≤ ``lim`` with no Euclidean interval. Returns (status, interval
-    count, count of those pairs, count of pairs with an empty span).
+    minimum is ≤ ``lim`` with no Euclidean interval. ``pairs`` (2, n) holds each
+    pair's tube and path index; ``scratch`` (≥ ``scratch_size(room)``,) is
+    overwritten (a caller's buffer, kept between calls: a dozen allocations
+    here were a fifth of a one-pair call). Returns (status, interval count,
+    count of those pairs, count of pairs with an empty span).
     """
     m = TABLES
     span_lo, span_hi, best_d, best_t = res[0], res[1], res[2], res[3]
-    n_pairs = len(pair_t)
+    n_pairs = pairs.shape[1]
     out = n_touched = n_empty = 0
     cuts[0] = 0
-    zbuf = np.empty((4, room, 2))
-    zcount = np.zeros(4, np.int64)
-    tbuf = np.empty((4, room, 2))
-    tcount = np.zeros(4, np.int64)
-    pw, tmp = np.empty((4, W)), np.empty((1, W))  # rows e_x, e_y, S_x, S_y (powers)
-    raw = np.empty((3, W))
-    b0, work = np.empty((4, W)), np.empty((2, W))
-    st, sl, sr = np.empty((4 * CAP + 4, W)), np.empty(CAP + 1), np.empty(CAP + 1)
-    for k in range(len(pair_t)):
-        ti, pj = pair_t[k], pair_p[k]
+    # views into the scratch (contiguous slices keep numba's C layout)
+    zbuf = scratch[: 8 * room].reshape((4, room, 2))
+    tbuf = scratch[8 * room : 16 * room].reshape((4, room, 2))
+    o = 16 * room
+    rows = scratch[o : o + (4 * CAP + 18) * W].reshape((4 * CAP + 18, W))
+    pw, tmp, raw = rows[0:4], rows[4:5], rows[5:8]  # pw: e_x, e_y, S_x, S_y (powers)
+    b0, work, st = rows[8:12], rows[12:14], rows[14:]
+    o += (4 * CAP + 18) * W
+    sl, sr = scratch[o : o + CAP + 1], scratch[o + CAP + 1 : o + 2 * CAP + 2]
+    counts = np.zeros(8, np.int64)
+    zcount, tcount = counts[:4], counts[4:]
+    for k in range(n_pairs):
+        ti, pj = pairs[0, k], pairs[1, k]
         k0, k1 = toff[ti], toff[ti + 1]
         j0, j1 = poff[pj], poff[pj + 1]
         lo = max(pb[j0], asof[ti], h_lo)

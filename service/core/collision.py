@@ -171,6 +171,31 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
     return out
 
 
+def _path_arrays(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Breakpoints, their offsets and the pieces of ``paths``, concatenated for ``bnb``."""
+    if len(paths) == 1:  # the common case: no lists, no joins
+        p = paths[0]
+        return p.breakpoints, _offsets([p.breakpoints]), p.ascending
+    bps = [p.breakpoints for p in paths]
+    return _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])
+
+
+ROOM = 64
+"""Intervals a set may have on one piece before ``search`` retries with more room."""
+
+_LOCAL = threading.local()
+
+
+def _scratch(room: int) -> np.ndarray:
+    """This thread's scratch for ``bnb.check`` (kept for the usual ``room`` only)."""
+    if room != ROOM:
+        return np.empty(bnb.scratch_size(room))
+    ws = getattr(_LOCAL, "scratch", None)
+    if ws is None:
+        ws = _LOCAL.scratch = np.empty(bnb.scratch_size(ROOM))
+    return ws
+
+
 _EVER = (-np.inf, np.inf)
 """No horizon."""
 
@@ -223,16 +248,15 @@ def search(
         return np.empty((4, 0)), np.empty((0, 2)), 0, np.zeros(1, np.int64), 0, 0
     res, cuts = np.empty((4, n)), np.empty(5 * n + 1, np.int64)
     tk, toff, tmean, tvar, asof = _packed(tubes)
-    bps = [p.breakpoints for p in paths]
-    pb, poff, pcoef = _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])
+    pb, poff, pcoef = _path_arrays(paths)
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     lim = delta * (1.0 + TOUCH)
-    room, cap = 64, 16 * n + 64
+    room, cap = ROOM, 16 * n + 64
     while True:
         ends = np.empty((cap, 2))
         status, count, n_touched, n_empty = bnb.check(
-            tk, toff, tmean, tvar, asof, pb, poff, pcoef, idx[0], idx[1],
-            h_lo, h_hi, float(kappa), lim, EPS_T, MIN_TOL, room, res, ends, cuts,
+            tk, toff, tmean, tvar, asof, pb, poff, pcoef, idx, h_lo, h_hi, float(kappa),
+            lim, EPS_T, MIN_TOL, room, _scratch(room), res, ends, cuts,
         )  # fmt: skip
         if status == bnb.STATUS_OK:
             return res, ends, count, cuts, n_touched, n_empty

@@ -259,6 +259,43 @@ def test_hundreds_of_intervals_are_all_reported() -> None:
     assert_same(res.axis_y, oracle["y"], "many y")
 
 
+def test_threads_searching_at_once_agree_with_one_thread() -> None:
+    """The compiled pass runs without the GIL on a per-thread scratch: no thread sees another's."""
+    import threading
+
+    from tubecast.service.core.collision import solve
+
+    rng = np.random.default_rng(11)
+    worlds = []
+    for _ in range(6):
+        ws = [window(rng, bool(k % 2)) for k in range(4)]
+        tubes = [build_tube(*w[:5], intention=w[5]) for w in ws]
+        t_b = max(t.as_of for t in tubes)
+        paths = [random_path(rng, tubes[0], t_b, t_b + 3.0, "bernstein") for _ in range(3)]
+        worlds.append((tubes, paths))
+    serial = [solve(tubes, [p for p, _ in paths], None, 1.5) for tubes, paths in worlds]
+    assert sum(len(s.ends) for s in serial) > 0, "the worlds should have intervals to compare"
+    found: dict[int, list] = {}
+
+    def run(w: int) -> None:
+        tubes, paths = worlds[w]
+        found[w] = [solve(tubes, [p for p, _ in paths], None, 1.5) for _ in range(40)]
+
+    threads = [threading.Thread(target=run, args=(w,)) for w in range(len(worlds))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for w, want in enumerate(serial):
+        for got in found[w]:
+            assert (got.ends, got.cuts, got.least, got.where) == (
+                want.ends,
+                want.cuts,
+                want.least,
+                want.where,
+            )
+
+
 def test_horizon_and_past_trajectories() -> None:
     tube, _ = paper_tube(intention=False)
     ts = np.array([1.0, 4.0])
