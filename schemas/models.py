@@ -303,8 +303,11 @@ class CheckRequest(WireModel):
     confidence: float | None = Field(default=None, gt=0.0, lt=1.0)
     """Instead of ``kappa``: probability that the joint box holds the obstacle,
     ``κ = Φ⁻¹((1 + √p)/2)``."""
-    obstacles: list[ObstacleId] | None = Field(default=None, max_length=MAX_OBSTACLES_PER_CHECK)
-    """Obstacles to check against; all tracked ones when omitted. Unknown ids are errors."""
+    obstacles: list[ObstacleId] | None = Field(
+        default=None, min_length=1, max_length=MAX_OBSTACLES_PER_CHECK
+    )
+    """Obstacles to check against (1–4096); every observed one when omitted. Unknown ids
+    are errors, and so is an empty list: nothing would be checked."""
     horizon: Interval | None = None
     """Only check ``[t0, t1]`` (absolute seconds)."""
     include_tubes: bool = False
@@ -394,7 +397,7 @@ class Status(WireModel):
     replica: str
     """Zenoh id of the replica."""
     obstacles: int
-    """Obstacles tracked now."""
+    """Obstacles observed now: those a check without ``obstacles`` is against."""
     uptime_s: float
     """Seconds since start."""
     synced: bool = True

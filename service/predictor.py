@@ -253,7 +253,9 @@ class Predictor:
 
     @property
     def obstacles(self) -> list[str]:
-        return self.store.names()
+        """The obstacles a check without ``obstacles`` is against: every observed one (an
+        intention alone makes no tube)."""
+        return self.store.observed()
 
     def model(self, obstacle: str) -> TubeModel:
         """The exact tube of ``obstacle`` (cached by version)."""
@@ -319,8 +321,15 @@ class Predictor:
     def _inputs(self, request: CheckRequest) -> tuple[list[TubeModel], list[Path], float]:
         """The tubes (request order, each once), paths and κ of a check; unknown obstacles
         and bad trajectories raise."""
-        names = request.obstacles if request.obstacles is not None else self.obstacles
-        names = list(dict.fromkeys(names))
+        if request.obstacles is None:
+            names = self.obstacles
+            if not names:
+                raise InsufficientData(
+                    "no obstacle has been observed yet: a check against every tracked "
+                    "obstacle would check nothing, and that is never 'safe'"
+                )
+        else:
+            names = list(dict.fromkeys(request.obstacles))
         unknown = [n for n in names if n not in self.store]
         if unknown:
             raise UnknownObstacle(

@@ -21,23 +21,27 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any
+from typing import Any, Literal
 
 import zenoh
+from pydantic import ValidationError
 from zenoh import ext as zext
 
 from tubecast.schemas import (
     CheckRequest,
     Error,
+    IngestReply,
     IngestRequest,
     Intention,
     InvalidRequest,
     Keys,
     Observation,
+    Rejection,
     Status,
     TubecastError,
     UnknownObstacle,
     UnsupportedVersion,
+    WireModel,
     codec,
 )
 from tubecast.schemas import errors as codes
@@ -315,14 +319,19 @@ class Server:
         try:
             obstacle, _ = self.keys.parse_obstacle(str(sample.key_expr))
             data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
-            items = data if isinstance(data, list) else [data]
-            for item in items:
-                obs = codec.validate(Observation, item)
-                new = self.predictor.observe(obs, obstacle=obstacle)
-                self.metrics.inc("observations.accepted" if new else "observations.duplicate")
         except (TubecastError, ValueError) as e:
             self.metrics.inc("observations.rejected")
             log.warning("dropped observation on %s: %s", sample.key_expr, e)
+            return
+        items = data if isinstance(data, list) else [data]
+        for i, item in enumerate(items):  # a bad item drops itself, not its neighbours
+            try:
+                obs = codec.validate(Observation, item)
+                new = self.predictor.observe(obs, obstacle=obstacle)
+                self.metrics.inc("observations.accepted" if new else "observations.duplicate")
+            except (TubecastError, ValueError) as e:
+                self.metrics.inc("observations.rejected")
+                log.warning("dropped observation %d on %s: %s", i, sample.key_expr, e)
 
     def _on_intention(self, sample: zenoh.Sample) -> None:
         try:
@@ -340,8 +349,11 @@ class Server:
     # --- queryables -----------------------------------------------------------------
 
     def _ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
-        req = codec.decode(IngestRequest, _payload(query), _request_encoding(query))
-        reply = self.predictor.ingest(req)
+        payload, penc = _payload(query), _request_encoding(query)
+        try:
+            reply = self.predictor.ingest(codec.decode(IngestRequest, payload, penc))
+        except InvalidRequest as whole:  # some items are bad: store the others
+            reply = _itemwise(self.predictor, codec.loads(payload, penc), whole)
         self.metrics.inc("observations.accepted", reply.accepted)
         self.metrics.inc("observations.rejected", len(reply.rejected))
         return codec.encode(reply, enc), []
@@ -401,7 +413,7 @@ class Server:
             encode=end - checked,
         )
         self.metrics.inc("checks")
-        width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
+        width = len(self.predictor.obstacles if req.obstacles is None else set(req.obstacles))
         self.metrics.inc("checks.pairs", len(req.trajectories) * width)
         return data, []
 
@@ -420,7 +432,7 @@ class Server:
         return Status(
             version=VERSION,
             replica=self.zid,
-            obstacles=len(self.predictor.store),
+            obstacles=len(self.predictor.obstacles),
             uptime_s=time.monotonic() - self._started,
             synced=self.synced,
             counters=counters,
@@ -435,6 +447,43 @@ class Server:
         return codec.dumps(
             {"replica": self.zid, "obstacles": self.predictor.store.export()}, enc
         ), []
+
+
+def _itemwise(predictor: Predictor, data: Any, whole: InvalidRequest) -> IngestReply:
+    """Ingest the items of a request that failed as a whole, each validated on its own.
+
+    Items that fail are rejected with their index, as items the store refuses
+    are. A request whose envelope is wrong (not an object, a list that is not
+    one, too many items) raises ``whole``: no item of it is stored.
+    """
+    if not isinstance(data, dict):
+        raise whole
+    kinds: tuple[tuple[Literal["observations", "intentions"], type[WireModel]], ...] = (
+        ("observations", Observation),
+        ("intentions", Intention),
+    )
+    good: dict[str, list[Any]] = {"observations": [], "intentions": []}
+    where: dict[str, list[int]] = {"observations": [], "intentions": []}
+    rejected: list[Rejection] = []
+    for item, model in kinds:
+        items = data.get(item, [])
+        if not isinstance(items, list):
+            raise whole
+        for i, entry in enumerate(items):
+            try:
+                good[item].append(codec.validate(model, entry))
+                where[item].append(i)
+            except InvalidRequest as e:
+                rejected.append(Rejection(index=i, item=item, code=e.code, message=e.message))
+    try:
+        request = IngestRequest.model_validate(good)
+    except ValidationError:
+        raise whole from None
+    reply = predictor.ingest(request)
+    for r in reply.rejected:  # indices into the items that were valid: back to the request's
+        r.index = where[r.item][r.index]
+    reply.rejected = sorted(rejected + reply.rejected, key=lambda r: (r.item, r.index))
+    return reply
 
 
 def _payload(query: zenoh.Query) -> bytes:

@@ -158,11 +158,15 @@ class ObstacleStore:
             track.tube = None
 
     def clear_intention(self, obstacle: str) -> bool:
-        """Drop the obstacle's intention; False when it had none."""
+        """Drop the obstacle's intention; False when it had none. An obstacle that
+        was never observed is forgotten with it (nothing of it is left)."""
         with self._lock:
             track = self._tracks.get(obstacle)
             if track is None or track.intention is None:
                 return False
+            if not track.window:
+                del self._tracks[obstacle]
+                return True
             track.intention = None
             track.version += 1
             track.tube = None
@@ -224,8 +228,14 @@ class ObstacleStore:
         return obstacle in self._tracks
 
     def names(self) -> list[str]:
+        """Every tracked obstacle, including those with an intention but no observation."""
         with self._lock:
             return list(self._tracks)
+
+    def observed(self) -> list[str]:
+        """The obstacles with at least one observation: those that have a tube."""
+        with self._lock:
+            return [name for name, track in self._tracks.items() if track.window]
 
     def snapshot(self, obstacle: str) -> Snapshot | None:
         with self._lock:

@@ -6,8 +6,10 @@ import os
 import signal
 import struct
 import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +24,7 @@ from tubecast.schemas import (
     CheckRequest,
     CheckResult,
     Error,
+    IngestReply,
     IngestRequest,
     InsufficientData,
     InvalidRequest,
@@ -132,6 +135,45 @@ def test_foreign_plain_puts_work(service: Service, open_session) -> None:
         )
         assert c.status()[0].counters["observations.rejected"] == 2
         assert _version(c, "foreign") == 10
+
+
+@pytest.mark.parametrize("encoding", [codec.MSGPACK, codec.JSON])
+def test_bad_items_of_a_batch_are_rejected_alone(
+    service: Service, open_session, encoding: str
+) -> None:
+    """One bad item rejects itself (with its index), not the batch: the rest is stored."""
+    s = open_session(connect=[service.endpoint])
+    name = f"batch-{encoding.split('/')[1]}"
+    items = [o.model_dump(mode="json", exclude_none=True) for o in window(name, n=6)]
+    items[2]["obstacle"] = "bad id!"  # fails the schema
+    del items[3]["obstacle"]  # valid alone, but names no obstacle: the store refuses it
+    items[4]["position"] = [1.0]  # fails the schema
+    intentions = [{"obstacle": name, "t": 9.0}, intention(name).model_dump(mode="json")]
+    payload = codec.dumps({"observations": items, "intentions": intentions}, encoding)
+    mime = zenoh.Encoding(encoding)
+    (reply,) = s.get("tubecast/@v1/ingest", payload=payload, encoding=mime, timeout=10.0)
+    got = codec.decode(IngestReply, reply.ok.payload.to_bytes(), encoding)
+    assert got.accepted == 4
+    assert [(r.item, r.index, r.code) for r in got.rejected] == [
+        ("intentions", 0, "invalid_request"),
+        ("observations", 2, "invalid_request"),
+        ("observations", 3, "invalid_request"),
+        ("observations", 4, "invalid_request"),
+    ]
+    assert "pattern" in got.rejected[1].message and "obstacle" in got.rejected[2].message
+    with client(service) as c:
+        assert c.tube(name).window == 3 and c.tube(name).intention_time is not None
+    # an envelope that is wrong is still one error, and nothing of it is stored
+    bad = codec.dumps({"observations": {"not": "a list"}, "intentions": intentions}, encoding)
+    (reply,) = s.get("tubecast/@v1/ingest", payload=bad, encoding=mime, timeout=10.0)
+    assert codec.decode(Error, reply.err.payload.to_bytes(), encoding).code == "invalid_request"
+    # a put of a list: the bad item is dropped, its neighbours are not
+    key = f"tubecast/@v1/obstacles/{name}-put/observation"
+    later = [o.model_dump(mode="json", exclude_none=True) for o in window(f"{name}-put", n=6)]
+    later[1]["velocity"] = "fast"
+    s.put(key, codec.dumps(later, encoding), encoding=mime)
+    with client(service) as c:
+        wait_for(lambda: _version(c, f"{name}-put") == 5, what="the put's good items")
 
 
 def test_many_agents_concurrently(service: Service) -> None:
@@ -402,3 +444,25 @@ def test_cpu_latency_opens_only_an_existing_character_device(tmp_path) -> None:
     with pytest.raises(OSError, match="not a character device"):
         hold_cpu_latency(0, device=str(missing))
     assert missing.read_bytes() == b""
+
+
+def test_the_readme_python_example_runs_as_written(service: Service) -> None:
+    """The README's Client example, verbatim but for the port, and its in-process twin."""
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    start = readme.index("```python\nfrom tubecast.client import Client") + len("```python\n")
+    code = readme[start : readme.index("```", start)]
+    assert 'connect=["tcp/127.0.0.1:7447"]' in code
+    code = code.replace("tcp/127.0.0.1:7447", service.endpoint)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    safe, first = done.stdout.split()
+    assert safe == "False" and 1.0 < float(first) < 4.0
+    # the README's "same in process" line gives the same answer
+    scope: dict[str, object] = {}
+    exec(code.split("with Client(")[0], scope)  # the track and the request
+    from tubecast.service import Predictor
+
+    p = Predictor()
+    p.observe(scope["track"])
+    local = p.check(scope["request"]).results[0]
+    assert (str(local.safe), repr(local.first_collision)) == (safe, first)

@@ -150,11 +150,34 @@ def test_wire_data_is_exactly_what_the_model_would_encode() -> None:
     feed(p, "car")
     feed(p, "far")
     p.set_intention(intention())
-    for req in (request(include_tubes=True), request(kappa=0.5), request(obstacles=[])):
+    for req in (request(include_tubes=True), request(kappa=0.5), request(obstacles=["far"])):
         wire = p.check_wire(req)
         model = CheckResult.model_validate(wire)
         assert codec.loads(codec.dumps(wire)) == codec.loads(codec.encode(model))
-    assert not p.check_wire(request(obstacles=[]))["results"][0]["obstacles"]
+
+
+def test_a_check_of_nothing_is_an_error_not_safe() -> None:
+    """An empty ``obstacles``, or the default list of a service that has observed nothing
+    (an intention alone makes no tube), would check nothing: never a "safe" answer."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="at least 1 item"):
+        request(obstacles=[])
+    p = Predictor()
+    with pytest.raises(InsufficientData, match="no obstacle has been observed"):
+        p.check(request())
+    p.set_intention(intention())  # "car", never observed
+    with pytest.raises(InsufficientData, match="no obstacle has been observed"):
+        p.check(request())
+    with pytest.raises(InsufficientData, match="no observation"):
+        p.check(request(obstacles=["car"]))
+    feed(p, "far")
+    result = p.check(request())  # "car" is tracked but has no tube: not in the default list
+    assert [o.obstacle for o in result.results[0].obstacles] == ["far"]
+    assert p.obstacles == ["far"]
+    assert p.clear_intention("car") and "car" not in p.store  # nothing of it is left
+    feed(p, "car")
+    assert sorted(p.obstacles) == ["car", "far"]
 
 
 def test_past_trajectory_is_an_error_not_safe() -> None:
@@ -267,7 +290,7 @@ def test_msgpack_reply_is_the_wire_dicts_packed_byte_for_byte() -> None:
             safety_distance=2.0,
             obstacles=[names[-1], "o3", "o3", "o0"],
         ),
-        CheckRequest(trajectories=[line(3)], safety_distance=2.0, obstacles=[]),
+        CheckRequest(trajectories=[line(3)], safety_distance=2.0, obstacles=["o1"]),
         CheckRequest(trajectories=[line(4)], safety_distance=2.0, include_tubes=True),
     ]
     longest, collided = 0, 0
