@@ -14,7 +14,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -399,7 +399,7 @@ class Client:
             params.append(f"until={until!r}")
         if self.encoding == codec.JSON:
             params.append("encoding=json")
-        return self._query([self.keys.tube(obstacle)], None, Tube, ";".join(params))
+        return self._query([_obstacle_key(self.keys.tube, obstacle)], None, Tube, ";".join(params))
 
     def ingest(self, request: IngestRequest) -> IngestReply:
         """Acknowledged write: every item stored or rejected with its reason."""
@@ -471,7 +471,7 @@ class Client:
 
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
-        self._publisher(self.keys.intention(obstacle)).delete()
+        self._publisher(_obstacle_key(self.keys.intention, obstacle)).delete()
 
 
 @dataclass(eq=False)
@@ -494,6 +494,14 @@ class _Round:
     """A hedge's good reply, or its error that no retry would change."""
     sending: int = 0
     """Hedges the hedger thread is sending right now (outside its lock)."""
+
+
+def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
+    """``key(obstacle)``; an id that is not one is ``InvalidRequest``, as the service says."""
+    try:
+        return key(obstacle)
+    except ValueError as e:
+        raise errors.InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
 
 
 def _selector(key: str, params: str) -> str:

@@ -200,7 +200,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.needs_service:
         _need_service_extra(args.command)
-    return int(args.run(args))
+    try:
+        return int(args.run(args))
+    except Exception as e:
+        zenoh = sys.modules.get("zenoh")  # imported by every command that opens a session
+        if zenoh is not None and isinstance(e, zenoh.ZError):
+            # a busy port, a malformed endpoint, a missing config file: say so, no traceback
+            print(f"tubecast {args.command}: zenoh: {e}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":

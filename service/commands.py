@@ -8,6 +8,7 @@ import sys
 from typing import Any
 
 from tubecast.schemas import CheckRequest, TubecastError, codec
+from tubecast.schemas.errors import TransportError
 
 
 def _client(args: argparse.Namespace) -> Any:
@@ -23,8 +24,23 @@ def _client(args: argparse.Namespace) -> Any:
     )
 
 
+def _failure(e: TubecastError) -> str:
+    """An error reply as its wire code; a client-side failure (no reply) as its kind."""
+    return f"{type(e).__name__ if isinstance(e, TransportError) else e.code}: {e.message}"
+
+
 def check(args: argparse.Namespace) -> int:
-    raw = sys.stdin.read() if args.file == "-" else open(args.file, encoding="utf-8").read()
+    """Exit 0 with a result (read its ``safe``), 1 when the service answered an error or
+    none answered, 2 when the request file is unreadable or not a ``CheckRequest``."""
+    try:
+        if args.file == "-":
+            raw = sys.stdin.read()
+        else:
+            with open(args.file, encoding="utf-8") as f:
+                raw = f.read()
+    except (OSError, UnicodeDecodeError) as e:
+        print(f"tubecast check: cannot read {args.file}: {e}", file=sys.stderr)
+        return 2
     try:
         request = codec.validate(CheckRequest, json.loads(raw))
     except (ValueError, TubecastError) as e:
@@ -34,7 +50,7 @@ def check(args: argparse.Namespace) -> int:
         with _client(args) as client:
             result = client.check(request)
     except TubecastError as e:
-        print(f"tubecast check: {e.code}: {e.message}", file=sys.stderr)
+        print(f"tubecast check: {_failure(e)}", file=sys.stderr)
         return 1
     print(result.model_dump_json(indent=2, exclude_none=True))
     return 0
@@ -56,6 +72,7 @@ def _self_network(args: argparse.Namespace) -> str | None:
             or ["tcp/127.0.0.1:7447"]
         )
         args.mode = args.mode or "client"
+    args.namespace = args.namespace or os.environ.get("TUBECAST_NAMESPACE") or None
     args.wait = True
     return open(path, encoding="utf-8").read().strip()
 
@@ -107,7 +124,7 @@ def status(args: argparse.Namespace) -> int:
                     time.sleep(0.05)
             found = client.status()
     except TubecastError as e:
-        print(f"tubecast status: {e.code}: {e.message}", file=sys.stderr)
+        print(f"tubecast status: {_failure(e)}", file=sys.stderr)
         return 1
     if me is not None:
         found = [s for s in found if s.replica == me]

@@ -10,7 +10,7 @@ import signal
 import stat
 import struct
 import threading
-from typing import BinaryIO, Literal
+from typing import BinaryIO, Literal, TypeVar
 
 import zenoh
 
@@ -21,6 +21,8 @@ from .server import Server, ServerConfig
 from .store import StoreConfig
 
 log = logging.getLogger("tubecast.serve")
+
+N = TypeVar("N", int, float)
 
 ENV = {
     "listen": "TUBECAST_LISTEN",
@@ -111,6 +113,24 @@ def _cpu_latency(us: int | None) -> contextlib.AbstractContextManager[object]:
     return held
 
 
+def _number(args: argparse.Namespace, name: str, kind: type[N], least: N) -> N | None:
+    """``--name`` or its environment variable as ``kind`` ≥ ``least``; None when neither
+    is set. Anything else stops the service before it starts, naming the setting."""
+    raw: str | int | float | None = getattr(args, name)
+    where = "--" + name.replace("_", "-")
+    if raw is None:
+        raw, where = os.environ.get(ENV[name]) or None, ENV[name]
+        if raw is None:
+            return None
+    try:
+        value = kind(raw)
+    except ValueError:
+        raise SystemExit(f"tubecast serve: {where}: expected a number, got {raw!r}") from None
+    if not value >= least:  # also refuses NaN
+        raise SystemExit(f"tubecast serve: {where}: expected at least {least}, got {raw!r}")
+    return value
+
+
 def _env_list(name: str) -> list[str]:
     raw = os.environ.get(name, "")
     return [s.strip() for s in raw.split(",") if s.strip()]
@@ -130,15 +150,16 @@ def run(args: argparse.Namespace) -> int:
     if not listen and not connect and not config_file:
         listen = [DEFAULT_ENDPOINT]
     store = StoreConfig()
-    window = args.window or int(os.environ.get(ENV["window"], 0) or 0)
-    if window:
+    window = _number(args, "window", int, 1)
+    if window is not None:
         store.window = window
-    cap = args.max_obstacles or int(os.environ.get(ENV["max_obstacles"], 0) or 0)
-    if cap:
+    cap = _number(args, "max_obstacles", int, 1)
+    if cap is not None:
         store.max_obstacles = cap
-    ttl = args.ttl if args.ttl is not None else os.environ.get(ENV["ttl"])
+    ttl = _number(args, "ttl", float, 0)
     if ttl is not None:
-        store.ttl = float(ttl) if float(ttl) > 0 else None
+        store.ttl = ttl if ttl > 0 else None
+    workers = _number(args, "workers", int, 1)
     hyper_file = args.hyper or os.environ.get(ENV["hyper"])
     if hyper_file:
         from .hyperfit import load_hyper
@@ -153,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     hyper_mode: Literal["fixed", "fitted"] = "fitted" if choice == "fitted" else "fixed"
     server_config = ServerConfig(
         namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
-        workers=args.workers or int(os.environ.get(ENV["workers"], 1)),
+        workers=1 if workers is None else workers,
         history=store.window,
     )
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once

@@ -368,6 +368,57 @@ def test_check_and_status_commands(service: Service, tmp_path) -> None:
     assert st["replica"] == service.zid and st["obstacles"] == 1
 
 
+def test_commands_fail_with_a_message_not_a_traceback(service: Service) -> None:
+    """A busy port, a service nobody runs, a bad obstacle id: each is one line and an exit code."""
+    from tests.conftest import free_port
+
+    busy = subprocess.run(
+        [*tubecast_exe(), "serve", "--listen", service.endpoint],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert busy.returncode == 1, busy.stderr
+    assert "tubecast serve: zenoh:" in busy.stderr and "Traceback" not in busy.stderr
+    nobody = subprocess.run(
+        [*tubecast_exe(), "check", "-", "--connect", f"tcp/127.0.0.1:{free_port()}"],
+        input=CheckRequest(trajectories=candidates(), safety_distance=2.0).model_dump_json(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert nobody.returncode == 1
+    assert "tubecast check: NoReplica:" in nobody.stderr or "Timeout:" in nobody.stderr
+    assert "internal" not in nobody.stderr  # nothing was decided by any service
+    with client(service) as c, pytest.raises(InvalidRequest, match="obstacle id"):
+        c.tube("no such")
+    assert service.process.poll() is None
+
+
+def test_status_self_finds_this_replica_from_the_serve_environment(
+    spawn, tmp_path, monkeypatch
+) -> None:
+    """The container health check: ``status --self`` with serve's environment only."""
+    import json
+
+    zid_file = tmp_path / "zid"
+    monkeypatch.setenv("TUBECAST_ZID_FILE", str(zid_file))
+    monkeypatch.setenv("TUBECAST_NAMESPACE", "fleet-b")
+    svc = spawn()
+    assert zid_file.read_text().strip() == svc.zid
+    monkeypatch.setenv("TUBECAST_LISTEN", svc.endpoint)
+
+    def status(*args: str) -> subprocess.CompletedProcess[str]:
+        cmd = [*tubecast_exe(), "status", "--self", "--timeout", "5", *args]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+
+    done = status()
+    assert done.returncode == 0, done.stderr
+    assert [s["replica"] for s in json.loads(done.stdout)] == [svc.zid]
+    elsewhere = status("--namespace", "tubecast", "--timeout", "1")
+    assert elsewhere.returncode == 1 and "no service answered" in elsewhere.stderr
+
+
 def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:
     """``--hyper FILE`` sets the service's θ; ``--hyper-mode fitted`` refits in the background."""
     from tubecast.service import PredictorConfig, StoreConfig

@@ -37,3 +37,41 @@ def test_service_commands_without_the_extra_say_what_to_install() -> None:
 def test_unknown_subcommand_fails_clearly() -> None:
     done = run("frobnicate")
     assert done.returncode == 2 and "invalid choice" in done.stderr
+
+
+def run_env(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
+    import os
+
+    return subprocess.run(
+        [sys.executable, "-m", "tubecast.service.cli", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        timeout=120,
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "env", "message"),
+    [
+        (["--window", "0"], {}, "--window: expected at least 1, got 0"),
+        (["--workers", "0"], {}, "--workers: expected at least 1, got 0"),
+        (["--max-obstacles", "-5"], {}, "--max-obstacles: expected at least 1"),
+        (["--ttl", "-1"], {}, "--ttl: expected at least 0, got -1"),
+        ([], {"TUBECAST_WINDOW": "0"}, "TUBECAST_WINDOW: expected at least 1, got '0'"),
+        ([], {"TUBECAST_TTL": "soon"}, "TUBECAST_TTL: expected a number, got 'soon'"),
+        ([], {"TUBECAST_WORKERS": "2.5"}, "TUBECAST_WORKERS: expected a number"),
+    ],
+)
+def test_serve_refuses_bad_settings_before_starting(args, env, message) -> None:
+    """A setting out of range stops ``serve`` at once, naming it (never a silent default)."""
+    done = run_env("serve", "--listen", "tcp/127.0.0.1:9", *args, **env)
+    assert done.returncode != 0
+    assert message in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_check_names_an_unreadable_file() -> None:
+    for path in ("/nonexistent/request.json", "/"):
+        done = run("check", path)
+        assert done.returncode == 2, done.stderr
+        assert f"cannot read {path}" in done.stderr and "Traceback" not in done.stderr
