@@ -6,8 +6,26 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from importlib import util
+from typing import Any
 
 Handler = Callable[[argparse.Namespace], int]
+
+
+def _at_least(kind: type[float] | type[int], least: float, most: float | None = None) -> Any:
+    """An argparse type: ``kind`` in [least, most]; anything else is a usage error."""
+
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (value >= least and (most is None or value <= most)):
+            bound = f"from {least} to {most}" if most is not None else f"at least {least}"
+            raise argparse.ArgumentTypeError(f"expected {bound}, got {text!r}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
 
 
 def _need_service_extra(command: str) -> None:
@@ -65,6 +83,13 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         help="check worker threads (default 1; another answers the other queries)",
     )
     p.add_argument("--window", type=int, default=None, help="observations per obstacle (10)")
+    p.add_argument(
+        "--max-age",
+        type=float,
+        default=None,
+        metavar="S",
+        help="also drop observations older than the newest one by more than S seconds",
+    )
     p.add_argument("--max-obstacles", type=int, default=None, help="tracked obstacles cap")
     p.add_argument(
         "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"
@@ -143,12 +168,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="send a CheckRequest (JSON file or -) and print the result")
     p.add_argument("file", help="JSON file holding a CheckRequest, or - for stdin")
     _add_network(p)
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds per attempt (5)")
+    p.add_argument(
+        "--timeout", type=_at_least(float, 0.01), default=5.0, help="seconds per attempt (5)"
+    )
     p.set_defaults(run=_command("check"), needs_service=False)
+
+    p = sub.add_parser("ingest", help="send an IngestRequest (JSON file or -), print the reply")
+    p.add_argument("file", help="JSON file holding an IngestRequest, or - for stdin")
+    _add_network(p)
+    p.add_argument(
+        "--timeout", type=_at_least(float, 0.01), default=5.0, help="seconds per attempt (5)"
+    )
+    p.set_defaults(run=_command("ingest"), needs_service=False)
 
     p = sub.add_parser("status", help="ask running services for their Status")
     _add_network(p)
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies (2)")
+    p.add_argument(
+        "--timeout", type=_at_least(float, 0.01), default=2.0, help="seconds to wait (2)"
+    )
     p.add_argument(
         "--wait",
         action="store_true",
@@ -165,14 +202,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
     _add_network(p)
-    p.add_argument("--agents", type=int, default=8, help="agent processes (8)")
-    p.add_argument("--obstacles", type=int, default=20, help="obstacles fed (20)")
-    p.add_argument("--candidates", type=int, default=2, help="trajectories per check (2)")
+    p.add_argument("--agents", type=_at_least(int, 1), default=8, help="agent processes (8)")
+    p.add_argument("--obstacles", type=_at_least(int, 1), default=20, help="obstacles fed (20)")
     p.add_argument(
-        "--rate", type=float, default=0.0, help="checks/s per agent (0: as fast as replies come)"
+        "--candidates", type=_at_least(int, 1, 64), default=2, help="trajectories per check (2)"
     )
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of load (≤ 600)")
-    p.add_argument("--feed-rate", type=float, default=10.0, help="observations/s per obstacle")
+    p.add_argument(
+        "--rate",
+        type=_at_least(float, 0.0),
+        default=0.0,
+        help="checks/s per agent (0: as fast as replies come)",
+    )
+    p.add_argument(
+        "--duration",
+        type=_at_least(float, 0.1, 600.0),
+        default=20.0,
+        help="seconds of load (≤ 600)",
+    )
+    p.add_argument(
+        "--feed-rate",
+        type=_at_least(float, 0.0),
+        default=10.0,
+        help="observations/s per obstacle (0: only the first window)",
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--plot", default=None, metavar="PNG", help="latency histogram ([plot])")
     p.set_defaults(run=_command_module("loadtest"), needs_service=True)

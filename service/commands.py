@@ -1,14 +1,18 @@
-"""``tubecast check`` and ``tubecast status``: thin commands over ``tubecast.client``."""
+"""``tubecast check``, ``ingest`` and ``status``: thin commands over ``tubecast.client``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-from typing import Any
+from typing import Any, TypeVar
 
-from tubecast.schemas import CheckRequest, TubecastError, codec
+from pydantic import BaseModel
+
+from tubecast.schemas import CheckRequest, IngestRequest, TubecastError, codec
 from tubecast.schemas.errors import TransportError
+
+M = TypeVar("M", bound=BaseModel)
 
 
 def _client(args: argparse.Namespace) -> Any:
@@ -29,22 +33,29 @@ def _failure(e: TubecastError) -> str:
     return f"{type(e).__name__ if isinstance(e, TransportError) else e.code}: {e.message}"
 
 
+def _request(command: str, path: str, model: type[M]) -> M | None:
+    """The JSON file (or ``-``, stdin) at ``path`` as ``model``; None, said, when it is not."""
+    try:
+        if path == "-":
+            raw = sys.stdin.read()
+        else:
+            with open(path, encoding="utf-8") as f:
+                raw = f.read()
+    except (OSError, UnicodeDecodeError) as e:
+        print(f"tubecast {command}: cannot read {path}: {e}", file=sys.stderr)
+        return None
+    try:
+        return codec.validate(model, json.loads(raw))
+    except (ValueError, TubecastError) as e:
+        print(f"tubecast {command}: {getattr(e, 'message', e)}", file=sys.stderr)
+        return None
+
+
 def check(args: argparse.Namespace) -> int:
     """Exit 0 with a result (read its ``safe``), 1 when the service answered an error or
     none answered, 2 when the request file is unreadable or not a ``CheckRequest``."""
-    try:
-        if args.file == "-":
-            raw = sys.stdin.read()
-        else:
-            with open(args.file, encoding="utf-8") as f:
-                raw = f.read()
-    except (OSError, UnicodeDecodeError) as e:
-        print(f"tubecast check: cannot read {args.file}: {e}", file=sys.stderr)
-        return 2
-    try:
-        request = codec.validate(CheckRequest, json.loads(raw))
-    except (ValueError, TubecastError) as e:
-        print(f"tubecast check: {getattr(e, 'message', e)}", file=sys.stderr)
+    request = _request("check", args.file, CheckRequest)
+    if request is None:
         return 2
     try:
         with _client(args) as client:
@@ -54,6 +65,22 @@ def check(args: argparse.Namespace) -> int:
         return 1
     print(result.model_dump_json(indent=2, exclude_none=True))
     return 0
+
+
+def ingest(args: argparse.Namespace) -> int:
+    """Exit 0 when every item was stored, 1 when some were rejected (listed) or the
+    service failed, 2 when the file is unreadable or not an ``IngestRequest``."""
+    request = _request("ingest", args.file, IngestRequest)
+    if request is None:
+        return 2
+    try:
+        with _client(args) as client:
+            reply = client.ingest(request)
+    except TubecastError as e:
+        print(f"tubecast ingest: {_failure(e)}", file=sys.stderr)
+        return 1
+    print(reply.model_dump_json(indent=2))
+    return 1 if reply.rejected else 0
 
 
 def _self_network(args: argparse.Namespace) -> str | None:

@@ -229,7 +229,6 @@ def run(args: argparse.Namespace) -> int:
     sent, done, joined = ctx.Value("q", 0), ctx.Value("q", 0), ctx.Value("q", 0)
     results: Any = ctx.Queue()
     try:
-        before = _status(connect, namespace)
         feed = ctx.Process(
             target=feeder,
             args=(connect, namespace, args.obstacles, args.feed_rate, duration, ready, stop, sent),
@@ -267,6 +266,7 @@ def run(args: argparse.Namespace) -> int:
         for p in agents:
             p.start()
         wait_joined(joined, agents)
+        before = _status(connect, namespace)  # counted from here, as ``sent`` is
         sent0 = sent.value
         start = time.monotonic()
         go.set()

@@ -367,9 +367,7 @@ class Predictor:
             k = next(k for k, (lo, hi) in enumerate(sol.spans) if hi < lo)
             j, i = divmod(k, width)
             raise InvalidRequest(
-                f"trajectories.{j}: nothing to check against obstacle {tubes[i].obstacle!r}: "
-                f"the trajectory [{paths[j].t0!r}, {paths[j].t1!r}] ends before its newest "
-                f"observation {tubes[i].as_of!r} or outside the horizon",
+                f"trajectories.{j}: {_why_empty(paths[j], tubes[i], request.horizon)}",
                 details={"trajectory": j, "obstacle": tubes[i].obstacle},
             )
         out: list[dict[str, Any]] = []
@@ -417,6 +415,20 @@ class Predictor:
                 for t in tubes
             ]
         return wire
+
+
+def _why_empty(path: Path, tube: TubeModel, horizon: tuple[float, float] | None) -> str:
+    """Why a path's checked span against ``tube`` is empty (SPEC §3: domain ∩ [t_b, ∞) ∩
+    horizon), naming the cause that applies."""
+    where = f"the trajectory [{path.t0!r}, {path.t1!r}]"
+    if horizon is not None and (path.t1 < horizon[0] or path.t0 > horizon[1]):
+        return f"{where} lies outside the horizon [{horizon[0]!r}, {horizon[1]!r}]"
+    end = path.t1 if horizon is None else min(path.t1, horizon[1])
+    part = where if end == path.t1 else f"{where} within the horizon"
+    return (
+        f"nothing to check against obstacle {tube.obstacle!r}: {part} ends at {end!r}, "
+        f"before its newest observation {tube.as_of!r}"
+    )
 
 
 def warm_up() -> None:

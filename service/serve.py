@@ -32,6 +32,7 @@ ENV = {
     "namespace": "TUBECAST_NAMESPACE",
     "workers": "TUBECAST_WORKERS",
     "window": "TUBECAST_WINDOW",
+    "max_age": "TUBECAST_MAX_AGE",
     "max_obstacles": "TUBECAST_MAX_OBSTACLES",
     "ttl": "TUBECAST_TTL",
     "hyper": "TUBECAST_HYPER",
@@ -153,6 +154,9 @@ def run(args: argparse.Namespace) -> int:
     window = _number(args, "window", int, 1)
     if window is not None:
         store.window = window
+    max_age = _number(args, "max_age", float, 0.0)
+    if max_age is not None:
+        store.max_age = max_age
     cap = _number(args, "max_obstacles", int, 1)
     if cap is not None:
         store.max_obstacles = cap

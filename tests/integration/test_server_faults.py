@@ -9,7 +9,7 @@ import pytest
 import zenoh
 
 from tests.conftest import wait_for
-from tubecast.schemas import CheckRequest, Error, WaypointsTrajectory, codec
+from tubecast.schemas import CheckRequest, Error, Observation, WaypointsTrajectory, codec
 from tubecast.service import Predictor
 from tubecast.service.server import Server, ServerConfig
 
@@ -27,6 +27,15 @@ def ask(session: zenoh.Session, key: str = "tubecast/@v1/check") -> list[zenoh.R
 
 def codes(replies: list[zenoh.Reply]) -> list[str]:
     return [codec.decode(Error, r.err.payload.to_bytes()).code if r.err else "ok" for r in replies]
+
+
+def observed() -> Predictor:
+    """A predictor holding one obstacle that ``REQ`` checks against (with none observed, a
+    check of every obstacle is an error)."""
+    p = Predictor()
+    for t in (0.0, 0.25, 0.5):
+        p.observe(Observation(obstacle="car", t=t, position=(9.0 + t, 9.0), velocity=(1.0, 0.0)))
+    return p
 
 
 def wrap_checks(predictor: Predictor, wrap) -> Predictor:
@@ -50,7 +59,7 @@ def slowed(seconds: float) -> Predictor:
 
         return call
 
-    return wrap_checks(Predictor(), slow)
+    return wrap_checks(observed(), slow)
 
 
 def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
@@ -73,7 +82,7 @@ def test_full_queue_answers_overloaded_at_once(session_pair) -> None:
 
 def test_internal_errors_are_answered_and_serving_goes_on(session_pair) -> None:
     a, b = session_pair
-    predictor = wrap_checks(Predictor(), lambda real: lambda req: 1 / 0)
+    predictor = wrap_checks(observed(), lambda real: lambda req: 1 / 0)
     with Server(predictor, a) as server:
         wait_for(lambda: bool(ask(b)), what="the check queryable")
         replies = ask(b)
@@ -126,7 +135,7 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
     request = codec.decode(CheckRequest, REQ)
     with (
         Server(slowed(1.2), slow_s) as slow,
-        Server(Predictor(), fast_s) as fast,
+        Server(observed(), fast_s) as fast,
         Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
     ):
         wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
@@ -179,7 +188,7 @@ def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -
     ghost = codec.decode(CheckRequest, REQ).model_copy(update={"obstacles": ["ghost"]})
     with (
         Server(slowed(1.2), slow_s) as slow,
-        Server(Predictor(), fast_s) as fast,
+        Server(observed(), fast_s) as fast,
         Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
     ):
         wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")

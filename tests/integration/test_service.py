@@ -368,6 +368,41 @@ def test_check_and_status_commands(service: Service, tmp_path) -> None:
     assert st["replica"] == service.zid and st["obstacles"] == 1
 
 
+def test_the_example_files_through_the_command_line(service: Service) -> None:
+    """README: ``tubecast ingest docs/examples/ingest.json`` then ``tubecast check
+    docs/examples/check.json``: going straight collides, waiting aside is safe."""
+    import json
+
+    examples = Path(__file__).parents[2] / "docs" / "examples"
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        cmd = [*tubecast_exe(), *args, "--connect", service.endpoint]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+    done = run("ingest", str(examples / "ingest.json"))
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout) == {"accepted": 11, "rejected": []}
+    again = run("ingest", str(examples / "ingest.json"))  # a retry: duplicates are no-ops
+    assert again.returncode == 0 and json.loads(again.stdout)["accepted"] == 11
+    stale = {"obstacle": "car-7", "t": 0.05, "position": [1, 1], "velocity": [0, 0]}
+    cmd = [*tubecast_exe(), "ingest", "-", "--connect", service.endpoint]
+    late = subprocess.run(
+        cmd,
+        input=json.dumps({"observations": [stale]}),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert late.returncode == 1 and json.loads(late.stdout)["rejected"][0]["index"] == 0
+    done = run("check", str(examples / "check.json"))
+    assert done.returncode == 0, done.stderr
+    result = CheckResult.model_validate_json(done.stdout)
+    assert [(r.trajectory, r.safe) for r in result.results] == [
+        ("straight", False),
+        ("wait-aside", True),
+    ]
+
+
 def test_commands_fail_with_a_message_not_a_traceback(service: Service) -> None:
     """A busy port, a service nobody runs, a bad obstacle id: each is one line and an exit code."""
     from tests.conftest import free_port

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-COMMANDS = ("serve", "demo", "check", "status", "loadtest", "schema", "router")
+COMMANDS = ("serve", "demo", "check", "ingest", "status", "loadtest", "schema", "router", "fit")
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
@@ -58,6 +58,7 @@ def run_env(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
         (["--workers", "0"], {}, "--workers: expected at least 1, got 0"),
         (["--max-obstacles", "-5"], {}, "--max-obstacles: expected at least 1"),
         (["--ttl", "-1"], {}, "--ttl: expected at least 0, got -1"),
+        (["--max-age", "-2"], {}, "--max-age: expected at least 0.0, got -2"),
         ([], {"TUBECAST_WINDOW": "0"}, "TUBECAST_WINDOW: expected at least 1, got '0'"),
         ([], {"TUBECAST_TTL": "soon"}, "TUBECAST_TTL: expected a number, got 'soon'"),
         ([], {"TUBECAST_WORKERS": "2.5"}, "TUBECAST_WORKERS: expected a number"),
@@ -75,3 +76,19 @@ def test_check_names_an_unreadable_file() -> None:
         done = run("check", path)
         assert done.returncode == 2, done.stderr
         assert f"cannot read {path}" in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["loadtest", "--agents", "0"], "--agents: expected at least 1, got '0'"),
+        (["loadtest", "--candidates", "65"], "--candidates: expected from 1 to 64, got '65'"),
+        (["loadtest", "--duration", "900"], "--duration: expected from 0.1 to 600.0"),
+        (["loadtest", "--rate", "-1"], "--rate: expected at least 0.0"),
+        (["status", "--timeout", "0"], "--timeout: expected at least 0.01"),
+        (["check", "-", "--timeout", "x"], "--timeout: expected a number, got 'x'"),
+    ],
+)
+def test_out_of_range_options_are_usage_errors(args, message) -> None:
+    done = run(*args)
+    assert done.returncode == 2 and message in done.stderr, done.stderr

@@ -186,6 +186,19 @@ def test_past_trajectory_is_an_error_not_safe() -> None:
     past = WaypointsTrajectory(t=[0.0, 0.5], position=[[0, 0], [1, 1]])
     with pytest.raises(InvalidRequest, match="nothing to check"):
         p.check(CheckRequest(trajectories=[past], safety_distance=1.0))
+    # the message names the cause that applies (the newest observation is at t = 1)
+    line = request().trajectories  # [1, 4]
+    long = WaypointsTrajectory(t=[0.0, 4.0], position=[[0, 0], [1, 1]])
+    cases = [
+        (None, [past], r"\[0.0, 0.5\] ends at 0.5, before its newest observation 1.0"),
+        ((5.0, 6.0), line, r"\[1.0, 4.0\] lies outside the horizon \[5.0, 6.0\]"),
+        ((0.2, 0.8), [long], r"\[0.0, 4.0\] within the horizon ends at 0.8, before its newest"),
+    ]
+    for horizon, trajectories, message in cases:
+        req = CheckRequest(trajectories=trajectories, safety_distance=1.0, horizon=horizon)
+        for answer in (p.check, p.check_bytes):
+            with pytest.raises(InvalidRequest, match=message):
+                answer(req)
 
 
 def test_confidence_sets_the_joint_box_kappa() -> None:
@@ -412,3 +425,25 @@ def test_msgpack_reply_equals_the_dicts_on_random_worlds() -> None:
             assert got == expected, req
             cases += 1
     assert cases == 600 and 0 < errors < cases  # both outcomes were compared
+
+
+def test_the_window_can_also_be_bounded_by_age() -> None:
+    """``max_age`` (``serve --max-age``): only observations within it of the newest are used."""
+    aged = Predictor(PredictorConfig(store=StoreConfig(max_age=0.35)))
+    full = Predictor()
+    for p in (aged, full):
+        feed(p, n=11)  # t = 0, 0.1, …, 1
+    assert full.tube("car").window == 10 and aged.tube("car").window == 4
+    recent = Predictor()
+    for t in np.linspace(0.0, 1.0, 11)[7:]:  # the same four times, bit for bit
+        recent.observe(
+            Observation(
+                obstacle="car",
+                t=t,
+                position=(10 * t, 3.5),
+                velocity=(10.0, 0.0),
+                position_variance=(0.25, 0.01),
+                velocity_variance=(0.25, 0.01),
+            )
+        )
+    assert aged.tube("car").mean_x == recent.tube("car").mean_x
