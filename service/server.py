@@ -75,7 +75,7 @@ class ServerConfig:
 
 
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
-Lane = queue.Queue[tuple[zenoh.Query, Handler, float] | None]
+Lane = queue.Queue[tuple[zenoh.Query, Handler, float, str] | None]
 
 
 class Server:
@@ -156,7 +156,9 @@ class Server:
         for key, handler, complete in routes:
             lane = self._lanes["check" if handler == self._check else "control"]
             self._declared.append(
-                self.session.declare_queryable(key, self._enqueue(handler, lane), complete=complete)
+                self.session.declare_queryable(
+                    key, self._enqueue(handler, lane, key), complete=complete
+                )
             )
         self._token = self.session.liveliness().declare_token(k.replica(self.zid))
         threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
@@ -228,10 +230,10 @@ class Server:
 
     # --- plumbing -----------------------------------------------------------------
 
-    def _enqueue(self, handler: Handler, lane: Lane) -> Callable[[zenoh.Query], None]:
+    def _enqueue(self, handler: Handler, lane: Lane, key: str) -> Callable[[zenoh.Query], None]:
         def on_query(query: zenoh.Query) -> None:
             try:
-                lane.put_nowait((query, handler, time.perf_counter()))
+                lane.put_nowait((query, handler, time.perf_counter(), key))
             except queue.Full:
                 self.metrics.inc("errors.overloaded")
                 enc = codec.media_type(query.encoding)
@@ -254,17 +256,17 @@ class Server:
             item = lane.get()
             if item is None:
                 return
-            query, handler, enqueued = item
+            query, handler, enqueued, declared = item
             key = "?"
             try:
                 key = str(query.key_expr)
                 with query:
-                    self._answer(query, handler, enqueued)
+                    self._answer(query, handler, enqueued, declared)
             except Exception:  # e.g. replying to a query whose caller is gone: keep the worker
                 self.metrics.inc("replies.failed")
                 log.warning("could not answer %s", key, exc_info=True)
 
-    def _answer(self, query: zenoh.Query, handler: Handler, enqueued: float) -> None:
+    def _answer(self, query: zenoh.Query, handler: Handler, enqueued: float, declared: str) -> None:
         started = time.perf_counter()
         if handler == self._check:
             self.metrics.observe(wait=started - enqueued)
@@ -288,7 +290,10 @@ class Server:
             return
         handled = time.perf_counter()
         if payload is not None:
-            query.reply(str(query.key_expr), payload, encoding=enc)
+            asked = str(query.key_expr)
+            # a wildcard query (tubecast/@v1/**) learns which key answered it
+            concrete = "*" in asked and "*" not in declared
+            query.reply(declared if concrete else asked, payload, encoding=enc)
         for key, data in extra:
             query.reply(key, data, encoding=enc)
         if handler == self._check:

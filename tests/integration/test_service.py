@@ -552,3 +552,13 @@ def test_the_readme_python_example_runs_as_written(service: Service) -> None:
     p.observe(scope["track"])
     local = p.check(scope["request"]).results[0]
     assert (str(local.safe), repr(local.first_collision)) == (safe, first)
+
+
+def test_a_wildcard_query_learns_which_keys_answered(service: Service, open_session) -> None:
+    s = open_session(connect=[service.endpoint])
+    with client(service) as c:
+        feed(c, ["car"])
+    ok = [r.ok for r in s.get("tubecast/@v1/**", timeout=10.0) if r.ok is not None]
+    keys = sorted(str(sample.key_expr) for sample in ok)
+    assert "tubecast/@v1/status" in keys and "tubecast/@v1/obstacles/car/tube" in keys, keys
+    assert not any("*" in k for k in keys), keys
