@@ -382,6 +382,9 @@ class CheckResult(WireModel):
     """One per candidate, in request order."""
     tubes: list[Tube] | None = None
     """The tubes used, when ``include_tubes`` was set."""
+    unobserved: list[EchoedId] | None = None
+    """Obstacles a check without ``obstacles`` could not check: they have an intention but
+    no observation yet, so no tube. ``safe`` says nothing about them."""
 
 
 # --- service ------------------------------------------------------------------

@@ -18,7 +18,8 @@ def _at_least(kind: type[float] | type[int], least: float, most: float | None = 
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+            what = "an integer" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if not (value >= least and (most is None or value <= most)):
             bound = f"from {least} to {most}" if most is not None else f"at least {least}"
             raise argparse.ArgumentTypeError(f"expected {bound}, got {text!r}")
@@ -169,7 +170,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="JSON file holding a CheckRequest, or - for stdin")
     _add_network(p)
     p.add_argument(
-        "--timeout", type=_at_least(float, 0.01), default=5.0, help="seconds per attempt (5)"
+        "--timeout",
+        type=_at_least(float, 0.01, 3600.0),
+        default=5.0,
+        help="seconds per attempt (5)",
     )
     p.set_defaults(run=_command("check"), needs_service=False)
 
@@ -177,14 +181,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="JSON file holding an IngestRequest, or - for stdin")
     _add_network(p)
     p.add_argument(
-        "--timeout", type=_at_least(float, 0.01), default=5.0, help="seconds per attempt (5)"
+        "--timeout",
+        type=_at_least(float, 0.01, 3600.0),
+        default=5.0,
+        help="seconds per attempt (5)",
     )
     p.set_defaults(run=_command("ingest"), needs_service=False)
 
     p = sub.add_parser("status", help="ask running services for their Status")
     _add_network(p)
     p.add_argument(
-        "--timeout", type=_at_least(float, 0.01), default=2.0, help="seconds to wait (2)"
+        "--timeout", type=_at_least(float, 0.01, 3600.0), default=2.0, help="seconds to wait (2)"
     )
     p.add_argument(
         "--wait",
@@ -203,7 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
     _add_network(p)
     p.add_argument("--agents", type=_at_least(int, 1), default=8, help="agent processes (8)")
-    p.add_argument("--obstacles", type=_at_least(int, 1), default=20, help="obstacles fed (20)")
+    p.add_argument(
+        "--obstacles", type=_at_least(int, 1, 4096), default=20, help="obstacles fed (20, ≤ 4096)"
+    )
     p.add_argument(
         "--candidates", type=_at_least(int, 1, 64), default=2, help="trajectories per check (2)"
     )

@@ -228,9 +228,10 @@ class Predictor:
             raise UnknownObstacle(
                 f"obstacle {obstacle!r} is not tracked", details={"obstacle": obstacle}
             )
-        if not snap.rows:
+        rows = self.store.window_rows(snap)  # what its tube uses (max_age included)
+        if not rows:
             raise InsufficientData(f"obstacle {obstacle!r} has no observation to fit")
-        a = np.array(snap.rows, dtype=float)
+        a = np.array(rows, dtype=float)
         s = a[:, 0] - a[0, 0]
         current = snap.hyper or self.config.store.hyper
         axes = [
@@ -294,8 +295,8 @@ class Predictor:
         The service encodes this directly; building ~2 models per pair was
         most of a check's cost.
         """
-        tubes, paths, kappa, raw = self._search(request)
-        return self._assemble(request, tubes, paths, kappa, solution(*raw))
+        inputs, raw = self._search(request)
+        return self._assemble(request, inputs, solution(*raw))
 
     def check_bytes(self, request: CheckRequest) -> bytes:
         """``codec.dumps(self.check_wire(request))``, msgpack, without building the dicts.
@@ -303,33 +304,38 @@ class Predictor:
         The service's reply to a msgpack check (a third of its time went into
         the dicts and their packing); identical bytes, held so by the tests.
         """
-        tubes, paths, kappa, raw = self._search(request)
+        inputs, raw = self._search(request)
         res, ends, count, cuts, n_touched, n_empty = raw
-        if n_empty or n_touched or request.include_tubes or not result_bytes.SUPPORTED:
-            # errors, mended sets and tubes are rare: the dicts say them once
-            return codec.dumps(self._assemble(request, tubes, paths, kappa, solution(*raw)))
-        return result_bytes.pack(tubes, paths, kappa, res, ends, count, cuts)
+        rare = n_empty or n_touched or request.include_tubes or inputs.unobserved
+        if rare or not result_bytes.SUPPORTED:
+            # errors, mended sets, tubes and unobserved obstacles are rare: the dicts say them
+            return codec.dumps(self._assemble(request, inputs, solution(*raw)))
+        return result_bytes.pack(inputs.tubes, inputs.paths, inputs.kappa, res, ends, count, cuts)
 
-    def _search(
-        self, request: CheckRequest
-    ) -> tuple[list[TubeModel], list[Path], float, tuple[Any, ...]]:
-        """A check's tubes, paths and κ (``_inputs``) and the compiled pass over them."""
-        tubes, paths, kappa = self._inputs(request)
-        raw = search(tubes, paths, None, request.safety_distance, kappa, request.horizon)
-        return tubes, paths, kappa, raw
+    def _search(self, request: CheckRequest) -> tuple[Inputs, tuple[Any, ...]]:
+        """A check's ``_inputs`` and the compiled pass over them."""
+        inputs = self._inputs(request)
+        raw = search(
+            inputs.tubes, inputs.paths, None, request.safety_distance, inputs.kappa, request.horizon
+        )
+        return inputs, raw
 
-    def _inputs(self, request: CheckRequest) -> tuple[list[TubeModel], list[Path], float]:
-        """The tubes (request order, each once), paths and κ of a check; unknown obstacles
-        and bad trajectories raise."""
+    def _inputs(self, request: CheckRequest) -> Inputs:
+        """The tubes (request order, each once), paths and κ of a check; unknown obstacles,
+        bad trajectories and a check of nothing raise."""
+        unobserved: list[str] = []
         if request.obstacles is None:
-            names = self.obstacles
+            names, unobserved = self.store.partition()
             if not names:
                 raise InsufficientData(
-                    "no obstacle has been observed yet: a check against every tracked "
-                    "obstacle would check nothing, and that is never 'safe'"
+                    "no obstacle has been observed yet: a check against every observed "
+                    "obstacle would check nothing, and that is never 'safe'",
+                    details={"unobserved": unobserved[:32]} if unobserved else None,
                 )
         else:
             names = list(dict.fromkeys(request.obstacles))
+            if not names:  # the schema refuses it too; a model built without validation may not
+                raise InvalidRequest("obstacles: an empty list would check nothing")
         unknown = [n for n in names if n not in self.store]
         if unknown:
             raise UnknownObstacle(
@@ -351,17 +357,11 @@ class Predictor:
                 paths.append(from_model(traj, i))
             except ValueError as e:
                 raise InvalidRequest(f"trajectories.{i}: {e}") from None
-        return tubes, paths, kappa_for(request.kappa, request.confidence)
+        return Inputs(tubes, paths, kappa_for(request.kappa, request.confidence), unobserved)
 
-    def _assemble(
-        self,
-        request: CheckRequest,
-        tubes: list[TubeModel],
-        paths: list[Path],
-        kappa: float,
-        sol: Solution,
-    ) -> dict[str, Any]:
+    def _assemble(self, request: CheckRequest, inputs: Inputs, sol: Solution) -> dict[str, Any]:
         """The wire dicts of a solved check (or the error of a span left empty)."""
+        tubes, paths, kappa = inputs.tubes, inputs.paths, inputs.kappa
         width = len(tubes)
         if sol.empty:
             k = next(k for k, (lo, hi) in enumerate(sol.spans) if hi < lo)
@@ -414,7 +414,21 @@ class Predictor:
                 )
                 for t in tubes
             ]
+        if inputs.unobserved:
+            wire["unobserved"] = inputs.unobserved
         return wire
+
+
+@dataclass(slots=True)
+class Inputs:
+    """What a check runs on."""
+
+    tubes: list[TubeModel]
+    """Request order, each obstacle once."""
+    paths: list[Path]
+    kappa: float
+    unobserved: list[str]
+    """Obstacles a default check left out: an intention but no observation (no tube)."""
 
 
 def _why_empty(path: Path, tube: TubeModel, horizon: tuple[float, float] | None) -> str:

@@ -126,9 +126,11 @@ def _number(args: argparse.Namespace, name: str, kind: type[N], least: N) -> N |
     try:
         value = kind(raw)
     except ValueError:
-        raise SystemExit(f"tubecast serve: {where}: expected a number, got {raw!r}") from None
+        what = "an integer" if kind is int else "a number"
+        raise SystemExit(f"tubecast serve: {where}: expected {what}, got {raw!r}") from None
     if not value >= least:  # also refuses NaN
-        raise SystemExit(f"tubecast serve: {where}: expected at least {least}, got {raw!r}")
+        hint = " (0: never)" if name == "ttl" else ""
+        raise SystemExit(f"tubecast serve: {where}: expected at least {least}{hint}, got {raw!r}")
     return value
 
 

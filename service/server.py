@@ -45,6 +45,7 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.schemas import errors as codes
+from tubecast.schemas.models import MAX_INGEST_ITEMS
 
 from .metrics import CHECK_STAGES, Metrics
 from .predictor import Predictor, axis_kappa
@@ -329,14 +330,23 @@ class Server:
             log.warning("dropped observation on %s: %s", sample.key_expr, e)
             return
         items = data if isinstance(data, list) else [data]
+        if len(items) > MAX_INGEST_ITEMS:
+            self.metrics.inc("observations.rejected", len(items))
+            log.warning("dropped %d observations on %s: over the cap", len(items), sample.key_expr)
+            return
+        bad, first = 0, ""
         for i, item in enumerate(items):  # a bad item drops itself, not its neighbours
             try:
                 obs = codec.validate(Observation, item)
                 new = self.predictor.observe(obs, obstacle=obstacle)
                 self.metrics.inc("observations.accepted" if new else "observations.duplicate")
             except (TubecastError, ValueError) as e:
-                self.metrics.inc("observations.rejected")
-                log.warning("dropped observation %d on %s: %s", i, sample.key_expr, e)
+                bad, first = bad + 1, first or f"{i}: {e}"
+        if bad:  # one line per sample, however many of its items were bad
+            self.metrics.inc("observations.rejected", bad)
+            log.warning(
+                "dropped %d of %d observations on %s (%s)", bad, len(items), sample.key_expr, first
+            )
 
     def _on_intention(self, sample: zenoh.Sample) -> None:
         try:
@@ -418,7 +428,8 @@ class Server:
             encode=end - checked,
         )
         self.metrics.inc("checks")
-        width = len(self.predictor.obstacles if req.obstacles is None else set(req.obstacles))
+        # the store's size stands in for the default list (O(1); it counts unobserved ones too)
+        width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
         self.metrics.inc("checks.pairs", len(req.trajectories) * width)
         return data, []
 
@@ -470,10 +481,10 @@ def _itemwise(predictor: Predictor, data: Any, whole: InvalidRequest) -> IngestR
     good: dict[str, list[Any]] = {"observations": [], "intentions": []}
     where: dict[str, list[int]] = {"observations": [], "intentions": []}
     rejected: list[Rejection] = []
-    for item, model in kinds:
-        items = data.get(item, [])
-        if not isinstance(items, list):
-            raise whole
+    lists = [(item, model, data.get(item, [])) for item, model in kinds]
+    if any(not isinstance(items, list) or len(items) > MAX_INGEST_ITEMS for _, _, items in lists):
+        raise whole  # before any item is looked at: an oversized list costs nothing more
+    for item, model, items in lists:
         for i, entry in enumerate(items):
             try:
                 good[item].append(codec.validate(model, entry))
@@ -487,7 +498,10 @@ def _itemwise(predictor: Predictor, data: Any, whole: InvalidRequest) -> IngestR
     reply = predictor.ingest(request)
     for r in reply.rejected:  # indices into the items that were valid: back to the request's
         r.index = where[r.item][r.index]
-    reply.rejected = sorted(rejected + reply.rejected, key=lambda r: (r.item, r.index))
+    # the order of the usual path: observations, then intentions, each by index
+    reply.rejected = sorted(
+        rejected + reply.rejected, key=lambda r: (r.item != "observations", r.index)
+    )
     return reply
 
 

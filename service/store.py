@@ -158,15 +158,11 @@ class ObstacleStore:
             track.tube = None
 
     def clear_intention(self, obstacle: str) -> bool:
-        """Drop the obstacle's intention; False when it had none. An obstacle that
-        was never observed is forgotten with it (nothing of it is left)."""
+        """Drop the obstacle's intention; False when it had none."""
         with self._lock:
             track = self._tracks.get(obstacle)
             if track is None or track.intention is None:
                 return False
-            if not track.window:
-                del self._tracks[obstacle]
-                return True
             track.intention = None
             track.version += 1
             track.tube = None
@@ -234,8 +230,28 @@ class ObstacleStore:
 
     def observed(self) -> list[str]:
         """The obstacles with at least one observation: those that have a tube."""
+        return self.partition()[0]
+
+    def partition(self) -> tuple[list[str], list[str]]:
+        """(observed, not observed yet): the second have an intention but no observation, so
+        no tube (a track with neither, e.g. a θ set ahead, is in neither list)."""
+        seen: list[str] = []
+        unseen: list[str] = []
         with self._lock:
-            return [name for name, track in self._tracks.items() if track.window]
+            for name, track in self._tracks.items():
+                if track.window:
+                    seen.append(name)
+                elif track.intention is not None:
+                    unseen.append(name)
+        return seen, unseen
+
+    def window_rows(self, snap: Snapshot) -> list[Row]:
+        """The rows of ``snap`` its tube (and a fit) uses: the window, bounded by ``max_age``."""
+        rows = snap.rows
+        if rows and self.config.max_age is not None:
+            oldest = rows[-1][0] - self.config.max_age
+            rows = [r for r in rows if r[0] >= oldest]
+        return rows
 
     def snapshot(self, obstacle: str) -> Snapshot | None:
         with self._lock:
@@ -277,10 +293,7 @@ class ObstacleStore:
         return tube
 
     def _build(self, snap: Snapshot) -> TubeModel:
-        rows = snap.rows
-        if rows and self.config.max_age is not None:
-            oldest = rows[-1][0] - self.config.max_age
-            rows = [r for r in rows if r[0] >= oldest]
+        rows = self.window_rows(snap)
         if not rows:
             raise ValueError(f"obstacle {snap.obstacle!r} has no observation in its window")
         a = np.array(rows, dtype=float)

@@ -154,19 +154,25 @@ def test_bad_items_of_a_batch_are_rejected_alone(
     (reply,) = s.get("tubecast/@v1/ingest", payload=payload, encoding=mime, timeout=10.0)
     got = codec.decode(IngestReply, reply.ok.payload.to_bytes(), encoding)
     assert got.accepted == 4
-    assert [(r.item, r.index, r.code) for r in got.rejected] == [
-        ("intentions", 0, "invalid_request"),
+    assert [(r.item, r.index, r.code) for r in got.rejected] == [  # the usual order
         ("observations", 2, "invalid_request"),
         ("observations", 3, "invalid_request"),
         ("observations", 4, "invalid_request"),
+        ("intentions", 0, "invalid_request"),
     ]
-    assert "pattern" in got.rejected[1].message and "obstacle" in got.rejected[2].message
+    assert "pattern" in got.rejected[0].message and "obstacle" in got.rejected[1].message
     with client(service) as c:
         assert c.tube(name).window == 3 and c.tube(name).intention_time is not None
     # an envelope that is wrong is still one error, and nothing of it is stored
     bad = codec.dumps({"observations": {"not": "a list"}, "intentions": intentions}, encoding)
     (reply,) = s.get("tubecast/@v1/ingest", payload=bad, encoding=mime, timeout=10.0)
     assert codec.decode(Error, reply.err.payload.to_bytes(), encoding).code == "invalid_request"
+    # over the cap (10,000 a list) is one error before any item is judged: nothing stored
+    many = [items[0]] * 10_000 + [{}]
+    over = codec.dumps({"observations": many}, encoding)
+    (reply,) = s.get("tubecast/@v1/ingest", payload=over, encoding=mime, timeout=10.0)
+    error = codec.decode(Error, reply.err.payload.to_bytes(), encoding)
+    assert error.code == "invalid_request" and "10000" in error.message
     # a put of a list: the bad item is dropped, its neighbours are not
     key = f"tubecast/@v1/obstacles/{name}-put/observation"
     later = [o.model_dump(mode="json", exclude_none=True) for o in window(f"{name}-put", n=6)]

@@ -57,11 +57,11 @@ def run_env(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
         (["--window", "0"], {}, "--window: expected at least 1, got 0"),
         (["--workers", "0"], {}, "--workers: expected at least 1, got 0"),
         (["--max-obstacles", "-5"], {}, "--max-obstacles: expected at least 1"),
-        (["--ttl", "-1"], {}, "--ttl: expected at least 0, got -1"),
+        (["--ttl", "-1"], {}, "--ttl: expected at least 0 (0: never), got -1"),
         (["--max-age", "-2"], {}, "--max-age: expected at least 0.0, got -2"),
         ([], {"TUBECAST_WINDOW": "0"}, "TUBECAST_WINDOW: expected at least 1, got '0'"),
         ([], {"TUBECAST_TTL": "soon"}, "TUBECAST_TTL: expected a number, got 'soon'"),
-        ([], {"TUBECAST_WORKERS": "2.5"}, "TUBECAST_WORKERS: expected a number"),
+        ([], {"TUBECAST_WORKERS": "2.5"}, "TUBECAST_WORKERS: expected an integer, got '2.5'"),
     ],
 )
 def test_serve_refuses_bad_settings_before_starting(args, env, message) -> None:
@@ -85,7 +85,9 @@ def test_check_names_an_unreadable_file() -> None:
         (["loadtest", "--candidates", "65"], "--candidates: expected from 1 to 64, got '65'"),
         (["loadtest", "--duration", "900"], "--duration: expected from 0.1 to 600.0"),
         (["loadtest", "--rate", "-1"], "--rate: expected at least 0.0"),
-        (["status", "--timeout", "0"], "--timeout: expected at least 0.01"),
+        (["status", "--timeout", "0"], "--timeout: expected from 0.01 to 3600.0, got '0'"),
+        (["ingest", "-", "--timeout", "inf"], "--timeout: expected from 0.01 to 3600.0"),
+        (["loadtest", "--obstacles", "5000"], "--obstacles: expected from 1 to 4096"),
         (["check", "-", "--timeout", "x"], "--timeout: expected a number, got 'x'"),
     ],
 )

@@ -14,6 +14,7 @@ from tubecast.schemas import (
     Observation,
     UnknownObstacle,
     WaypointsTrajectory,
+    codec,
 )
 from tubecast.service import Hyper, Predictor, PredictorConfig, StoreConfig, kappa_for
 from tubecast.service.core.tube import build_tube
@@ -172,10 +173,16 @@ def test_a_check_of_nothing_is_an_error_not_safe() -> None:
     with pytest.raises(InsufficientData, match="no observation"):
         p.check(request(obstacles=["car"]))
     feed(p, "far")
-    result = p.check(request())  # "car" is tracked but has no tube: not in the default list
+    result = p.check(request())  # "car" is tracked but has no tube: listed, not checked
     assert [o.obstacle for o in result.results[0].obstacles] == ["far"]
-    assert p.obstacles == ["far"]
-    assert p.clear_intention("car") and "car" not in p.store  # nothing of it is left
+    assert result.unobserved == ["car"] and p.obstacles == ["far"]
+    assert p.check_bytes(request()) == codec.dumps(p.check_wire(request()))
+    assert p.check(request(obstacles=["far"])).unobserved is None
+    unchecked = request().model_copy(update={"obstacles": []})  # built without validation
+    for answer in (p.check, p.check_bytes):
+        with pytest.raises(InvalidRequest, match="empty list would check nothing"):
+            answer(unchecked)
+    assert p.clear_intention("car") and p.check(request()).unobserved is None
     feed(p, "car")
     assert sorted(p.obstacles) == ["car", "far"]
 
@@ -447,3 +454,4 @@ def test_the_window_can_also_be_bounded_by_age() -> None:
             )
         )
     assert aged.tube("car").mean_x == recent.tube("car").mean_x
+    assert aged.fit_hyper("car") == recent.fit_hyper("car")  # a fit sees what the tube sees
