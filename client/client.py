@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import queue
 import threading
 import time
@@ -101,7 +102,8 @@ class Client:
         self._lock = threading.Lock()
         self._publishers: dict[str, Any] = {}
         self._replicas: dict[str, float] = {}
-        self._suspect: dict[str, float] = {}
+        self._suspect: dict[str, tuple[float, float]] = {}
+        """Replica id → (asked last until then, that period): silent replicas go last."""
         self._rr = itertools.count()
         self._closed = False
         self._closing = threading.Event()
@@ -165,7 +167,7 @@ class Client:
         with self._lock:
             now = time.monotonic()
             alive = sorted(self._replicas)
-            fresh = [z for z in alive if now - self._suspect.get(z, -1e9) > 2.0]
+            fresh = [z for z in alive if self._suspect.get(z, _NEVER)[0] <= now]
             stale = [z for z in alive if z not in fresh]
         if fresh:
             k = next(self._rr) % len(fresh)
@@ -173,12 +175,26 @@ class Client:
         return [self.keys.replica_check(z) for z in fresh + stale] + [self.keys.check]
 
     def _mark_suspect(self, key: str) -> None:
+        """The replica of ``key`` was silent: ask it last for 2 s, twice as long each time it
+        stays silent (up to 30 s), until it answers or its token comes back."""
         try:
             zid = self.keys.parse_replica(key)
         except ValueError:
             return
         with self._lock:
-            self._suspect[zid] = time.monotonic()
+            period = min(2 * self._suspect.get(zid, _NEVER)[1], SUSPECT_MAX_S)
+            self._suspect[zid] = (time.monotonic() + period, period)
+
+    def _answered(self, key: str) -> None:
+        """The replica of ``key`` answered: no longer suspect."""
+        if not self._suspect:  # the common case: no lock, no parsing
+            return
+        try:
+            zid = self.keys.parse_replica(key)
+        except ValueError:
+            return
+        with self._lock:
+            self._suspect.pop(zid, None)
 
     # --- queries ----------------------------------------------------------------------
 
@@ -238,6 +254,7 @@ class Client:
             for reply in replies:
                 answer = _answer(reply)
                 if isinstance(answer, zenoh.Sample):
+                    self._answered(keys[0])
                     return answer
                 if answer is not None:
                     replied, error = True, error or answer
@@ -246,10 +263,11 @@ class Client:
         finally:
             if watched:
                 self._unwatch(r)
-        if r.won is not None:
-            return r.won
-        if not replied:
+        if not replied:  # silent until a hedge won, or the timeout
             self._mark_suspect(keys[0])
+        if r.won is not None:
+            self._answered(r.won_key)
+            return r.won
         return self._hedged(r, error)
 
     def _get_args(self, r: _Round) -> dict[str, Any]:
@@ -273,7 +291,7 @@ class Client:
                 answer = _answer(reply)
                 # a good reply, or an error no retry would change: the first key's wait ends
                 if isinstance(answer, zenoh.Sample) or _final(answer):
-                    r.won = answer
+                    r.won, r.won_key = answer, key
                     r.token.cancel()
             inbox.put((key, reply))
 
@@ -326,6 +344,7 @@ class Client:
                 continue
             r.answered.add(key)
             if isinstance(answer, zenoh.Sample):
+                self._answered(key)
                 return answer
             if first_error is None:
                 first_error = answer
@@ -491,6 +510,7 @@ class _Round:
     pending: set[str] = field(default_factory=set)
     answered: set[str] = field(default_factory=set)
     won: zenoh.Sample | TubecastError | None = None
+    won_key: str = ""
     """A hedge's good reply, or its error that no retry would change."""
     sending: int = 0
     """Hedges the hedger thread is sending right now (outside its lock)."""
@@ -502,6 +522,12 @@ def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
         return key(obstacle)
     except ValueError as e:
         raise errors.InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
+
+
+SUSPECT_MAX_S = 30.0
+"""Longest a silent replica is asked last (its liveliness lease usually ends it sooner)."""
+_NEVER = (-math.inf, 1.0)
+"""The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
 
 
 def _selector(key: str, params: str) -> str:

@@ -151,6 +151,35 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
     assert hedger is not None and not hedger.is_alive(), "close() ends the hedger thread"
 
 
+def test_a_replica_that_stays_silent_is_asked_last(endpoint, open_session) -> None:
+    """Once a hedge beat it, a hung replica goes to the back of the line (2 s, doubling while it
+    stays silent): only the first call of a stream pays the hedge delay, not every other one."""
+    from tubecast.client import Client
+
+    slow_s, fast_s, client_s = (
+        open_session(listen=[endpoint]),
+        open_session(connect=[endpoint]),
+        open_session(connect=[endpoint]),
+    )
+    request = codec.decode(CheckRequest, REQ)
+    with (
+        Server(slowed(1.5), slow_s) as slow,
+        Server(observed(), fast_s),
+        Client(session=client_s, timeout=5.0, hedge_after=0.15) as client,
+    ):
+        wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
+        took = []
+        for _ in range(10):  # round robin would ask the slow one every other call
+            start = time.monotonic()
+            assert client.check(request).results[0].safe
+            took.append(time.monotonic() - start)
+        assert sum(t >= 0.15 for t in took) <= 1, [round(t, 3) for t in took]
+        assert client._check_targets()[-2] == client.keys.replica_check(slow.zid)
+        client._mark_suspect(client.keys.replica_check(slow.zid))  # silent again: longer
+        until, period = client._suspect[slow.zid]
+        assert period == 4.0 and until > time.monotonic() + 3.0
+
+
 def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None:
     """Checks have their own lane: a backlog of slow checks does not hold up the other keys."""
     from tubecast.schemas import IngestRequest, Observation
