@@ -19,6 +19,7 @@ services:
     environment:
       TUBECAST_MODE: client
       TUBECAST_CONNECT: tcp/router:7447
+      TUBECAST_LISTEN: ""  # behind the router: no listener of its own (the image's default)
       TUBECAST_LOG: INFO
     depends_on:
       - router

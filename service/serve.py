@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import os
 import signal
@@ -134,6 +135,19 @@ def _number(args: argparse.Namespace, name: str, kind: type[N], least: N) -> N |
     return value
 
 
+def _file_endpoints(path: str | None) -> dict[str, list[str]]:
+    """The ``listen`` and ``connect`` endpoints a zenoh config file sets itself (empty when
+    it sets none, or there is no file)."""
+    out: dict[str, list[str]] = {"listen": [], "connect": []}
+    if path:
+        conf = zenoh.Config.from_file(path)  # a bad file: ZError, reported by the CLI
+        for kind in out:
+            value = json.loads(conf.get_json(f"{kind}/endpoints"))
+            if isinstance(value, list):  # zenoh's default is a per-mode table
+                out[kind] = [str(e) for e in value]
+    return out
+
+
 def _env_list(name: str) -> list[str]:
     raw = os.environ.get(name, "")
     return [s.strip() for s in raw.split(",") if s.strip()]
@@ -146,9 +160,17 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.zenoh_log:
         zenoh.init_log_from_env_or(args.zenoh_log)
-    listen = args.listen or _env_list(ENV["listen"])
-    connect = args.connect or _env_list(ENV["connect"])
     config_file = args.config or os.environ.get(ENV["config"])
+    # flags win, then the config file, then the environment: an image's default
+    # TUBECAST_LISTEN must not turn a mounted config's tls/ endpoint into plain tcp
+    sets = _file_endpoints(config_file)
+    listen = args.listen or ([] if sets["listen"] else _env_list(ENV["listen"]))
+    connect = args.connect or ([] if sets["connect"] else _env_list(ENV["connect"]))
+    for kind in ("listen", "connect"):
+        if sets[kind] and not getattr(args, kind) and _env_list(ENV[kind]):
+            log.warning(
+                "%s ignored: %s sets %s/endpoints %s", ENV[kind], config_file, kind, sets[kind]
+            )
     mode = args.mode or os.environ.get(ENV["mode"]) or "peer"
     if not listen and not connect and not config_file:
         listen = [DEFAULT_ENDPOINT]
@@ -182,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
         namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
         workers=1 if workers is None else workers,
         history=store.window,
+        # idle obstacles leave within ttl + ttl/10 (the sweep's period), not ttl + 5 s
+        evict_every=min(5.0, max(0.05, store.ttl / 10)) if store.ttl else 5.0,
     )
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
     from .predictor import warm_up
@@ -196,7 +220,11 @@ def run(args: argparse.Namespace) -> int:
             Predictor(PredictorConfig(store=store, hyper_mode=hyper_mode)), session, server_config
         ) as server:
             log.info(
-                "tubecast %s ready: mode=%s listen=%s connect=%s", server.zid, mode, listen, connect
+                "tubecast %s ready: mode=%s listen=%s connect=%s",
+                server.zid,
+                conf.get_json("mode"),
+                conf.get_json("listen/endpoints"),
+                conf.get_json("connect/endpoints"),
             )
             _write_zid(server.zid)
             print(f"tubecast serve: ready replica={server.zid}", flush=True)

@@ -76,7 +76,7 @@ class ServerConfig:
 
 
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
-Lane = queue.Queue[tuple[zenoh.Query, Handler, float, str] | None]
+Lane = queue.Queue[tuple[zenoh.Query, Handler, float] | None]
 
 
 class Server:
@@ -232,9 +232,25 @@ class Server:
     # --- plumbing -----------------------------------------------------------------
 
     def _enqueue(self, handler: Handler, lane: Lane, key: str) -> Callable[[zenoh.Query], None]:
+        declared = zenoh.KeyExpr(key)
+
         def on_query(query: zenoh.Query) -> None:
+            if "*" in str(query.key_expr) and not declared.includes(query.key_expr):
+                # a wildcard query is answered only by a queryable whose key includes it
+                # (obstacles/*/tube, SPEC §4): tubecast/@v1/** must not reach check, ingest,
+                # state or the tubes past an ACL written for their key expressions
+                self.metrics.inc("queries.wildcard_ignored")
+                with query:
+                    if "*" in key:  # the tube queryable says why; the others stay silent
+                        enc = codec.media_type(query.encoding)
+                        message = f"a wildcard query must be within {key}, got {query.key_expr}"
+                        query.reply_err(
+                            codec.encode(Error(code=codes.INVALID_REQUEST, message=message), enc),
+                            encoding=enc,
+                        )
+                    return
             try:
-                lane.put_nowait((query, handler, time.perf_counter(), key))
+                lane.put_nowait((query, handler, time.perf_counter()))
             except queue.Full:
                 self.metrics.inc("errors.overloaded")
                 enc = codec.media_type(query.encoding)
@@ -257,17 +273,17 @@ class Server:
             item = lane.get()
             if item is None:
                 return
-            query, handler, enqueued, declared = item
+            query, handler, enqueued = item
             key = "?"
             try:
                 key = str(query.key_expr)
                 with query:
-                    self._answer(query, handler, enqueued, declared)
+                    self._answer(query, handler, enqueued)
             except Exception:  # e.g. replying to a query whose caller is gone: keep the worker
                 self.metrics.inc("replies.failed")
                 log.warning("could not answer %s", key, exc_info=True)
 
-    def _answer(self, query: zenoh.Query, handler: Handler, enqueued: float, declared: str) -> None:
+    def _answer(self, query: zenoh.Query, handler: Handler, enqueued: float) -> None:
         started = time.perf_counter()
         if handler == self._check:
             self.metrics.observe(wait=started - enqueued)
@@ -291,10 +307,7 @@ class Server:
             return
         handled = time.perf_counter()
         if payload is not None:
-            asked = str(query.key_expr)
-            # a wildcard query (tubecast/@v1/**) learns which key answered it
-            concrete = "*" in asked and "*" not in declared
-            query.reply(declared if concrete else asked, payload, encoding=enc)
+            query.reply(str(query.key_expr), payload, encoding=enc)
         for key, data in extra:
             query.reply(key, data, encoding=enc)
         if handler == self._check:

@@ -103,16 +103,16 @@ def test_mutual_tls(spawn, tmp_path: Path) -> None:
 
 
 def test_passwords_and_acl_roles(spawn, tmp_path: Path) -> None:
-    (tmp_path / "users.txt").write_text("sensor:s3nsor\nagent:ag3nt\n")
+    (tmp_path / "users.txt").write_text("sensor:s3nsor\nagent:ag3nt\nreplica:change-me\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     conf = json5(CONFIG / "acl-service.json5")
     conf["listen"]["endpoints"] = [ep]
     conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "users.txt")
     spawn("--config", str(write(tmp_path, "svc.json5", conf)), listen=ep)
 
-    def peer(user: str | None, password: str = "") -> Path:
+    def peer(user: str | None, password: str = "", at: str = ep) -> Path:
         c = json5(CONFIG / "acl-sensor.json5")
-        c["connect"]["endpoints"] = [ep]
+        c["connect"]["endpoints"] = [at]
         if user is None:
             del c["transport"]
         else:
@@ -131,7 +131,26 @@ def test_passwords_and_acl_roles(spawn, tmp_path: Path) -> None:
         agent.observe(Observation(obstacle="car", t=2.0, position=(0, 0), velocity=(0, 0)))
         with pytest.raises(NoReplica):  # sensors may not query
             sensor.check(req)
+        with pytest.raises(NoReplica):  # not even with a wildcard
+            sensor.tube("car")
+        wild = [r for r in sensor.session.get("tubecast/@v1/**", payload=b"", timeout=1.0)]
+        assert not [r for r in wild if r.ok is not None], "a wildcard query read nothing"
         assert _version(agent, "car") == 10, "the agent's write was denied"
+        more = IngestRequest(observations=window("car-2"))
+        assert sensor.ingest(more).accepted == 10  # sensors may write, acknowledged too
+        with Client(config=peer("agent", "ag3nt"), timeout=1.0, retries=0) as writer:
+            with pytest.raises(NoReplica):  # agents may not, by ingest either
+                writer.ingest(IngestRequest(observations=window("car-3")))
+        assert _version(agent, "car-3") == -1
+    # a second replica logs in to the first with its own credentials and syncs from it
+    ep2 = f"tcp/127.0.0.1:{free_port()}"
+    conf["listen"]["endpoints"] = [ep2]
+    conf["connect"] = {"endpoints": [ep]}
+    spawn("--config", str(write(tmp_path, "svc2.json5", conf)), listen=ep2)
+    with Client(config=peer("agent", "ag3nt", at=ep2), timeout=3.0) as agent2:
+        wait_for(lambda: bool(agent2.status()), what="the second replica")
+        second = [s for s in agent2.status() if s.counters.get("sync.peers", 0) >= 1]
+        assert second and second[0].obstacles == 2, agent2.status()
     for creds in ((None, ""), ("agent", "wrong")):
         with Client(config=peer(*creds), timeout=1.0, retries=0) as stranger:
             with pytest.raises(NoReplica):

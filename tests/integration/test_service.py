@@ -560,11 +560,63 @@ def test_the_readme_python_example_runs_as_written(service: Service) -> None:
     assert (str(local.safe), repr(local.first_collision)) == (safe, first)
 
 
-def test_a_wildcard_query_learns_which_keys_answered(service: Service, open_session) -> None:
+def test_only_tubes_answer_wildcard_queries(service: Service, open_session) -> None:
+    """A wildcard query is answered only where the queryable's key includes it: tubes by
+    ``obstacles/*/tube`` (SPEC §4), nothing by ``tubecast/@v1/**``, so an ACL written for the
+    key expressions cannot be walked around."""
     s = open_session(connect=[service.endpoint])
     with client(service) as c:
         feed(c, ["car"])
-    ok = [r.ok for r in s.get("tubecast/@v1/**", timeout=10.0) if r.ok is not None]
-    keys = sorted(str(sample.key_expr) for sample in ok)
-    assert "tubecast/@v1/status" in keys and "tubecast/@v1/obstacles/car/tube" in keys, keys
-    assert not any("*" in k for k in keys), keys
+    payload = codec.encode(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+    expected = {
+        "tubecast/@v1/obstacles/*/tube": ["tubecast/@v1/obstacles/car/tube"],
+        "tubecast/@v1/obstacles/c$*/tube": ["tubecast/@v1/obstacles/car/tube"],
+        "tubecast/@v1/**": [],
+        "tubecast/@v1/obstacles/**": [],
+        "tubecast/@v1/*": [],
+        "tubecast/@v1/replicas/**": [],
+        "tubecast/@v1/*/check": [],
+    }
+    for key, tubes in expected.items():
+        replies = list(s.get(key, payload=payload, timeout=5.0))
+        assert sorted(str(r.ok.key_expr) for r in replies if r.ok is not None) == tubes, key
+        errors = [codec.decode(Error, r.err.payload.to_bytes()) for r in replies if r.err]
+        assert all(e.code == "invalid_request" for e in errors), (key, errors)
+        assert len(errors) == (key in ("tubecast/@v1/**", "tubecast/@v1/obstacles/**")), key
+    with client(service) as c:
+        assert c.status()[0].counters["queries.wildcard_ignored"] >= 5
+
+
+def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:
+    """The image sets TUBECAST_LISTEN; a mounted config that listens elsewhere (tls/, say)
+    must keep its endpoint, not be turned into the image's plain tcp one."""
+    import json
+
+    from tests.conftest import free_port
+
+    mine, env_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    conf = tmp_path / "svc.json5"
+    conf.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [mine]}}))
+    log = tmp_path / "serve.log"
+    proc = subprocess.Popen(
+        [*tubecast_exe(), "serve", "--config", str(conf)],
+        stdout=subprocess.PIPE,
+        stderr=log.open("w"),
+        text=True,
+        env={**os.environ, "TUBECAST_LISTEN": env_ep, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 60
+        while "ready" not in proc.stdout.readline() and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+        text = log.read_text()
+        assert f"TUBECAST_LISTEN ignored: {conf} sets listen/endpoints ['{mine}']" in text, text
+        assert mine in text.split("ready:")[1], "the ready line names the endpoint in use"
+        with Client(connect=[mine], timeout=3.0) as c:
+            wait_for(lambda: bool(c.status()), what="the service on the config's endpoint")
+        with Client(connect=[env_ep], timeout=0.5, retries=0) as c:
+            assert c.status() == []
+    finally:
+        proc.terminate()
+        proc.wait(10)
