@@ -404,7 +404,8 @@ class Status(WireModel):
     uptime_s: float
     """Seconds since start."""
     synced: bool = True
-    """False while the replica is still recovering state at start-up."""
+    """Whether the start-up sync from peer replicas ran without failing (``sync.peers`` says
+    how many answered: 0 for a first replica, or for one cut off from its peers)."""
     counters: dict[str, int] = Field(default_factory=dict)
     """Monotonic counters (observations accepted/rejected, checks, errors by code, evictions)."""
     latency_ms: dict[str, float] = Field(default_factory=dict)

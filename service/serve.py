@@ -222,9 +222,10 @@ def run(args: argparse.Namespace) -> int:
             log.info(
                 "tubecast %s ready: mode=%s listen=%s connect=%s",
                 server.zid,
-                conf.get_json("mode"),
-                conf.get_json("listen/endpoints"),
-                conf.get_json("connect/endpoints"),
+                *(
+                    json.loads(conf.get_json(k))
+                    for k in ("mode", "listen/endpoints", "connect/endpoints")
+                ),
             )
             _write_zid(server.zid)
             print(f"tubecast serve: ready replica={server.zid}", flush=True)

@@ -58,6 +58,24 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     VERSION = "0+unknown"
 
 
+COUNTERS = (
+    "checks",
+    "checks.pairs",
+    "tubes",
+    "observations.accepted",
+    "observations.duplicate",
+    "observations.rejected",
+    "intentions.accepted",
+    "intentions.rejected",
+    "evictions.ttl",
+    "fits",
+    "replies.failed",
+    "queries.wildcard_ignored",
+    *(f"errors.{code}" for code in codes.ERROR_CODES),
+)
+"""The counters of ``Status``, reported from the start (0 until they happen)."""
+
+
 @dataclass
 class ServerConfig:
     """Knobs of the network layer (documented in the README)."""
@@ -91,6 +109,8 @@ class Server:
         self.keys = Keys(self.config.namespace)
         self.zid = str(session.info.zid())
         self.metrics = Metrics()
+        for name in COUNTERS:  # every key from the start: a dashboard sees 0, not a gap
+            self.metrics.inc(name, 0)
         self._lanes: dict[str, Lane] = {
             name: queue.Queue(self.config.queue_size) for name in ("check", "control")
         }
@@ -141,7 +161,7 @@ class Server:
             t.start()
             self._workers.append((t, lane))
         self.sync_report = self._sync()
-        self.synced = True
+        self.synced = not self.sync_report["failed"]
         routes: list[tuple[str, Handler, bool]] = [
             (k.ingest, self._ingest, False),
             (k.all_tubes, self._tube, False),
@@ -195,7 +215,7 @@ class Server:
         (what ``Client.observe`` published); this asks live peer replicas for
         their ``state``, which also covers what plain puts delivered to them.
         """
-        report = {"peers": 0, "observations": 0, "intentions": 0}
+        report = {"peers": 0, "observations": 0, "intentions": 0, "failed": 0}
         try:
             replies = list(
                 self.session.get(
@@ -206,6 +226,7 @@ class Server:
             )
         except Exception as e:  # sync is best effort; serving without it is still correct
             log.warning("state sync failed: %s", e)
+            report["failed"] += 1
             return report
         for reply in replies:
             if reply.ok is None:
@@ -217,6 +238,7 @@ class Server:
                 got = self.predictor.store.absorb(data.get("obstacles", {}))
             except Exception as e:
                 log.warning("ignored a malformed state reply: %s", e)
+                report["failed"] += 1
                 continue
             report["peers"] += 1
             report["observations"] += got[0]

@@ -142,6 +142,7 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
         worst = 0.0
         for _ in range(2):
             client._mark_suspect(client.keys.replica_check(fast.zid))  # the slow one is asked first
+            client._answered(client.keys.replica_check(slow.zid))  # (the last round marked it)
             assert client._check_targets()[0] == client.keys.replica_check(slow.zid)
             start = time.monotonic()
             assert client.check(request).results[0].safe
