@@ -166,27 +166,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
     p.set_defaults(run=_demo, needs_service=True)
 
-    p = sub.add_parser("check", help="send a CheckRequest (JSON file or -) and print the result")
-    p.add_argument("file", help="JSON file holding a CheckRequest, or - for stdin")
-    _add_network(p)
-    p.add_argument(
-        "--timeout",
-        type=_at_least(float, 0.01, 3600.0),
-        default=5.0,
-        help="seconds per attempt (5)",
-    )
-    p.set_defaults(run=_command("check"), needs_service=False)
-
-    p = sub.add_parser("ingest", help="send an IngestRequest (JSON file or -), print the reply")
-    p.add_argument("file", help="JSON file holding an IngestRequest, or - for stdin")
-    _add_network(p)
-    p.add_argument(
-        "--timeout",
-        type=_at_least(float, 0.01, 3600.0),
-        default=5.0,
-        help="seconds per attempt (5)",
-    )
-    p.set_defaults(run=_command("ingest"), needs_service=False)
+    for name, model, reply in (
+        ("check", "CheckRequest", "result"),
+        ("ingest", "IngestRequest", "reply"),
+    ):
+        p = sub.add_parser(name, help=f"send a {model} (JSON file or -) and print the {reply}")
+        p.add_argument("file", help=f"JSON file holding a {model}, or - for stdin")
+        _add_network(p)
+        p.add_argument(
+            "--timeout",
+            type=_at_least(float, 0.01, 3600.0),
+            default=5.0,
+            help="seconds per attempt (5)",
+        )
+        p.set_defaults(run=_command(name), needs_service=False)
 
     p = sub.add_parser("status", help="ask running services for their Status")
     _add_network(p)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 from pydantic import BaseModel
@@ -13,6 +14,7 @@ from tubecast.schemas import CheckRequest, IngestRequest, TubecastError, codec
 from tubecast.schemas.errors import TransportError
 
 M = TypeVar("M", bound=BaseModel)
+R = TypeVar("R")
 
 
 def _client(args: argparse.Namespace) -> Any:
@@ -51,18 +53,28 @@ def _request(command: str, path: str, model: type[M]) -> M | None:
         return None
 
 
-def check(args: argparse.Namespace) -> int:
-    """Exit 0 with a result (read its ``safe``), 1 when the service answered an error or
-    none answered, 2 when the request file is unreadable or not a ``CheckRequest``."""
-    request = _request("check", args.file, CheckRequest)
+def _send(
+    command: str, args: argparse.Namespace, model: type[M], call: Callable[[Any, M], R]
+) -> R | int:
+    """``call(client, request)`` for the request in ``args.file``, or the exit code of its
+    failure: 2 for a file that is not a ``model``, 1 for an error reply or no service."""
+    request = _request(command, args.file, model)
     if request is None:
         return 2
     try:
         with _client(args) as client:
-            result = client.check(request)
+            return call(client, request)
     except TubecastError as e:
-        print(f"tubecast check: {_failure(e)}", file=sys.stderr)
+        print(f"tubecast {command}: {_failure(e)}", file=sys.stderr)
         return 1
+
+
+def check(args: argparse.Namespace) -> int:
+    """Exit 0 with a result (read its ``safe``), 1 when the service answered an error or
+    none answered, 2 when the request file is unreadable or not a ``CheckRequest``."""
+    result = _send("check", args, CheckRequest, lambda c, r: c.check(r))
+    if isinstance(result, int):
+        return result
     print(result.model_dump_json(indent=2, exclude_none=True))
     return 0
 
@@ -70,15 +82,9 @@ def check(args: argparse.Namespace) -> int:
 def ingest(args: argparse.Namespace) -> int:
     """Exit 0 when every item was stored, 1 when some were rejected (listed) or the
     service failed, 2 when the file is unreadable or not an ``IngestRequest``."""
-    request = _request("ingest", args.file, IngestRequest)
-    if request is None:
-        return 2
-    try:
-        with _client(args) as client:
-            reply = client.ingest(request)
-    except TubecastError as e:
-        print(f"tubecast ingest: {_failure(e)}", file=sys.stderr)
-        return 1
+    reply = _send("ingest", args, IngestRequest, lambda c, r: c.ingest(r))
+    if isinstance(reply, int):
+        return reply
     print(reply.model_dump_json(indent=2))
     return 1 if reply.rejected else 0
 

@@ -38,6 +38,15 @@ def observed() -> Predictor:
     return p
 
 
+def three_sessions(endpoint: str, open_session) -> tuple[zenoh.Session, ...]:
+    """A slow replica's session listening on ``endpoint``, then a fast one's and a client's."""
+    return (
+        open_session(listen=[endpoint]),
+        open_session(connect=[endpoint]),
+        open_session(connect=[endpoint]),
+    )
+
+
 def wrap_checks(predictor: Predictor, wrap) -> Predictor:
     """Both ways the server answers a check (msgpack bytes, or dicts for JSON) through
     ``wrap(real)``; ``wrap(None)`` puts the real ones back."""
@@ -127,11 +136,7 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
     """The first key waits on zenoh's channel; a hedge that wins must end that wait at once."""
     from tubecast.client import Client
 
-    slow_s, fast_s, client_s = (
-        open_session(listen=[endpoint]),
-        open_session(connect=[endpoint]),
-        open_session(connect=[endpoint]),
-    )
+    slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
     request = codec.decode(CheckRequest, REQ)
     with (
         Server(slowed(1.2), slow_s) as slow,
@@ -157,11 +162,7 @@ def test_a_replica_that_stays_silent_is_asked_last(endpoint, open_session) -> No
     stays silent): only the first call of a stream pays the hedge delay, not every other one."""
     from tubecast.client import Client
 
-    slow_s, fast_s, client_s = (
-        open_session(listen=[endpoint]),
-        open_session(connect=[endpoint]),
-        open_session(connect=[endpoint]),
-    )
+    slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
     request = codec.decode(CheckRequest, REQ)
     with (
         Server(slowed(1.5), slow_s) as slow,
@@ -210,11 +211,7 @@ def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -
     from tubecast.client import Client
     from tubecast.schemas import UnknownObstacle
 
-    slow_s, fast_s, client_s = (
-        open_session(listen=[endpoint]),
-        open_session(connect=[endpoint]),
-        open_session(connect=[endpoint]),
-    )
+    slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
     ghost = codec.decode(CheckRequest, REQ).model_copy(update={"obstacles": ["ghost"]})
     with (
         Server(slowed(1.2), slow_s) as slow,
