@@ -19,6 +19,8 @@ from .scenarios import T_B, T_I, Scenario
 
 SNAPSHOTS = (1.25, 1.75, 2.25, 2.75)
 COLORS = ("tab:red", "tab:green")
+STYLES = ("-", "--")
+"""Line styles of the two candidates: dashed shows where they share a stretch."""
 
 
 class _TubeView:
@@ -61,10 +63,24 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
     ax.plot(op[:, 0], op[:, 1], "o", ms=3, color="tab:blue", label="observations")
     ip = scenario.intention.position
     ax.plot(*ip, "*", ms=12, color="tab:purple", label="intention at t_I")
-    for path, r, c in zip(paths, result.results, COLORS, strict=True):
+    marks = np.arange(T_B, T_I + 1e-9, 0.5)
+    for n, (path, r, c, ls) in enumerate(zip(paths, result.results, COLORS, STYLES, strict=True)):
         xy = path.at(t)
         tag = "collides" if not r.safe else "safe"
-        ax.plot(xy[:, 0], xy[:, 1], color=c, lw=2, label=f"{path.name} ({tag})")
+        ax.plot(xy[:, 0], xy[:, 1], ls, color=c, lw=2, label=f"{path.name} ({tag})")
+        # where each candidate is when (they may share a stretch of road): above, below
+        at = path.at(marks)
+        ax.plot(at[:, 0], at[:, 1], "|", color=c, ms=10, mew=2)
+        for ti, xy_i in zip(marks, at, strict=True):
+            ax.annotate(
+                f"{ti:g} s",
+                tuple(xy_i),
+                textcoords="offset points",
+                xytext=(0, 7 if n == 0 else -13),
+                ha="center",
+                fontsize=7,
+                color=c,
+            )
     ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{scenario.title}: x–y plane, t ∈ [1, 3] s")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(fontsize=8, loc="best")
@@ -84,10 +100,13 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
             label="μ ± κσ",
         )
         ax.plot(tt, mt[:, a], color="tab:blue", label="μ")
-        ax.plot([o.t for o in obs], op[:, a], "o", ms=3, color="tab:blue")
-        for path, c in zip(paths, COLORS, strict=True):
-            ax.plot(t, path.at(t)[:, a], color=c, label=str(path.name))
-        ax.axvline(T_B, color="gray", lw=0.8, ls="--")
+        ax.plot([o.t for o in obs], op[:, a], "o", ms=3, color="tab:blue", label="observations")
+        for path, r, c, ls in zip(paths, result.results, COLORS, STYLES, strict=True):
+            tag = "collides: shaded" if not r.safe else "safe"
+            ax.plot(t, path.at(t)[:, a], ls, color=c, label=f"{path.name} ({tag})")
+            for a0, b0 in r.obstacles[0].intervals:
+                ax.axvspan(a0, b0, color=c, alpha=0.12)
+        ax.axvline(T_B, color="gray", lw=0.8, ls="--", label="t_b: newest observation")
         ax.set_ylabel(f"{'xy'[a]} (m)")
     axes[0].legend(fontsize=8, loc="best")
     axes[0].set_title(f"{scenario.title}: positions against time")
@@ -104,10 +123,10 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
 
     # 3. d(t) against Δ, exact collision intervals shaded
     fig, ax = plt.subplots(figsize=(8, 4))
-    for path, r, c in zip(paths, result.results, COLORS, strict=True):
+    for path, r, c, ls in zip(paths, result.results, COLORS, STYLES, strict=True):
         e = np.abs(path.at(t) - mu)
         d = np.hypot(*np.maximum(0.0, e - k * sd).T)
-        ax.plot(t, d, color=c, label=f"{path.name}: min {r.min_distance:.2f} m")
+        ax.plot(t, d, ls, color=c, label=f"{path.name}: min {r.min_distance:.2f} m")
         for a0, b0 in r.obstacles[0].intervals:
             ax.axvspan(a0, b0, color=c, alpha=0.15)
     ax.axhline(scenario.delta, color="k", ls="--", label=f"Δ = {scenario.delta:g} m")
