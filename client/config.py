@@ -45,3 +45,16 @@ def zenoh_config(
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def file_endpoints(path: str | Path | None) -> dict[str, list[str]]:
+    """The ``listen`` and ``connect`` endpoints a zenoh JSON5 file sets itself (empty lists
+    when it sets none, or there is no file); a bad file raises ``zenoh.ZError``."""
+    out: dict[str, list[str]] = {"listen": [], "connect": []}
+    if path:
+        conf = zenoh.Config.from_file(str(path))
+        for kind in out:
+            value = json.loads(conf.get_json(f"{kind}/endpoints"))
+            if isinstance(value, list):  # zenoh's default is a per-mode table
+                out[kind] = [str(e) for e in value]
+    return out

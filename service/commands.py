@@ -97,13 +97,25 @@ def _self_network(args: argparse.Namespace) -> str | None:
     if not path or not os.path.exists(path):
         return None
     if not args.connect and not args.config:
+        import zenoh
+
+        from tubecast.client.config import file_endpoints
+
+        config = os.environ.get("TUBECAST_CONFIG") or None
         env = os.environ.get("TUBECAST_CONNECT", "")
-        listen = [e for e in os.environ.get("TUBECAST_LISTEN", "").split(",") if e]
+        # where serve listens: its config file's endpoints win over TUBECAST_LISTEN (as in serve)
+        listen = file_endpoints(config)["listen"] or [
+            e for e in os.environ.get("TUBECAST_LISTEN", "").split(",") if e
+        ]
         args.connect = (
             [e for e in env.split(",") if e]
-            or [e.replace("0.0.0.0", "127.0.0.1") for e in listen]
+            or [e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for e in listen]
             or ["tcp/127.0.0.1:7447"]
         )
+        if config:  # the replica's own credentials (TLS certificate, login), without its listener
+            conf = zenoh.Config.from_file(config)
+            conf.insert_json5("listen/endpoints", "[]")
+            args.config = conf
         args.mode = args.mode or "client"
     args.namespace = args.namespace or os.environ.get("TUBECAST_NAMESPACE") or None
     args.wait = True

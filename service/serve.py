@@ -15,7 +15,7 @@ from typing import BinaryIO, Literal, TypeVar
 
 import zenoh
 
-from tubecast.client.config import DEFAULT_ENDPOINT, zenoh_config
+from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
 from .predictor import Predictor, PredictorConfig
 from .server import Server, ServerConfig
@@ -135,19 +135,6 @@ def _number(args: argparse.Namespace, name: str, kind: type[N], least: N) -> N |
     return value
 
 
-def _file_endpoints(path: str | None) -> dict[str, list[str]]:
-    """The ``listen`` and ``connect`` endpoints a zenoh config file sets itself (empty when
-    it sets none, or there is no file)."""
-    out: dict[str, list[str]] = {"listen": [], "connect": []}
-    if path:
-        conf = zenoh.Config.from_file(path)  # a bad file: ZError, reported by the CLI
-        for kind in out:
-            value = json.loads(conf.get_json(f"{kind}/endpoints"))
-            if isinstance(value, list):  # zenoh's default is a per-mode table
-                out[kind] = [str(e) for e in value]
-    return out
-
-
 def _env_list(name: str) -> list[str]:
     raw = os.environ.get(name, "")
     return [s.strip() for s in raw.split(",") if s.strip()]
@@ -163,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     config_file = args.config or os.environ.get(ENV["config"])
     # flags win, then the config file, then the environment: an image's default
     # TUBECAST_LISTEN must not turn a mounted config's tls/ endpoint into plain tcp
-    sets = _file_endpoints(config_file)
+    sets = file_endpoints(config_file)
     listen = args.listen or ([] if sets["listen"] else _env_list(ENV["listen"]))
     connect = args.connect or ([] if sets["connect"] else _env_list(ENV["connect"]))
     for kind in ("listen", "connect"):

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import free_port, wait_for
+from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, window
 from tubecast.client import Client
 from tubecast.schemas import CheckRequest, IngestRequest, NoReplica, Observation, TubecastError
@@ -58,7 +59,7 @@ def cert(tmp: Path, name: str) -> None:
     )
 
 
-def test_mutual_tls(spawn, tmp_path: Path) -> None:
+def test_mutual_tls(spawn, tmp_path: Path, monkeypatch) -> None:
     for name in ("service", "client", "stranger"):
         cert(tmp_path, name)
     (tmp_path / "trusted.pem").write_text(
@@ -71,7 +72,22 @@ def test_mutual_tls(spawn, tmp_path: Path) -> None:
     tls = conf["transport"]["link"]["tls"]
     for key in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
         tls[key] = str(tmp_path / tls[key])
-    spawn("--config", str(write(tmp_path, "svc.json5", conf)), listen=ep)
+    for key in ("connect_certificate", "connect_private_key"):
+        tls[key] = str(tmp_path / tls[key])
+    svc_conf = write(tmp_path, "svc.json5", conf)
+    monkeypatch.setenv("TUBECAST_ZID_FILE", str(tmp_path / "zid"))
+    monkeypatch.setenv("TUBECAST_CONFIG", str(svc_conf))  # as a container would run it
+    svc = spawn("--config", str(svc_conf), listen=ep)
+    # the health check finds this replica over TLS, with the replica's own certificate
+    done = subprocess.run(
+        [*tubecast_exe(), "status", "--self", "--timeout", "5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    assert [s["replica"] for s in json.loads(done.stdout)] == [svc.zid]
+    monkeypatch.delenv("TUBECAST_CONFIG")
 
     def client_conf(pem: str | None) -> Path:
         c = json5(CONFIG / "tls-client.json5")
@@ -102,13 +118,25 @@ def test_mutual_tls(spawn, tmp_path: Path) -> None:
             c.status() or c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
 
 
-def test_passwords_and_acl_roles(spawn, tmp_path: Path) -> None:
+def test_passwords_and_acl_roles(spawn, tmp_path: Path, monkeypatch) -> None:
     (tmp_path / "users.txt").write_text("sensor:s3nsor\nagent:ag3nt\nreplica:change-me\n")
     ep = f"tcp/127.0.0.1:{free_port()}"
     conf = json5(CONFIG / "acl-service.json5")
     conf["listen"]["endpoints"] = [ep]
     conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "users.txt")
-    spawn("--config", str(write(tmp_path, "svc.json5", conf)), listen=ep)
+    svc_conf = write(tmp_path, "svc.json5", conf)
+    monkeypatch.setenv("TUBECAST_ZID_FILE", str(tmp_path / "zid"))
+    monkeypatch.setenv("TUBECAST_CONFIG", str(svc_conf))
+    svc = spawn("--config", str(svc_conf), listen=ep)
+    done = subprocess.run(  # the health check logs in with the replica's own credentials
+        [*tubecast_exe(), "status", "--self", "--timeout", "5"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0 and svc.zid in done.stdout, done.stderr
+    monkeypatch.delenv("TUBECAST_CONFIG")
+    monkeypatch.delenv("TUBECAST_ZID_FILE")
 
     def peer(user: str | None, password: str = "", at: str = ep) -> Path:
         c = json5(CONFIG / "acl-sensor.json5")
