@@ -152,6 +152,7 @@ class Client:
         with self._lock:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self._replicas.pop(zid, None)
+                self._suspect.pop(zid, None)
             else:
                 self._replicas[zid] = time.monotonic()
                 self._suspect.pop(zid, None)
@@ -169,9 +170,11 @@ class Client:
             alive = sorted(self._replicas)
             fresh = [z for z in alive if self._suspect.get(z, _NEVER)[0] <= now]
             stale = [z for z in alive if z not in fresh]
+        k = next(self._rr)
         if fresh:
-            k = next(self._rr) % len(fresh)
-            fresh = fresh[k:] + fresh[:k]
+            fresh = fresh[k % len(fresh) :] + fresh[: k % len(fresh)]
+        if stale:  # rotated too: after a partition heals, no one replica takes every check
+            stale = stale[k % len(stale) :] + stale[: k % len(stale)]
         return [self.keys.replica_check(z) for z in fresh + stale] + [self.keys.check]
 
     def _mark_suspect(self, key: str) -> None:
@@ -291,7 +294,8 @@ class Client:
                 answer = _answer(reply)
                 # a good reply, or an error no retry would change: the first key's wait ends
                 if isinstance(answer, zenoh.Sample) or _final(answer):
-                    r.won, r.won_key = answer, key
+                    r.won_key = key  # first: whoever sees ``won`` sees its key
+                    r.won = answer
                     r.token.cancel()
             inbox.put((key, reply))
 

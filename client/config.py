@@ -47,14 +47,17 @@ def zenoh_config(
     return conf
 
 
-def file_endpoints(path: str | Path | None) -> dict[str, list[str]]:
-    """The ``listen`` and ``connect`` endpoints a zenoh JSON5 file sets itself (empty lists
-    when it sets none, or there is no file); a bad file raises ``zenoh.ZError``."""
-    out: dict[str, list[str]] = {"listen": [], "connect": []}
+def file_endpoints(path: str | Path | None) -> dict[str, list[str] | None]:
+    """The ``listen`` and ``connect`` endpoints a zenoh JSON5 file sets itself: a list (empty
+    when it sets none on purpose), or None where it leaves zenoh's default (no file: both
+    None); a bad file raises ``zenoh.ZError``."""
+    out: dict[str, list[str] | None] = {"listen": None, "connect": None}
     if path:
         conf = zenoh.Config.from_file(str(path))
         for kind in out:
             value = json.loads(conf.get_json(f"{kind}/endpoints"))
-            if isinstance(value, list):  # zenoh's default is a per-mode table
+            # zenoh's defaults: a per-mode table to listen on, nothing to connect to (so an
+            # empty connect list cannot be told from none)
+            if isinstance(value, list) and (value or kind == "listen"):
                 out[kind] = [str(e) for e in value]
     return out

@@ -102,16 +102,15 @@ def _self_network(args: argparse.Namespace) -> str | None:
         from tubecast.client.config import file_endpoints
 
         config = os.environ.get("TUBECAST_CONFIG") or None
-        env = os.environ.get("TUBECAST_CONNECT", "")
-        # where serve listens: its config file's endpoints win over TUBECAST_LISTEN (as in serve)
-        listen = file_endpoints(config)["listen"] or [
-            e for e in os.environ.get("TUBECAST_LISTEN", "").split(",") if e
-        ]
-        args.connect = (
-            [e for e in env.split(",") if e]
-            or [e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for e in listen]
-            or ["tcp/127.0.0.1:7447"]
-        )
+        sets = file_endpoints(config)
+
+        def env(name: str) -> list[str]:
+            return [e for e in os.environ.get(name, "").split(",") if e]
+
+        # the endpoints serve chose: a config file's own win over the environment's
+        connect = sets["connect"] if sets["connect"] is not None else env("TUBECAST_CONNECT")
+        listen = sets["listen"] if sets["listen"] is not None else env("TUBECAST_LISTEN")
+        args.connect = connect or [_loopback(e) for e in listen] or ["tcp/127.0.0.1:7447"]
         if config:  # the replica's own credentials (TLS certificate, login), without its listener
             conf = zenoh.Config.from_file(config)
             conf.insert_json5("listen/endpoints", "[]")
@@ -120,6 +119,15 @@ def _self_network(args: argparse.Namespace) -> str | None:
     args.namespace = args.namespace or os.environ.get("TUBECAST_NAMESPACE") or None
     args.wait = True
     return open(path, encoding="utf-8").read().strip()
+
+
+def _loopback(endpoint: str) -> str:
+    """Where to reach a replica listening on ``endpoint`` from its own host: a wildcard
+    address becomes localhost (the name a TLS certificate carries) or 127.0.0.1."""
+    here = "localhost" if endpoint.startswith(("tls/", "quic/")) else "127.0.0.1"
+    for anywhere in ("0.0.0.0", "[::]"):
+        endpoint = endpoint.replace(f"/{anywhere}:", f"/{here}:")
+    return endpoint
 
 
 def fit(args: argparse.Namespace) -> int:

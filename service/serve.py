@@ -151,10 +151,10 @@ def run(args: argparse.Namespace) -> int:
     # flags win, then the config file, then the environment: an image's default
     # TUBECAST_LISTEN must not turn a mounted config's tls/ endpoint into plain tcp
     sets = file_endpoints(config_file)
-    listen = args.listen or ([] if sets["listen"] else _env_list(ENV["listen"]))
-    connect = args.connect or ([] if sets["connect"] else _env_list(ENV["connect"]))
+    listen = args.listen or ([] if sets["listen"] is not None else _env_list(ENV["listen"]))
+    connect = args.connect or ([] if sets["connect"] is not None else _env_list(ENV["connect"]))
     for kind in ("listen", "connect"):
-        if sets[kind] and not getattr(args, kind) and _env_list(ENV[kind]):
+        if sets[kind] is not None and not getattr(args, kind) and _env_list(ENV[kind]):
             log.warning(
                 "%s ignored: %s sets %s/endpoints %s", ENV[kind], config_file, kind, sets[kind]
             )

@@ -229,7 +229,8 @@ class Server:
             report["failed"] += 1
             return report
         for reply in replies:
-            if reply.ok is None:
+            if reply.ok is None:  # a peer that could not answer (overloaded, say): not synced
+                report["failed"] += 1
                 continue
             try:
                 data = codec.loads(reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding))

@@ -94,3 +94,28 @@ def test_check_names_an_unreadable_file() -> None:
 def test_out_of_range_options_are_usage_errors(args, message) -> None:
     done = run(*args)
     assert done.returncode == 2 and message in done.stderr, done.stderr
+
+
+def test_the_health_check_reaches_a_wildcard_listener_by_a_name_its_certificate_has() -> None:
+    from tubecast.service.commands import _loopback
+
+    assert _loopback("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
+    assert _loopback("tcp/[::]:7447") == "tcp/127.0.0.1:7447"
+    assert _loopback("tls/0.0.0.0:7447") == "tls/localhost:7447"  # the README's certificate
+    assert _loopback("quic/[::]:7447") == "quic/localhost:7447"
+    assert _loopback("tls/localhost:7447") == "tls/localhost:7447"
+    assert _loopback("tcp/10.0.0.5:7447") == "tcp/10.0.0.5:7447"
+
+
+def test_a_config_file_that_empties_its_endpoints_sets_them(tmp_path) -> None:
+    """``listen: {endpoints: []}`` is a choice (connect only), not zenoh's default: the
+    image's TUBECAST_LISTEN must not add a plain listener beside it."""
+    import json
+
+    from tubecast.client.config import file_endpoints
+
+    (tmp_path / "a.json5").write_text(json.dumps({"listen": {"endpoints": []}}))
+    (tmp_path / "b.json5").write_text(json.dumps({"connect": {"endpoints": ["tls/r:7447"]}}))
+    assert file_endpoints(tmp_path / "a.json5") == {"listen": [], "connect": None}
+    assert file_endpoints(tmp_path / "b.json5") == {"listen": None, "connect": ["tls/r:7447"]}
+    assert file_endpoints(None) == {"listen": None, "connect": None}
