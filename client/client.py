@@ -15,7 +15,6 @@ import math
 import queue
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,8 +101,6 @@ class Client:
         self.session = session
         self._lock = threading.Lock()
         self._publishers: dict[str, Any] = {}
-        self._recent: dict[str, deque[bytes]] = {}
-        """What this client last published per key (as its publishers' caches hold it)."""
         self._replicas: dict[str, float] = {}
         self._suspect: dict[str, tuple[float, float]] = {}
         """Replica id → (asked last until then, that period): silent replicas go last."""
@@ -156,35 +153,9 @@ class Client:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self._replicas.pop(zid, None)
                 self._suspect.pop(zid, None)
-                return
-            new = zid not in self._replicas
-            self._replicas[zid] = time.monotonic()
-            self._suspect.pop(zid, None)
-            replay = new and bool(self._recent)
-        if replay:  # off zenoh's callback thread: a burst of puts may wait on the link
-            threading.Thread(target=self._replay, name="tubecast-replay", daemon=True).start()
-
-    def _replay(self) -> None:
-        """Publish again what this client last published, for a replica that just appeared.
-
-        Advanced subscribers should fetch it from the publishers' caches, but
-        zenoh-ext's late-publisher detection never fires for keys with a
-        verbatim chunk such as ``@v1`` (README, State on start), so a replica
-        this client connected to after it started would miss its windows.
-        The store ignores exact duplicates, so replicas that had them lose nothing.
-        """
-        with self._lock:
-            if self._closed:
-                return
-            todo = [(self._publishers.get(k), list(v)) for k, v in self._recent.items()]
-        try:
-            for pub, payloads in todo:
-                if pub is None:
-                    continue
-                for payload in payloads:
-                    pub.put(payload)
-        except Exception:  # closing meanwhile: nothing to do
-            log.debug("replay stopped", exc_info=True)
+            else:
+                self._replicas[zid] = time.monotonic()
+                self._suspect.pop(zid, None)
 
     @property
     def replicas(self) -> list[str]:
@@ -508,40 +479,22 @@ class Client:
                 )
             by_obstacle.setdefault(obs.obstacle, []).append(obs)
         for name, group in by_obstacle.items():
-            key = self.keys.observation(name)
-            pub = self._publisher(key)
+            pub = self._publisher(self.keys.observation(name))
             for obs in group:  # one sample each, so the per-key cache holds the window
-                payload = codec.encode(obs, self.encoding)
-                pub.put(payload)
-                self._remember(key, payload)
+                pub.put(codec.encode(obs, self.encoding))
         return len(items)
-
-    def _remember(self, key: str, payload: bytes | None) -> None:
-        """Keep ``payload`` as the last of ``key`` (None: forget the key) for ``_replay``."""
-        with self._lock:
-            if payload is None:
-                self._recent.pop(key, None)
-                return
-            kept = self._recent.get(key)
-            if kept is None:
-                kept = self._recent[key] = deque(maxlen=self._cache)
-            kept.append(payload)
 
     def set_intention(self, intention: Intention) -> None:
         """Publish an obstacle's intention (replaces the previous one)."""
         if intention.obstacle is None:
             raise errors.InvalidRequest("intention.obstacle: an intention must name its obstacle")
-        key = self.keys.intention(intention.obstacle)
-        payload = codec.encode(intention, self.encoding)
-        self._publisher(key).put(payload)
-        self._remember(key, None)  # only the latest intention counts
-        self._remember(key, payload)
+        self._publisher(self.keys.intention(intention.obstacle)).put(
+            codec.encode(intention, self.encoding)
+        )
 
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
-        key = _obstacle_key(self.keys.intention, obstacle)
-        self._publisher(key).delete()
-        self._remember(key, None)
+        self._publisher(_obstacle_key(self.keys.intention, obstacle)).delete()
 
 
 @dataclass(eq=False)

@@ -46,22 +46,3 @@ def _tube_version(c: Client, name: str) -> int:
         return c.tube(name).version
     except Exception:
         return -1
-
-
-def test_a_replica_restarted_under_a_publisher_gets_its_windows(spawn) -> None:
-    """A sensor connected to a single replica that restarts: zenoh-ext's late-publisher
-    history never fires for keys with @v1, so the client publishes its last samples
-    again when the new replica's token appears."""
-    svc = spawn()
-    with Client(connect=[svc.endpoint], timeout=3.0) as sensor:
-        sensor.observe(window("kept"))
-        sensor.set_intention(intention("kept"))
-        wait_for(lambda: _tube_version(sensor, "kept") >= 11, what="the first replica's windows")
-        svc.process.kill()
-        svc.process.wait(10)
-        again = spawn(listen=svc.endpoint)
-        wait_for(lambda: again.zid in sensor.replicas, what="the new replica's token")
-        wait_for(lambda: _tube_version(sensor, "kept") >= 11, what="the windows, published again")
-        tube = sensor.tube("kept")
-        assert tube.window == 10 and tube.intention_time == 3.0
-        assert sensor.status()[0].counters["observations.rejected"] == 0
