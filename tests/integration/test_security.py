@@ -8,12 +8,20 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from tests.conftest import free_port, wait_for
 from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, window
 from tubecast.client import Client
-from tubecast.schemas import CheckRequest, IngestRequest, NoReplica, Observation, TubecastError
+from tubecast.schemas import (
+    CheckRequest,
+    IngestRequest,
+    NoReplica,
+    Observation,
+    TubecastError,
+    codec,
+)
 
 CONFIG = Path(__file__).resolve().parents[2] / "docker" / "config"
 
@@ -170,15 +178,27 @@ def test_passwords_and_acl_roles(spawn, tmp_path: Path, monkeypatch) -> None:
             with pytest.raises(NoReplica):  # agents may not, by ingest either
                 writer.ingest(IngestRequest(observations=window("car-3")))
         assert _version(agent, "car-3") == -1
-    # a second replica logs in to the first with its own credentials and syncs from it
+    # a second replica logs in to the first with its own credentials and syncs from it, while
+    # an agent poses as a replica with a forged state: the ACL drops its replies
     ep2 = f"tcp/127.0.0.1:{free_port()}"
     conf["listen"]["endpoints"] = [ep2]
     conf["connect"] = {"endpoints": [ep]}
-    spawn("--config", str(write(tmp_path, "svc2.json5", conf)), listen=ep2)
-    with Client(config=peer("agent", "ag3nt", at=ep2), timeout=3.0) as agent2:
-        wait_for(lambda: bool(agent2.status()), what="the second replica")
-        second = [s for s in agent2.status() if s.counters.get("sync.peers", 0) >= 1]
-        assert second and second[0].obstacles == 2, agent2.status()
+    with zenoh.open(zenoh.Config.from_file(str(peer("agent", "ag3nt")))) as impostor:
+        (real,) = [r.ok for r in impostor.get("tubecast/@v1/state", timeout=5.0) if r.ok]
+        forged = codec.loads(real.payload.to_bytes())
+        forged["replica"], forged["obstacles"] = "impostor", {"ghost": forged["obstacles"]["car"]}
+
+        def answer(query: zenoh.Query) -> None:
+            with query:
+                query.reply("tubecast/@v1/state", codec.dumps(forged))
+
+        with impostor.declare_queryable("tubecast/@v1/state", answer):
+            spawn("--config", str(write(tmp_path, "svc2.json5", conf)), listen=ep2)
+            with Client(config=peer("agent", "ag3nt", at=ep2), timeout=3.0) as agent2:
+                wait_for(lambda: bool(agent2.status()), what="the second replica")
+                second = [s for s in agent2.status() if s.counters.get("sync.peers", 0) >= 1]
+                assert second and second[0].counters["sync.peers"] == 1, agent2.status()
+                assert second[0].obstacles == 2, "the forged state was not absorbed"
     for creds in ((None, ""), ("agent", "wrong")):
         with Client(config=peer(*creds), timeout=1.0, retries=0) as stranger:
             with pytest.raises(NoReplica):
