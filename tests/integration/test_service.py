@@ -620,3 +620,16 @@ def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_idle_obstacles_leave_soon_after_the_ttl(spawn) -> None:
+    """The sweep runs every tenth of the TTL (at most 5 s): with --ttl 1 an idle obstacle is
+    gone within about 1.1 s, not after the 5 s the sweep used to wait."""
+    svc = spawn("--ttl", "1")
+    with client(svc) as c:
+        c.ingest(IngestRequest(observations=window("idle")))
+        assert c.status()[0].obstacles == 1
+        start = time.monotonic()
+        wait_for(lambda: c.status()[0].obstacles == 0, timeout=3.0, what="the TTL eviction")
+        assert time.monotonic() - start >= 0.5  # not at once: after about the TTL
+        assert c.status()[0].counters["evictions.ttl"] == 1
