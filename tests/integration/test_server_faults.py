@@ -226,3 +226,21 @@ def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -
             client.check(ghost)
         took = time.monotonic() - start
     assert took < 1.0, f"the hedge's error came at 0.2 s, but the call took {took:.2f} s"
+
+
+def test_a_sync_a_peer_could_not_answer_is_not_synced(session_pair) -> None:
+    """A peer that answers ``state`` with an error (overloaded, say) leaves the replica
+    unsynced: ``Status.synced`` is False and ``sync.failed`` counts it; a clean start is True."""
+    a, b = session_pair
+
+    def busy(query: zenoh.Query) -> None:
+        with query:
+            query.reply_err(codec.encode(Error(code="overloaded", message="busy")))
+
+    with a.declare_queryable("tubecast/@v1/state", busy):
+        with Server(observed(), b, ServerConfig(sync_timeout=2.0)) as server:
+            status = server.status()
+            assert not status.synced and status.counters["sync.failed"] == 1
+    with Server(observed(), b, ServerConfig(sync_timeout=0.5)) as server:
+        status = server.status()
+        assert status.synced and status.counters["sync.failed"] == 0
