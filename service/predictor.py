@@ -21,6 +21,7 @@ from tubecast.schemas import (
     IngestRequest,
     InsufficientData,
     Intention,
+    Internal,
     InvalidRequest,
     Observation,
     Rejection,
@@ -147,10 +148,18 @@ class Predictor:
             raise failure
         return accepted
 
-    def ingest(self, request: IngestRequest) -> IngestReply:
-        """Acknowledged write: every item is stored or rejected with its reason."""
-        accepted = 0
+    def ingest(
+        self, request: IngestRequest, *, counts: dict[str, int] | None = None
+    ) -> IngestReply:
+        """Acknowledged write: every item is stored or rejected with its reason.
+
+        ``accepted`` counts duplicates of stored observations too (a retried
+        write is not an error). ``counts``, when given, is incremented by
+        outcome: ``observations.accepted`` (new), ``observations.duplicate``,
+        ``intentions.accepted``.
+        """
         rejected: list[Rejection] = []
+        tally = counts if counts is not None else {}
         lists: tuple[tuple[Literal["observations", "intentions"], Sequence[Any], Any], ...] = (
             ("observations", request.observations, self._observe_one),
             ("intentions", request.intentions, self.set_intention),
@@ -158,10 +167,13 @@ class Predictor:
         for item, items, apply in lists:
             for i, entry in enumerate(items):
                 try:
-                    apply(entry)
-                    accepted += 1
+                    new = apply(entry)
                 except TubecastError as e:
                     rejected.append(Rejection(index=i, item=item, code=e.code, message=e.message))
+                    continue
+                key = f"{item}.accepted" if new is not False else f"{item}.duplicate"
+                tally[key] = tally.get(key, 0) + 1
+        accepted = len(request.observations) + len(request.intentions) - len(rejected)
         return IngestReply(accepted=accepted, rejected=rejected)
 
     def set_intention(self, intention: Intention, *, obstacle: str | None = None) -> None:
@@ -169,6 +181,10 @@ class Predictor:
         name = obstacle or intention.obstacle
         if name is None:
             raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
+        if obstacle is not None and intention.obstacle is not None and intention.obstacle != name:
+            raise InvalidRequest(
+                f"intention.obstacle: {intention.obstacle!r} does not match the key's {obstacle!r}"
+            )
         row: IntentionRow = (
             float(intention.t),
             as_pair(intention.position),
@@ -318,6 +334,9 @@ class Predictor:
         raw = search(
             inputs.tubes, inputs.paths, None, request.safety_distance, inputs.kappa, request.horizon
         )
+        if not raw[5] and not np.isfinite(raw[0][2:]).all():  # spans fine, a distance is not
+            # the schema's bounds keep every distance finite; never send one that is not
+            raise Internal("a check overflowed: a distance or its time is not finite")
         return inputs, raw
 
     def _inputs(self, request: CheckRequest) -> Inputs:

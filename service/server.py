@@ -401,12 +401,16 @@ class Server:
 
     def _ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
         payload, penc = _payload(query), _request_encoding(query)
+        counts: dict[str, int] = {}
         try:
-            reply = self.predictor.ingest(codec.decode(IngestRequest, payload, penc))
+            reply = self.predictor.ingest(codec.decode(IngestRequest, payload, penc), counts=counts)
         except InvalidRequest as whole:  # some items are bad: store the others
-            reply = _itemwise(self.predictor, codec.loads(payload, penc), whole)
-        self.metrics.inc("observations.accepted", reply.accepted)
-        self.metrics.inc("observations.rejected", len(reply.rejected))
+            reply = _itemwise(self.predictor, codec.loads(payload, penc), whole, counts)
+        for r in reply.rejected:
+            key = f"{r.item}.rejected"
+            counts[key] = counts.get(key, 0) + 1
+        for key, n in counts.items():
+            self.metrics.inc(key, n)
         return codec.encode(reply, enc), []
 
     def _tube(self, query: zenoh.Query, enc: str) -> tuple[bytes | None, list[tuple[str, bytes]]]:
@@ -501,7 +505,9 @@ class Server:
         ), []
 
 
-def _itemwise(predictor: Predictor, data: Any, whole: InvalidRequest) -> IngestReply:
+def _itemwise(
+    predictor: Predictor, data: Any, whole: InvalidRequest, counts: dict[str, int]
+) -> IngestReply:
     """Ingest the items of a request that failed as a whole, each validated on its own.
 
     Items that fail are rejected with their index, as items the store refuses
@@ -531,7 +537,7 @@ def _itemwise(predictor: Predictor, data: Any, whole: InvalidRequest) -> IngestR
         request = IngestRequest.model_validate(good)
     except ValidationError:
         raise whole from None
-    reply = predictor.ingest(request)
+    reply = predictor.ingest(request, counts=counts)
     for r in reply.rejected:  # indices into the items that were valid: back to the request's
         r.index = where[r.item][r.index]
     # the order of the usual path: observations, then intentions, each by index

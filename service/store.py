@@ -31,8 +31,15 @@ def as_pair(v: Any) -> tuple[float, float]:
     return (a, b)
 
 
+MIN_SPACING_S = 1e-6
+"""Observations (and an intention) of one obstacle must be this far apart, s: closer ones
+are one measurement twice, and times a float step apart make the tube's divisions by
+their gaps blow up."""
+
+
 class StaleObservation(ValueError):
-    """An observation not after the newest one of its obstacle (and not a duplicate of it)."""
+    """An observation not after the newest one of its obstacle (and not a duplicate of it),
+    or less than ``MIN_SPACING_S`` after it."""
 
 
 @dataclass
@@ -135,10 +142,15 @@ class ObstacleStore:
                         f"observation at t={row[0]!r} is not after the newest one of "
                         f"{obstacle!r} (t={newest[0]!r})"
                     )
+                if row[0] - newest[0] < MIN_SPACING_S:
+                    raise StaleObservation(
+                        f"observation at t={row[0]!r} is less than {MIN_SPACING_S} s after the "
+                        f"newest one of {obstacle!r} (t={newest[0]!r})"
+                    )
             track = self._track(obstacle)
             track.window.append(row)
             track.added += 1
-            if track.intention is not None and track.intention[0] <= row[0]:
+            if track.intention is not None and track.intention[0] - row[0] < MIN_SPACING_S:
                 track.intention = None  # its time has passed: the data speaks for itself now
             track.version += 1
             track.tube = None
@@ -147,10 +159,14 @@ class ObstacleStore:
     def set_intention(self, obstacle: str, intention: IntentionRow) -> None:
         with self._lock:
             track = self._tracks.get(obstacle)
-            if track is not None and track.window and intention[0] <= track.window[-1][0]:
+            if (
+                track is not None
+                and track.window
+                and (intention[0] - track.window[-1][0] < MIN_SPACING_S)
+            ):
                 raise StaleObservation(
-                    f"intention at t={intention[0]!r} is not after the newest observation of "
-                    f"{obstacle!r} (t={track.window[-1][0]!r})"
+                    f"intention at t={intention[0]!r} is not {MIN_SPACING_S} s or more after "
+                    f"the newest observation of {obstacle!r} (t={track.window[-1][0]!r})"
                 )
             track = self._track(obstacle)
             track.intention = intention
@@ -301,17 +317,27 @@ class ObstacleStore:
         if snap.intention is not None and snap.intention[0] > a[-1, 0]:
             ti, pos, vel, pv, vv = snap.intention
             intent = (ti, np.array(pos), np.array(vel), np.array(pv), np.array(vv))
-        return build_tube(
-            a[:, 0],
-            a[:, 1:3],
-            a[:, 3:5],
-            a[:, 5:7],
-            a[:, 7:9],
-            snap.hyper or self.config.hyper,
-            intent,
-            obstacle=snap.obstacle,
-            version=snap.version,
-        )
+        try:
+            tube = build_tube(
+                a[:, 0],
+                a[:, 1:3],
+                a[:, 3:5],
+                a[:, 5:7],
+                a[:, 7:9],
+                snap.hyper or self.config.hyper,
+                intent,
+                obstacle=snap.obstacle,
+                version=snap.version,
+            )
+        except (ArithmeticError, np.linalg.LinAlgError) as e:
+            # ingestion keeps such data out (spacing, magnitudes); should any get past it,
+            # the obstacle's checks say why instead of answering "internal"
+            raise ValueError(
+                f"obstacle {snap.obstacle!r}: its data gives no tube ({type(e).__name__}: {e})"
+            ) from None
+        if not (np.isfinite(tube.mean).all() and np.isfinite(tube.var).all()):
+            raise ValueError(f"obstacle {snap.obstacle!r}: its data gives a tube that overflows")
+        return tube
 
     def absorb(self, state: dict[str, Any]) -> tuple[int, int]:
         """Merge another replica's ``export()``; returns (observations, intentions) taken.

@@ -400,6 +400,12 @@ def test_the_example_files_through_the_command_line(service: Service) -> None:
         timeout=120,
     )
     assert late.returncode == 1 and json.loads(late.stdout)["rejected"][0]["index"] == 0
+    with client(service) as c:  # counted by kind: 10 observations, twice, and the intention
+        counters = c.status()[0].counters
+    assert counters["observations.accepted"] == 10
+    assert counters["observations.duplicate"] == 10
+    assert counters["observations.rejected"] == 1
+    assert counters["intentions.accepted"] == 2
     done = run("check", str(examples / "check.json"))
     assert done.returncode == 0, done.stderr
     result = CheckResult.model_validate_json(done.stdout)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -105,6 +107,69 @@ def test_ingest_reports_each_rejection_and_keeps_the_rest() -> None:
         ("intentions", 0, "invalid_request"),
     ]
     assert p.tube("a").window == 2
+
+
+def test_times_closer_than_the_minimum_spacing_are_refused() -> None:
+    """t = 1 then nextafter(1) made the tube divide by a zero gap (after rebasing), so
+    every check of that obstacle answered "internal" until the sample aged out."""
+    p = Predictor()
+    feed(p)
+    glitch = Observation(
+        obstacle="car", t=math.nextafter(1.0, 2.0), position=(9, 9), velocity=(0, 0)
+    )
+    with pytest.raises(InvalidRequest, match="less than 1e-06 s after the newest"):
+        p.observe(glitch)
+    p.observe(Observation(obstacle="car", t=1.0 + 2e-6, position=(10, 3.5), velocity=(10, 0)))
+    assert p.tube("car").as_of == 1.0 + 2e-6
+    with pytest.raises(InvalidRequest, match="not 1e-06 s or more after"):
+        p.set_intention(intention(t=1.0 + 2.5e-6))
+    # an observation a float step before the intended time supersedes the intention
+    p.set_intention(intention(t=1.5))
+    p.observe(
+        Observation(
+            obstacle="car", t=math.nextafter(1.5, 0.0), position=(15, 3.5), velocity=(10, 0)
+        )
+    )
+    assert p.tube("car").intention_time is None
+    assert np.isfinite(p.tube("car").mean_x).all()
+
+
+def test_a_window_that_gives_no_tube_is_insufficient_data(monkeypatch) -> None:
+    """Should bad data get past ingestion, its checks name the obstacle; never "internal"."""
+    from tubecast.service import store
+
+    p = Predictor()
+    feed(p)
+    feed(p, "bus")
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(store, "build_tube", broken)
+    with pytest.raises(InsufficientData, match="'bus': its data gives no tube") as e:
+        p.check(request(obstacles=["bus"]))
+    assert e.value.details == {"obstacle": "bus"}
+    monkeypatch.undo()
+    assert p.check(request(obstacles=["car", "bus"])).results[0].obstacles
+
+
+def test_an_intention_for_another_obstacle_is_refused() -> None:
+    p = Predictor()
+    feed(p, "A")
+    with pytest.raises(InvalidRequest, match="'B' does not match the key's 'A'"):
+        p.set_intention(intention("B"), obstacle="A")
+    assert p.tube("A").intention_time is None
+
+
+def test_ingest_counts_outcomes_by_kind() -> None:
+    p = Predictor()
+    obs = [Observation(obstacle="a", t=t, position=(t, 0), velocity=(1, 0)) for t in (0, 1, 0.5)]
+    counts: dict[str, int] = {}
+    req = IngestRequest(observations=obs, intentions=[intention("a", t=3.0)])
+    assert p.ingest(req, counts=counts).accepted == 3
+    assert counts == {"observations.accepted": 2, "intentions.accepted": 1}
+    p.ingest(IngestRequest(observations=obs[:2]), counts=counts)  # a retry
+    assert counts["observations.duplicate"] == 2 and counts["observations.accepted"] == 2
 
 
 def test_intention_is_dropped_once_its_time_has_passed() -> None:
