@@ -216,9 +216,7 @@ class Client:
         for attempt in range(self.retries + 1):
             outcome = self._round(keys, payload, params, deadline)
             if isinstance(outcome, zenoh.Sample):
-                return codec.decode(
-                    model, outcome.payload.to_bytes(), codec.media_type(outcome.encoding)
-                )
+                return _decode_reply(model, outcome)
             if isinstance(outcome, TubecastError):
                 if outcome.code not in errors.RETRYABLE_CODES:
                     raise outcome
@@ -440,11 +438,7 @@ class Client:
         )
         for reply in replies:
             if reply.ok is not None:
-                out.append(
-                    codec.decode(
-                        Status, reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding)
-                    )
-                )
+                out.append(_decode_reply(Status, reply.ok))
         return out
 
     # --- writes ------------------------------------------------------------------------
@@ -561,6 +555,17 @@ def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
 def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
     """zenoh answers a query that outlived its timeout with this error, not with silence."""
     return err.payload.to_bytes() == b"Timeout"
+
+
+def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
+    """A service's good reply as ``model``; one that does not decode is the service's fault
+    (``Internal``), never the caller's ``InvalidRequest``."""
+    try:
+        return codec.decode(model, sample.payload.to_bytes(), codec.media_type(sample.encoding))
+    except TubecastError as e:
+        raise errors.Internal(
+            f"the reply on {sample.key_expr} is not a valid {model.__name__}: {e.message}"
+        ) from None
 
 
 def _error_from(err: zenoh.ReplyError) -> TubecastError:

@@ -57,6 +57,8 @@ def loads(payload: bytes, encoding: str = MSGPACK) -> Any:
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as e:
         kind = "JSON" if encoding == JSON else "msgpack"
         raise InvalidRequest(f"payload is not valid {kind}: {e}") from None
+    except RecursionError:  # the json module parses nesting by recursion
+        raise InvalidRequest("payload is nested too deeply") from None
 
 
 def encode(model: BaseModel, encoding: str = MSGPACK) -> bytes:

@@ -18,7 +18,7 @@ _NAMESPACE = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
 
 def is_obstacle_id(value: str) -> bool:
     """True when ``value`` is a valid obstacle id (and therefore a safe key chunk)."""
-    return bool(_OBSTACLE_ID.match(value)) and ".." not in value
+    return bool(_OBSTACLE_ID.match(value))
 
 
 @dataclass(frozen=True)

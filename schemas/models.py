@@ -12,17 +12,14 @@ from __future__ import annotations
 from typing import Annotated, Any, Final, Literal
 
 from pydantic import (
-    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
-    NonNegativeFloat,
-    PositiveFloat,
     StringConstraints,
     model_validator,
 )
 
-from .keys import OBSTACLE_ID_PATTERN, is_obstacle_id
+from .keys import OBSTACLE_ID_PATTERN
 
 MAX_TRAJECTORIES: Final = 64
 """Candidate trajectories in one ``CheckRequest``."""
@@ -35,33 +32,48 @@ MAX_OBSTACLES_PER_CHECK: Final = 4096
 MAX_INGEST_ITEMS: Final = 10_000
 """Observations plus intentions in one ``IngestRequest`` or observation put."""
 
-Point = tuple[float, float]
-"""``[x, y]`` in metres (or metres per second for velocities)."""
-Variance = tuple[NonNegativeFloat, NonNegativeFloat]
-"""Per-axis variances ``[σ²_x, σ²_y]``, non-negative."""
-PositiveVariance = tuple[PositiveFloat, PositiveFloat]
-"""Per-axis variances ``[σ²_x, σ²_y]``, strictly positive."""
+MAX_COORDINATE: Final = 1e9
+"""Largest ``|x|``, ``|y|`` of a position the service accepts, m."""
+MAX_SPEED: Final = 1e6
+"""Largest ``|vx|``, ``|vy|`` of a velocity the service accepts, m/s."""
+MAX_VARIANCE: Final = 1e12
+"""Largest variance the service accepts, m² or (m/s)²."""
+MAX_TIME: Final = 1e10
+"""Largest ``|t|`` the service accepts, s (Unix seconds run to 2286)."""
+# The bounds keep every product the tube and the search form finite and well above
+# float64's resolution (at 1e9 m a position still resolves 1e-7 m): past them a check
+# could overflow, or round a collision away.
+
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
+Speed = Annotated[float, Field(ge=-MAX_SPEED, le=MAX_SPEED)]
+Time = Annotated[float, Field(ge=-MAX_TIME, le=MAX_TIME)]
+"""Absolute seconds (for example Unix time), within ``±MAX_TIME``."""
+Point = tuple[Coordinate, Coordinate]
+"""``[x, y]`` in metres, each within ``±MAX_COORDINATE``."""
+Velocity = tuple[Speed, Speed]
+"""``[vx, vy]`` in metres per second, each within ``±MAX_SPEED``."""
+_Var = Annotated[float, Field(ge=0.0, le=MAX_VARIANCE)]
+_PositiveVar = Annotated[float, Field(gt=0.0, le=MAX_VARIANCE)]
+Variance = tuple[_Var, _Var]
+"""Per-axis variances ``[σ²_x, σ²_y]``, non-negative, at most ``MAX_VARIANCE``."""
+PositiveVariance = tuple[_PositiveVar, _PositiveVar]
+"""Per-axis variances ``[σ²_x, σ²_y]``, strictly positive, at most ``MAX_VARIANCE``."""
 Interval = tuple[float, float]
 """Closed time interval ``[t_start, t_end]``, absolute seconds."""
+Window = tuple[Time, Time]
+"""A time interval asked for: ``[t0, t1]``, absolute seconds within ``±MAX_TIME``."""
 
 
-def _check_id(value: str) -> str:
-    if not is_obstacle_id(value):
-        raise ValueError(f"expected an obstacle id matching {OBSTACLE_ID_PATTERN} without '..'")
-    return value
-
-
-EchoedId = Annotated[
+ObstacleId = Annotated[
     str,
     StringConstraints(pattern=OBSTACLE_ID_PATTERN),
     Field(description="Obstacle id: letters, digits, '_', '.', '-'; at most 64 characters."),
 ]
-"""An id the service echoes back: the pattern only (checked in pydantic's core), so
-decoding a result runs no Python per obstacle; the service accepted it as an
-``ObstacleId``."""
+"""An obstacle id (SPEC §4's pattern, checked in pydantic's core: decoding runs no Python
+per id). It is also a safe key chunk: no ``*``, ``$``, ``/`` or ``?``."""
 
-ObstacleId = Annotated[EchoedId, AfterValidator(_check_id)]
-"""An id the service accepts: the pattern, and no ``..``."""
+EchoedId = ObstacleId
+"""An id the service echoes back in a result (the same rule)."""
 
 
 class WireModel(BaseModel):
@@ -84,11 +96,11 @@ class Observation(WireModel):
 
     obstacle: ObstacleId | None = None
     """Obstacle id; may be omitted when the key expression names it."""
-    t: float
+    t: Time
     """Measurement time, absolute seconds."""
     position: Point
     """Measured position ``[x, y]``, m."""
-    velocity: Point
+    velocity: Velocity
     """Measured velocity ``[vx, vy]``, m/s."""
     position_variance: Variance | None = None
     """Measurement noise variance of the position per axis, m²; service default when omitted."""
@@ -101,11 +113,11 @@ class Intention(WireModel):
 
     obstacle: ObstacleId | None = None
     """Obstacle id; may be omitted when the key expression names it."""
-    t: float
+    t: Time
     """Time of the intended state, absolute seconds; must be after the newest observation."""
     position: Point
     """Mean intended position ``[x, y]``, m."""
-    velocity: Point
+    velocity: Velocity
     """Mean intended velocity ``[vx, vy]``, m/s."""
     position_variance: PositiveVariance
     """Variance of the intended position per axis, m²."""
@@ -210,7 +222,7 @@ class PPolyTrajectory(WireModel):
     """Discriminator."""
     name: str | None = Field(default=None, max_length=128)
     """Label echoed in the result; the index is used when omitted."""
-    breakpoints: list[float] = Field(min_length=2, max_length=MAX_PIECES + 1)
+    breakpoints: list[Time] = Field(min_length=2, max_length=MAX_PIECES + 1)
     """m + 1 increasing absolute times."""
     x: list[list[float]] = Field(min_length=1, max_length=MAX_DEGREE + 1)
     """x coefficients, (k + 1) × m, highest power first, m."""
@@ -239,9 +251,9 @@ class BernsteinTrajectory(WireModel):
     """Discriminator."""
     name: str | None = Field(default=None, max_length=128)
     """Label echoed in the result; the index is used when omitted."""
-    t0: float
+    t0: Time
     """Start time, absolute seconds."""
-    t1: float
+    t1: Time
     """End time, absolute seconds; after ``t0``."""
     control_points: list[Point] = Field(min_length=1, max_length=MAX_DEGREE + 1)
     """n + 1 control points ``[x, y]`` (degree n ≤ 7), m."""
@@ -260,11 +272,11 @@ class WaypointsTrajectory(WireModel):
     """Discriminator."""
     name: str | None = Field(default=None, max_length=128)
     """Label echoed in the result; the index is used when omitted."""
-    t: list[float] = Field(min_length=2, max_length=MAX_PIECES + 1)
+    t: list[Time] = Field(min_length=2, max_length=MAX_PIECES + 1)
     """Increasing absolute times."""
     position: list[Point] = Field(min_length=2, max_length=MAX_PIECES + 1)
     """Position ``[x, y]`` at each time, m."""
-    velocity: list[Point] | None = Field(default=None, max_length=MAX_PIECES + 1)
+    velocity: list[Velocity] | None = Field(default=None, max_length=MAX_PIECES + 1)
     """Velocity ``[vx, vy]`` at each time, m/s; makes the path cubic Hermite."""
 
     @model_validator(mode="after")
@@ -296,9 +308,9 @@ class CheckRequest(WireModel):
 
     trajectories: list[Trajectory] = Field(min_length=1, max_length=MAX_TRAJECTORIES)
     """Candidate trajectories (1–64)."""
-    safety_distance: PositiveFloat
+    safety_distance: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE)]
     """Safety distance Δ, m; a distance to the tube ≤ Δ is a collision."""
-    kappa: PositiveFloat | None = None
+    kappa: Annotated[float, Field(gt=0.0, le=1000.0)] | None = None
     """Tube half-width in standard deviations; default 2 (the paper's 2σ)."""
     confidence: float | None = Field(default=None, gt=0.0, lt=1.0)
     """Instead of ``kappa``: probability that the joint box holds the obstacle,
@@ -308,7 +320,7 @@ class CheckRequest(WireModel):
     )
     """Obstacles to check against (1–4096); every observed one when omitted. Unknown ids
     are errors, and so is an empty list: nothing would be checked."""
-    horizon: Interval | None = None
+    horizon: Window | None = None
     """Only check ``[t0, t1]`` (absolute seconds)."""
     include_tubes: bool = False
     """Also return the tubes used."""

@@ -181,7 +181,7 @@ def from_model(model: Any, index: int) -> Path:
     """From a ``tubecast.schemas`` trajectory model; the name defaults to the index."""
     name = model.name if model.name is not None else index
     if model.kind == "ppoly":
-        return from_ppoly(model.breakpoints, model.x, model.y, name)
+        return _bounded(from_ppoly(model.breakpoints, model.x, model.y, name))
     if model.kind == "bernstein":
         return from_bernstein(model.t0, model.t1, model.control_points, name)
     if model.kind == "waypoints":  # the model checked times and lengths
@@ -190,3 +190,22 @@ def from_model(model: Any, index: int) -> Path:
             np.array(model.t, dtype=float), np.array(model.position, dtype=float), v, name
         )
     raise ValueError(f"expected kind ppoly, bernstein or waypoints, got {model.kind!r}")
+
+
+MAX_REACH = 1e9
+"""How far from the origin a wire trajectory may go, m (``schemas.MAX_COORDINATE``)."""
+
+
+def _bounded(path: Path) -> Path:
+    """``path`` when every piece stays within ``±MAX_REACH`` (bounded by Σ |c_k| h^k);
+    control points and waypoints are bounded by the schema, PPoly coefficients are not."""
+    c, h = np.abs(path.coef), np.diff(path.breakpoints)
+    k = c.shape[1] - 1
+    reach = (c * h ** np.arange(k, -1, -1)[:, None]).sum(axis=1)  # (2, m)
+    if not reach.max() <= MAX_REACH:
+        axis, piece = np.unravel_index(int(np.argmax(reach)), reach.shape)
+        raise ValueError(
+            f"expected a trajectory within ±{MAX_REACH:g} m, got piece {piece} reaching up to "
+            f"{reach[axis, piece]:.3g} m in {'xy'[axis]}"
+        )
+    return path

@@ -87,7 +87,7 @@ def test_round_trips(encoding: str) -> None:
             "greater than or equal to 0",
         ),
         (Observation, {**OBS, "obstacle": "car/*"}, "obstacle", "pattern"),
-        (Observation, {**OBS, "obstacle": "a..b"}, "obstacle", "without '..'"),
+        (Observation, {**OBS, "obstacle": ".."}, "obstacle", "pattern"),
         (Observation, {**OBS, "obstacle": "$x"}, "obstacle", "pattern"),
         (
             Intention,
@@ -202,7 +202,8 @@ def test_keys_build_and_parse() -> None:
     assert k.check == "fleet/a/@v1/check" and k.replica_check("z") == "fleet/a/@v1/replicas/z/check"
     assert k.parse_obstacle(k.tube("x.y")) == ("x.y", "tube")
     assert k.parse_replica(k.replica_check("abc")) == "abc"
-    for bad in ("a*", "a/b", "$x", "..", "a..b", ""):
+    assert k.tube("a..b") == "fleet/a/@v1/obstacles/a..b/tube"  # SPEC's pattern allows it
+    for bad in ("a*", "a/b", "$x", "..", ".a", ""):
         with pytest.raises(ValueError, match="expected"):
             k.tube(bad)
     with pytest.raises(ValueError):

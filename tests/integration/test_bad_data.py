@@ -1,0 +1,148 @@
+"""Data that cannot make a tube is refused where it enters, so one bad sensor cannot break
+the fleet's checks; a reply that does not decode is the service's fault, not the caller's."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import zenoh
+
+from tests.conftest import free_port, wait_for
+from tests.integration.conftest import Service
+from tests.integration.test_service import candidates, client, window
+from tubecast.client import Client, zenoh_config
+from tubecast.schemas import (
+    CheckRequest,
+    IngestReply,
+    IngestRequest,
+    Internal,
+    InvalidRequest,
+    PPolyTrajectory,
+    codec,
+)
+
+KEY = "tubecast/@v1/obstacles/glitch/observation"
+
+
+def _put_json(s: zenoh.Session, key: str, data: object) -> None:
+    s.put(key, json.dumps(data).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def test_an_observation_a_float_step_after_the_newest_breaks_nothing(
+    service: Service, open_session
+) -> None:
+    """The review's case: t = 0.1 then nextafter(0.1) divided by a zero gap in the tube
+    build, and every default check and tube query answered "internal" until it aged out."""
+    s = open_session(connect=[service.endpoint])
+    with client(service) as c:
+        c.ingest(IngestRequest(observations=window("car")))
+        rows = [{"t": t, "position": [50, 50], "velocity": [0, 0]} for t in (0.0, 0.1)]
+        rows.append({"t": math.nextafter(0.1, 1.0), "position": [50, 50], "velocity": [0, 0]})
+        _put_json(s, KEY, rows)
+        wait_for(
+            lambda: c.status()[0].counters["observations.rejected"] >= 1,
+            what="the near-duplicate to be rejected",
+        )
+        counters = c.status()[0].counters
+        assert counters["observations.accepted"] == 12  # car's 10 and glitch's first two
+        assert counters["observations.rejected"] == 1
+        result = c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+        names = {o.obstacle for o in result.results[0].obstacles}
+        assert names == {"car", "glitch"}
+        tube = c.tube("glitch")
+        assert (tube.as_of, tube.window) == (0.1, 2)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("velocity", [1e300, 0.0]), ("position", [1e160, 0.5]), ("t", 1e300)],
+)
+def test_values_past_the_bounds_are_refused_with_their_field(
+    service: Service, field: str, value: object
+) -> None:
+    """Velocities near 1e155 overflowed to inf in every check of the obstacle; positions
+    near 1e160 rounded a collision away (safe, at 2.5e150 m)."""
+    rows = [o.model_dump(mode="json", exclude_none=True) for o in window("fast")]
+    rows[-1][field] = value
+    with client(service) as c, zenoh.open(c_config(service)) as s:
+        # through the acknowledged write: that item alone is refused, naming its field
+        replies = list(s.get("tubecast/@v1/ingest", payload=codec.dumps({"observations": rows})))
+        reply = IngestReply.model_validate(codec.loads(replies[0].ok.payload.to_bytes()))
+        assert reply.accepted == 9 and [r.index for r in reply.rejected] == [9]
+        assert reply.rejected[0].code == "invalid_request" and field in reply.rejected[0].message
+        result = c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+        assert all(math.isfinite(o.min_distance) for r in result.results for o in r.obstacles)
+
+
+def test_a_ppoly_trajectory_that_leaves_the_bounds_is_refused(service: Service) -> None:
+    huge = PPolyTrajectory(breakpoints=[1.0, 4.0], x=[[1e200], [0.0]], y=[[0.0], [0.0]])
+    with client(service) as c:
+        c.ingest(IngestRequest(observations=window("car")))
+        with pytest.raises(InvalidRequest, match=r"trajectories\.0: expected a trajectory"):
+            c.check(CheckRequest(trajectories=[huge], safety_distance=2.0, obstacles=["car"]))
+        assert c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0)).results
+
+
+def c_config(svc: Service) -> zenoh.Config:
+    return zenoh_config(mode="peer", connect=[svc.endpoint])
+
+
+def test_deep_json_is_an_invalid_request(service: Service, open_session) -> None:
+    s = open_session(connect=[service.endpoint])
+    payload = b"[" * 100_000 + b"]" * 100_000
+    replies = list(
+        s.get(
+            "tubecast/@v1/ingest",
+            payload=payload,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+            timeout=10.0,
+        )
+    )
+    assert len(replies) == 1 and replies[0].err is not None
+    err = json.loads(replies[0].err.payload.to_bytes())
+    assert err["code"] == "invalid_request" and "nested" in err["message"]
+    _put_json(s, KEY, None)  # the put path goes through the same parser
+    s.put(KEY, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+    with client(service) as c:
+        wait_for(
+            lambda: c.status()[0].counters["observations.rejected"] >= 2,
+            what="both bad puts to be counted",
+        )
+
+
+def test_an_intention_naming_another_obstacle_is_refused(service: Service, open_session) -> None:
+    s = open_session(connect=[service.endpoint])
+    intention = {
+        "obstacle": "B",
+        "t": 3.0,
+        "position": [30.0, 0.0],
+        "velocity": [10.0, 0.0],
+        "position_variance": [1.0, 1.0],
+        "velocity_variance": [1.0, 1.0],
+    }
+    _put_json(s, "tubecast/@v1/obstacles/A/intention", intention)
+    with client(service) as c:
+        wait_for(
+            lambda: c.status()[0].counters["intentions.rejected"] >= 1,
+            what="the mismatched intention to be rejected",
+        )
+        assert c.status()[0].counters["intentions.accepted"] == 0
+        assert c.status()[0].obstacles == 0
+
+
+def test_a_reply_that_does_not_decode_is_internal_not_invalid_request(open_session) -> None:
+    """A broken (or impostor) service is not the caller's ``invalid_request``."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    s = open_session(listen=[ep])
+
+    def answer(q: zenoh.Query) -> None:
+        with q:
+            q.reply(q.key_expr, codec.dumps({"results": [{"trajectory": 0, "safe": "maybe"}]}))
+
+    with s.declare_queryable("tubecast/@v1/check", answer):
+        with Client(connect=[ep], timeout=2.0, retries=0) as c:
+            wait_for(lambda: any(True for _ in c.session.info.peers_zid()), what="peers")
+            with pytest.raises(Internal, match="not a valid CheckResult"):
+                c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
