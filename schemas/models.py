@@ -40,6 +40,8 @@ MAX_VARIANCE: Final = 1e12
 """Largest variance the service accepts, m² or (m/s)²."""
 MAX_TIME: Final = 1e10
 """Largest ``|t|`` the service accepts, s (Unix seconds run to 2286)."""
+MAX_KAPPA: Final = 1000.0
+"""Largest tube half-width in standard deviations."""
 # The bounds keep every product the tube and the search form finite and well above
 # float64's resolution (at 1e9 m a position still resolves 1e-7 m): past them a check
 # could overflow, or round a collision away.
@@ -310,7 +312,7 @@ class CheckRequest(WireModel):
     """Candidate trajectories (1–64)."""
     safety_distance: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE)]
     """Safety distance Δ, m; a distance to the tube ≤ Δ is a collision."""
-    kappa: Annotated[float, Field(gt=0.0, le=1000.0)] | None = None
+    kappa: Annotated[float, Field(gt=0.0, le=MAX_KAPPA)] | None = None
     """Tube half-width in standard deviations; default 2 (the paper's 2σ)."""
     confidence: float | None = Field(default=None, gt=0.0, lt=1.0)
     """Instead of ``kappa``: probability that the joint box holds the obstacle,

@@ -93,6 +93,13 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--max-obstacles", type=int, default=None, help="tracked obstacles cap")
     p.add_argument(
+        "--max-check-work",
+        type=int,
+        default=None,
+        metavar="N",
+        help="largest check, candidate pieces × obstacles (1048576; 0: no limit), else too_large",
+    )
+    p.add_argument(
         "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"
     )
     p.add_argument(

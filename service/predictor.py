@@ -25,11 +25,13 @@ from tubecast.schemas import (
     InvalidRequest,
     Observation,
     Rejection,
+    TooLarge,
     Tube,
     TubecastError,
     UnknownObstacle,
     codec,
 )
+from tubecast.schemas.models import MAX_KAPPA, MAX_TIME
 
 from . import result_bytes
 from .core.collision import Solution, search, solution
@@ -75,6 +77,10 @@ class PredictorConfig:
     """In ``fitted`` mode, refit after this many new observations of an obstacle."""
     fit_bounds: Bounds | None = None
     """Search box of fits (e.g. ``Bounds.physical(max_speed, max_accel)``); None: loose."""
+    max_check_work: int | None = 2**20
+    """Largest check, in candidate pieces × obstacles (≈ 3 µs each): past it a check is
+    ``too_large`` instead of holding a worker for minutes (64 × 1,024 pieces against
+    4,096 obstacles would take ≈ 14). None: no limit."""
 
 
 class Predictor:
@@ -291,13 +297,14 @@ class Predictor:
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = DEFAULT_KAPPA) -> Tube:
         """The ``Tube`` message of ``obstacle`` on ``[t_a, until]``."""
-        if not (math.isfinite(kappa) and kappa >= 0):
-            raise InvalidRequest(f"kappa: expected a finite value ≥ 0, got {kappa!r}")
+        if not 0 <= kappa <= MAX_KAPPA:  # the bounds of a CheckRequest (NaN fails too)
+            raise InvalidRequest(f"kappa: expected a value in [0, {MAX_KAPPA:g}], got {kappa!r}")
         model = self.model(obstacle)
         end = self.default_until(model) if until is None else float(until)
-        if not (math.isfinite(end) and end > model.as_of):
+        if not (model.as_of < end <= MAX_TIME):
             raise InvalidRequest(
-                f"until: expected a time after the newest observation {model.as_of!r}, got {end!r}"
+                f"until: expected a time after the newest observation {model.as_of!r} and at "
+                f"most {MAX_TIME:g}, got {end!r}"
             )
         return model.to_wire(end, kappa)
 
@@ -341,7 +348,7 @@ class Predictor:
 
     def _inputs(self, request: CheckRequest) -> Inputs:
         """The tubes (request order, each once), paths and κ of a check; unknown obstacles,
-        bad trajectories and a check of nothing raise."""
+        bad trajectories, a check past ``max_check_work`` and a check of nothing raise."""
         unobserved: list[str] = []
         if request.obstacles is None:
             names, unobserved = self.store.partition()
@@ -362,6 +369,21 @@ class Predictor:
                 + (f" (+{len(unknown) - 10} more)" if len(unknown) > 10 else ""),
                 details={"obstacles": unknown},
             )
+        paths: list[Path] = []
+        for i, traj in enumerate(request.trajectories):
+            try:
+                paths.append(from_model(traj, i))
+            except ValueError as e:
+                raise InvalidRequest(f"trajectories.{i}: {e}") from None
+        cap = self.config.max_check_work
+        if cap is not None:
+            work = len(names) * sum(len(p.breakpoints) - 1 for p in paths)
+            if work > cap:
+                raise TooLarge(
+                    f"a check of {work:,} candidate pieces × obstacles exceeds the cap of "
+                    f"{cap:,}: name fewer obstacles, or split the candidates",
+                    details={"work": work, "cap": cap},
+                )
         tubes: list[TubeModel] = []
         for n in names:
             try:
@@ -370,12 +392,6 @@ class Predictor:
                 raise UnknownObstacle(
                     f"obstacle {n!r} was evicted while checking", details={"obstacles": [n]}
                 ) from None
-        paths: list[Path] = []
-        for i, traj in enumerate(request.trajectories):
-            try:
-                paths.append(from_model(traj, i))
-            except ValueError as e:
-                raise InvalidRequest(f"trajectories.{i}: {e}") from None
         return Inputs(tubes, paths, kappa_for(request.kappa, request.confidence), unobserved)
 
     def _assemble(self, request: CheckRequest, inputs: Inputs, sol: Solution) -> dict[str, Any]:

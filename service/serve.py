@@ -35,6 +35,7 @@ ENV = {
     "window": "TUBECAST_WINDOW",
     "max_age": "TUBECAST_MAX_AGE",
     "max_obstacles": "TUBECAST_MAX_OBSTACLES",
+    "max_check_work": "TUBECAST_MAX_CHECK_WORK",
     "ttl": "TUBECAST_TTL",
     "hyper": "TUBECAST_HYPER",
     "hyper_mode": "TUBECAST_HYPER_MODE",
@@ -175,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
     if ttl is not None:
         store.ttl = ttl if ttl > 0 else None
     workers = _number(args, "workers", int, 1)
+    check_work = _number(args, "max_check_work", int, 0)
     hyper_file = args.hyper or os.environ.get(ENV["hyper"])
     if hyper_file:
         from .hyperfit import load_hyper
@@ -194,6 +196,9 @@ def run(args: argparse.Namespace) -> int:
         # idle obstacles leave within ttl + ttl/10 (the sweep's period), not ttl + 5 s
         evict_every=min(5.0, max(0.05, store.ttl / 10)) if store.ttl else 5.0,
     )
+    predictor_config = PredictorConfig(store=store, hyper_mode=hyper_mode)
+    if check_work is not None:
+        predictor_config.max_check_work = check_work or None
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
     from .predictor import warm_up
 
@@ -203,9 +208,7 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     with _cpu_latency(latency_us), zenoh.open(conf) as session:
-        with Server(
-            Predictor(PredictorConfig(store=store, hyper_mode=hyper_mode)), session, server_config
-        ) as server:
+        with Server(Predictor(predictor_config), session, server_config) as server:
             log.info(
                 "tubecast %s ready: mode=%s listen=%s connect=%s",
                 server.zid,

@@ -146,3 +146,21 @@ def test_a_reply_that_does_not_decode_is_internal_not_invalid_request(open_sessi
             wait_for(lambda: any(True for _ in c.session.info.peers_zid()), what="peers")
             with pytest.raises(Internal, match="not a valid CheckResult"):
                 c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+
+
+def test_a_check_past_the_work_cap_is_too_large_and_the_service_serves_on(spawn) -> None:
+    """One request must not hold the check worker for minutes (64 candidates × 1,024 pieces
+    against 4,096 obstacles would take ≈ 14): past ``--max-check-work`` it is too_large."""
+    from tubecast.schemas import TooLarge, WaypointsTrajectory
+
+    svc = spawn("--max-check-work", "100")
+    t = [1.0 + 0.05 * k for k in range(61)]  # 60 pieces
+    long = WaypointsTrajectory(t=t, position=[[x, 0.0] for x in range(61)])
+    with client(svc) as c:
+        c.ingest(IngestRequest(observations=window("car") + window("bus")))
+        with pytest.raises(TooLarge, match="120 candidate pieces × obstacles") as e:
+            c.check(CheckRequest(trajectories=[long], safety_distance=2.0))
+        assert e.value.details == {"work": 120, "cap": 100}
+        one = c.check(CheckRequest(trajectories=[long], safety_distance=2.0, obstacles=["car"]))
+        assert [o.obstacle for o in one.results[0].obstacles] == ["car"]
+        assert c.status()[0].counters["errors.too_large"] == 1

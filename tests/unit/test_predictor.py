@@ -520,3 +520,29 @@ def test_the_window_can_also_be_bounded_by_age() -> None:
         )
     assert aged.tube("car").mean_x == recent.tube("car").mean_x
     assert aged.fit_hyper("car") == recent.fit_hyper("car")  # a fit sees what the tube sees
+
+
+def test_tube_parameters_keep_the_request_bounds() -> None:
+    from tubecast.schemas.models import MAX_COORDINATE
+    from tubecast.service.core.trajectory import MAX_REACH
+
+    assert MAX_REACH == MAX_COORDINATE  # the core's copy of the schema's bound
+    p = Predictor()
+    feed(p)
+    for until, kappa, field in ((1e300, 2.0, "until"), (5.0, 1e300, "kappa"), (5.0, -1.0, "kappa")):
+        with pytest.raises(InvalidRequest, match=field):
+            p.tube("car", until=until, kappa=kappa)
+    assert p.tube("car", until=1e10, kappa=1000.0).breakpoints[-1] == 1e10
+
+
+def test_a_check_past_the_work_cap_is_too_large() -> None:
+    from tubecast.schemas import TooLarge
+
+    p = Predictor(PredictorConfig(max_check_work=1))
+    feed(p)
+    feed(p, "bus")
+    with pytest.raises(TooLarge, match="2 candidate pieces × obstacles exceeds the cap of 1"):
+        p.check(request(obstacles=["car", "bus"]))  # one piece against two obstacles
+    assert len(p.check(request(obstacles=["car"])).results[0].obstacles) == 1
+    p.config.max_check_work = None
+    assert len(p.check(request(obstacles=["car", "bus"])).results[0].obstacles) == 2
