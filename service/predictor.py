@@ -78,9 +78,9 @@ class PredictorConfig:
     fit_bounds: Bounds | None = None
     """Search box of fits (e.g. ``Bounds.physical(max_speed, max_accel)``); None: loose."""
     max_check_work: int | None = 2**20
-    """Largest check, in candidate pieces × obstacles (≈ 3 µs each): past it a check is
+    """Largest check, in candidate pieces × obstacles (1–3 µs each): past it a check is
     ``too_large`` instead of holding a worker for minutes (64 × 1,024 pieces against
-    4,096 obstacles would take ≈ 14). None: no limit."""
+    4,096 obstacles would take 5–14). None: no limit."""
 
 
 class Predictor:
