@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from tubecast.schemas.keys import is_obstacle_id
+from tubecast.schemas.models import MAX_COORDINATE, MAX_SPEED, MAX_TIME, MAX_VARIANCE
 
 from .core.hyper import Hyper
 from .core.tube import TubeModel, build_tube
@@ -35,6 +36,15 @@ MIN_SPACING_S = 1e-6
 """Observations (and an intention) of one obstacle must be this far apart, s: closer ones
 are one measurement twice, and times a float step apart make the tube's divisions by
 their gaps blow up."""
+
+
+_BOUNDS = np.array([MAX_TIME, *[MAX_COORDINATE] * 2, *[MAX_SPEED] * 2, *[MAX_VARIANCE] * 4])
+
+
+def _within_bounds(row: tuple[float, ...]) -> bool:
+    """A synced row within the schema's bounds (what an observation put must meet)."""
+    a = np.asarray(row, dtype=float)
+    return bool((np.abs(a) <= _BOUNDS).all() and (a[5:] >= 0).all())  # NaN fails both
 
 
 class StaleObservation(ValueError):
@@ -351,7 +361,7 @@ class ObstacleStore:
                 continue
             for raw in entry.get("window", []):
                 row = tuple(float(x) for x in raw)
-                if len(row) != 9 or not all(np.isfinite(row)):
+                if len(row) != 9 or not _within_bounds(row):
                     continue
                 try:
                     rows += self.add(name, row)  # type: ignore[arg-type]
@@ -367,6 +377,9 @@ class ObstacleStore:
                     as_pair(pv),
                     as_pair(vv),
                 )
+                flat = (intention[0], *intention[1], *intention[2], *intention[3], *intention[4])
+                if not (_within_bounds(flat) and min(flat[5:]) > 0):
+                    continue
                 try:
                     self.set_intention(name, intention)
                     intents += 1

@@ -546,3 +546,21 @@ def test_a_check_past_the_work_cap_is_too_large() -> None:
     assert len(p.check(request(obstacles=["car"])).results[0].obstacles) == 1
     p.config.max_check_work = None
     assert len(p.check(request(obstacles=["car", "bus"])).results[0].obstacles) == 2
+
+
+def test_a_synced_state_keeps_the_bounds_of_a_put() -> None:
+    """A peer's state is merged row by row; rows a put would refuse are skipped."""
+    src = Predictor()
+    feed(src)
+    src.set_intention(intention(t=3.0))
+    state = src.store.export()
+    good = state["car"]["window"]
+    bad = [list(good[-1]) for _ in range(4)]
+    for k, (col, value) in enumerate(((3, 1e300), (1, 1e160), (0, 1e300), (5, -1.0))):
+        bad[k][0] += 0.1 * (k + 1)
+        bad[k][col] = value
+    state["car"]["window"] = [*good, *bad]
+    state["far"] = {"window": good, "intention": [3.0, [1e200, 0], [0, 0], [1, 1], [1, 1]]}
+    dst = Predictor()
+    assert dst.store.absorb(state) == (20, 1)  # car's 10 and far's 10; car's intention
+    assert dst.tube("car").as_of == 1.0 and dst.tube("far").intention_time is None
