@@ -561,7 +561,8 @@ def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
     """A service's good reply as ``model``; one that does not decode is the service's fault
     (``Internal``), never the caller's ``InvalidRequest``."""
     try:
-        return codec.decode(model, sample.payload.to_bytes(), codec.media_type(sample.encoding))
+        payload, enc = sample.payload.to_bytes(), codec.media_type(sample.encoding)
+        return codec.decode(model, payload, enc, cap=None)  # the request cap is the service's
     except TubecastError as e:
         raise errors.Internal(
             f"the reply on {sample.key_expr} is not a valid {model.__name__}: {e.message}"

@@ -43,12 +43,16 @@ def dumps(data: Any, encoding: str = MSGPACK) -> bytes:
     return msgpack.packb(data, use_bin_type=True)
 
 
-def loads(payload: bytes, encoding: str = MSGPACK) -> Any:
-    """Parse bytes into plain data; every failure is ``InvalidRequest`` or ``TooLarge``."""
-    if len(payload) > MAX_PAYLOAD_BYTES:
+def loads(payload: bytes, encoding: str = MSGPACK, cap: int | None = MAX_PAYLOAD_BYTES) -> Any:
+    """Parse bytes into plain data; every failure is ``InvalidRequest`` or ``TooLarge``.
+
+    ``cap`` bounds what the service decodes; a client reading a service's reply passes
+    None (64 candidates against 4,096 obstacles answer in tens of MB).
+    """
+    if cap is not None and len(payload) > cap:
         raise TooLarge(
-            f"payload of {len(payload)} bytes exceeds the cap of {MAX_PAYLOAD_BYTES} bytes",
-            details={"bytes": len(payload), "cap": MAX_PAYLOAD_BYTES},
+            f"payload of {len(payload)} bytes exceeds the cap of {cap} bytes",
+            details={"bytes": len(payload), "cap": cap},
         )
     try:
         if encoding == JSON:
@@ -79,15 +83,17 @@ def validate(model: type[M], data: Any) -> M:
         raise InvalidRequest(describe(e, model.__name__), details={"errors": _errors(e)}) from None
 
 
-def decode(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
-    """Parse and validate ``payload`` as ``model``.
+def decode(
+    model: type[M], payload: bytes, encoding: str = MSGPACK, cap: int | None = MAX_PAYLOAD_BYTES
+) -> M:
+    """Parse and validate ``payload`` as ``model`` (``cap`` as in ``loads``).
 
     JSON is parsed by pydantic itself (one pass, no intermediate objects).
     """
     if encoding != JSON:
-        return validate(model, loads(payload, encoding))
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        loads(payload, encoding)  # raises TooLarge
+        return validate(model, loads(payload, encoding, cap))
+    if cap is not None and len(payload) > cap:
+        loads(payload, encoding, cap)  # raises TooLarge
     try:
         return model.model_validate_json(payload)
     except ValidationError as e:
