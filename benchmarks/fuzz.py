@@ -23,7 +23,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.integration.test_hostile import KEYS, junk, near_miss
 from tubecast.client import Client, zenoh_config
-from tubecast.schemas import ERROR_CODES, CheckRequest, Error, codec
+from tubecast.schemas import ERROR_CODES, CheckRequest, Error, UnknownObstacle, codec
 from tubecast.service.loadtest import free_endpoint, start_service
 
 
@@ -86,13 +86,16 @@ def main() -> int:
 
             while not c.replicas:
                 time.sleep(0.05)
-            c.check(
-                CheckRequest(
-                    trajectories=[tr.straight(0, 1, (0, 0), (1, 1))],
-                    safety_distance=1.0,
-                    obstacles=[],
+            try:  # still answering checks: an unknown obstacle is its coded answer
+                c.check(
+                    CheckRequest(
+                        trajectories=[tr.straight(0, 1, (0, 0), (1, 1))],
+                        safety_distance=1.0,
+                        obstacles=["never-seen"],
+                    )
                 )
-            )
+            except UnknownObstacle:
+                pass
     finally:
         if proc is not None:
             proc.terminate()

@@ -97,7 +97,7 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="largest check, candidate pieces × obstacles (1048576; 0: no limit), else too_large",
+        help="largest check, candidate pieces × obstacles (4194304; 0: no limit), else too_large",
     )
     p.add_argument(
         "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"

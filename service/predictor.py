@@ -77,10 +77,12 @@ class PredictorConfig:
     """In ``fitted`` mode, refit after this many new observations of an obstacle."""
     fit_bounds: Bounds | None = None
     """Search box of fits (e.g. ``Bounds.physical(max_speed, max_accel)``); None: loose."""
-    max_check_work: int | None = 2**20
-    """Largest check, in candidate pieces × obstacles (1–3 µs each): past it a check is
-    ``too_large`` instead of holding a worker for minutes (64 × 1,024 pieces against
-    4,096 obstacles would take 5–14). None: no limit."""
+    max_check_work: int | None = 2**22
+    """Largest check, in candidate pieces × obstacles (1–3 µs each, so 5–13 s at the cap):
+    past it a check is ``too_large`` instead of holding a worker for minutes (64 × 1,024
+    pieces against 4,096 obstacles would take 5–14). Every candidate piece counts against
+    every checked obstacle, whatever the horizon; without ``obstacles``, every observed
+    one. None: no limit."""
 
 
 class Predictor:
@@ -300,8 +302,10 @@ class Predictor:
         if not 0 <= kappa <= MAX_KAPPA:  # the bounds of a CheckRequest (NaN fails too)
             raise InvalidRequest(f"kappa: expected a value in [0, {MAX_KAPPA:g}], got {kappa!r}")
         model = self.model(obstacle)
-        end = self.default_until(model) if until is None else float(until)
-        if not (model.as_of < end <= MAX_TIME):
+        if until is None:
+            return model.to_wire(self.default_until(model), kappa)
+        end = float(until)
+        if not (model.as_of < end <= MAX_TIME):  # the bound on a caller's times, not ours
             raise InvalidRequest(
                 f"until: expected a time after the newest observation {model.as_of!r} and at "
                 f"most {MAX_TIME:g}, got {end!r}"

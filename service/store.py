@@ -32,10 +32,11 @@ def as_pair(v: Any) -> tuple[float, float]:
     return (a, b)
 
 
-MIN_SPACING_S = 1e-6
+MIN_SPACING_S = 5e-7
 """Observations (and an intention) of one obstacle must be this far apart, s: closer ones
 are one measurement twice, and times a float step apart make the tube's divisions by
-their gaps blow up."""
+their gaps blow up. Half a microsecond, so that 1 µs apart passes at Unix-epoch times,
+where floats step by 0.24 µs (1.7e9 + 1e-6 − 1.7e9 = 0.95e-6)."""
 
 
 _BOUNDS = np.array([MAX_TIME, *[MAX_COORDINATE] * 2, *[MAX_SPEED] * 2, *[MAX_VARIANCE] * 4])
@@ -154,8 +155,8 @@ class ObstacleStore:
                     )
                 if row[0] - newest[0] < MIN_SPACING_S:
                     raise StaleObservation(
-                        f"observation at t={row[0]!r} is less than {MIN_SPACING_S} s after the "
-                        f"newest one of {obstacle!r} (t={newest[0]!r})"
+                        f"observation at t={row[0]!r} is less than {MIN_SPACING_S * 1e6:g} µs "
+                        f"after the newest one of {obstacle!r} (t={newest[0]!r})"
                     )
             track = self._track(obstacle)
             track.window.append(row)
@@ -175,8 +176,8 @@ class ObstacleStore:
                 and (intention[0] - track.window[-1][0] < MIN_SPACING_S)
             ):
                 raise StaleObservation(
-                    f"intention at t={intention[0]!r} is not {MIN_SPACING_S} s or more after "
-                    f"the newest observation of {obstacle!r} (t={track.window[-1][0]!r})"
+                    f"intention at t={intention[0]!r} is less than {MIN_SPACING_S * 1e6:g} µs "
+                    f"after the newest observation of {obstacle!r} (t={track.window[-1][0]!r})"
                 )
             track = self._track(obstacle)
             track.intention = intention

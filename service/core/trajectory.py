@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from .bnb import TABLES as BERNSTEIN
 from .poly import DEG, ascending_pieces
 from .statespace import njit
 
@@ -138,29 +139,38 @@ def from_waypoints(t: Any, position: Any, velocity: Any | None = None, name: str
 _NO_VELOCITY = np.empty((0, 2))
 
 
-def _waypoints(t: np.ndarray, p: np.ndarray, v: np.ndarray | None, name: str | int) -> Path:
-    """``from_waypoints`` on contiguous arrays of checked shapes and increasing times."""
-    asc, finite = _pieces(t, p, _NO_VELOCITY if v is None else v)
-    if not finite:
+def _waypoints(
+    t: np.ndarray, p: np.ndarray, v: np.ndarray | None, name: str | int, reach: float = math.inf
+) -> Path:
+    """``from_waypoints`` on contiguous arrays of checked shapes and increasing times; a path
+    whose Bézier hull leaves ``±reach`` raises."""
+    asc, hull = _pieces(t, p, _NO_VELOCITY if v is None else v)
+    if not math.isfinite(hull):
         raise ValueError("expected finite breakpoints and coefficients")
+    if hull > reach:
+        raise ValueError(
+            f"expected a trajectory within ±{reach:g} m, got one whose hull reaches {hull:.3g} m"
+        )
     return Path._checked(t, asc, 2 if v is None else 4, name, finite=True)
 
 
-def _pieces(t: Any, p: Any, v: Any) -> tuple[Any, bool]:
+def _pieces(t: Any, p: Any, v: Any) -> tuple[Any, float]:
     """Ascending power coefficients (m, 2, DEG + 1) of the pieces between waypoints: linear
-    when ``v`` has no rows, else cubic Hermite; and whether all of them are finite.
+    when ``v`` has no rows, else cubic Hermite; and the largest |coordinate| of their
+    Bézier control points (the path lies in their hull; NaN or inf when not finite).
 
     Scalar loops, compiled: a request's candidates are built here, and numpy's dozen
     small array operations per path cost more than the search of a pair.
     """
     m = len(t) - 1
     asc = np.zeros((m, 2, DEG + 1))
-    finite = True
+    hull = 0.0
     for i in range(m):
         h = t[i + 1] - t[i]
         for a in range(2):
             dp = p[i + 1, a] - p[i, a]
             asc[i, a, 0] = p[i, a]
+            hull = max(hull, abs(p[i, a]), abs(p[i + 1, a]))
             if v.shape[0] == 0:
                 asc[i, a, 1] = dp / h
             else:
@@ -168,9 +178,11 @@ def _pieces(t: Any, p: Any, v: Any) -> tuple[Any, bool]:
                 asc[i, a, 1] = v0
                 asc[i, a, 2] = 3 * dp / (h * h) - (2 * v0 + v1) / h
                 asc[i, a, 3] = (v0 + v1) / (h * h) - 2 * dp / (h * h * h)
+                hull = max(hull, abs(p[i, a] + v0 * h / 3), abs(p[i + 1, a] - v1 * h / 3))
             for j in range(4):
-                finite = finite and math.isfinite(asc[i, a, j])
-    return asc, finite
+                if not math.isfinite(asc[i, a, j]):
+                    return asc, math.nan
+    return asc, hull
 
 
 if njit is not None:
@@ -182,30 +194,30 @@ def from_model(model: Any, index: int) -> Path:
     name = model.name if model.name is not None else index
     if model.kind == "ppoly":
         return _bounded(from_ppoly(model.breakpoints, model.x, model.y, name))
-    if model.kind == "bernstein":
+    if model.kind == "bernstein":  # its control points are its hull: the schema bounds them
         return from_bernstein(model.t0, model.t1, model.control_points, name)
     if model.kind == "waypoints":  # the model checked times and lengths
         v = None if model.velocity is None else np.array(model.velocity, dtype=float)
-        return _waypoints(
-            np.array(model.t, dtype=float), np.array(model.position, dtype=float), v, name
-        )
+        t, p = np.array(model.t, dtype=float), np.array(model.position, dtype=float)
+        return _waypoints(t, p, v, name, MAX_REACH)
     raise ValueError(f"expected kind ppoly, bernstein or waypoints, got {model.kind!r}")
 
 
 MAX_REACH = 1e9
-"""How far from the origin a wire trajectory may go, m (``schemas.MAX_COORDINATE``)."""
+"""How far from the origin a wire trajectory may go, m (``schemas.MAX_COORDINATE``): every
+kind is held to its Bézier hull, so one path is judged alike in any representation."""
 
 
 def _bounded(path: Path) -> Path:
-    """``path`` when every piece stays within ``±MAX_REACH`` (bounded by Σ |c_k| h^k);
-    control points and waypoints are bounded by the schema, PPoly coefficients are not."""
-    c, h = np.abs(path.coef), np.diff(path.breakpoints)
-    k = c.shape[1] - 1
-    reach = (c * h ** np.arange(k, -1, -1)[:, None]).sum(axis=1)  # (2, m)
-    if not reach.max() <= MAX_REACH:
-        axis, piece = np.unravel_index(int(np.argmax(reach)), reach.shape)
+    """``path`` when the Bézier control points of every piece lie within ``±MAX_REACH``."""
+    asc, h = path.ascending, np.diff(path.breakpoints)
+    n = path.coef.shape[1] - 1
+    scaled = asc[:, :, : n + 1] * h[:, None, None] ** np.arange(n + 1)  # on [0, 1]
+    hull = np.abs(scaled @ BERNSTEIN[n][: n + 1, : n + 1]).max(axis=2)  # (m, 2)
+    if not hull.max() <= MAX_REACH:
+        piece, axis = np.unravel_index(int(np.argmax(hull)), hull.shape)
         raise ValueError(
-            f"expected a trajectory within ±{MAX_REACH:g} m, got piece {piece} reaching up to "
-            f"{reach[axis, piece]:.3g} m in {'xy'[axis]}"
+            f"expected a trajectory within ±{MAX_REACH:g} m, got piece {piece} reaching "
+            f"{hull[piece, axis]:.3g} m in {'xy'[axis]}"
         )
     return path

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import pytest
 import zenoh
@@ -20,6 +21,7 @@ from tubecast.schemas import (
     Internal,
     InvalidRequest,
     PPolyTrajectory,
+    WaypointsTrajectory,
     codec,
 )
 
@@ -71,18 +73,42 @@ def test_values_past_the_bounds_are_refused_with_their_field(
         replies = list(s.get("tubecast/@v1/ingest", payload=codec.dumps({"observations": rows})))
         reply = IngestReply.model_validate(codec.loads(replies[0].ok.payload.to_bytes()))
         assert reply.accepted == 9 and [r.index for r in reply.rejected] == [9]
-        assert reply.rejected[0].code == "invalid_request" and field in reply.rejected[0].message
+        assert reply.rejected[0].code == "invalid_request"
+        assert re.search(rf": {field}(\.\d)?: ", reply.rejected[0].message), reply.rejected[0]
         result = c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
         assert all(math.isfinite(o.min_distance) for r in result.results for o in r.obstacles)
 
 
-def test_a_ppoly_trajectory_that_leaves_the_bounds_is_refused(service: Service) -> None:
+def _swing(h: float, kind: str):
+    """One path two ways: from 0 back to 0 in ``h`` s, leaving at 1e6 m/s and coming back
+    at it (its Bézier hull reaches 1e6 · h / 3 m)."""
+    if kind == "waypoints":
+        return WaypointsTrajectory(
+            t=[1.0, 1.0 + h], position=[[0, 0], [0, 0]], velocity=[[1e6, 0], [1e6, 0]]
+        )
+    x = [[2e6 / h**2], [-3e6 / h], [1e6], [0.0]]
+    return PPolyTrajectory(breakpoints=[1.0, 1.0 + h], x=x, y=[[0.0]] * 4)
+
+
+@pytest.mark.parametrize("kind", ["ppoly", "waypoints"])
+def test_a_trajectory_that_leaves_the_bounds_is_refused_in_any_form(
+    service: Service, kind: str
+) -> None:
+    """A ppoly with 1e200 coefficients overflowed; cubic Hermite waypoints could reach
+    1e15 m. Both are held to their Bézier hull, so one path is judged alike."""
     huge = PPolyTrajectory(breakpoints=[1.0, 4.0], x=[[1e200], [0.0]], y=[[0.0], [0.0]])
     with client(service) as c:
         c.ingest(IngestRequest(observations=window("car")))
         with pytest.raises(InvalidRequest, match=r"trajectories\.0: expected a trajectory"):
             c.check(CheckRequest(trajectories=[huge], safety_distance=2.0, obstacles=["car"]))
-        assert c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0)).results
+        with pytest.raises(InvalidRequest, match=r"trajectories\.1: .*reach\w* 6\.67e\+09 m"):
+            c.check(
+                CheckRequest(
+                    trajectories=[_swing(3.0, kind), _swing(2e4, kind)], safety_distance=2.0
+                )
+            )
+        fine = c.check(CheckRequest(trajectories=[_swing(2e3, kind)], safety_distance=2.0))
+        assert fine.results[0].obstacles[0].obstacle == "car"
 
 
 def c_config(svc: Service) -> zenoh.Config:
@@ -164,3 +190,33 @@ def test_a_check_past_the_work_cap_is_too_large_and_the_service_serves_on(spawn)
         one = c.check(CheckRequest(trajectories=[long], safety_distance=2.0, obstacles=["car"]))
         assert [o.obstacle for o in one.results[0].obstacles] == ["car"]
         assert c.status()[0].counters["errors.too_large"] == 1
+
+
+def test_a_reply_past_the_request_cap_still_decodes(open_session) -> None:
+    """The 4 MB cap bounds what the service decodes: a check of 64 × 600 answers 9 MB, and
+    the client called that "internal" (before, ``too_large``)."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    s = open_session(listen=[ep])
+    row = {
+        "obstacle": "o",
+        "version": 1,
+        "collision": False,
+        "intervals": [],
+        "box_intervals": [],
+        "axis_intervals": {"x": [[1.0, 2.0]], "y": []},
+        "min_distance": 3.0,
+        "min_distance_time": 1.5,
+    }
+    result = {"results": [{"trajectory": 0, "safe": True, "obstacles": [row] * 40_000}]}
+    payload = codec.dumps(result)
+    assert len(payload) > codec.MAX_PAYLOAD_BYTES
+
+    def answer(q: zenoh.Query) -> None:
+        with q:
+            q.reply(q.key_expr, payload)
+
+    with s.declare_queryable("tubecast/@v1/check", answer):
+        with Client(connect=[ep], timeout=10.0, retries=0) as c:
+            wait_for(lambda: any(True for _ in c.session.info.peers_zid()), what="peers")
+            got = c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+    assert len(got.results[0].obstacles) == 40_000

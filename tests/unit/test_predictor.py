@@ -117,19 +117,25 @@ def test_times_closer_than_the_minimum_spacing_are_refused() -> None:
     glitch = Observation(
         obstacle="car", t=math.nextafter(1.0, 2.0), position=(9, 9), velocity=(0, 0)
     )
-    with pytest.raises(InvalidRequest, match="less than 1e-06 s after the newest"):
+    with pytest.raises(InvalidRequest, match=r"less than 0\.5 µs after the newest"):
         p.observe(glitch)
+    with pytest.raises(InvalidRequest, match=r"less than 0\.5 µs after the newest"):
+        p.observe(Observation(obstacle="car", t=1.0 + 4e-7, position=(9, 9), velocity=(0, 0)))
+    # 1 µs apart passes, also where floats step by 0.24 µs (gaps of 0.95e-6 there)
+    for base in (1.0, 1000.0, 1.7e9):
+        q = Predictor()
+        for k in range(10):
+            t = base + k * 1e-6
+            q.observe(Observation(obstacle="k", t=t, position=(k * 1e-5, 0), velocity=(10, 0)))
+        assert q.tube("k").window == 10 and q.tube("k").as_of == base + 9e-6
     p.observe(Observation(obstacle="car", t=1.0 + 2e-6, position=(10, 3.5), velocity=(10, 0)))
     assert p.tube("car").as_of == 1.0 + 2e-6
-    with pytest.raises(InvalidRequest, match="not 1e-06 s or more after"):
-        p.set_intention(intention(t=1.0 + 2.5e-6))
+    with pytest.raises(InvalidRequest, match=r"less than 0\.5 µs after the newest observation"):
+        p.set_intention(intention(t=1.0 + 2.3e-6))
     # an observation a float step before the intended time supersedes the intention
     p.set_intention(intention(t=1.5))
-    p.observe(
-        Observation(
-            obstacle="car", t=math.nextafter(1.5, 0.0), position=(15, 3.5), velocity=(10, 0)
-        )
-    )
+    just_before = math.nextafter(1.5, 0.0)
+    p.observe(Observation(obstacle="car", t=just_before, position=(15, 3.5), velocity=(10, 0)))
     assert p.tube("car").intention_time is None
     assert np.isfinite(p.tube("car").mean_x).all()
 
@@ -533,6 +539,8 @@ def test_tube_parameters_keep_the_request_bounds() -> None:
         with pytest.raises(InvalidRequest, match=field):
             p.tube("car", until=until, kappa=kappa)
     assert p.tube("car", until=1e10, kappa=1000.0).breakpoints[-1] == 1e10
+    feed(p, "late", epoch=1e10 - 2.0)  # the default until is ours: not held to the bound
+    assert p.tube("late").breakpoints[-1] == pytest.approx(1e10 - 1.0 + 5.0)
 
 
 def test_a_check_past_the_work_cap_is_too_large() -> None:
