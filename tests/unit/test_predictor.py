@@ -572,3 +572,23 @@ def test_a_synced_state_keeps_the_bounds_of_a_put() -> None:
     dst = Predictor()
     assert dst.store.absorb(state) == (20, 1)  # car's 10 and far's 10; car's intention
     assert dst.tube("car").as_of == 1.0 and dst.tube("far").intention_time is None
+
+
+def test_a_check_that_overflowed_is_internal_never_sent(monkeypatch) -> None:
+    """The schema's bounds keep distances finite; should one not be, no reply carries it."""
+    from tubecast.schemas import Internal
+    from tubecast.service import predictor
+
+    p = Predictor()
+    feed(p)
+    real = predictor.search
+
+    def overflowing(*args, **kwargs):
+        res, *rest = real(*args, **kwargs)
+        res[2, 0] = np.inf
+        return (res, *rest)
+
+    monkeypatch.setattr(predictor, "search", overflowing)
+    for answer in (p.check, p.check_bytes, p.check_wire):
+        with pytest.raises(Internal, match="not finite"):
+            answer(request())
