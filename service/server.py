@@ -71,6 +71,7 @@ COUNTERS = (
     "fits",
     "replies.failed",
     "queries.wildcard_ignored",
+    "sync.rounds",
     *(f"errors.{code}" for code in codes.ERROR_CODES),
 )
 """The counters of ``Status``, reported from the start (0 until they happen)."""
@@ -119,6 +120,7 @@ class Server:
         self._subscribers: list[Any] = []
         self._token: Any = None
         self._stop = threading.Event()
+        self._peer_appeared = threading.Event()
         self._started = time.monotonic()
         self.synced = False
         self.sync_report: dict[str, int] = {}
@@ -160,10 +162,16 @@ class Server:
             )
             t.start()
             self._workers.append((t, lane))
+        # acknowledged writes are taken while syncing: one that came in between the peers'
+        # snapshots and this queryable would reach every replica but this one
+        self._declared.append(
+            self.session.declare_queryable(
+                k.ingest, self._enqueue(self._ingest, self._lanes["control"], k.ingest)
+            )
+        )
         self.sync_report = self._sync()
         self.synced = not self.sync_report["failed"]
         routes: list[tuple[str, Handler, bool]] = [
-            (k.ingest, self._ingest, False),
             (k.all_tubes, self._tube, False),
             (k.check, self._check, True),
             (k.replica_check(self.zid), self._check, False),
@@ -182,6 +190,12 @@ class Server:
                 )
             )
         self._token = self.session.liveliness().declare_token(k.replica(self.zid))
+        # a peer that appears later (this replica restarted with nobody reachable to sync
+        # from, or a partition healed) is synced from then: else checks here miss its data
+        self._subscribers.append(
+            self.session.liveliness().declare_subscriber(k.all_replicas, self._on_peer)
+        )
+        threading.Thread(target=self._resync_loop, name="tubecast-resync", daemon=True).start()
         threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
         # cheap when nothing is in fitted mode (see Predictor.refit)
         threading.Thread(target=self._fit_loop, name="tubecast-fit", daemon=True).start()
@@ -207,6 +221,34 @@ class Server:
         for s in self._subscribers:
             s.undeclare()
         log.info("stopped replica %s", self.zid)
+
+    def _on_peer(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            zid = self.keys.parse_replica(str(sample.key_expr))
+        except ValueError:
+            return
+        if zid != self.zid:
+            self._peer_appeared.set()
+
+    def _resync_loop(self) -> None:
+        """Sync again each time peers appear (several at once: one sync)."""
+        while not self._stop.is_set():
+            if not self._peer_appeared.wait(0.5):
+                continue
+            self._stop.wait(0.2)  # the peer's queryables come with its token
+            self._peer_appeared.clear()
+            if self._stop.is_set():
+                return
+            report = self._sync()
+            self.metrics.inc("sync.rounds")
+            for key, value in report.items():
+                self.sync_report[key] = self.sync_report.get(key, 0) + value
+            if report["peers"] and not report["failed"]:
+                self.synced = True
+            elif report["failed"]:
+                self.synced = False
 
     def _sync(self) -> dict[str, int]:
         """Recover windows and intentions before answering checks.

@@ -360,6 +360,12 @@ class ObstacleStore:
         for name, entry in state.items():
             if not isinstance(name, str) or not is_obstacle_id(name):
                 continue
+            idle = entry.get("idle_s", 0.0)
+            idle = float(idle) if isinstance(idle, (int, float)) and idle >= 0 else 0.0
+            if self.config.ttl is not None and idle >= self.config.ttl:
+                continue  # the peer would evict it at its next sweep
+            with self._lock:
+                known = name in self._tracks
             for raw in entry.get("window", []):
                 row = tuple(float(x) for x in raw)
                 if len(row) != 9 or not _within_bounds(row):
@@ -386,16 +392,24 @@ class ObstacleStore:
                     intents += 1
                 except StaleObservation:
                     pass
+            if not known:  # taken from the peer: idle as long as it was there, not renewed
+                with self._lock:
+                    track = self._tracks.get(name)
+                    if track is not None:
+                        track.last_seen = min(track.last_seen, self._clock() - idle)
         return rows, intents
 
     def export(self) -> dict[str, Any]:
-        """Windows and intentions of every obstacle, as plain data (for state sync)."""
+        """Windows and intentions of every obstacle, as plain data (for state sync), with
+        how long each has been idle (so a synced copy leaves when the TTL says)."""
+        now = self._clock()
         with self._lock:
             return {
                 name: {
                     "window": [list(r) for r in t.window],
                     "intention": t.intention,
                     "version": t.version,
+                    "idle_s": now - t.last_seen,
                 }
                 for name, t in self._tracks.items()
             }

@@ -592,3 +592,26 @@ def test_a_check_that_overflowed_is_internal_never_sent(monkeypatch) -> None:
     for answer in (p.check, p.check_bytes, p.check_wire):
         with pytest.raises(Internal, match="not finite"):
             answer(request())
+
+
+def test_a_synced_obstacle_stays_as_idle_as_it_was() -> None:
+    """Sync renewed every obstacle's TTL, so a rolling restart kept dead obstacles (with
+    their ever wider tubes) in every default check."""
+    from tubecast.service.store import ObstacleStore
+
+    now = [1000.0]
+    src = Predictor(PredictorConfig(store=StoreConfig(ttl=10.0)))
+    src.store = ObstacleStore(src.config.store, clock=lambda: now[0])
+    feed(src, "old")
+    now[0] += 8.0
+    feed(src, "new")
+    now[0] += 1.0
+    state = src.store.export()
+    assert state["old"]["idle_s"] == 9.0 and state["new"]["idle_s"] == 1.0
+    state["gone"] = {**state["old"], "idle_s": 10.0}  # its peer evicts it at the next sweep
+    dst = ObstacleStore(src.config.store, clock=lambda: now[0])
+    dst.absorb(state)
+    assert sorted(dst.observed()) == ["new", "old"]
+    now[0] += 1.5  # old has been idle 10.5 s, new 2.5 s
+    dst.evict_expired()
+    assert dst.observed() == ["new"]
