@@ -15,6 +15,8 @@ import math
 import queue
 import threading
 import time
+import weakref
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,7 +102,7 @@ class Client:
             self._owns_session = False
         self.session = session
         self._lock = threading.Lock()
-        self._publishers: dict[str, Any] = {}
+        self._publishers: OrderedDict[str, Any] = OrderedDict()
         self._replicas: dict[str, float] = {}
         self._suspect: dict[str, tuple[float, float]] = {}
         """Replica id → (asked last until then, that period): silent replicas go last."""
@@ -111,8 +113,17 @@ class Client:
         self._hedge_cv = threading.Condition(self._hedge_lock)
         self._rounds: set[_Round] = set()
         self._hedger: threading.Thread | None = None
+        # direct: an indirect callback runs on a non-daemon thread, which the interpreter
+        # waits for at exit, so a process that never closed its client never ended
         self._liveliness = session.liveliness().declare_subscriber(
-            self.keys.all_replicas, self._on_replica, history=True
+            self.keys.all_replicas,
+            zenoh.handlers.Callback(self._on_replica, indirect=False),
+            history=True,
+        )
+        # and a session left open at exit (an uncaught exception, say) is closed then
+        owned = session if self._owns_session else None
+        self._finalizer = weakref.finalize(
+            self, _release, self._publishers, self._liveliness, owned
         )
 
     # --- lifecycle ----------------------------------------------------------------
@@ -138,6 +149,7 @@ class Client:
             hedger.join(1.0)
         for p in pubs:
             p.undeclare()
+        self._finalizer.detach()
         self._liveliness.undeclare()
         if self._owns_session:
             self.session.close()
@@ -211,10 +223,17 @@ class Client:
         then costs ``hedge_after``, not the whole timeout), and so on. The
         first successful reply wins. Empty answers are retried with backoff.
         """
+        if self._closed:
+            raise TransportError("client is closed")
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         last: TubecastError | None = None
         for attempt in range(self.retries + 1):
-            outcome = self._round(keys, payload, params, deadline)
+            try:
+                outcome = self._round(keys, payload, params, deadline)
+            except zenoh.ZError:
+                if self._closed:  # closed by another thread while this query was out
+                    raise TransportError("client is closed") from None
+                raise
             if isinstance(outcome, zenoh.Sample):
                 return _decode_reply(model, outcome)
             if isinstance(outcome, TubecastError):
@@ -228,7 +247,8 @@ class Client:
             raise last
         if time.monotonic() >= deadline:
             raise Timeout(
-                f"no reply from {list(keys)} within {self.timeout} s ({self.retries} retries)"
+                f"no reply from {list(keys)} within {self.timeout * (self.retries + 1):g} s "
+                f"({self.retries + 1} tries of up to {self.timeout:g} s)"
             )
         raise NoReplica(f"no tubecast service answered on {list(keys)}")
 
@@ -428,6 +448,8 @@ class Client:
 
     def status(self) -> list[Status]:
         """``Status`` of every replica that answers within the timeout."""
+        if self._closed:
+            raise TransportError("client is closed")
         params = "encoding=json" if self.encoding == codec.JSON else ""
         out = []
         replies = self.session.get(
@@ -444,11 +466,18 @@ class Client:
     # --- writes ------------------------------------------------------------------------
 
     def _publisher(self, key: str) -> Any:
+        old: list[Any] = []
         with self._lock:
             if self._closed:
                 raise TransportError("client is closed")
             pub = self._publishers.get(key)
-            if pub is None:
+            if pub is not None:
+                self._publishers.move_to_end(key)
+            else:
+                # least recently used first: each publisher keeps a cache, a token and a
+                # heartbeat, so a tracker of ever new ids would grow without bound
+                while len(self._publishers) >= MAX_PUBLISHERS:
+                    old.append(self._publishers.popitem(last=False)[1])
                 pub = zext.declare_advanced_publisher(
                     self.session,
                     key,
@@ -460,7 +489,9 @@ class Client:
                     publisher_detection=True,
                 )
                 self._publishers[key] = pub
-            return pub
+        for p in old:
+            p.undeclare()
+        return pub
 
     def observe(self, observation: Observation | Sequence[Observation]) -> int:
         """Publish observations (fire and forget, cached for late joiners); returns the count."""
@@ -524,6 +555,9 @@ def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
 
 SUSPECT_MAX_S = 30.0
 """Longest a silent replica is asked last (its liveliness lease usually ends it sooner)."""
+MAX_PUBLISHERS = 256
+"""Obstacle publishers a client keeps (least recently used go): each holds a cache of its
+recent samples for late-joining replicas, a liveliness token and a heartbeat."""
 _NEVER = (-math.inf, 1.0)
 """The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
 
@@ -555,6 +589,21 @@ def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
 def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
     """zenoh answers a query that outlived its timeout with this error, not with silence."""
     return err.payload.to_bytes() == b"Timeout"
+
+
+def _release(publishers: OrderedDict[str, Any], liveliness: Any, session: Any) -> None:
+    """What ``close`` releases, for a client never closed (run at exit or collection)."""
+    for p in list(publishers.values()):
+        try:
+            p.undeclare()
+        except Exception:  # already gone with its session
+            pass
+    try:
+        liveliness.undeclare()
+        if session is not None:
+            session.close()
+    except Exception:
+        pass
 
 
 def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
