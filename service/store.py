@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from tubecast.schemas.keys import is_obstacle_id
-from tubecast.schemas.models import MAX_COORDINATE, MAX_SPEED, MAX_TIME, MAX_VARIANCE
+from tubecast.schemas.models import Intention, Observation
 
 from .core.hyper import Hyper
 from .core.tube import TubeModel, build_tube
@@ -39,13 +39,31 @@ their gaps blow up. Half a microsecond, so that 1 µs apart passes at Unix-epoch
 where floats step by 0.24 µs (1.7e9 + 1e-6 − 1.7e9 = 0.95e-6)."""
 
 
-_BOUNDS = np.array([MAX_TIME, *[MAX_COORDINATE] * 2, *[MAX_SPEED] * 2, *[MAX_VARIANCE] * 4])
+def _synced_row(raw: Any) -> Row | None:
+    """A peer's window row, held to the rules of an observation put (its schema), or None."""
+    try:
+        t, px, py, vx, vy, pvx, pvy, vvx, vvy = raw
+        o = Observation(
+            t=t,
+            position=(px, py),
+            velocity=(vx, vy),
+            position_variance=(pvx, pvy),
+            velocity_variance=(vvx, vvy),
+        )
+    except (TypeError, ValueError):  # pydantic's ValidationError is a ValueError
+        return None
+    pv, vv = o.position_variance or (0.0, 0.0), o.velocity_variance or (0.0, 0.0)  # both set
+    return (o.t, *o.position, *o.velocity, *pv, *vv)
 
 
-def _within_bounds(row: tuple[float, ...]) -> bool:
-    """A synced row within the schema's bounds (what an observation put must meet)."""
-    a = np.asarray(row, dtype=float)
-    return bool((np.abs(a) <= _BOUNDS).all() and (a[5:] >= 0).all())  # NaN fails both
+def _synced_intention(raw: Any) -> IntentionRow | None:
+    """A peer's intention, held to the rules of an intention put (its schema), or None."""
+    try:
+        t, pos, vel, pv, vv = raw
+        i = Intention(t=t, position=pos, velocity=vel, position_variance=pv, velocity_variance=vv)
+    except (TypeError, ValueError):
+        return None
+    return (i.t, i.position, i.velocity, i.position_variance, i.velocity_variance)
 
 
 class StaleObservation(ValueError):
@@ -367,26 +385,16 @@ class ObstacleStore:
             with self._lock:
                 known = name in self._tracks
             for raw in entry.get("window", []):
-                row = tuple(float(x) for x in raw)
-                if len(row) != 9 or not _within_bounds(row):
+                row = _synced_row(raw)
+                if row is None:
                     continue
                 try:
-                    rows += self.add(name, row)  # type: ignore[arg-type]
+                    rows += self.add(name, row)
                 except StaleObservation:
                     continue
             raw_i = entry.get("intention")
-            if raw_i:
-                t, pos, vel, pv, vv = raw_i
-                intention: IntentionRow = (
-                    float(t),
-                    as_pair(pos),
-                    as_pair(vel),
-                    as_pair(pv),
-                    as_pair(vv),
-                )
-                flat = (intention[0], *intention[1], *intention[2], *intention[3], *intention[4])
-                if not (_within_bounds(flat) and min(flat[5:]) > 0):
-                    continue
+            intention = _synced_intention(raw_i) if raw_i else None
+            if intention is not None:
                 try:
                     self.set_intention(name, intention)
                     intents += 1
