@@ -164,11 +164,7 @@ class Server:
             self._workers.append((t, lane))
         # acknowledged writes are taken while syncing: one that came in between the peers'
         # snapshots and this queryable would reach every replica but this one
-        self._declared.append(
-            self.session.declare_queryable(
-                k.ingest, self._enqueue(self._ingest, self._lanes["control"], k.ingest)
-            )
-        )
+        self._declare(k.ingest, self._ingest)
         self.sync_report = self._sync()
         self.synced = not self.sync_report["failed"]
         routes: list[tuple[str, Handler, bool]] = [
@@ -183,12 +179,7 @@ class Server:
         for other in ("@v0", "@v2", "@v3"):
             routes.append((f"{self.config.namespace}/{other}/**", self._unsupported, False))
         for key, handler, complete in routes:
-            lane = self._lanes["check" if handler == self._check else "control"]
-            self._declared.append(
-                self.session.declare_queryable(
-                    key, self._enqueue(handler, lane, key), complete=complete
-                )
-            )
+            self._declare(key, handler, complete)
         self._token = self.session.liveliness().declare_token(k.replica(self.zid))
         # a peer that appears later (this replica restarted with nobody reachable to sync
         # from, or a partition healed) is synced from then: else checks here miss its data
@@ -206,6 +197,7 @@ class Server:
         if self._stop.is_set():
             return
         self._stop.set()
+        self._peer_appeared.set()  # the resync thread ends
         if self._token is not None:
             self._token.undeclare()
         for q in self._declared:
@@ -222,6 +214,15 @@ class Server:
             s.undeclare()
         log.info("stopped replica %s", self.zid)
 
+    def _declare(self, key: str, handler: Handler, complete: bool = False) -> None:
+        """A queryable on ``key`` whose queries ``handler`` answers from its lane."""
+        lane = self._lanes["check" if handler == self._check else "control"]
+        self._declared.append(
+            self.session.declare_queryable(
+                key, self._enqueue(handler, lane, key), complete=complete
+            )
+        )
+
     def _on_peer(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
@@ -234,9 +235,8 @@ class Server:
 
     def _resync_loop(self) -> None:
         """Sync again each time peers appear (several at once: one sync)."""
-        while not self._stop.is_set():
-            if not self._peer_appeared.wait(0.5):
-                continue
+        while True:
+            self._peer_appeared.wait()  # stop() sets it too
             self._stop.wait(0.2)  # the peer's queryables come with its token
             self._peer_appeared.clear()
             if self._stop.is_set():
