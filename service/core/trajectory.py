@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from tubecast.schemas.models import MAX_COORDINATE
+
 from .bnb import TABLES as BERNSTEIN
 from .poly import DEG, ascending_pieces
 from .statespace import njit
@@ -203,9 +205,9 @@ def from_model(model: Any, index: int) -> Path:
     raise ValueError(f"expected kind ppoly, bernstein or waypoints, got {model.kind!r}")
 
 
-MAX_REACH = 1e9
-"""How far from the origin a wire trajectory may go, m (``schemas.MAX_COORDINATE``): every
-kind is held to its Bézier hull, so one path is judged alike in any representation."""
+MAX_REACH = MAX_COORDINATE
+"""How far from the origin a wire trajectory may go, m: every kind is held to its Bézier
+hull, so one path is judged alike in any representation."""
 
 
 def _bounded(path: Path) -> Path:
