@@ -154,6 +154,10 @@ class Client:
         if self._owns_session:
             self.session.close()
 
+    def _ensure_open(self) -> None:
+        if self._closed:
+            raise TransportError("client is closed")
+
     # --- replicas -------------------------------------------------------------------
 
     def _on_replica(self, sample: zenoh.Sample) -> None:
@@ -223,16 +227,14 @@ class Client:
         then costs ``hedge_after``, not the whole timeout), and so on. The
         first successful reply wins. Empty answers are retried with backoff.
         """
-        if self._closed:
-            raise TransportError("client is closed")
+        self._ensure_open()
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         last: TubecastError | None = None
         for attempt in range(self.retries + 1):
             try:
                 outcome = self._round(keys, payload, params, deadline)
             except zenoh.ZError:
-                if self._closed:  # closed by another thread while this query was out
-                    raise TransportError("client is closed") from None
+                self._ensure_open()  # closed by another thread while this query was out
                 raise
             if isinstance(outcome, zenoh.Sample):
                 return _decode_reply(model, outcome)
@@ -448,8 +450,7 @@ class Client:
 
     def status(self) -> list[Status]:
         """``Status`` of every replica that answers within the timeout."""
-        if self._closed:
-            raise TransportError("client is closed")
+        self._ensure_open()
         params = "encoding=json" if self.encoding == codec.JSON else ""
         out = []
         replies = self.session.get(
@@ -468,8 +469,7 @@ class Client:
     def _publisher(self, key: str) -> Any:
         old: list[Any] = []
         with self._lock:
-            if self._closed:
-                raise TransportError("client is closed")
+            self._ensure_open()
             pub = self._publishers.get(key)
             if pub is not None:
                 self._publishers.move_to_end(key)
