@@ -45,7 +45,7 @@ from tubecast.schemas import (
     errors,
 )
 
-from .config import DEFAULT_ENDPOINT, zenoh_config
+from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
 M = TypeVar("M", bound=BaseModel)
 log = logging.getLogger("tubecast.client")
@@ -60,7 +60,12 @@ class Client:
 
     Options are keyword-only. Without ``connect``, ``listen`` or ``config``
     the client connects to ``tcp/127.0.0.1:7447``, where ``tubecast serve``
-    listens by default.
+    listens by default. A client listens on nothing unless ``listen`` (or
+    the config file) says so: it only ever connects out.
+
+    A fresh client's first query or put waits, up to ``DISCOVERY_S``, until
+    it has seen a replica and no new one for ``SETTLE_S``: sent earlier, an
+    ``ingest`` reached only the replicas already known, and was acknowledged.
     """
 
     def __init__(
@@ -94,8 +99,12 @@ class Client:
         if session is None:
             if not connect and not listen and config is None:
                 connect = [DEFAULT_ENDPOINT]
+            extra: dict[str, Any] = {}
+            if not listen and (config is None or isinstance(config, zenoh.Config)
+                               or file_endpoints(config)["listen"] is None):  # fmt: skip
+                extra["listen/endpoints"] = []  # zenoh's peer default is every interface
             session = zenoh.open(
-                zenoh_config(mode=mode, connect=connect, listen=listen, config=config)
+                zenoh_config(mode=mode, connect=connect, listen=listen, config=config, extra=extra)
             )
             self._owns_session = True
         else:
@@ -104,6 +113,9 @@ class Client:
         self._lock = threading.Lock()
         self._publishers: OrderedDict[str, Any] = OrderedDict()
         self._replicas: dict[str, float] = {}
+        self._discovered = False
+        self._last_new = math.inf
+        """When a replica not seen before appeared (monotonic)."""
         self._suspect: dict[str, tuple[float, float]] = {}
         """Replica id → (asked last until then, that period): silent replicas go last."""
         self._rr = itertools.count()
@@ -157,6 +169,18 @@ class Client:
     def _ensure_open(self) -> None:
         if self._closed:
             raise TransportError("client is closed")
+        if not self._discovered:
+            self._discover()
+
+    def _discover(self) -> None:
+        """Wait (once) until a replica is known and no new one appeared for ``SETTLE_S``."""
+        deadline = time.monotonic() + min(DISCOVERY_S, self.timeout)
+        while time.monotonic() < deadline:
+            with self._lock:
+                settled = bool(self._replicas) and time.monotonic() - self._last_new >= SETTLE_S
+            if settled or self._closing.wait(0.005):
+                break
+        self._discovered = True
 
     # --- replicas -------------------------------------------------------------------
 
@@ -170,6 +194,8 @@ class Client:
                 self._replicas.pop(zid, None)
                 self._suspect.pop(zid, None)
             else:
+                if zid not in self._replicas:
+                    self._last_new = time.monotonic()
                 self._replicas[zid] = time.monotonic()
                 self._suspect.pop(zid, None)
 
@@ -468,8 +494,10 @@ class Client:
 
     def _publisher(self, key: str) -> Any:
         old: list[Any] = []
+        self._ensure_open()  # the first put waits for the replicas (not under the lock)
         with self._lock:
-            self._ensure_open()
+            if self._closed:  # closed by another thread meanwhile
+                raise TransportError("client is closed")
             pub = self._publishers.get(key)
             if pub is not None:
                 self._publishers.move_to_end(key)
@@ -553,6 +581,11 @@ def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
         raise errors.InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
 
 
+DISCOVERY_S = 1.0
+"""Longest a fresh client waits to see a replica before its first query or put (never more
+than its ``timeout``); with none in sight it goes on, and the query fails as it would."""
+SETTLE_S = 0.05
+"""...and then for more to appear: a mesh's tokens come in one burst, within milliseconds."""
 SUSPECT_MAX_S = 30.0
 """Longest a silent replica is asked last (its liveliness lease usually ends it sooner)."""
 MAX_PUBLISHERS = 256

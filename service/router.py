@@ -8,11 +8,11 @@ import threading
 
 import zenoh
 
-from tubecast.client.config import zenoh_config
+from tubecast.client.config import DEFAULT_ENDPOINT, zenoh_config
 
 
 def run(args: argparse.Namespace) -> int:
-    listen = args.listen or ["tcp/0.0.0.0:7447"]
+    listen = args.listen or [DEFAULT_ENDPOINT]  # loopback: other hosts are named on purpose
     conf = zenoh_config(mode="router", listen=listen, connect=args.connect, config=args.config)
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

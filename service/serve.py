@@ -45,6 +45,11 @@ ENV = {
 """Environment equivalents of the options; a command-line value wins."""
 
 
+JOINED_ENDPOINT = "tcp/127.0.0.1:0"
+"""Where a peer (or router) replica listens when it is given ``--connect`` but no ``--listen``:
+a free loopback port, so peers on this host can still reach it directly; other hosts only
+through the endpoints named."""
+
 ZID_FILE = "TUBECAST_ZID_FILE"
 """Where ``serve`` writes its replica id (for ``tubecast status --self``); unset: nowhere."""
 
@@ -162,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
     mode = args.mode or os.environ.get(ENV["mode"]) or "peer"
     if not listen and not connect and not config_file:
         listen = [DEFAULT_ENDPOINT]
+    elif not listen and sets["listen"] is None and mode != "client":
+        listen = [JOINED_ENDPOINT]  # zenoh's own default is every interface
     store = StoreConfig()
     window = _number(args, "window", int, 1)
     if window is not None:

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
 from tests.conftest import free_port, wait_for
+from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, feed
 from tubecast.client import Client
 from tubecast.client import client as client_module
-from tubecast.schemas import CheckRequest, Observation, TransportError
+from tubecast.schemas import CheckRequest, IngestRequest, Observation, TransportError
 
 
 def test_a_replica_restarted_alone_syncs_once_a_peer_comes_back(spawn) -> None:
@@ -87,3 +90,75 @@ def test_a_closed_client_raises_transport_error() -> None:
     for call in (lambda: c.check(req), c.status, lambda: c.tube("car")):
         with pytest.raises(TransportError, match="closed"):
             call()
+
+
+def listening(pid: int) -> list[str]:
+    """Local addresses of the TCP sockets process ``pid`` listens on (from /proc, Linux)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:  # state LISTEN
+                host, port = f[1].split(":")
+                out.append(f"{host}:{int(port, 16)}")
+    return out
+
+
+LOOPBACK = ("0100007F:", "00000000000000000000000001000000:")  # 127.0.0.1 and ::1, as /proc
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads /proc (Linux)")
+def test_clients_listen_nowhere_and_a_joined_replica_on_loopback_only(spawn, tmp_path) -> None:
+    """A client, and ``serve --connect`` without ``--listen``, took zenoh's peer default and
+    listened on every interface."""
+    a = spawn()
+    b = subprocess.Popen(
+        [*tubecast_exe(), "serve", "--connect", a.endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        assert b.stdout is not None
+        assert "ready" in b.stdout.readline()
+        joined = listening(b.pid)
+        assert joined and all(addr.startswith(LOOPBACK) for addr in joined), joined
+        with Client(connect=[a.endpoint]) as c:
+            wait_for(lambda: len(c.replicas) == 2, timeout=20)
+            assert listening(os.getpid()) == []
+    finally:
+        b.terminate()
+        b.wait(10)
+
+
+def test_a_fresh_clients_ingest_reaches_every_replica(spawn) -> None:
+    """A short-lived client (``tubecast ingest``) sent its query before it had heard of the
+    second replica: acknowledged, and missing on that replica for good (1 in 15 here)."""
+    a = spawn()
+    b = spawn("--connect", a.endpoint)
+    with Client(connect=[b.endpoint]) as watcher:
+        wait_for(lambda: len(watcher.replicas) == 2, timeout=20)
+        n = 20
+        for i in range(n):
+            with Client(connect=[a.endpoint]) as c:
+                obs = [
+                    Observation(obstacle=f"fresh{i}", t=t, position=(t, 0), velocity=(1, 0))
+                    for t in (0.0, 0.5, 1.0)
+                ]
+                c.ingest(IngestRequest(observations=obs))
+        counts: dict[str, int] = {}
+
+        def both() -> bool:
+            counts.update({s.replica: s.obstacles for s in watcher.status()})
+            return len(counts) == 2
+
+        wait_for(both, timeout=10)
+    assert counts == {a.zid: n, b.zid: n}
