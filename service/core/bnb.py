@@ -37,6 +37,9 @@ CAP = 160
 SEEDS = 8
 """Grid intervals per piece that seed the minimum search (so pruning starts early)."""
 
+TOUCH = 1e-12
+"""Relative slack in ``d ≤ Δ`` so exact tangencies (``d = Δ``) count as contact."""
+
 STATUS_OK = 0
 STATUS_OVERFLOW = 1
 """A pair produced more intervals than the buffers hold (the caller retries bigger)."""
@@ -558,7 +561,7 @@ def scratch_size(room: int) -> int:
 
 def _check(
     tk: Any, toff: Any, tmean: Any, tvar: Any, asof: Any, pb: Any, poff: Any, pcoef: Any,
-    pairs: Any, h_lo: float, h_hi: float, kappa: float, lim: float, eps_t: float, tol: float,
+    pairs: Any, h_lo: float, h_hi: float, kappa: float, delta: float, eps_t: float, tol: float,
     room: int, scratch: Any, res: Any, bounds: Any, cuts: Any,
 ) -> tuple[int, int, int, int]:  # fmt: skip
     """Every pair: span, the four interval lists and the minimum distance.
@@ -570,13 +573,17 @@ def _check(
     end, minimum distance and its time. Intervals ``[a, b]`` go to ``bounds``,
     pair k's set s (0 x, 1 y, 2 box, 3 Euclidean) in rows ``cuts[4k + s] :
     cuts[4k + s + 1]``; after those 4n + 1 offsets ``cuts`` lists the pairs whose
-    minimum is ≤ ``lim`` with no Euclidean interval. ``pairs`` (2, n) holds each
+    minimum is ≤ Δ (1 + ``TOUCH``) with no Euclidean interval. A pair that collides
+    reports a minimum ≤ ``delta``, at a time inside its collision set (the minimum's
+    tolerance is coarser than the set's, so it is also taken at each interval's
+    middle, and at most Δ). ``pairs`` (2, n) holds each
     pair's tube and path index; ``scratch`` (≥ ``scratch_size(room)``,) is
     overwritten (a caller's buffer, kept between calls: a dozen allocations
     here were a fifth of a one-pair call). Returns (status, interval count,
     count of those pairs, count of pairs with an empty span).
     """
     m = TABLES
+    lim = delta * (1.0 + TOUCH)
     span_lo, span_hi, best_d, best_t = res[0], res[1], res[2], res[3]
     n_pairs = pairs.shape[1]
     out = n_touched = n_empty = 0
@@ -607,6 +614,7 @@ def _check(
             continue
         for kind in range(4):
             tcount[kind] = 0
+        mid_d, mid_t = math.inf, math.nan  # the least d at a Euclidean interval's middle
         kt = k0
         while kt + 1 < k1 and tk[kt + 1] <= lo:
             kt += 1
@@ -641,6 +649,7 @@ def _check(
                 if tcount[0] > 0 and tcount[1] > 0:
                     _append(tbuf, tcount, 2, a, a)
                 best_d[k], best_t[k] = _value(pw, ne, ns, 2, 0.0, kappa), a
+                mid_d, mid_t = best_d[k], a
                 break
             for ax in range(2):
                 _to_bernstein(pw, ax, ne, m, b0, ax)
@@ -674,6 +683,11 @@ def _check(
             )  # fmt: skip
             if z >= 2.0:
                 best_d[k], best_t[k] = d, _at(a, b, z - 2.0)
+            for i in range(zcount[3]):
+                z = 0.5 * (zbuf[3, i, 0] + zbuf[3, i, 1])
+                d = _value(pw, ne, ns, 2, z, kappa)
+                if d < mid_d:
+                    mid_d, mid_t = d, _at(a, b, z)
             for kind in range(4):
                 for i in range(zcount[kind]):
                     ta, tb = _at(a, b, zbuf[kind, i, 0]), _at(a, b, zbuf[kind, i, 1])
@@ -693,9 +707,14 @@ def _check(
                 bounds[out, 0], bounds[out, 1] = tbuf[kind, i, 0], tbuf[kind, i, 1]
                 out += 1
             cuts[4 * k + kind + 1] = out
+        if mid_d < best_d[k]:
+            best_d[k], best_t[k] = mid_d, mid_t
+        if tcount[3] > 0 and best_d[k] > delta:  # a contact within the slack, or a leaf
+            best_d[k], best_t[k] = delta, mid_t
         if best_d[k] <= lim and tcount[3] == 0:
             cuts[4 * n_pairs + 1 + n_touched] = k
             n_touched += 1
+            best_d[k] = min(best_d[k], delta)  # its contact, [t, t], is added by the caller
     return STATUS_OK, out, n_touched, n_empty
 
 

@@ -32,8 +32,7 @@ from .tube import TubeModel
 
 EPS_T = 2e-8
 """Width (s) below which a branch-and-bound leaf is no longer split."""
-TOUCH = 1e-12
-"""Relative slack in ``d ≤ Δ`` so exact tangencies (``d = Δ``) count as contact."""
+TOUCH = bnb.TOUCH
 MIN_TOL = 1e-7
 """Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
 
@@ -250,13 +249,12 @@ def search(
     tk, toff, tmean, tvar, asof = _packed(tubes)
     pb, poff, pcoef = _path_arrays(paths)
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
-    lim = delta * (1.0 + TOUCH)
     room, cap = ROOM, 16 * n + 64
     while True:
         ends = np.empty((cap, 2))
         status, count, n_touched, n_empty = bnb.check(
             tk, toff, tmean, tvar, asof, pb, poff, pcoef, idx, h_lo, h_hi, float(kappa),
-            lim, EPS_T, MIN_TOL, room, _scratch(room), res, ends, cuts,
+            float(delta), EPS_T, MIN_TOL, room, _scratch(room), res, ends, cuts,
         )  # fmt: skip
         if status == bnb.STATUS_OK:
             return res, ends, count, cuts, n_touched, n_empty

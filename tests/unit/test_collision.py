@@ -114,6 +114,7 @@ def test_random_worlds_match_brute_force(seed, kind, intention, kappa) -> None:
     # an attained value (never below the true minimum) within MIN_TOL above it
     assert abs(res.min_distance - dmin) <= 2 * MIN_TOL * (1 + dmin)
     assert res.collision == bool(oracle["d"])
+    assert res.collision == (res.min_distance <= delta)  # the two never disagree
 
 
 def paper_tube(intention: bool = True):

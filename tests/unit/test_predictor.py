@@ -615,3 +615,56 @@ def test_a_synced_obstacle_stays_as_idle_as_it_was() -> None:
     now[0] += 1.5  # old has been idle 10.5 s, new 2.5 s
     dst.evict_expired()
     assert dst.observed() == ["new"]
+
+
+def _kink_graze(depth: float, delta: float = 1.0, kappa: float = 2.0):
+    """A path whose d_x grazes Δ − ``depth`` at t* = 1.744 while d_y leaves zero right there
+    (a kink at the closest point, where the minimum search cannot use its convex shortcut)."""
+    from numpy.polynomial import polynomial as P
+
+    from tubecast.schemas import PPolyTrajectory
+
+    pred = Predictor()
+    for k in range(10):
+        t = k / 9
+        pred.observe(Observation(obstacle="ob", t=t, position=[2 * t, 0.5 * t], velocity=[2, 0.5]))
+    tube = pred.model("ob")
+    t_star, t0, t1 = 1.744022, 1.744022 - 0.0317, 1.744022 + 0.0523
+    i = len(tube.knots) - 1
+    knot = tube.knots[i]
+
+    def shift(c, o):  # ascending coefficients of c(s + o)
+        r = np.array([0.0])
+        for ck in c[::-1]:
+            r = P.polyadd(P.polymul(r, [o, 1.0]), [ck])
+        return np.r_[r, np.zeros(8)][:4]
+
+    coef = []
+    for axis in (0, 1):
+        mu, var = tube.mean[axis][::-1, i], tube.var[axis][::-1, i]
+        x = t_star - knot
+        s2, s1, s0 = (P.polyval(x, P.polyder(var, m)) for m in (2, 1, 0))
+        sd = math.sqrt(s0)
+        sd1, sd2 = s1 / (2 * sd), s2 / (2 * sd) - s1**2 / (4 * sd**3)
+        if axis == 0:  # d_x = Δ − depth + 500 s²
+            off = [kappa * sd + delta - depth, kappa * sd1, kappa * sd2 / 2 + 500.0]
+        else:  # d_y = max(0, s): zero before t*, growing after
+            off = [kappa * sd, kappa * sd1 + 1.0, kappa * sd2 / 2]
+        c = shift(mu, t0 - knot) + shift(np.array(off), t0 - t_star)
+        coef.append(c[::-1].reshape(-1, 1).tolist())
+    traj = PPolyTrajectory(breakpoints=[t0, t1], x=coef[0], y=coef[1])
+    req = CheckRequest(trajectories=[traj], safety_distance=delta, kappa=kappa)
+    return pred, req, t_star
+
+
+@pytest.mark.parametrize("depth", [1e-9, 3e-9, 1e-8, 0.0])
+def test_a_collision_never_reports_a_minimum_above_delta(depth) -> None:
+    # the minimum search stops within 1e-7 (1 + d): on a graze of depth 1e-9 it stopped
+    # 1.2e-8 above Δ, outside the interval it had found, so min_distance said "clear"
+    pred, req, t_star = _kink_graze(depth)
+    res = pred.check(req).results[0]
+    (o,) = res.obstacles
+    assert o.collision and not res.safe
+    assert o.min_distance <= req.safety_distance
+    assert any(a <= o.min_distance_time <= b for a, b in o.intervals), o
+    assert codec.decode(type(pred.check(req)), pred.check_bytes(req)) == pred.check(req)
