@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 from importlib import util
@@ -174,11 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_demo, needs_service=True)
 
     for name, model, reply in (
-        ("check", "CheckRequest", "result"),
-        ("ingest", "IngestRequest", "reply"),
+        ("check", "a CheckRequest", "result"),
+        ("ingest", "an IngestRequest", "reply"),
     ):
-        p = sub.add_parser(name, help=f"send a {model} (JSON file or -) and print the {reply}")
-        p.add_argument("file", help=f"JSON file holding a {model}, or - for stdin")
+        p = sub.add_parser(name, help=f"send {model} (JSON file or -) and print the {reply}")
+        p.add_argument("file", help=f"JSON file holding {model}, or - for stdin")
         _add_network(p)
         p.add_argument(
             "--timeout",
@@ -262,7 +263,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.needs_service:
         _need_service_extra(args.command)
     try:
-        return int(args.run(args))
+        code = int(args.run(args))
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at exit
+        return code
+    except KeyboardInterrupt:  # Ctrl-C: sessions are closed by their context managers
+        print(f"tubecast {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # the reader went away (`| head`): stop quietly, as cat does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except Exception as e:
         zenoh = sys.modules.get("zenoh")  # imported by every command that opens a session
         if zenoh is not None and isinstance(e, zenoh.ZError):

@@ -119,3 +119,31 @@ def test_a_config_file_that_empties_its_endpoints_sets_them(tmp_path) -> None:
     assert file_endpoints(tmp_path / "a.json5") == {"listen": [], "connect": None}
     assert file_endpoints(tmp_path / "b.json5") == {"listen": None, "connect": ["tls/r:7447"]}
     assert file_endpoints(None) == {"listen": None, "connect": None}
+
+
+def test_ctrl_c_and_a_closed_pipe_end_without_a_traceback() -> None:
+    import signal
+    import time
+
+    from tests.conftest import free_port
+
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tubecast.service.cli", "status", "--connect", nobody,
+         "--wait", "--timeout", "60"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(3.0)  # imported and waiting
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert "interrupted" in err
+    # `tubecast schema | head -1`: the reader leaves after one line
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tubecast.service.cli", "schema"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    proc.stdout.close()  # before it writes: its first write fails
+    err_bytes = proc.stderr.read() if proc.stderr else b""
+    assert proc.wait(30) == 141 and b"Traceback" not in err_bytes, err_bytes
