@@ -65,7 +65,7 @@ def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -
     results = ctx.Queue()
     feed = ctx.Process(
         target=loadtest.feeder,
-        args=(eps, "tubecast", args.obstacles, 10.0, duration, ready, stop, sent),
+        args=({"connect": eps}, args.obstacles, 10.0, duration, ready, stop, sent),
     )
     feed.start()
     ready.wait(60)
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -
     agents = [
         ctx.Process(
             target=loadtest.agent,
-            args=(i, eps, "tubecast", args.obstacles, 2, 5.0, duration, joined, go, done, results),
+            args=(i, {"connect": eps}, args.obstacles, 2, 5.0, duration, joined, go, done, results),
         )
         for i in range(args.agents)
     ]

@@ -60,8 +60,7 @@ def _observation(name: str, i: int, t: float) -> Any:
 
 
 def feeder(
-    connect: list[str],
-    namespace: str,
+    net: dict[str, Any],
     m: int,
     rate: float,
     duration: float,
@@ -73,7 +72,7 @@ def feeder(
     from tubecast.client import Client
 
     names = _names(m)
-    with Client(connect=connect, namespace=namespace) as client:
+    with Client(**net) as client:
         start = time.time()
         for k in range(10):  # a full window before the agents start
             t = start - (10 - k) / max(rate, 1.0)
@@ -91,8 +90,7 @@ def feeder(
 
 def agent(
     index: int,
-    connect: list[str],
-    namespace: str,
+    net: dict[str, Any],
     m: int,
     candidates: int,
     rate: float,
@@ -117,7 +115,7 @@ def agent(
     latencies: list[float] = []
     errors: Counter[str] = Counter()
     examples: dict[str, str] = {}
-    with Client(connect=connect, namespace=namespace, timeout=5.0) as client:
+    with Client(**net, timeout=5.0) as client:
         deadline = time.monotonic() + 10.0
         while not client.replicas and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -200,10 +198,10 @@ def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess
     raise SystemExit(f"tubecast: the service on {listen} did not start")
 
 
-def _status(connect: list[str], namespace: str) -> list[Any]:
+def _status(net: dict[str, Any]) -> list[Any]:
     from tubecast.client import Client
 
-    with Client(connect=connect, namespace=namespace, timeout=2.0) as c:
+    with Client(**net, timeout=2.0) as c:
         deadline = time.monotonic() + 5.0
         while not c.replicas and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -212,7 +210,8 @@ def _status(connect: list[str], namespace: str) -> list[Any]:
 
 def run(args: argparse.Namespace) -> int:
     duration = min(float(args.duration), MAX_DURATION)
-    namespace = args.namespace or "tubecast"
+    if args.listen:
+        raise SystemExit("tubecast loadtest: --listen: agents and feeder only connect out")
     service = None
     connect = list(args.connect)
     if not connect:
@@ -224,6 +223,13 @@ def run(args: argparse.Namespace) -> int:
         endpoint = free_endpoint()
         service = start_service(endpoint)
         connect = [endpoint]
+    # every session of the run: agents, feeder and the status probes (TLS, ACL, client mode)
+    net = {
+        "connect": connect,
+        "namespace": args.namespace or "tubecast",
+        "mode": args.mode or "peer",
+        "config": args.config,
+    }
     ctx = mp.get_context("spawn")
     ready, stop, go = ctx.Event(), ctx.Event(), ctx.Event()
     sent, done, joined = ctx.Value("q", 0), ctx.Value("q", 0), ctx.Value("q", 0)
@@ -231,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         feed = ctx.Process(
             target=feeder,
-            args=(connect, namespace, args.obstacles, args.feed_rate, duration, ready, stop, sent),
+            args=(net, args.obstacles, args.feed_rate, duration, ready, stop, sent),
             daemon=True,
         )
         feed.start()
@@ -239,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit("tubecast loadtest: the feeder did not start")
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline:  # until the service holds every obstacle
-            st = _status(connect, namespace)
+            st = _status(net)
             if st and min(s.obstacles for s in st) >= args.obstacles:
                 break
             time.sleep(0.2)
@@ -248,8 +254,7 @@ def run(args: argparse.Namespace) -> int:
                 target=agent,
                 args=(
                     i,
-                    connect,
-                    namespace,
+                    net,
                     args.obstacles,
                     args.candidates,
                     args.rate,
@@ -266,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
         for p in agents:
             p.start()
         wait_joined(joined, agents)
-        before = _status(connect, namespace)  # counted from here, as ``sent`` is
+        before = _status(net)  # counted from here, as ``sent`` is
         sent0 = sent.value
         start = time.monotonic()
         go.set()
@@ -282,7 +287,7 @@ def run(args: argparse.Namespace) -> int:
         for p in agents:
             p.join(10.0)
         feed.join(10.0)
-        after = _status(connect, namespace)
+        after = _status(net)
     finally:
         if service is not None:
             service.terminate()

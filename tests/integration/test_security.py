@@ -124,6 +124,15 @@ def test_mutual_tls(spawn, tmp_path: Path, monkeypatch) -> None:
     with Client(connect=[f"tcp/127.0.0.1:{port}"], timeout=1.0, retries=0) as c:  # no TLS
         with pytest.raises(TubecastError):
             c.status() or c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+    # a load test over TLS: its agents, feeder and probes take the config too (they ignored it)
+    done = subprocess.run(
+        [*tubecast_exe(), "loadtest", "--connect", ep, "--config", str(client_conf("client")),
+         "--agents", "1", "--obstacles", "2", "--duration", "2", "--json"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    report = json.loads(done.stdout)
+    assert report["errors"] == {} and report["checks"] > 0
 
 
 def test_passwords_and_acl_roles(spawn, tmp_path: Path, monkeypatch) -> None:
