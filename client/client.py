@@ -45,7 +45,7 @@ from tubecast.schemas import (
     errors,
 )
 
-from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
+from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config, zenoh_message
 
 M = TypeVar("M", bound=BaseModel)
 log = logging.getLogger("tubecast.client")
@@ -96,16 +96,19 @@ class Client:
         self.retries = max(0, int(retries))
         self.hedge_after = float(hedge_after)
         self._cache = max(1, int(cache))
+        self._where = ""
+        """Where this client looks, for "nobody answered" messages."""
         if session is None:
+            for name, value in (("connect", connect), ("listen", listen)):
+                if isinstance(value, str):  # iterated, it would be one endpoint per character
+                    raise ValueError(f"expected a list of {name} endpoints, got {value!r}")
             if not connect and not listen and config is None:
                 connect = [DEFAULT_ENDPOINT]
-            extra: dict[str, Any] = {}
-            if not listen and (config is None or isinstance(config, zenoh.Config)
-                               or file_endpoints(config)["listen"] is None):  # fmt: skip
-                extra["listen/endpoints"] = []  # zenoh's peer default is every interface
-            session = zenoh.open(
-                zenoh_config(mode=mode, connect=connect, listen=listen, config=config, extra=extra)
-            )
+            if connect:
+                self._where = f"; this client connects to {', '.join(connect)}"
+            if namespace != "tubecast":
+                self._where += f" (namespace {namespace!r})"
+            session = _open(mode, connect, listen, config, self.timeout)
             self._owns_session = True
         else:
             self._owns_session = False
@@ -278,7 +281,9 @@ class Client:
                 f"no reply from {list(keys)} within {self.timeout * (self.retries + 1):g} s "
                 f"({self.retries + 1} tries of up to {self.timeout:g} s)"
             )
-        raise NoReplica(f"no tubecast service answered on {list(keys)}")
+        raise NoReplica(
+            f"no tubecast service answered on {list(keys)}{self._where}: is one running there?"
+        )
 
     def _round(
         self, keys: Sequence[str], payload: bytes | None, params: str, deadline: float
@@ -593,6 +598,29 @@ MAX_PUBLISHERS = 256
 recent samples for late-joining replicas, a liveliness token and a heartbeat."""
 _NEVER = (-math.inf, 1.0)
 """The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
+
+
+def _open(
+    mode: str,
+    connect: Sequence[str],
+    listen: Sequence[str],
+    config: str | Path | zenoh.Config | None,
+    timeout: float,
+) -> zenoh.Session:
+    """A client's own session: listening nowhere unless told to, and giving up a handshake
+    with a peer that never answers (a hung replica) within ``timeout``, not zenoh's 10 s."""
+    try:
+        extra: dict[str, Any] = {}
+        if not listen and (config is None or isinstance(config, zenoh.Config)
+                           or file_endpoints(config)["listen"] is None):  # fmt: skip
+            extra["listen/endpoints"] = []  # zenoh's peer default is every interface
+        if config is None:  # it held open() and close() for 10 s, whatever the timeout
+            extra["transport/unicast/open_timeout"] = int(min(10.0, max(1.0, timeout)) * 1e3)
+        conf = zenoh_config(mode=mode, connect=connect, listen=listen, config=config, extra=extra)
+        return zenoh.open(conf)
+    except zenoh.ZError as e:  # a malformed endpoint, an unreadable config file
+        where = f" with {config}" if isinstance(config, (str, Path)) else ""
+        raise TransportError(f"cannot open a zenoh session{where}: {zenoh_message(e)}") from None
 
 
 def _selector(key: str, params: str) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -61,3 +62,11 @@ def file_endpoints(path: str | Path | None) -> dict[str, list[str] | None]:
             if isinstance(value, list) and (value or kind == "listen"):
                 out[kind] = [str(e) for e in value]
     return out
+
+
+_RUST_PLACE = re.compile(r"\s+at\s+/\S+?\.rs:\d+(?::\d+)?\.?")
+
+
+def zenoh_message(error: BaseException) -> str:
+    """A ``zenoh.ZError``'s text without the Rust source paths it carries (``at /root/...rs:86``)."""
+    return _RUST_PLACE.sub("", str(error)).strip()

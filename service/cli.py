@@ -276,7 +276,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         zenoh = sys.modules.get("zenoh")  # imported by every command that opens a session
         if zenoh is not None and isinstance(e, zenoh.ZError):
             # a busy port, a malformed endpoint, a missing config file: say so, no traceback
-            print(f"tubecast {args.command}: zenoh: {e}", file=sys.stderr)
+            from tubecast.client.config import zenoh_message
+
+            print(f"tubecast {args.command}: zenoh: {zenoh_message(e)}", file=sys.stderr)
             return 1
         raise
 

@@ -162,3 +162,34 @@ def test_a_fresh_clients_ingest_reaches_every_replica(spawn) -> None:
 
         wait_for(both, timeout=10)
     assert counts == {a.zid: n, b.zid: n}
+
+
+def test_a_service_hung_before_the_client_connects_costs_the_timeout_not_10_s(spawn) -> None:
+    """zenoh's handshake waited 10 s for a peer that accepted the connection but never
+    answered: `tubecast check --timeout 1` took 10.6 s, and Client.close() 8 s."""
+    import signal
+    import time
+
+    from tubecast.schemas import NoReplica
+
+    svc = spawn()
+    svc.process.send_signal(signal.SIGSTOP)
+    try:
+        start = time.monotonic()
+        c = Client(connect=[svc.endpoint], timeout=1.0, retries=0)
+        with pytest.raises(NoReplica):
+            c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+        c.close()
+        assert time.monotonic() - start < 6.0  # 1 s handshake + 1 s discovery + 1 s query
+    finally:
+        svc.process.send_signal(signal.SIGCONT)
+
+
+def test_a_client_that_cannot_open_says_why_in_tubecast_terms(tmp_path) -> None:
+    with pytest.raises(TransportError, match="Endpoints must be of the form") as bad:
+        Client(connect=["127.0.0.1:7447"])  # no protocol
+    assert ".rs:" not in str(bad.value)  # zenoh's Rust source paths are not the user's business
+    with pytest.raises(TransportError, match="nowhere.json5"):
+        Client(config=tmp_path / "nowhere.json5")
+    with pytest.raises(ValueError, match="a list of connect endpoints"):
+        Client(connect="tcp/127.0.0.1:7447")  # type: ignore[arg-type]

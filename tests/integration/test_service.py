@@ -427,8 +427,9 @@ def test_commands_fail_with_a_message_not_a_traceback(service: Service) -> None:
     )
     assert busy.returncode == 1, busy.stderr
     assert "tubecast serve: zenoh:" in busy.stderr and "Traceback" not in busy.stderr
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
     nobody = subprocess.run(
-        [*tubecast_exe(), "check", "-", "--connect", f"tcp/127.0.0.1:{free_port()}"],
+        [*tubecast_exe(), "check", "-", "--connect", nowhere],
         input=CheckRequest(trajectories=candidates(), safety_distance=2.0).model_dump_json(),
         capture_output=True,
         text=True,
@@ -437,6 +438,7 @@ def test_commands_fail_with_a_message_not_a_traceback(service: Service) -> None:
     assert nobody.returncode == 1
     assert "tubecast check: NoReplica:" in nobody.stderr or "Timeout:" in nobody.stderr
     assert "internal" not in nobody.stderr  # nothing was decided by any service
+    assert nowhere in nobody.stderr  # where it looked, not just the key
     with client(service) as c, pytest.raises(InvalidRequest, match="obstacle id"):
         c.tube("no such")
     assert service.process.poll() is None
