@@ -68,5 +68,5 @@ _RUST_PLACE = re.compile(r"\s+at\s+/\S+?\.rs:\d+(?::\d+)?\.?")
 
 
 def zenoh_message(error: BaseException) -> str:
-    """A ``zenoh.ZError``'s text without the Rust source paths it carries (``at /root/...rs:86``)."""
+    """A ``zenoh.ZError``'s text without the Rust source paths it carries (``at /...rs:86``)."""
     return _RUST_PLACE.sub("", str(error)).strip()

@@ -189,7 +189,7 @@ def test_a_client_that_cannot_open_says_why_in_tubecast_terms(tmp_path) -> None:
     with pytest.raises(TransportError, match="Endpoints must be of the form") as bad:
         Client(connect=["127.0.0.1:7447"])  # no protocol
     assert ".rs:" not in str(bad.value)  # zenoh's Rust source paths are not the user's business
-    with pytest.raises(TransportError, match="nowhere.json5"):
+    with pytest.raises(TransportError, match=r"nowhere\.json5"):
         Client(config=tmp_path / "nowhere.json5")
     with pytest.raises(ValueError, match="a list of connect endpoints"):
         Client(connect="tcp/127.0.0.1:7447")  # type: ignore[arg-type]

@@ -135,7 +135,7 @@ def test_ctrl_c_and_a_closed_pipe_end_without_a_traceback() -> None:
     )  # fmt: skip
     time.sleep(3.0)  # imported and waiting
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
+    _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert "interrupted" in err
     # `tubecast schema | head -1`: the reader leaves after one line

@@ -667,4 +667,5 @@ def test_a_collision_never_reports_a_minimum_above_delta(depth) -> None:
     assert o.collision and not res.safe
     assert o.min_distance <= req.safety_distance
     assert any(a <= o.min_distance_time <= b for a, b in o.intervals), o
+    assert any(a <= t_star <= b for a, b in o.intervals)  # the graze itself is in the set
     assert codec.decode(type(pred.check(req)), pred.check_bytes(req)) == pred.check(req)
