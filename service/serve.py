@@ -151,8 +151,8 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    if args.zenoh_log:
-        zenoh.init_log_from_env_or(args.zenoh_log)
+    if args.zenoh_log or os.environ.get("RUST_LOG"):  # zenoh reads RUST_LOG first
+        zenoh.init_log_from_env_or(args.zenoh_log or "warn")
     config_file = args.config or os.environ.get(ENV["config"])
     # flags win, then the config file, then the environment: an image's default
     # TUBECAST_LISTEN must not turn a mounted config's tls/ endpoint into plain tcp

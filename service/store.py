@@ -167,6 +167,15 @@ class ObstacleStore:
                 if row[0] <= newest[0]:
                     if row == newest or row in track.window:
                         return False
+                    twin = next(
+                        (r for r in track.window if abs(r[0] - row[0]) < MIN_SPACING_S), None
+                    )
+                    if twin is not None:  # a resend whose values (or time's last bits) differ
+                        raise StaleObservation(
+                            f"observation at t={row[0]!r} differs from the stored one of "
+                            f"{obstacle!r} at t={twin[0]!r} (within {MIN_SPACING_S * 1e6:g} µs): "
+                            "one time, two measurements; only an exact duplicate is ignored"
+                        )
                     raise StaleObservation(
                         f"observation at t={row[0]!r} is not after the newest one of "
                         f"{obstacle!r} (t={newest[0]!r})"

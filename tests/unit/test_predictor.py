@@ -95,6 +95,11 @@ def test_duplicates_are_ignored_and_stale_observations_rejected() -> None:
         p.observe(Observation(obstacle="car", t=0.5, position=(0, 0), velocity=(0, 0)))
     with pytest.raises(InvalidRequest, match="name its obstacle"):
         p.observe(Observation(t=2.0, position=(0, 0), velocity=(0, 0)))
+    # a resend a float step or so off a stored time: not "stale", one time measured twice
+    third = float(np.linspace(0.0, 1.0, 10)[3])
+    with pytest.raises(InvalidRequest, match="differs from the stored one") as e:
+        p.observe(dup.model_copy(update={"t": third + 1e-12}))
+    assert repr(third) in str(e.value)
 
 
 def test_ingest_reports_each_rejection_and_keeps_the_rest() -> None:
