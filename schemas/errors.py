@@ -6,7 +6,7 @@ Exception hierarchy::
     ├── InvalidRequest            invalid_request      – the message is malformed or out of range
     ├── UnknownObstacle           unknown_obstacle     – a named obstacle is not tracked
     ├── InsufficientData          insufficient_data    – too little data to predict
-    ├── TooLarge                  too_large            – payload or list over the documented caps
+    ├── TooLarge                  too_large            – payload or check work over its cap
     ├── UnsupportedVersion        unsupported_version  – wrong protocol version chunk
     ├── Overloaded                overloaded           – the service sheds load; retry later
     ├── Internal                  internal             – a bug in the service
@@ -30,7 +30,8 @@ UNKNOWN_OBSTACLE: Final = "unknown_obstacle"
 INSUFFICIENT_DATA: Final = "insufficient_data"
 """The obstacle is known but its window holds no usable observation."""
 TOO_LARGE: Final = "too_large"
-"""The payload or one of its lists exceeds a documented cap."""
+"""The payload exceeds the 4 MB cap, or a check the service's work cap (``--max-check-work``).
+A list longer than its schema allows (65 trajectories, 10,001 items) is ``invalid_request``."""
 UNSUPPORTED_VERSION: Final = "unsupported_version"
 """The key expression names a protocol version this service does not speak."""
 OVERLOADED: Final = "overloaded"

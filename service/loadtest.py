@@ -217,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
     if not connect:
         # `tubecast serve` warms its kernels before it says ready; start_service waits for that
         print(
-            "starting an embedded service (its first run compiles the kernels, ≈ 30 s) ...",
+            "starting an embedded service (its first run compiles the kernels, ≈ 25–60 s) ...",
             file=sys.stderr,
         )
         endpoint = free_endpoint()
