@@ -153,7 +153,10 @@ class IngestReply(WireModel):
     """Outcome of an ``IngestRequest``: accepted items are stored, rejected ones are not."""
 
     accepted: int
-    """Number of items stored."""
+    """Number of items stored, counting exact duplicates of stored observations (a retried
+    write is not an error)."""
+    duplicates: int = 0
+    """How many of ``accepted`` were such duplicates, already stored."""
     rejected: list[Rejection] = Field(default_factory=list)
     """Items not stored, with their reasons."""
 

@@ -162,11 +162,13 @@ class Predictor:
         """Acknowledged write: every item is stored or rejected with its reason.
 
         ``accepted`` counts duplicates of stored observations too (a retried
-        write is not an error). ``counts``, when given, is incremented by
+        write is not an error); ``duplicates`` says how many of them were.
+        ``counts``, when given, is incremented by
         outcome: ``observations.accepted`` (new), ``observations.duplicate``,
         ``intentions.accepted``.
         """
         rejected: list[Rejection] = []
+        duplicates = 0
         tally = counts if counts is not None else {}
         lists: tuple[tuple[Literal["observations", "intentions"], Sequence[Any], Any], ...] = (
             ("observations", request.observations, self._observe_one),
@@ -181,8 +183,9 @@ class Predictor:
                     continue
                 key = f"{item}.accepted" if new is not False else f"{item}.duplicate"
                 tally[key] = tally.get(key, 0) + 1
+                duplicates += new is False
         accepted = len(request.observations) + len(request.intentions) - len(rejected)
-        return IngestReply(accepted=accepted, rejected=rejected)
+        return IngestReply(accepted=accepted, duplicates=duplicates, rejected=rejected)
 
     def set_intention(self, intention: Intention, *, obstacle: str | None = None) -> None:
         """Set (or replace) an obstacle's intention; the tube version increases."""

@@ -179,8 +179,9 @@ def test_ingest_counts_outcomes_by_kind() -> None:
     req = IngestRequest(observations=obs, intentions=[intention("a", t=3.0)])
     assert p.ingest(req, counts=counts).accepted == 3
     assert counts == {"observations.accepted": 2, "intentions.accepted": 1}
-    p.ingest(IngestRequest(observations=obs[:2]), counts=counts)  # a retry
+    retry = p.ingest(IngestRequest(observations=obs[:2]), counts=counts)
     assert counts["observations.duplicate"] == 2 and counts["observations.accepted"] == 2
+    assert (retry.accepted, retry.duplicates) == (2, 2)  # not an error, and said so
 
 
 def test_intention_is_dropped_once_its_time_has_passed() -> None:
