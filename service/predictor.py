@@ -361,7 +361,8 @@ class Predictor:
             names, unobserved = self.store.partition()
             if not names:
                 raise InsufficientData(
-                    "no obstacle has been observed yet: a check against every observed "
+                    "no obstacle is tracked (none observed yet, or every one evicted by the "
+                    "TTL or the obstacle cap): a check against every observed "
                     "obstacle would check nothing, and that is never 'safe'",
                     details={"unobserved": unobserved[:32]} if unobserved else None,
                 )

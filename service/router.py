@@ -3,21 +3,27 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import threading
 
 import zenoh
 
-from tubecast.client.config import DEFAULT_ENDPOINT, zenoh_config
+from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
 
 def run(args: argparse.Namespace) -> int:
-    listen = args.listen or [DEFAULT_ENDPOINT]  # loopback: other hosts are named on purpose
+    if args.mode not in (None, "router"):
+        raise SystemExit(f"tubecast router: --mode {args.mode}: a router runs in router mode")
+    # flags, then the config file's own endpoints, then loopback (other hosts on purpose only)
+    own = file_endpoints(args.config)["listen"] is not None
+    listen = args.listen or ([] if own else [DEFAULT_ENDPOINT])
     conf = zenoh_config(mode="router", listen=listen, connect=args.connect, config=args.config)
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     with zenoh.open(conf) as session:
-        print(f"tubecast router: ready zid={session.info.zid()} listen={listen}", flush=True)
+        where = listen or json.loads(conf.get_json("listen/endpoints"))
+        print(f"tubecast router: ready zid={session.info.zid()} listen={where}", flush=True)
         done.wait()
     return 0

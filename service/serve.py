@@ -61,6 +61,13 @@ def _write_zid(zid: str) -> None:
             f.write(zid + "\n")
 
 
+def _remove_zid() -> None:
+    path = os.environ.get(ZID_FILE)
+    if path:
+        with contextlib.suppress(OSError):
+            os.remove(path)
+
+
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
 """Linux PM QoS: a limit written here holds, system-wide, while the file stays open."""
 
@@ -226,6 +233,9 @@ def run(args: argparse.Namespace) -> int:
             )
             _write_zid(server.zid)
             print(f"tubecast serve: ready replica={server.zid}", flush=True)
-            done.wait()
-            log.info("shutting down")
+            try:
+                done.wait()
+                log.info("shutting down")
+            finally:  # a stale id would let the next replica's health check pass for this one
+                _remove_zid()
     return 0

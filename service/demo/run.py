@@ -80,7 +80,7 @@ def main(args: argparse.Namespace) -> int:
 
     names = list(SCENARIOS) if args.scenario == "all" else [args.scenario]
     if not args.json:
-        print("loading the compiled kernels (the first run compiles, ≈ 25–60 s) ...", file=sys.stderr)
+        print("loading the compiled kernels (a first run compiles, ≈ 25–60 s) ...", file=sys.stderr)
     warm_up()
     endpoint = _free_endpoint()
     results: dict[str, CheckResult] = {}

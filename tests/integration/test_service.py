@@ -466,6 +466,8 @@ def test_status_self_finds_this_replica_from_the_serve_environment(
     assert [s["replica"] for s in json.loads(done.stdout)] == [svc.zid]
     elsewhere = status("--namespace", "tubecast", "--timeout", "1")
     assert elsewhere.returncode == 1 and "no service answered" in elsewhere.stderr
+    assert svc.stop() == 0
+    assert not zid_file.exists()  # a stale id would vouch for whatever replica comes next
 
 
 def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:

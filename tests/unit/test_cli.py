@@ -12,7 +12,10 @@ COMMANDS = ("serve", "demo", "check", "ingest", "status", "loadtest", "schema", 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "tubecast.service.cli", *args], capture_output=True, text=True
+        [sys.executable, "-m", "tubecast.service.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,  # a command that should fail at once but serves instead must not hang CI
     )
 
 
@@ -147,3 +150,26 @@ def test_ctrl_c_and_a_closed_pipe_end_without_a_traceback() -> None:
     proc.stdout.close()  # before it writes: its first write fails
     err_bytes = proc.stderr.read() if proc.stderr else b""
     assert proc.wait(30) == 141 and b"Traceback" not in err_bytes, err_bytes
+
+
+def test_the_router_listens_where_its_config_says(tmp_path) -> None:
+    """Its own default (loopback 7447) used to override the config file's endpoints."""
+    import json
+    import signal
+
+    from tests.conftest import free_port
+
+    assert "a router runs in router mode" in run("router", "--mode", "peer").stderr
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    (tmp_path / "r.json5").write_text(json.dumps({"listen": {"endpoints": [ep]}}))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tubecast.service.cli", "router", "--config", tmp_path / "r.json5"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert "ready" in line and ep in line, line + (proc.stderr.read() if proc.stderr else "")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)

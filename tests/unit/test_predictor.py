@@ -242,10 +242,10 @@ def test_a_check_of_nothing_is_an_error_not_safe() -> None:
     with pytest.raises(ValidationError, match="at least 1 item"):
         request(obstacles=[])
     p = Predictor()
-    with pytest.raises(InsufficientData, match="no obstacle has been observed"):
+    with pytest.raises(InsufficientData, match="no obstacle is tracked"):
         p.check(request())
     p.set_intention(intention())  # "car", never observed
-    with pytest.raises(InsufficientData, match="no obstacle has been observed"):
+    with pytest.raises(InsufficientData, match="no obstacle is tracked"):
         p.check(request())
     with pytest.raises(InsufficientData, match="no observation"):
         p.check(request(obstacles=["car"]))
