@@ -477,6 +477,15 @@ class Client:
 
     def ingest(self, request: IngestRequest) -> IngestReply:
         """Acknowledged write: every item stored or rejected with its reason."""
+        for kind, items in (
+            ("observations", request.observations),
+            ("intentions", request.intentions),
+        ):
+            for i, item in enumerate(items):
+                if item.obstacle is None:  # the schema allows it (a put's key names it)
+                    raise errors.InvalidRequest(
+                        f"{kind}.{i}.obstacle: an ingested item must name its obstacle"
+                    )
         return self._query([self.keys.ingest], codec.encode(request, self.encoding), IngestReply)
 
     def status(self) -> list[Status]:

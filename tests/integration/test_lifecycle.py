@@ -15,7 +15,13 @@ from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, feed
 from tubecast.client import Client
 from tubecast.client import client as client_module
-from tubecast.schemas import CheckRequest, IngestRequest, Observation, TransportError
+from tubecast.schemas import (
+    CheckRequest,
+    IngestRequest,
+    InvalidRequest,
+    Observation,
+    TransportError,
+)
 
 
 def test_a_replica_restarted_alone_syncs_once_a_peer_comes_back(spawn) -> None:
@@ -193,3 +199,12 @@ def test_a_client_that_cannot_open_says_why_in_tubecast_terms(tmp_path) -> None:
         Client(config=tmp_path / "nowhere.json5")
     with pytest.raises(ValueError, match="a list of connect endpoints"):
         Client(connect="tcp/127.0.0.1:7447")  # type: ignore[arg-type]
+
+
+def test_an_ingested_item_without_its_obstacle_stops_before_sending() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"  # nobody there: nothing may be sent anyway
+    with Client(listen=[ep], timeout=0.5, retries=0) as c:
+        anon = Observation(t=0.0, position=(0, 0), velocity=(1, 0))
+        named = anon.model_copy(update={"obstacle": "car"})
+        with pytest.raises(InvalidRequest, match=r"observations\.1\.obstacle"):
+            c.ingest(IngestRequest(observations=[named, anon]))
