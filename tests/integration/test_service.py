@@ -387,9 +387,10 @@ def test_the_example_files_through_the_command_line(service: Service) -> None:
 
     done = run("ingest", str(examples / "ingest.json"))
     assert done.returncode == 0, done.stderr
-    assert json.loads(done.stdout) == {"accepted": 11, "rejected": []}
+    assert json.loads(done.stdout) == {"accepted": 11, "duplicates": 0, "rejected": []}
     again = run("ingest", str(examples / "ingest.json"))  # a retry: duplicates are no-ops
-    assert again.returncode == 0 and json.loads(again.stdout)["accepted"] == 11
+    assert again.returncode == 0
+    assert json.loads(again.stdout) == {"accepted": 11, "duplicates": 10, "rejected": []}
     stale = {"obstacle": "car-7", "t": 0.05, "position": [1, 1], "velocity": [0, 0]}
     cmd = [*tubecast_exe(), "ingest", "-", "--connect", service.endpoint]
     late = subprocess.run(
