@@ -477,10 +477,11 @@ class Client:
 
     def ingest(self, request: IngestRequest) -> IngestReply:
         """Acknowledged write: every item stored or rejected with its reason."""
-        for kind, items in (
+        lists: tuple[tuple[str, Sequence[Observation | Intention]], ...] = (
             ("observations", request.observations),
             ("intentions", request.intentions),
-        ):
+        )
+        for kind, items in lists:
             for i, item in enumerate(items):
                 if item.obstacle is None:  # the schema allows it (a put's key names it)
                     raise errors.InvalidRequest(
