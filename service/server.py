@@ -457,6 +457,14 @@ class Server:
 
     def _tube(self, query: zenoh.Query, enc: str) -> tuple[bytes | None, list[tuple[str, bytes]]]:
         params = query.parameters
+        # a misspelt one (`kapa=3`) was ignored, and the tube came back at the default κ;
+        # names starting with "_" are zenoh's own (`_time`, `_anyke`)
+        unknown = [k for k, _ in params if k not in TUBE_PARAMETERS and not k.startswith("_")]
+        if unknown:
+            raise InvalidRequest(
+                f"tube parameters {', '.join(map(repr, unknown))} unknown: expected "
+                + ", ".join(TUBE_PARAMETERS)
+            )
         until = _float_param(params, "until")
         kappa = _float_param(params, "kappa")
         confidence = _float_param(params, "confidence")
@@ -597,6 +605,10 @@ def _payload(query: zenoh.Query) -> bytes:
 
 def _request_encoding(query: zenoh.Query) -> str:
     return codec.media_type(query.encoding)
+
+
+TUBE_PARAMETERS = ("until", "kappa", "confidence", "encoding")
+"""Selector parameters a ``tube`` query takes (README, Semantics)."""
 
 
 def _reply_encoding(query: zenoh.Query) -> str:

@@ -234,6 +234,9 @@ def test_every_error_code_is_reachable(service: Service, open_session) -> None:
             c.tube("nobody")
         with pytest.raises(InvalidRequest, match="until"):
             c.tube("car", until=0.5)
+    (misspelt,) = s.get("tubecast/@v1/obstacles/car/tube?kapa=3", timeout=5.0)
+    assert misspelt.err is not None  # not the tube at the default κ
+    assert "'kapa'" in codec.decode(Error, misspelt.err.payload.to_bytes()).message
     codes_seen = {}
     for key, payload in [
         ("tubecast/@v1/check", b"\xc1"),
