@@ -10,6 +10,7 @@ which is the fast path ``tubecast.schemas.codec`` uses for JSON.
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 
@@ -119,4 +120,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # no options: --help says what it measures instead of running it
+    argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     main()

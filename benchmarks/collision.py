@@ -4,7 +4,8 @@
 
 Both run on the same tubes and candidates, in the same process, interleaved.
 "exact" is ``solve``: every pair's span, minimum distance and time and all
-four interval sets, as Python lists (what the service encodes); "as objects"
+four interval sets, as Python lists (what ``Predictor.check`` assembles; the
+service's msgpack reply is written from the same search's arrays); "as objects"
 is ``check_pairs``, which wraps each pair in a ``PairResult`` as well.
 The sampled baseline evaluates tube and path every millisecond and can miss
 grazes shorter than that; the exact engine cannot.
@@ -12,6 +13,7 @@ grazes shorter than that; the exact engine cannot.
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -85,4 +87,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # no options: --help says what it measures instead of running it
+    argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     main()

@@ -9,6 +9,7 @@ solve, so the ratio flatters the baseline).
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -58,4 +59,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # no options: --help says what it measures instead of running it
+    argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     main()
