@@ -459,7 +459,8 @@ class Server:
         params = query.parameters
         # a misspelt one (`kapa=3`) was ignored, and the tube came back at the default κ;
         # names starting with "_" are zenoh's own (`_time`, `_anyke`)
-        unknown = [k for k, _ in params if k not in TUBE_PARAMETERS and not k.startswith("_")]
+        names = [kv.split("=", 1)[0] for kv in str(params).split(";") if kv]  # typed, unlike iter
+        unknown = [k for k in names if k not in TUBE_PARAMETERS and not k.startswith("_")]
         if unknown:
             raise InvalidRequest(
                 f"tube parameters {', '.join(map(repr, unknown))} unknown: expected "
