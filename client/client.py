@@ -621,8 +621,7 @@ def _open(
     with a peer that never answers (a hung replica) within ``timeout``, not zenoh's 10 s."""
     try:
         extra: dict[str, Any] = {}
-        if not listen and (config is None or isinstance(config, zenoh.Config)
-                           or file_endpoints(config)["listen"] is None):  # fmt: skip
+        if not listen and file_endpoints(config)["listen"] is None:
             extra["listen/endpoints"] = []  # zenoh's peer default is every interface
         if config is None:  # it held open() and close() for 10 s, whatever the timeout
             extra["transport/unicast/open_timeout"] = int(min(10.0, max(1.0, timeout)) * 1e3)

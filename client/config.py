@@ -48,13 +48,13 @@ def zenoh_config(
     return conf
 
 
-def file_endpoints(path: str | Path | None) -> dict[str, list[str] | None]:
-    """The ``listen`` and ``connect`` endpoints a zenoh JSON5 file sets itself: a list (empty
-    when it sets none on purpose), or None where it leaves zenoh's default (no file: both
-    None); a bad file raises ``zenoh.ZError``."""
+def file_endpoints(path: str | Path | zenoh.Config | None) -> dict[str, list[str] | None]:
+    """The ``listen`` and ``connect`` endpoints a zenoh JSON5 file (or a ready ``Config``)
+    sets itself: a list (empty when it sets none on purpose), or None where it leaves
+    zenoh's default (no file: both None); a bad file raises ``zenoh.ZError``."""
     out: dict[str, list[str] | None] = {"listen": None, "connect": None}
     if path:
-        conf = zenoh.Config.from_file(str(path))
+        conf = path if isinstance(path, zenoh.Config) else zenoh.Config.from_file(str(path))
         for kind in out:
             value = json.loads(conf.get_json(f"{kind}/endpoints"))
             # zenoh's defaults: a per-mode table to listen on, nothing to connect to (so an

@@ -13,7 +13,7 @@ import pytest
 from tests.conftest import free_port, wait_for
 from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, feed
-from tubecast.client import Client
+from tubecast.client import Client, zenoh_config
 from tubecast.client import client as client_module
 from tubecast.schemas import (
     CheckRequest,
@@ -140,6 +140,10 @@ def test_clients_listen_nowhere_and_a_joined_replica_on_loopback_only(spawn, tmp
         with Client(connect=[a.endpoint]) as c:
             wait_for(lambda: len(c.replicas) == 2, timeout=20)
             assert listening(os.getpid()) == []
+        # listening where told, a ready zenoh.Config included (it was overwritten with none)
+        port = free_port()
+        with Client(config=zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as c:
+            assert listening(os.getpid()) == [f"0100007F:{port}"]
     finally:
         b.terminate()
         b.wait(10)
