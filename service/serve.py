@@ -54,18 +54,13 @@ ZID_FILE = "TUBECAST_ZID_FILE"
 """Where ``serve`` writes its replica id (for ``tubecast status --self``); unset: nowhere."""
 
 
-def _write_zid(zid: str) -> None:
+def _write_zid(zid: str) -> str | None:
+    """Write the replica id where ``ZID_FILE`` says; the path written, or None."""
     path = os.environ.get(ZID_FILE)
     if path:
         with open(path, "w", encoding="utf-8") as f:
             f.write(zid + "\n")
-
-
-def _remove_zid() -> None:
-    path = os.environ.get(ZID_FILE)
-    if path:
-        with contextlib.suppress(OSError):
-            os.remove(path)
+    return path
 
 
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
@@ -231,11 +226,13 @@ def run(args: argparse.Namespace) -> int:
                     for k in ("mode", "listen/endpoints", "connect/endpoints")
                 ),
             )
-            _write_zid(server.zid)
+            zid_file = _write_zid(server.zid)
             print(f"tubecast serve: ready replica={server.zid}", flush=True)
             try:
                 done.wait()
                 log.info("shutting down")
             finally:  # a stale id would let the next replica's health check pass for this one
-                _remove_zid()
+                if zid_file:
+                    with contextlib.suppress(OSError):
+                        os.remove(zid_file)
     return 0

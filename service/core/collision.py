@@ -32,7 +32,6 @@ from .tube import TubeModel
 
 EPS_T = 2e-8
 """Width (s) below which a branch-and-bound leaf is no longer split."""
-TOUCH = bnb.TOUCH
 MIN_TOL = 1e-7
 """Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
 
