@@ -117,15 +117,15 @@ def test_random_worlds_match_brute_force(seed, kind, intention, kappa) -> None:
     assert res.collision == (res.min_distance <= delta)  # the two never disagree
 
 
-def paper_tube(intention: bool = True):
+def paper_tube(intention: bool = True, origin: float = 0.0):
     t = np.linspace(0.0, 1.0, 10)
-    pos = np.c_[10 * t, 3.5 + 0 * t]
+    pos = np.c_[origin + 10 * t, origin + 3.5 + 0 * t]
     vel = np.c_[np.full(10, 10.0), np.zeros(10)]
     var = np.tile([0.25, 0.01], (10, 1))
     intent = (
         (
             3.0,
-            np.array([30.0, 3.5]),
+            np.array([origin + 30.0, origin + 3.5]),
             np.array([10.0, 0.0]),
             np.array([1.0, 0.0625]),
             np.array([1.0, 0.0625]),
@@ -217,6 +217,23 @@ def test_exact_tangency_counts_as_contact(direction) -> None:
     ((a, b),) = res.intervals
     assert a <= 1.9 + 1e-6 and b >= 1.9 - 1e-6 and b - a < 1e-4
     assert abs(res.min_distance - 2.0) < 1e-9
+
+
+@pytest.mark.parametrize("origin", [1e5, 1e6, 1e9])
+@pytest.mark.parametrize("direction", [(1.0, 0.0), (0.6, 0.8), (0.0, 1.0)])
+def test_far_from_the_origin_a_graze_a_few_ulps_deep_is_found(origin, direction) -> None:
+    """The README's claim: far out, grazes deeper than the coordinates' rounding are found,
+    and a clearance as small is not taken for one."""
+    tube, _ = paper_tube(origin=origin)
+    ulp = float(np.spacing(origin))
+    path, _ = graze_path(tube, 1.9, 2.0, 8 * ulp, direction)
+    (res,) = check_pairs([tube], [path], [(0, 0)], 2.0)
+    assert res.collision and res.min_distance <= 2.0
+    assert abs(res.min_distance_time - 1.9) < 1e-3
+    path, _ = graze_path(tube, 1.9, 2.0, -8 * ulp, direction)
+    (res,) = check_pairs([tube], [path], [(0, 0)], 2.0)
+    assert not res.collision
+    assert abs(res.min_distance - (2.0 + 8 * ulp)) < 8 * ulp
 
 
 def test_agent_inside_the_tube_for_the_whole_span() -> None:
