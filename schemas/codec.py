@@ -28,6 +28,31 @@ def media_type(encoding: object | None) -> str:
     return JSON if text.split(";")[0].strip() in (JSON, "text/json") else MSGPACK
 
 
+MSGPACK_ALIASES: Final = (
+    "",
+    "zenoh/bytes",
+    MSGPACK,
+    "application/x-msgpack",
+    "application/octet-stream",
+)
+"""Encodings read as msgpack: zenoh's default (none given), msgpack's names, raw bytes."""
+
+
+def request_media_type(encoding: object | None) -> str:
+    """``media_type`` of a request's payload, refusing an encoding that names another format.
+
+    A payload sent as ``text/plain`` (often JSON) was read as msgpack and refused as
+    "not valid msgpack", which sent its author looking in the wrong place.
+    """
+    text = "" if encoding is None else str(encoding).split(";")[0].strip()
+    if text in MSGPACK_ALIASES or media_type(text) == JSON:
+        return media_type(text)
+    raise InvalidRequest(
+        f"encoding {text!r} is not one tubecast reads: send {MSGPACK} (the default) or {JSON}",
+        details={"encoding": text, "supported": [MSGPACK, JSON]},
+    )
+
+
 def dumps(data: Any, encoding: str = MSGPACK) -> bytes:
     """Serialise plain data (dicts, lists, numbers, strings); non-finite floats raise.
 

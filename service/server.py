@@ -605,7 +605,7 @@ def _payload(query: zenoh.Query) -> bytes:
 
 
 def _request_encoding(query: zenoh.Query) -> str:
-    return codec.media_type(query.encoding)
+    return codec.request_media_type(query.encoding)
 
 
 TUBE_PARAMETERS = ("until", "kappa", "confidence", "encoding")

@@ -138,6 +138,30 @@ def test_deep_json_is_an_invalid_request(service: Service, open_session) -> None
         )
 
 
+@pytest.mark.parametrize("key", ["tubecast/@v1/check", "tubecast/@v1/ingest"])
+def test_a_payload_in_another_format_says_which_encodings_are_read(
+    service: Service, open_session, key: str
+) -> None:
+    """JSON sent as text/plain was refused as "not valid msgpack"; the error names the
+    encoding instead, and the aliases of msgpack and raw bytes are still read as msgpack."""
+    s = open_session(connect=[service.endpoint])
+    body = json.dumps({"observations": [], "trajectories": []}).encode()
+    (reply,) = s.get(key, payload=body, encoding=zenoh.Encoding.TEXT_PLAIN, timeout=10.0)
+    assert reply.err is not None
+    err = codec.loads(reply.err.payload.to_bytes())
+    assert err["code"] == "invalid_request"
+    assert "'text/plain'" in err["message"] and "application/json" in err["message"]
+    assert err["details"]["encoding"] == "text/plain"
+    request = IngestRequest(observations=window("alias"))
+    for encoding in ("application/x-msgpack", "application/octet-stream", None):
+        extra = {} if encoding is None else {"encoding": zenoh.Encoding(encoding)}
+        (reply,) = s.get(
+            "tubecast/@v1/ingest", payload=codec.encode(request), timeout=10.0, **extra
+        )
+        assert reply.ok is not None, encoding
+        assert codec.loads(reply.ok.payload.to_bytes())["accepted"] in (0, 10)
+
+
 def test_an_intention_naming_another_obstacle_is_refused(service: Service, open_session) -> None:
     s = open_session(connect=[service.endpoint])
     intention = {
