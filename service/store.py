@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 from collections import OrderedDict, deque
@@ -206,6 +207,8 @@ class ObstacleStore:
                     f"intention at t={intention[0]!r} is less than {MIN_SPACING_S * 1e6:g} µs "
                     f"after the newest observation of {obstacle!r} (t={track.window[-1][0]!r})"
                 )
+            if track is not None and track.intention == intention:
+                return  # the same intention again (a resend, a resync): nothing changes
             track = self._track(obstacle)
             track.intention = intention
             track.version += 1
@@ -380,41 +383,83 @@ class ObstacleStore:
     def absorb(self, state: dict[str, Any]) -> tuple[int, int]:
         """Merge another replica's ``export()``; returns (observations, intentions) taken.
 
-        Rows go through ``add``, so duplicates are skipped and nothing older
-        than what this replica already holds replaces it.
+        A peer's rows join the window wherever their times fall, not only after
+        the newest: a replica that restarted misses the writes acknowledged by
+        its peers while its writers relinked, and a later sync fills that gap.
+        Exact duplicates are skipped, and a row within ``MIN_SPACING_S`` of one
+        held here loses to it (one time, two measurements). Nothing changes,
+        not even the version, when the peer holds nothing new; an obstacle
+        that changes takes at least the peer's version, so replicas that hold
+        the same data agree on its number.
         """
         rows = intents = 0
         for name, entry in state.items():
-            if not isinstance(name, str) or not is_obstacle_id(name):
+            if not isinstance(name, str) or not is_obstacle_id(name) or not isinstance(entry, dict):
                 continue
             idle = entry.get("idle_s", 0.0)
             idle = float(idle) if isinstance(idle, (int, float)) and idle >= 0 else 0.0
             if self.config.ttl is not None and idle >= self.config.ttl:
                 continue  # the peer would evict it at its next sweep
-            with self._lock:
-                known = name in self._tracks
-            for raw in entry.get("window", []):
-                row = _synced_row(raw)
-                if row is None:
-                    continue
-                try:
-                    rows += self.add(name, row)
-                except StaleObservation:
-                    continue
+            window = entry.get("window", [])
+            peer = [r for r in map(_synced_row, window if isinstance(window, list) else []) if r]
             raw_i = entry.get("intention")
             intention = _synced_intention(raw_i) if raw_i else None
-            if intention is not None:
-                try:
-                    self.set_intention(name, intention)
-                    intents += 1
-                except StaleObservation:
-                    pass
-            if not known:  # taken from the peer: idle as long as it was there, not renewed
-                with self._lock:
-                    track = self._tracks.get(name)
-                    if track is not None:
-                        track.last_seen = min(track.last_seen, self._clock() - idle)
+            version = entry.get("version")
+            if not isinstance(version, int) or isinstance(version, bool) or version < 0:
+                version = 0
+            with self._lock:
+                took = self._merge(name, peer, intention, version, idle)
+            rows += took[0]
+            intents += took[1]
         return rows, intents
+
+    def _merge(
+        self, name: str, peer: list[Row], intention: IntentionRow | None, version: int, idle: float
+    ) -> tuple[int, int]:
+        """``absorb`` of one obstacle, under the lock."""
+        track = self._tracks.get(name)
+        old = list(track.window) if track is not None else []
+        times = [r[0] for r in old]
+        held = set(old)
+        fresh: list[Row] = []
+        for row in sorted(set(peer)):
+            if row in held:
+                continue
+            i = bisect.bisect_left(times, row[0])
+            near = [times[j] for j in (i - 1, i) if 0 <= j < len(times)]
+            if any(abs(t - row[0]) < MIN_SPACING_S for t in near):
+                continue  # a near twin of a row held here: ours stays
+            if fresh and row[0] - fresh[-1][0] < MIN_SPACING_S:
+                continue
+            fresh.append(row)
+        maxlen = self.config.window
+        merged = sorted(old + fresh)[-maxlen:] if fresh else old
+        newest = merged[-1][0] if merged else None
+        current = track.intention if track is not None else None
+        if current is not None and newest is not None and current[0] - newest < MIN_SPACING_S:
+            current = None  # a row the peer had has passed it (as ``add`` would)
+        take_intention = (
+            intention is not None
+            and intention != current
+            and (newest is None or intention[0] - newest >= MIN_SPACING_S)
+        )
+        wanted = intention if take_intention else current
+        kept = set(merged)
+        taken = sum(1 for r in fresh if r in kept)
+        if merged == old and (track is None or wanted == track.intention):
+            return 0, 0  # nothing new here: not even the version moves
+        if track is None:
+            track = self._track(name)  # the cap may evict another; the clock says idle
+            track.last_seen = self._clock() - idle
+        else:
+            self._tracks.move_to_end(name)
+            track.last_seen = self._clock()
+        track.window = deque(merged, maxlen=maxlen)
+        track.added += taken
+        track.intention = wanted
+        track.version = max(track.version + 1, version)
+        track.tube = None
+        return taken, int(take_intention)
 
     def export(self) -> dict[str, Any]:
         """Windows and intentions of every obstacle, as plain data (for state sync), with

@@ -580,6 +580,60 @@ def test_a_synced_state_keeps_the_bounds_of_a_put() -> None:
     assert dst.tube("car").as_of == 1.0 and dst.tube("far").intention_time is None
 
 
+def test_a_sync_fills_a_gap_inside_the_window_and_takes_the_peers_version() -> None:
+    """A restarted replica misses the writes its peers acknowledged while its writers
+    relinked; a later sync must put those rows in the middle of its window, where a put
+    (not after the newest) would refuse them."""
+    src = Predictor()
+    feed(src)
+    src.set_intention(intention(t=3.0))
+    state = src.store.export()
+    rows = state["car"]["window"]
+    dst = Predictor()
+    gap = {"car": {**state["car"], "window": rows[:3] + rows[6:], "intention": None}}
+    assert dst.store.absorb(gap) == (7, 0)
+    first = dst.tube("car")
+    assert first.window == 7
+    assert dst.store.absorb(state) == (3, 1)  # the three middle rows, and the intention
+    mine, theirs = dst.tube("car"), src.tube("car")
+    assert (mine.window, mine.intention_time) == (10, 3.0)
+    assert mine.mean_x == theirs.mean_x and mine.var_y == theirs.var_y
+    # new data, a new version here (never one a client saw with other data), at least the peer's
+    assert mine.version > first.version >= theirs.version
+    fresh = Predictor()  # a replica that restarted takes the whole state: the same number
+    fresh.store.absorb(state)
+    assert fresh.tube("car").version == theirs.version
+
+
+def test_a_sync_of_what_is_held_changes_nothing() -> None:
+    """Each peer that appeared made every replica absorb (and re-apply) the same state, and
+    every version moved: fleet-wide tube caches were thrown away for nothing."""
+    p = Predictor()
+    feed(p)
+    p.set_intention(intention(t=3.0))
+    before = p.tube("car").version
+    state = p.store.export()
+    assert p.store.absorb(state) == (0, 0)
+    p.set_intention(intention(t=3.0))  # a resend of the same intention
+    assert p.tube("car").version == before
+    older = {"car": {**state["car"], "version": 0}}
+    assert p.store.absorb(older) == (0, 0) and p.tube("car").version == before
+
+
+def test_a_synced_row_a_hair_from_one_held_loses_to_it() -> None:
+    """One time, two measurements: the row held here stays (as a put of it would be refused),
+    and rows older than a full window fall off instead of pushing newer ones out."""
+    p = Predictor(PredictorConfig(store=StoreConfig(window=4)))
+    feed(p, n=4)
+    state = p.store.export()
+    held = [list(r) for r in state["car"]["window"]]
+    twin = [held[1][0] + 1e-7, *held[1][1:]]
+    twin[1] += 0.5
+    old = [held[0][0] - 1.0, *held[0][1:]]
+    assert p.store.absorb({"car": {"window": [twin, old], "version": 99}}) == (0, 0)
+    assert [list(r) for r in p.store.export()["car"]["window"]] == held
+
+
 def test_a_check_that_overflowed_is_internal_never_sent(monkeypatch) -> None:
     """The schema's bounds keep distances finite; should one not be, no reply carries it."""
     from tubecast.schemas import Internal
