@@ -421,8 +421,9 @@ class Status(WireModel):
     uptime_s: float
     """Seconds since start."""
     synced: bool = True
-    """Whether the start-up sync from peer replicas ran without failing (``sync.peers`` says
-    how many answered: 0 for a first replica, or for one cut off from its peers)."""
+    """Whether a sync has taken the state of a live peer replica, or found none to take
+    (``sync.peers`` counts peers whose state arrived whole, ``sync.expected`` the live
+    peers seen). While False the replica refuses checks that name no obstacles."""
     counters: dict[str, int] = Field(default_factory=dict)
     """Monotonic counters (observations accepted/rejected, checks, errors by code, evictions)."""
     latency_ms: dict[str, float] = Field(default_factory=dict)

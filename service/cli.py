@@ -104,6 +104,20 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"
     )
     p.add_argument(
+        "--sync-wait",
+        type=float,
+        default=None,
+        metavar="S",
+        help="retry a state sync no live peer completed for up to S s before serving (15)",
+    )
+    p.add_argument(
+        "--max-wait",
+        type=float,
+        default=None,
+        metavar="S",
+        help="answer a query queued longer than S s overloaded, without computing it (5)",
+    )
+    p.add_argument(
         "--hyper", default=None, metavar="FILE", help="service θ from `tubecast fit` (paper's)"
     )
     p.add_argument(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections import Counter, deque
 
 import numpy as np
@@ -53,3 +54,26 @@ class Metrics:
             "max": float(values.max() * 1e3),
             "n": float(values.size),
         }
+
+
+class Throttle:
+    """At most one log line per ``every`` seconds per topic (a broken sensor at 100 Hz
+    wrote 100 warnings a second); says how many it held back."""
+
+    def __init__(self, every: float) -> None:
+        self.every = every
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+        self._held: Counter[str] = Counter()
+
+    def __call__(self, topic: str) -> str | None:
+        """None to stay quiet; else a suffix for the line ("" or " (+N like it …)")."""
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(topic)
+            if last is not None and now - last < self.every:
+                self._held[topic] += 1
+                return None
+            self._last[topic] = now
+            held = self._held.pop(topic, 0)
+        return f" (+{held} like it in the last {now - last:.0f} s)" if held and last else ""

@@ -1,10 +1,11 @@
 """The zenoh server: a thin layer over ``Predictor`` (SPEC §4).
 
-Queries arrive through callbacks that only enqueue them, into one of two
-bounded lanes: checks, and everything else (ingest, tubes, status, state),
-so a burst of checks never starves writes or health probes. Worker threads
-answer each lane; a full lane is answered at once with ``overloaded``
-instead of letting callers wait out their timeouts.
+Queries arrive through callbacks that only enqueue them, into one of three
+bounded lanes: checks; ingest and tubes; status and state. So a burst of
+checks never starves writes, and a burst of writes never starves health
+probes or a peer's sync. Worker threads answer each lane; a full lane is
+answered at once with ``overloaded``, and so is a query that waited in its
+lane longer than ``max_wait``, instead of computing what nobody awaits.
 
 One check worker is the default, and on a small machine it is the fastest:
 the check kernel releases the GIL, but the Python around it does not, and
@@ -32,6 +33,7 @@ from tubecast.schemas import (
     Error,
     IngestReply,
     IngestRequest,
+    InsufficientData,
     Intention,
     InvalidRequest,
     Keys,
@@ -47,7 +49,7 @@ from tubecast.schemas import (
 from tubecast.schemas import errors as codes
 from tubecast.schemas.models import MAX_INGEST_ITEMS
 
-from .metrics import CHECK_STAGES, Metrics
+from .metrics import CHECK_STAGES, Metrics, Throttle
 from .predictor import Predictor, axis_kappa
 
 log = logging.getLogger("tubecast.server")
@@ -91,7 +93,17 @@ class ServerConfig:
     evict_every: float = 5.0
     """Seconds between TTL sweeps of the store."""
     sync_timeout: float = 2.0
-    """How long a starting replica waits for peers' ``state`` before serving checks, s."""
+    """How long one sync round waits for the peers' ``state``, s."""
+    sync_wait: float = 15.0
+    """How long a starting replica retries a sync that no live peer completed before it
+    serves checks anyway (refusing, until a later sync succeeds, those that name no
+    obstacles: they could miss one), s. A hung peer's token goes with its lease (10 s)."""
+    catch_up: tuple[float, ...] = (2.0, 6.0)
+    """Seconds after start of extra syncs: writes the peers acknowledged while this
+    replica's writers were still relinking to it reach it only through them."""
+    max_wait: float = 5.0
+    """A query that waited longer than this in its lane is answered ``overloaded`` without
+    being computed (its caller, at the client's default timeout of 5 s, is gone), s."""
 
 
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
@@ -113,8 +125,9 @@ class Server:
         for name in COUNTERS:  # every key from the start: a dashboard sees 0, not a gap
             self.metrics.inc(name, 0)
         self._lanes: dict[str, Lane] = {
-            name: queue.Queue(self.config.queue_size) for name in ("check", "control")
+            name: queue.Queue(self.config.queue_size) for name in ("check", "control", "admin")
         }
+        self._warned = Throttle(10.0)
         self._workers: list[tuple[threading.Thread, Lane]] = []
         self._declared: list[Any] = []
         self._subscribers: list[Any] = []
@@ -155,24 +168,27 @@ class Server:
                 subscriber_detection=True,
             ),
         ]
-        lanes = [self._lanes["check"]] * max(1, self.config.workers) + [self._lanes["control"]]
+        lanes = [self._lanes["check"]] * max(1, self.config.workers)
+        lanes += [self._lanes["control"], self._lanes["admin"]]
         for lane in lanes:
             t = threading.Thread(
                 target=self._work, args=(lane,), name="tubecast-worker", daemon=True
             )
             t.start()
             self._workers.append((t, lane))
-        # acknowledged writes are taken while syncing: one that came in between the peers'
-        # snapshots and this queryable would reach every replica but this one
-        self._declare(k.ingest, self._ingest)
-        self.sync_report = self._sync()
-        self.synced = not self.sync_report["failed"]
+        # before syncing: acknowledged writes (one that came in between the peers' snapshots
+        # and this queryable would reach every replica but this one), status (an operator
+        # sees a replica still syncing) and state (peers starting with it sync from it)
+        early: list[tuple[str, Handler]] = [
+            (k.ingest, self._ingest), (k.status, self._status), (k.state, self._state)
+        ]  # fmt: skip
+        for key, answer in early:
+            self._declare(key, answer)
+        self._first_sync()
         routes: list[tuple[str, Handler, bool]] = [
             (k.all_tubes, self._tube, False),
             (k.check, self._check, True),
             (k.replica_check(self.zid), self._check, False),
-            (k.status, self._status, False),
-            (k.state, self._state, False),
         ]
         # Verbatim chunks match only themselves, so neighbouring versions get their own
         # queryables: an outdated or newer client learns why nobody speaks its version.
@@ -216,7 +232,12 @@ class Server:
 
     def _declare(self, key: str, handler: Handler, complete: bool = False) -> None:
         """A queryable on ``key`` whose queries ``handler`` answers from its lane."""
-        lane = self._lanes["check" if handler == self._check else "control"]
+        if handler == self._check:
+            lane = self._lanes["check"]
+        elif handler in (self._status, self._state):
+            lane = self._lanes["admin"]
+        else:
+            lane = self._lanes["control"]
         self._declared.append(
             self.session.declare_queryable(
                 key, self._enqueue(handler, lane, key), complete=complete
@@ -233,32 +254,90 @@ class Server:
         if zid != self.zid:
             self._peer_appeared.set()
 
-    def _resync_loop(self) -> None:
-        """Sync again each time peers appear (several at once: one sync)."""
+    def _first_sync(self) -> None:
+        """Sync before serving checks, retrying while live peers exist and none completed.
+
+        A replica that served checks without its peers' windows answered "safe" for
+        obstacles it had not heard of. After ``sync_wait`` it serves anyway, says so,
+        and refuses checks that name no obstacles until a later sync succeeds.
+        """
+        deadline = time.monotonic() + self.config.sync_wait
+        pause = 0.25
         while True:
-            self._peer_appeared.wait()  # stop() sets it too
-            self._stop.wait(0.2)  # the peer's queryables come with its token
-            self._peer_appeared.clear()
+            report = self._sync()
+            self._count(report)
+            if _complete(report):
+                self.synced = True
+                return
+            left = deadline - time.monotonic()
+            if self._stop.is_set() or left <= 0:
+                break
+            log.warning(
+                "no live peer completed a state sync (%d live, %d failed): retrying in %.2g s",
+                report["expected"], report["failed"], min(pause, left),
+            )  # fmt: skip
+            self._stop.wait(min(pause, left))
+            pause = min(2 * pause, 2.0)
+        log.warning(
+            "serving without a state sync after %g s: checks that name no obstacles are "
+            "refused until a sync succeeds (status: synced false)",
+            self.config.sync_wait,
+        )
+
+    def _count(self, report: dict[str, int]) -> None:
+        for key, value in report.items():
+            self.sync_report[key] = self.sync_report.get(key, 0) + value
+
+    def _resync_loop(self) -> None:
+        """Sync again each time peers appear (several at once: one sync), and at the
+        ``catch_up`` times after start."""
+        start = time.monotonic()
+        due = sorted(self.config.catch_up)
+        while True:
+            wait = max(0.0, start + due[0] - time.monotonic()) if due else None
+            appeared = self._peer_appeared.wait(wait)  # stop() sets it too
+            if self._stop.is_set():
+                return
+            if appeared:
+                self._stop.wait(0.2)  # the peer's queryables come with its token
+                self._peer_appeared.clear()
+            else:
+                due.pop(0)
             if self._stop.is_set():
                 return
             report = self._sync()
             self.metrics.inc("sync.rounds")
-            for key, value in report.items():
-                self.sync_report[key] = self.sync_report.get(key, 0) + value
-            if report["peers"] and not report["failed"]:
+            self._count(report)
+            if _complete(report) and not self.synced:
+                log.info("synced now: checks of every obstacle are answered again")
                 self.synced = True
-            elif report["failed"]:
-                self.synced = False
+
+    def _live_peers(self) -> set[str]:
+        """The other replicas whose liveliness tokens are up."""
+        found = set()
+        for reply in self.session.liveliness().get(
+            self.keys.all_replicas, timeout=self.config.sync_timeout
+        ):
+            if reply.ok is not None:
+                try:
+                    found.add(self.keys.parse_replica(str(reply.ok.key_expr)))
+                except ValueError:
+                    pass
+        found.discard(self.zid)
+        return found
 
     def _sync(self) -> dict[str, int]:
-        """Recover windows and intentions before answering checks.
+        """Merge the ``state`` of live peer replicas into the store.
 
         Advanced subscribers already asked the publishers' caches for history
-        (what ``Client.observe`` published); this asks live peer replicas for
-        their ``state``, which also covers what plain puts delivered to them.
+        (what ``Client.observe`` published); this asks the peers for their
+        windows, which also covers what plain puts delivered to them. A peer
+        sends its state in parts (``STATE_ROWS`` rows each); it counts in
+        ``peers`` when every part arrived. ``expected`` counts the live tokens.
         """
-        report = {"peers": 0, "observations": 0, "intentions": 0, "failed": 0}
+        report = {"expected": 0, "peers": 0, "observations": 0, "intentions": 0, "failed": 0}
         try:
+            expected = self._live_peers()
             replies = list(
                 self.session.get(
                     self.keys.state,
@@ -270,22 +349,47 @@ class Server:
             log.warning("state sync failed: %s", e)
             report["failed"] += 1
             return report
+        report["expected"] = len(expected)
+        parts: dict[str, tuple[Any, set[Any]]] = {}
         for reply in replies:
-            if reply.ok is None:  # a peer that could not answer (overloaded, say): not synced
+            if reply.ok is None:  # a peer that could not answer (overloaded, say)
                 report["failed"] += 1
+                log.warning("a peer's state reply is an error: %s", _error_text(reply.err))
                 continue
+            source = reply.replier_id
+            if source is not None and str(source.zid) == self.zid:
+                continue  # its own state: not worth decoding
             try:
-                data = codec.loads(reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding))
-                if data.get("replica") == self.zid:
+                data = codec.loads(
+                    reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding), cap=None
+                )
+                replica = str(data.get("replica"))
+                if replica == self.zid:
                     continue
                 got = self.predictor.store.absorb(data.get("obstacles", {}))
             except Exception as e:
                 log.warning("ignored a malformed state reply: %s", e)
                 report["failed"] += 1
                 continue
-            report["peers"] += 1
+            count, seen = parts.setdefault(replica, (data.get("parts", 1), set()))
+            seen.add(data.get("part", 0))
             report["observations"] += got[0]
             report["intentions"] += got[1]
+        for replica, (count, seen) in parts.items():
+            if isinstance(count, int) and len(seen) >= count:
+                report["peers"] += 1
+            else:
+                report["failed"] += 1
+                log.warning(
+                    "state of replica %s incomplete: %d of %s parts", replica, len(seen), count
+                )
+        silent = sorted(expected - set(parts))
+        if silent:
+            log.log(
+                logging.INFO if report["peers"] else logging.WARNING,
+                "no state from live replica(s) %s within %g s",
+                ", ".join(silent), self.config.sync_timeout,
+            )  # fmt: skip
         if report["peers"]:
             log.info(
                 "synced from %(peers)d peer(s): %(observations)d observations, "
@@ -317,21 +421,22 @@ class Server:
             try:
                 lane.put_nowait((query, handler, time.perf_counter()))
             except queue.Full:
-                self.metrics.inc("errors.overloaded")
-                enc = codec.media_type(query.encoding)
                 with query:
-                    query.reply_err(
-                        codec.encode(
-                            Error(
-                                code=codes.OVERLOADED,
-                                message=f"replica {self.zid} has a full queue",
-                            ),
-                            enc,
-                        ),
-                        encoding=enc,
-                    )
+                    self._overloaded(query, f"replica {self.zid} has a full queue")
 
         return on_query
+
+    def _overloaded(self, query: zenoh.Query, message: str) -> None:
+        """Answer ``overloaded`` (the query's context is the caller's), and say so in the log
+        now and then."""
+        self.metrics.inc("errors.overloaded")
+        enc = codec.media_type(query.encoding)
+        query.reply_err(
+            codec.encode(Error(code=codes.OVERLOADED, message=message), enc), encoding=enc
+        )
+        suffix = self._warned("overloaded")
+        if suffix is not None:
+            log.warning("overloaded: %s (%s)%s", message, query.key_expr, suffix)
 
     def _work(self, lane: Lane) -> None:
         while True:
@@ -352,6 +457,10 @@ class Server:
         started = time.perf_counter()
         if handler == self._check:
             self.metrics.observe(wait=started - enqueued)
+        if started - enqueued > self.config.max_wait:  # its caller has most likely given up
+            waited = started - enqueued
+            self._overloaded(query, f"waited {waited:.1f} s in the queue of replica {self.zid}")
+            return
         enc = _reply_encoding(query)
         try:
             payload, extra = handler(query, enc)
@@ -405,12 +514,14 @@ class Server:
             data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
         except (TubecastError, ValueError) as e:
             self.metrics.inc("observations.rejected")
-            log.warning("dropped observation on %s: %s", sample.key_expr, e)
+            self._drop_warning("dropped observation on %s: %s", sample.key_expr, e)
             return
         items = data if isinstance(data, list) else [data]
         if len(items) > MAX_INGEST_ITEMS:
             self.metrics.inc("observations.rejected", len(items))
-            log.warning("dropped %d observations on %s: over the cap", len(items), sample.key_expr)
+            self._drop_warning(
+                "dropped %d observations on %s: over the cap", len(items), sample.key_expr
+            )
             return
         bad, first = 0, ""
         for i, item in enumerate(items):  # a bad item drops itself, not its neighbours
@@ -422,7 +533,7 @@ class Server:
                 bad, first = bad + 1, first or f"{i}: {e}"
         if bad:  # one line per sample, however many of its items were bad
             self.metrics.inc("observations.rejected", bad)
-            log.warning(
+            self._drop_warning(
                 "dropped %d of %d observations on %s (%s)", bad, len(items), sample.key_expr, first
             )
 
@@ -437,7 +548,13 @@ class Server:
             self.metrics.inc("intentions.accepted")
         except (TubecastError, ValueError) as e:
             self.metrics.inc("intentions.rejected")
-            log.warning("dropped intention on %s: %s", sample.key_expr, e)
+            self._drop_warning("dropped intention on %s: %s", sample.key_expr, e)
+
+    def _drop_warning(self, message: str, *args: object) -> None:
+        """A rejected put, logged at most every 10 s (the counters have every one)."""
+        suffix = self._warned("dropped")
+        if suffix is not None:
+            log.warning(message + "%s", *args, suffix)
 
     # --- queryables -----------------------------------------------------------------
 
@@ -504,6 +621,12 @@ class Server:
         start = time.perf_counter()
         req = codec.decode(CheckRequest, _payload(query), _request_encoding(query))
         decoded = time.perf_counter()
+        if req.obstacles is None and not self.synced:
+            raise InsufficientData(
+                f"replica {self.zid} has not synced the state of its peers: a check of every "
+                "obstacle here could miss some, and that is never 'safe'; name the "
+                "obstacles, or ask another replica"
+            )
         if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
             data = self.predictor.check_bytes(req)
             checked = end = time.perf_counter()
@@ -551,9 +674,18 @@ class Server:
         return codec.encode(self.status(), enc), []
 
     def _state(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
-        return codec.dumps(
-            {"replica": self.zid, "obstacles": self.predictor.store.export()}, enc
-        ), []
+        """The store's windows and intentions, in parts of about ``STATE_ROWS`` rows (one
+        reply held 870 B per obstacle: 10,000 of them were past every payload cap)."""
+        items = list(self.predictor.store.export().items())
+        size = max(1, STATE_ROWS // max(1, self.predictor.store.config.window))
+        chunks = [items[i : i + size] for i in range(0, len(items), size)] or [[]]
+        replies = [
+            codec.dumps(
+                {"replica": self.zid, "part": i, "parts": len(chunks), "obstacles": dict(c)}, enc
+            )
+            for i, c in enumerate(chunks)
+        ]
+        return replies[0], [(str(query.key_expr), r) for r in replies[1:]]
 
 
 def _itemwise(
@@ -606,6 +738,27 @@ def _payload(query: zenoh.Query) -> bytes:
 
 def _request_encoding(query: zenoh.Query) -> str:
     return codec.request_media_type(query.encoding)
+
+
+def _complete(report: dict[str, int]) -> bool:
+    """Whether a sync round leaves nothing to wait for: a peer sent all of its state, or
+    there is no peer (no live token, no reply)."""
+    return bool(report["peers"]) or not (report["expected"] or report["failed"])
+
+
+STATE_ROWS = 4000
+"""Window rows per ``state`` reply (about 350 kB in msgpack)."""
+
+
+def _error_text(err: zenoh.ReplyError | None) -> str:
+    """What an error reply says, for a log line."""
+    if err is None:
+        return "(none)"
+    try:
+        data = codec.loads(err.payload.to_bytes(), codec.media_type(err.encoding))
+        return f"{data.get('code')}: {data.get('message')}"
+    except Exception:
+        return repr(err.payload.to_bytes()[:200])
 
 
 TUBE_PARAMETERS = ("until", "kappa", "confidence", "encoding")

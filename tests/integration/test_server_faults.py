@@ -230,17 +230,104 @@ def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -
 
 def test_a_sync_a_peer_could_not_answer_is_not_synced(session_pair) -> None:
     """A peer that answers ``state`` with an error (overloaded, say) leaves the replica
-    unsynced: ``Status.synced`` is False and ``sync.failed`` counts it; a clean start is True."""
+    unsynced: it retries for ``sync_wait``, then serves with ``Status.synced`` False and
+    refuses checks of every obstacle (which could miss the peer's) until a later sync
+    succeeds; checks naming their obstacles are answered. A clean start is synced."""
     a, b = session_pair
+    every = codec.decode(CheckRequest, REQ)
+    named = codec.encode(every.model_copy(update={"obstacles": ["car"]}))
 
     def busy(query: zenoh.Query) -> None:
         with query:
             query.reply_err(codec.encode(Error(code="overloaded", message="busy")))
 
-    with a.declare_queryable("tubecast/@v1/state", busy):
-        with Server(observed(), b, ServerConfig(sync_timeout=2.0)) as server:
-            status = server.status()
-            assert not status.synced and status.counters["sync.failed"] == 1
+    config = ServerConfig(sync_timeout=0.5, sync_wait=1.0, catch_up=(2.5,))
+    busy_state = a.declare_queryable("tubecast/@v1/state", busy)
+    start = time.monotonic()
+    with Server(observed(), b, config) as server:
+        assert 1.0 <= time.monotonic() - start < 3.0, "it retried for sync_wait, then served"
+        status = server.status()
+        assert not status.synced and status.counters["sync.failed"] >= 2
+        (reply,) = ask(a)
+        err = codec.decode(Error, reply.err.payload.to_bytes()) if reply.err else None
+        assert err is not None and err.code == "insufficient_data", reply
+        assert "has not synced" in err.message
+        (reply,) = a.get("tubecast/@v1/check", payload=named, timeout=5.0)
+        assert reply.ok is not None
+        busy_state.undeclare()  # the peer recovers: the catch-up sync finds nobody to wait for
+        wait_for(lambda: server.synced, timeout=10.0, what="the catch-up sync")
+        assert codes(ask(a)) == ["ok"]
     with Server(observed(), b, ServerConfig(sync_timeout=0.5)) as server:
         status = server.status()
         assert status.synced and status.counters["sync.failed"] == 0
+
+
+def test_status_and_state_are_answered_while_ingests_queue(session_pair) -> None:
+    """Status and state have a lane of their own: a backlog of writes failed health probes
+    (an orchestrator restarts a replica whose probe times out) and peers' syncs."""
+    from tubecast.schemas import IngestRequest, Observation
+
+    a, b = session_pair
+    predictor = observed()
+    gate, real = threading.Event(), predictor.ingest
+
+    def stuck(*args, **kwargs):
+        gate.wait(10.0)
+        return real(*args, **kwargs)
+
+    predictor.ingest = stuck  # type: ignore[method-assign]
+    obs = Observation(obstacle="o", t=0.0, position=(0, 0), velocity=(1, 0))
+    payload = codec.encode(IngestRequest(observations=[obs]))
+    with Server(predictor, a):
+        wait_for(lambda: bool(list(b.get("tubecast/@v1/status", timeout=1.0))), what="status")
+        writes = [
+            threading.Thread(
+                target=lambda: list(b.get("tubecast/@v1/ingest", payload=payload, timeout=10.0))
+            )
+            for _ in range(3)
+        ]
+        for t in writes:
+            t.start()
+        time.sleep(0.2)  # the control worker is stuck in the first write, two wait behind it
+        start = time.monotonic()
+        (status,) = b.get("tubecast/@v1/status", timeout=5.0)
+        state = list(b.get("tubecast/@v1/state", timeout=5.0))
+        waited = time.monotonic() - start
+        gate.set()
+        for t in writes:
+            t.join(10)
+    assert status.ok is not None and state and all(r.ok is not None for r in state)
+    assert waited < 1.0, f"status and state waited {waited:.2f} s behind the writes"
+
+
+def test_a_query_that_waited_past_max_wait_is_overloaded_not_computed(session_pair) -> None:
+    """A backlog's tail was computed and answered seconds after its callers had timed out
+    (the review measured 9 s of queueing): past ``max_wait`` it is refused unworked."""
+    a, b = session_pair
+    calls: list[float] = []
+
+    def slow(real):
+        def call(req):
+            calls.append(time.monotonic())
+            time.sleep(0.6)
+            return real(req)
+
+        return call
+
+    with Server(wrap_checks(observed(), slow), a, ServerConfig(max_wait=0.3)) as server:
+        wait_for(lambda: bool(ask(b)), what="the check queryable")
+        calls.clear()
+        results: list[list[zenoh.Reply]] = []
+        threads = [threading.Thread(target=lambda: results.append(ask(b))) for _ in range(3)]
+        for t in threads:
+            t.start()
+            time.sleep(0.05)
+        for t in threads:
+            t.join(10)
+        counters = server.status().counters
+    flat = [r for rs in results for r in rs]
+    assert sorted(codes(flat)) == ["ok", "overloaded", "overloaded"]
+    assert len(calls) == 1, "the two that waited 0.6 s behind the first were not computed"
+    message = next(codec.decode(Error, r.err.payload.to_bytes()).message for r in flat if r.err)
+    assert "waited" in message and "in the queue" in message
+    assert counters["errors.overloaded"] == 2

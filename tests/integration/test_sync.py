@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from tests.conftest import free_port, wait_for
 from tests.integration.test_service import candidates, intention, window
 from tubecast.client import Client
@@ -46,3 +48,27 @@ def _tube_version(c: Client, name: str) -> int:
         return c.tube(name).version
     except Exception:
         return -1
+
+
+def test_a_state_past_the_payload_cap_syncs_in_parts(spawn) -> None:
+    """5,000 obstacles of 10 observations were one 4.4 MB state reply, past the 4 MB cap:
+    the late replica (and the peer's own resync) refused it and served without the data."""
+    from tubecast.schemas import IngestRequest
+
+    a = spawn()
+    names = [f"n{i}" for i in range(5000)]
+    with Client(connect=[a.endpoint], timeout=30.0) as c:
+        wait_for(lambda: bool(c.replicas), what="replica a")
+        for k in range(0, len(names), 1000):
+            batch = [o for n in names[k : k + 1000] for o in window(n)]
+            assert c.ingest(IngestRequest(observations=batch)).accepted == len(batch)
+        b = spawn("--connect", a.endpoint)
+        wait_for(lambda: len(c.replicas) == 2, what="replica b")
+        by_zid = {st.replica: st for st in c.status()}
+        st_b = by_zid[b.zid]
+        assert st_b.synced and st_b.obstacles == 5000, st_b
+        assert st_b.counters["sync.peers"] >= 1 and st_b.counters["sync.failed"] == 0
+        assert st_b.counters["sync.observations"] == 50_000
+        time.sleep(0.5)  # a resyncs from b when b's token appears (its own part is skipped)
+        st_a = next(st for st in c.status() if st.replica == a.zid)
+        assert st_a.synced and st_a.counters["sync.failed"] == 0, st_a.counters
