@@ -49,13 +49,36 @@ def bezier(
 
 
 def from_scipy(x: Any, y: Any, *, name: str | None = None) -> PPolyTrajectory:
-    """From two ``scipy.interpolate.PPoly`` (or ``CubicSpline``) objects on the same breakpoints."""
-    bx, by = x.x, y.x
-    if list(bx) != list(by):
+    """From two one-dimensional ``scipy.interpolate`` piecewise polynomials on the same
+    breakpoints: a ``PPoly`` or any subclass (``CubicSpline``, ``Akima1DInterpolator``,
+    ``PchipInterpolator``), or a ``BPoly``, converted to the power basis.
+
+    Anything else is a ``TypeError``: a ``BPoly``'s coefficients read as a ``PPoly``'s
+    describe another curve, which a check would then call "safe".
+    """
+    from scipy.interpolate import BPoly, PPoly
+
+    axes = []
+    for label, spline in (("x", x), ("y", y)):
+        if isinstance(spline, BPoly):
+            spline = PPoly.from_bernstein_basis(spline)
+        if not isinstance(spline, PPoly):
+            raise TypeError(
+                f"{label}: expected a scipy.interpolate.PPoly (CubicSpline, ...) or BPoly, "
+                f"got {type(spline).__name__}"
+            )
+        if spline.c.ndim != 2:
+            raise ValueError(
+                f"{label}: expected a spline of one coordinate (c of shape (k, m)), got c of "
+                f"shape {spline.c.shape}; build one spline per axis"
+            )
+        axes.append(spline)
+    px, py = axes
+    if px.x.shape != py.x.shape or (px.x != py.x).any():
         raise ValueError("expected x and y on the same breakpoints")
     return PPolyTrajectory(
         name=name,
-        breakpoints=[float(b) for b in bx],
-        x=x.c.tolist(),
-        y=y.c.tolist(),
+        breakpoints=[float(b) for b in px.x],
+        x=px.c.tolist(),
+        y=py.c.tolist(),
     )

@@ -40,6 +40,27 @@ def test_bezier_endpoints_and_scipy_splines() -> None:
         tr.from_scipy(sx, CubicSpline(ts * 2, ts))
 
 
+def test_from_scipy_reads_a_bpoly_as_the_curve_it_is() -> None:
+    """A BPoly's coefficients were read as a PPoly's (x(2.5) came out 5.875, not 2.25, and a
+    check of that other curve said "safe"); other spline objects are refused."""
+    from scipy.interpolate import Akima1DInterpolator, BPoly, BSpline
+
+    bx = BPoly.from_derivatives([1, 2, 3], [[0, 0], [1, 2], [4, 4]])
+    by = BPoly.from_derivatives([1, 2, 3], [[0], [0], [0]])
+    path = from_model(tr.from_scipy(bx, by), 0)
+    q = np.linspace(1, 3, 41)
+    np.testing.assert_allclose(path.at(q), np.c_[bx(q), by(q)], atol=1e-12)
+    assert abs(path.at(np.array([2.5]))[0, 0] - 2.25) < 1e-12
+    ts = np.linspace(0, 3, 7)
+    ak = Akima1DInterpolator(ts, np.sin(ts))  # a PPoly subclass: taken as it is
+    np.testing.assert_allclose(from_model(tr.from_scipy(ak, ak), 0).at(q)[:, 0], ak(q))
+    spline = BSpline(np.r_[[0] * 4, [1.5], [3] * 4], np.ones(5), 3)
+    with pytest.raises(TypeError, match=r"x: expected a scipy\.interpolate\.PPoly.*got BSpline"):
+        tr.from_scipy(spline, ak)
+    with pytest.raises(ValueError, match=r"y: expected a spline of one coordinate.*\(4, 6, 2\)"):
+        tr.from_scipy(ak, CubicSpline(ts, np.c_[ts, ts]))
+
+
 @pytest.mark.parametrize("hermite", [False, True])
 def test_waypoint_paths_match_scipy_densely(hermite: bool) -> None:
     """The compiled waypoint builder against numpy's linear interpolation and scipy's cubic
