@@ -6,6 +6,7 @@ between a ``Predictor`` and a ``tubecast.client.Client``.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -95,7 +96,9 @@ class Predictor:
         hyper: Hyper | None = None,
         window: int | None = None,
     ) -> None:
-        self.config = config or PredictorConfig()
+        # a copy: the keywords (and later changes) must not reach other predictors built from
+        # the caller's config
+        self.config = copy.deepcopy(config) if config is not None else PredictorConfig()
         if hyper is not None:
             self.config.store.hyper = hyper
         if window is not None:

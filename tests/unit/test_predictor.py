@@ -605,6 +605,17 @@ def test_a_sync_fills_a_gap_inside_the_window_and_takes_the_peers_version() -> N
     assert fresh.tube("car").version == theirs.version
 
 
+def test_keywords_do_not_change_the_config_they_came_with() -> None:
+    """``Predictor(cfg, window=3)`` wrote into ``cfg``: a predictor built from it earlier (or
+    later) kept 3 observations too."""
+    cfg = PredictorConfig()
+    first = Predictor(cfg)
+    Predictor(cfg, window=3, hyper=Hyper.same(0.5, 0.5, 2.0))
+    assert cfg.store.window == 10 and cfg.store.hyper == Hyper()
+    feed(first)
+    assert first.tube("car").window == 10
+
+
 def test_a_sync_of_what_is_held_changes_nothing() -> None:
     """Each peer that appeared made every replica absorb (and re-apply) the same state, and
     every version moved: fleet-wide tube caches were thrown away for nothing."""
