@@ -129,10 +129,12 @@ class Client:
         self._rounds: set[_Round] = set()
         self._hedger: threading.Thread | None = None
         # direct: an indirect callback runs on a non-daemon thread, which the interpreter
-        # waits for at exit, so a process that never closed its client never ended
+        # waits for at exit, so a process that never closed its client never ended; and
+        # through a weak reference: zenoh holding the bound method kept every client that
+        # was not closed alive, with its session and sockets, until the process ended
         self._liveliness = session.liveliness().declare_subscriber(
             self.keys.all_replicas,
-            zenoh.handlers.Callback(self._on_replica, indirect=False),
+            zenoh.handlers.Callback(_weakly(self._on_replica), indirect=False),
             history=True,
         )
         # and a session left open at exit (an uncaught exception, say) is closed then
@@ -209,7 +211,9 @@ class Client:
             return sorted(self._replicas)
 
     def _check_targets(self) -> list[str]:
-        """Replica check keys, round-robin, suspects last, then the shared key."""
+        """Replica check keys, round-robin, suspects last; the shared key when no replica is
+        known (with one, a hedge to the shared key reached the same replica: every slow
+        check was computed twice)."""
         with self._lock:
             now = time.monotonic()
             alive = sorted(self._replicas)
@@ -220,7 +224,7 @@ class Client:
             fresh = fresh[k % len(fresh) :] + fresh[: k % len(fresh)]
         if stale:  # rotated too: after a partition heals, no one replica takes every check
             stale = stale[k % len(stale) :] + stale[: k % len(stale)]
-        return [self.keys.replica_check(z) for z in fresh + stale] + [self.keys.check]
+        return [self.keys.replica_check(z) for z in fresh + stale] or [self.keys.check]
 
     def _mark_suspect(self, key: str) -> None:
         """The replica of ``key`` was silent: ask it last for 2 s, twice as long each time it
@@ -468,25 +472,17 @@ class Client:
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
         """The exact tube of one obstacle."""
-        params = [f"kappa={kappa!r}"]
+        # float(): numpy 2 writes a np.float64's repr as "np.float64(5.0)"
+        params = [f"kappa={float(kappa)!r}"]
         if until is not None:
-            params.append(f"until={until!r}")
+            params.append(f"until={float(until)!r}")
         if self.encoding == codec.JSON:
             params.append("encoding=json")
         return self._query([_obstacle_key(self.keys.tube, obstacle)], None, Tube, ";".join(params))
 
     def ingest(self, request: IngestRequest) -> IngestReply:
-        """Acknowledged write: every item stored or rejected with its reason."""
-        lists: tuple[tuple[str, Sequence[Observation | Intention]], ...] = (
-            ("observations", request.observations),
-            ("intentions", request.intentions),
-        )
-        for kind, items in lists:
-            for i, item in enumerate(items):
-                if item.obstacle is None:  # the schema allows it (a put's key names it)
-                    raise errors.InvalidRequest(
-                        f"{kind}.{i}.obstacle: an ingested item must name its obstacle"
-                    )
+        """Acknowledged write: every item stored or rejected with its reason (one that names
+        no obstacle too, as ``Predictor.ingest`` rejects it)."""
         return self._query([self.keys.ingest], codec.encode(request, self.encoding), IngestReply)
 
     def status(self) -> list[Status]:
@@ -586,6 +582,18 @@ class _Round:
     """A hedge's good reply, or its error that no retry would change."""
     sending: int = 0
     """Hedges the hedger thread is sending right now (outside its lock)."""
+
+
+def _weakly(method: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
+    """``method`` called through a weak reference to its object (a no-op once it is gone)."""
+    ref = weakref.WeakMethod(method)
+
+    def call(sample: zenoh.Sample) -> None:
+        bound = ref()
+        if bound is not None:
+            bound(sample)
+
+    return call
 
 
 def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:

@@ -18,7 +18,6 @@ from tubecast.client import client as client_module
 from tubecast.schemas import (
     CheckRequest,
     IngestRequest,
-    InvalidRequest,
     Observation,
     TransportError,
 )
@@ -205,10 +204,44 @@ def test_a_client_that_cannot_open_says_why_in_tubecast_terms(tmp_path) -> None:
         Client(connect="tcp/127.0.0.1:7447")  # type: ignore[arg-type]
 
 
-def test_an_ingested_item_without_its_obstacle_stops_before_sending() -> None:
-    ep = f"tcp/127.0.0.1:{free_port()}"  # nobody there: nothing may be sent anyway
-    with Client(listen=[ep], timeout=0.5, retries=0) as c:
-        anon = Observation(t=0.0, position=(0, 0), velocity=(1, 0))
-        named = anon.model_copy(update={"obstacle": "car"})
-        with pytest.raises(InvalidRequest, match=r"observations\.1\.obstacle"):
-            c.ingest(IngestRequest(observations=[named, anon]))
+def test_an_ingested_item_without_its_obstacle_is_rejected_as_in_process(service) -> None:
+    """SPEC §5: code moves between Predictor and Client unchanged. The client refused the
+    whole request before sending; the service (and Predictor) store the good items and
+    reject the nameless one by index."""
+    from tubecast.service import Predictor
+
+    anon = Observation(t=0.0, position=(0, 0), velocity=(1, 0))
+    named = anon.model_copy(update={"obstacle": "car"})
+    request = IngestRequest(observations=[named, anon])
+    with Client(connect=[service.endpoint], timeout=3.0) as c:
+        remote = c.ingest(request)
+    local = Predictor().ingest(request)
+    assert remote == local
+    assert remote.accepted == 1 and [r.index for r in remote.rejected] == [1]
+    assert "name its obstacle" in remote.rejected[0].message
+
+
+def test_a_client_left_unclosed_is_collected_with_its_session(service) -> None:
+    """zenoh held the client's bound liveliness callback, so a client that was never closed
+    lived (session, sockets, threads) until the process ended: 40 of them held 130 fds."""
+    import gc
+    import os
+    import time
+    import weakref
+
+    def fds() -> int:
+        return len(os.listdir("/proc/self/fd"))
+
+    def once() -> weakref.ref[Client]:
+        c = Client(connect=[service.endpoint], timeout=3.0)
+        assert c.status()
+        return weakref.ref(c)
+
+    once()
+    gc.collect()
+    time.sleep(0.3)
+    base = fds()
+    refs = [once() for _ in range(10)]
+    gc.collect()
+    wait_for(lambda: all(r() is None for r in refs), timeout=5.0, what="the clients to go")
+    wait_for(lambda: fds() <= base + 2, timeout=5.0, what="their sessions' sockets to close")

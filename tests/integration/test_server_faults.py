@@ -176,7 +176,7 @@ def test_a_replica_that_stays_silent_is_asked_last(endpoint, open_session) -> No
             assert client.check(request).results[0].safe
             took.append(time.monotonic() - start)
         assert sum(t >= 0.15 for t in took) <= 1, [round(t, 3) for t in took]
-        assert client._check_targets()[-2] == client.keys.replica_check(slow.zid)
+        assert client._check_targets()[-1] == client.keys.replica_check(slow.zid)
         client._mark_suspect(client.keys.replica_check(slow.zid))  # silent again: longer
         until, period = client._suspect[slow.zid]
         assert period == 4.0 and until > time.monotonic() + 3.0
@@ -331,3 +331,21 @@ def test_a_query_that_waited_past_max_wait_is_overloaded_not_computed(session_pa
     message = next(codec.decode(Error, r.err.payload.to_bytes()).message for r in flat if r.err)
     assert "waited" in message and "in the queue" in message
     assert counters["errors.overloaded"] == 2
+
+
+def test_a_slow_check_on_the_only_replica_is_computed_once(session_pair) -> None:
+    """The hedge went to the shared check key, which the same replica answers: every check
+    slower than ``hedge_after`` was computed twice, doubling the load of a busy replica."""
+    from tubecast.client import Client
+
+    a, b = session_pair
+    request = codec.decode(CheckRequest, REQ)
+    with (
+        Server(slowed(0.8), a) as server,
+        Client(session=b, timeout=5.0, hedge_after=0.2) as client,
+    ):
+        wait_for(lambda: bool(client.replicas), what="the replica's token")
+        before = server.status().counters["checks"]
+        assert client.check(request).results[0].safe
+        time.sleep(1.0)  # a hedge queued behind it would be computed by now
+        assert server.status().counters["checks"] - before == 1

@@ -88,6 +88,9 @@ def test_wire_results_equal_in_process(service: Service, encoding: str) -> None:
         assert remote == CheckResult.model_validate(local.check(req).model_dump())
         assert c.tube("car", until=6.0) == Tube.model_validate(local.tube("car", 6.0).model_dump())
         assert not remote.results[0].safe
+        # numpy scalars, as a planner has them (their numpy 2 repr was sent as the value)
+        for until, kappa in ((np.float64(6.0), np.float32(2.0)), (np.int64(6), np.int64(2))):
+            assert c.tube("car", until=until, kappa=kappa) == c.tube("car", until=6.0)
 
 
 def test_put_ingest_and_ack_ingest_give_the_same_tubes(service: Service) -> None:
