@@ -32,6 +32,7 @@ from tubecast.schemas import (
     UnknownObstacle,
     codec,
 )
+from tubecast.schemas.keys import OBSTACLE_ID_PATTERN, is_obstacle_id
 from tubecast.schemas.models import MAX_KAPPA, MAX_TIME
 
 from . import result_bytes
@@ -140,6 +141,7 @@ class Predictor:
         Good items are stored even when a later one fails; the first failure
         is then raised, saying how many were accepted.
         """
+        self.store.sweep_if_due()
         items = [observation] if isinstance(observation, Observation) else list(observation)
         accepted = 0
         failure: TubecastError | None = None
@@ -170,6 +172,7 @@ class Predictor:
         outcome: ``observations.accepted`` (new), ``observations.duplicate``,
         ``intentions.accepted``.
         """
+        self.store.sweep_if_due()
         rejected: list[Rejection] = []
         duplicates = 0
         tally = counts if counts is not None else {}
@@ -213,6 +216,7 @@ class Predictor:
 
     def clear_intention(self, obstacle: str) -> bool:
         """Drop an obstacle's intention; False when it had none."""
+        _valid_id(obstacle)
         return self.store.clear_intention(obstacle)
 
     def set_hyper(self, obstacle: str, hyper: Hyper | None) -> None:
@@ -286,6 +290,7 @@ class Predictor:
     def obstacles(self) -> list[str]:
         """The obstacles a check without ``obstacles`` is against: every observed one (an
         intention alone makes no tube)."""
+        self.store.sweep_if_due()
         return self.store.observed()
 
     def model(self, obstacle: str) -> TubeModel:
@@ -307,6 +312,8 @@ class Predictor:
         """The ``Tube`` message of ``obstacle`` on ``[t_a, until]``."""
         if not 0 <= kappa <= MAX_KAPPA:  # the bounds of a CheckRequest (NaN fails too)
             raise InvalidRequest(f"kappa: expected a value in [0, {MAX_KAPPA:g}], got {kappa!r}")
+        _valid_id(obstacle)  # as a Client says it: no tube has a key for it
+        self.store.sweep_if_due()
         model = self.model(obstacle)
         if until is None:
             return model.to_wire(self.default_until(model), kappa)
@@ -360,6 +367,7 @@ class Predictor:
         """The tubes (request order, each once), paths and κ of a check; unknown obstacles,
         bad trajectories, a check past ``max_check_work`` and a check of nothing raise."""
         unobserved: list[str] = []
+        self.store.sweep_if_due()
         if request.obstacles is None:
             names, unobserved = self.store.partition()
             if not names:
@@ -475,6 +483,15 @@ class Inputs:
     kappa: float
     unobserved: list[str]
     """Obstacles a default check left out: an intention but no observation (no tube)."""
+
+
+def _valid_id(obstacle: str) -> None:
+    """``InvalidRequest`` for a string that is no obstacle id (the Client's error for it)."""
+    if not isinstance(obstacle, str) or not is_obstacle_id(obstacle):
+        raise InvalidRequest(
+            f"obstacle: expected an obstacle id matching {OBSTACLE_ID_PATTERN}, got {obstacle!r}",
+            details={"obstacle": obstacle},
+        )
 
 
 def _why_empty(path: Path, tube: TubeModel, horizon: tuple[float, float] | None) -> str:

@@ -489,9 +489,7 @@ class Server:
 
     def _evict_loop(self) -> None:
         while not self._stop.wait(self.config.evict_every):
-            gone = self.predictor.store.evict_expired()
-            if gone:
-                self.metrics.inc("evictions.ttl", gone)
+            self.predictor.store.evict_expired()
 
     def _fit_loop(self) -> None:
         """``fitted`` mode: refit obstacles with new data, off the query path."""
@@ -657,6 +655,7 @@ class Server:
         counters = self.metrics.counters()
         # the store counts every eviction (TTL and cap); "evictions.ttl" is the TTL share
         counters["evictions"] = self.predictor.store.evictions
+        counters["evictions.ttl"] = self.predictor.store.ttl_evictions
         for key, value in self.sync_report.items():
             counters[f"sync.{key}"] = value
         return Status(

@@ -138,6 +138,10 @@ class ObstacleStore:
         self._lock = threading.Lock()
         self._tracks: OrderedDict[str, Track] = OrderedDict()
         self.evictions = 0
+        """Obstacles evicted so far, by the TTL or the cap."""
+        self.ttl_evictions = 0
+        """Those the TTL evicted."""
+        self._swept = clock()
         self.modes_set = False
         """Whether any obstacle ever got its own mode (else a fixed service never fits)."""
 
@@ -270,7 +274,17 @@ class ObstacleStore:
                 del self._tracks[name]
                 gone += 1
             self.evictions += gone
+            self.ttl_evictions += gone
+            self._swept = self._clock()
         return gone
+
+    def sweep_if_due(self) -> None:
+        """``evict_expired`` when a tenth of the TTL (at most 5 s) has passed since the last
+        sweep: a predictor in process has no service's sweeper thread, and its checks kept
+        obstacles long dead."""
+        ttl = self.config.ttl
+        if ttl is not None and self._clock() - self._swept >= min(5.0, ttl / 10):
+            self.evict_expired()
 
     # --- reads ----------------------------------------------------------------
 

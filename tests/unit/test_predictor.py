@@ -605,6 +605,30 @@ def test_a_sync_fills_a_gap_inside_the_window_and_takes_the_peers_version() -> N
     assert fresh.tube("car").version == theirs.version
 
 
+def test_the_ttl_holds_in_process_too() -> None:
+    """Only the service's sweeper evicted: a planner checking in process kept checking
+    against obstacles dead for hours."""
+    import time
+
+    p = Predictor(PredictorConfig(store=StoreConfig(ttl=0.2)))
+    feed(p, "gone")
+    assert p.obstacles == ["gone"]
+    time.sleep(0.3)
+    assert p.obstacles == []
+    with pytest.raises(InsufficientData, match="no obstacle is tracked"):
+        p.check(request())
+    assert p.store.ttl_evictions == 1
+
+
+def test_an_id_that_is_none_is_invalid_as_over_the_wire() -> None:
+    """Predictor and Client answer the same: no such key can exist, so it is the request's
+    fault (Predictor said unknown_obstacle for tube and False for clear_intention)."""
+    p = Predictor()
+    for call in (lambda: p.tube("bad id"), lambda: p.clear_intention("a/b")):
+        with pytest.raises(InvalidRequest, match="expected an obstacle id"):
+            call()
+
+
 def test_keywords_do_not_change_the_config_they_came_with() -> None:
     """``Predictor(cfg, window=3)`` wrote into ``cfg``: a predictor built from it earlier (or
     later) kept 3 observations too."""
