@@ -87,6 +87,9 @@ class WireModel(BaseModel):
         use_attribute_docstrings=True,
         populate_by_name=True,
         frozen=False,
+        # a planner reusing one request each cycle assigns to it: the rules hold then too
+        # (without this, t of 3 times for 2 positions went to the engine unchecked)
+        validate_assignment=True,
     )
 
 

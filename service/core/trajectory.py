@@ -198,9 +198,16 @@ def from_model(model: Any, index: int) -> Path:
         return _bounded(from_ppoly(model.breakpoints, model.x, model.y, name))
     if model.kind == "bernstein":  # its control points are its hull: the schema bounds them
         return from_bernstein(model.t0, model.t1, model.control_points, name)
-    if model.kind == "waypoints":  # the model checked times and lengths
+    if model.kind == "waypoints":
         v = None if model.velocity is None else np.array(model.velocity, dtype=float)
         t, p = np.array(model.t, dtype=float), np.array(model.position, dtype=float)
+        # the model checked these when it was built, but a caller may have changed a field
+        # since (the assignment raises, and leaves the value): the compiled loop reads
+        # p[i + 1] without bounds checks, so lengths are held here too
+        if p.shape != (len(t), 2) or (v is not None and v.shape != p.shape):
+            raise ValueError(f"expected one position (and velocity) per time ({len(t)})")
+        if len(t) < 2 or not (t[1:] > t[:-1]).all():
+            raise ValueError("expected at least 2 strictly increasing times")
         return _waypoints(t, p, v, name, MAX_REACH)
     raise ValueError(f"expected kind ppoly, bernstein or waypoints, got {model.kind!r}")
 
