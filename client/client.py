@@ -55,8 +55,12 @@ class Client:
     """Talk to tubecast replicas over zenoh.
 
     >>> with Client(connect=["tcp/127.0.0.1:7447"]) as c:   # doctest: +SKIP
-    ...     c.observe(Observation(obstacle="car", t=0.0, position=(0, 0), velocity=(1, 0)))
-    ...     result = c.check(request)
+    ...     c.ingest(IngestRequest(observations=[
+    ...         Observation(obstacle="car", t=0.0, position=(0, 0), velocity=(1, 0))]))
+    ...     result = c.check(request)   # sees the observation: ingest was acknowledged
+
+    (``observe`` publishes without an acknowledgement, so a check right after it may
+    not see it yet.)
 
     Options are keyword-only. Without ``connect``, ``listen`` or ``config``
     the client connects to ``tcp/127.0.0.1:7447``, where ``tubecast serve``
@@ -102,6 +106,8 @@ class Client:
             for name, value in (("connect", connect), ("listen", listen)):
                 if isinstance(value, str):  # iterated, it would be one endpoint per character
                     raise ValueError(f"expected a list of {name} endpoints, got {value!r}")
+                for endpoint in value:
+                    _check_endpoint(name, endpoint)
             if not connect and not listen and config is None:
                 connect = [DEFAULT_ENDPOINT]
             if connect:
@@ -206,9 +212,10 @@ class Client:
 
     @property
     def replicas(self) -> list[str]:
-        """Zenoh ids of the replicas currently alive (from their liveliness tokens)."""
+        """Zenoh ids of the replicas currently alive (from their liveliness tokens); none
+        once the client is closed (it no longer hears of them)."""
         with self._lock:
-            return sorted(self._replicas)
+            return [] if self._closed else sorted(self._replicas)
 
     def _check_targets(self) -> list[str]:
         """Replica check keys, round-robin, suspects last; the shared key when no replica is
@@ -582,6 +589,24 @@ class _Round:
     """A hedge's good reply, or its error that no retry would change."""
     sending: int = 0
     """Hedges the hedger thread is sending right now (outside its lock)."""
+
+
+_IP_PROTOCOLS = ("tcp/", "udp/", "tls/", "quic/", "ws/")
+
+
+def _check_endpoint(name: str, endpoint: str) -> None:
+    """A ``host:port`` endpoint without its port (or with a word for it) opened without
+    complaint, and only the first query failed, as "no replica", seconds later."""
+    if not isinstance(endpoint, str):
+        raise ValueError(f"expected {name} endpoints as strings, got {endpoint!r}")
+    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
+    if locator.startswith(_IP_PROTOCOLS):
+        port = locator.rsplit(":", 1)[-1] if ":" in locator.split("/", 1)[1] else ""
+        if not port.isdigit() or locator.endswith("]"):
+            raise ValueError(
+                f"expected a {name} endpoint like tcp/127.0.0.1:7447 (host and port), "
+                f"got {endpoint!r}"
+            )
 
 
 def _weakly(method: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:

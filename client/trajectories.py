@@ -2,50 +2,56 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
 
 from tubecast.schemas import BernsteinTrajectory, PPolyTrajectory, WaypointsTrajectory
 
-Point = tuple[float, float]
+Point = ArrayLike
+"""``(x, y)``: a tuple, a list or a numpy array of shape (2,), metres."""
+Points = ArrayLike
+"""(n, 2) points: a list of pairs or a numpy array."""
+Times = ArrayLike
+"""(n,) times, absolute seconds: a list or a numpy array."""
 
 
 def straight(
     t0: float, t1: float, start: Point, end: Point, *, name: str | None = None
 ) -> WaypointsTrajectory:
     """Constant velocity from ``start`` at ``t0`` to ``end`` at ``t1``."""
-    return WaypointsTrajectory(name=name, t=[t0, t1], position=[start, end])
+    return WaypointsTrajectory(name=name, t=[t0, t1], position=[_pair(start), _pair(end)])
 
 
 def constant_velocity(
     t0: float, duration: float, start: Point, velocity: Point, *, name: str | None = None
 ) -> WaypointsTrajectory:
     """From ``start`` at ``t0`` moving at ``velocity`` for ``duration`` seconds."""
-    end = (start[0] + velocity[0] * duration, start[1] + velocity[1] * duration)
-    return straight(t0, t0 + duration, start, end, name=name)
+    p, v = np.asarray(start, dtype=float), np.asarray(velocity, dtype=float)
+    return straight(t0, t0 + duration, p, p + v * duration, name=name)
 
 
 def waypoints(
-    t: Sequence[float],
-    position: Sequence[Point],
-    velocity: Sequence[Point] | None = None,
-    *,
-    name: str | None = None,
+    t: Times, position: Points, velocity: Points | None = None, *, name: str | None = None
 ) -> WaypointsTrajectory:
-    """Timed waypoints; cubic Hermite between them when ``velocity`` is given."""
+    """Timed waypoints, (n,) times and (n, 2) positions; cubic Hermite between them when
+    (n, 2) ``velocity`` is given (m/s)."""
     return WaypointsTrajectory(
         name=name,
-        t=list(t),
-        position=list(position),
-        velocity=None if velocity is None else list(velocity),
+        t=_floats(t),
+        position=_pairs(position),
+        velocity=None if velocity is None else _pairs(velocity),
     )
 
 
 def bezier(
-    t0: float, t1: float, control_points: Sequence[Point], *, name: str | None = None
+    t0: float, t1: float, control_points: Points, *, name: str | None = None
 ) -> BernsteinTrajectory:
-    """A Bézier curve (degree ≤ 7) on ``[t0, t1]``."""
-    return BernsteinTrajectory(name=name, t0=t0, t1=t1, control_points=list(control_points))
+    """A Bézier curve (degree ≤ 7, so 2–8 (n, 2) control points) on ``[t0, t1]``."""
+    return BernsteinTrajectory(
+        name=name, t0=float(t0), t1=float(t1), control_points=_pairs(control_points)
+    )
 
 
 def from_scipy(x: Any, y: Any, *, name: str | None = None) -> PPolyTrajectory:
@@ -82,3 +88,18 @@ def from_scipy(x: Any, y: Any, *, name: str | None = None) -> PPolyTrajectory:
         x=px.c.tolist(),
         y=py.c.tolist(),
     )
+
+
+def _floats(values: ArrayLike) -> list[float]:
+    return [float(v) for v in np.asarray(values, dtype=float).reshape(-1)]
+
+
+def _pair(point: ArrayLike) -> tuple[float, float]:
+    values = _floats(point)
+    if len(values) != 2:
+        raise ValueError(f"expected a point (x, y), got {point!r}")
+    return (values[0], values[1])
+
+
+def _pairs(points: ArrayLike) -> list[tuple[float, float]]:
+    return [_pair(p) for p in np.asarray(points, dtype=float)]

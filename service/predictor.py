@@ -126,7 +126,8 @@ class Predictor:
             raise InvalidRequest("observation.obstacle: an observation must name its obstacle")
         if obstacle is not None and obs.obstacle is not None and obs.obstacle != obstacle:
             raise InvalidRequest(
-                f"observation.obstacle: {obs.obstacle!r} does not match the key's {obstacle!r}"
+                f"observation.obstacle: {obs.obstacle!r} does not match {obstacle!r}, the "
+                "obstacle it is observed as (a put's key)"
             )
         try:
             return self.store.add(name, self.row(obs))
@@ -154,7 +155,8 @@ class Predictor:
                         e
                         if len(items) == 1
                         else type(e)(
-                            f"item {i}: {e.message} ({accepted} of {len(items)} stored before it)"
+                            f"item {i}: {e.message} ({accepted} of {len(items)} stored before it)",
+                            details={**(e.details or {}), "index": i, "stored": accepted},
                         )
                     )
         if failure is not None:
@@ -200,7 +202,8 @@ class Predictor:
             raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
         if obstacle is not None and intention.obstacle is not None and intention.obstacle != name:
             raise InvalidRequest(
-                f"intention.obstacle: {intention.obstacle!r} does not match the key's {obstacle!r}"
+                f"intention.obstacle: {intention.obstacle!r} does not match {obstacle!r}, the "
+                "obstacle it is set for (a put's key)"
             )
         row: IntentionRow = (
             float(intention.t),

@@ -87,10 +87,11 @@ def test_a_client_keeps_a_bounded_set_of_publishers(monkeypatch) -> None:
         assert list(c._publishers)[-1].endswith("/o6/observation")  # used last: kept longest
 
 
-def test_a_closed_client_raises_transport_error() -> None:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    c = Client(listen=[ep], timeout=0.5, retries=0)
+def test_a_closed_client_raises_transport_error(service) -> None:
+    c = Client(connect=[service.endpoint], timeout=3.0, retries=0)
+    wait_for(lambda: bool(c.replicas), what="the replica")
     c.close()
+    assert c.replicas == []  # it no longer hears of them: the list it had went stale
     req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
     for call in (lambda: c.check(req), c.status, lambda: c.tube("car")):
         with pytest.raises(TransportError, match="closed"):
@@ -202,6 +203,10 @@ def test_a_client_that_cannot_open_says_why_in_tubecast_terms(tmp_path) -> None:
         Client(config=tmp_path / "nowhere.json5")
     with pytest.raises(ValueError, match="a list of connect endpoints"):
         Client(connect="tcp/127.0.0.1:7447")  # type: ignore[arg-type]
+    for endpoint in ("tcp/127.0.0.1", "tcp/localhost:notaport", "tls/[::1]"):
+        # zenoh opened these, and the first query said "no replica" 2.2 s later
+        with pytest.raises(ValueError, match="host and port"):
+            Client(connect=[endpoint])
 
 
 def test_an_ingested_item_without_its_obstacle_is_rejected_as_in_process(service) -> None:

@@ -167,7 +167,7 @@ def test_a_window_that_gives_no_tube_is_insufficient_data(monkeypatch) -> None:
 def test_an_intention_for_another_obstacle_is_refused() -> None:
     p = Predictor()
     feed(p, "A")
-    with pytest.raises(InvalidRequest, match="'B' does not match the key's 'A'"):
+    with pytest.raises(InvalidRequest, match="'B' does not match 'A', the obstacle it is set for"):
         p.set_intention(intention("B"), obstacle="A")
     assert p.tube("A").intention_time is None
 
