@@ -176,13 +176,31 @@ def status(args: argparse.Namespace) -> int:
                 while not client.replicas and time.monotonic() < deadline:
                     time.sleep(0.05)
             found = client.status()
+            live = client.replicas
     except TubecastError as e:
         print(f"tubecast status: {_failure(e)}", file=sys.stderr)
         return 1
     if me is not None:
         found = [s for s in found if s.replica == me]
+        live = [z for z in live if z == me]
     print(json.dumps([s.model_dump(mode="json") for s in found], indent=2))
     if not found:
         print("tubecast status: no service answered", file=sys.stderr)
         return 1
-    return 0
+    # a hung replica keeps its token (until its lease ends) and answers nothing: it was
+    # left out of the list without a word
+    silent = sorted(set(live) - {s.replica for s in found})
+    for zid in silent:
+        print(
+            f"tubecast status: replica {zid} is alive (its token) but did not answer "
+            f"within {args.timeout:g} s",
+            file=sys.stderr,
+        )
+    for st in found:  # serving, so healthy; but an operator should see it at a glance
+        if not st.synced:
+            print(
+                f"tubecast status: replica {st.replica} has not synced its peers' state "
+                "(synced: false): it refuses checks that name no obstacles",
+                file=sys.stderr,
+            )
+    return 1 if silent else 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import time
 from pathlib import Path
@@ -46,3 +47,30 @@ def test_sigstop_stall_is_bounded_by_hedging_and_the_lease(spawn) -> None:
     print(f"\n[sigstop] worst call {worst:.2f} s, failed checks {failures}")
     assert failures == 0
     assert worst <= 2.0
+
+
+def test_status_names_a_replica_that_holds_its_token_but_stays_silent(spawn) -> None:
+    """A hung replica (SIGSTOP: its token lives until the lease ends) was left out of
+    ``tubecast status`` without a word, and the command succeeded."""
+    import subprocess
+
+    from tests.integration.conftest import tubecast_exe
+
+    # behind a router, as deployed: a peer-to-peer client would not reach the hung one at all
+    a = spawn("--mode", "router")
+    b = spawn("--connect", a.endpoint, "--mode", "client")
+    cmd = [*tubecast_exe(), "status", "--wait", "--connect", a.endpoint, "--mode", "client"]
+    cmd += ["--timeout", "2"]
+    wait_for(
+        lambda: len(json.loads(subprocess.run(cmd, capture_output=True, text=True,
+                                              timeout=60).stdout or "[]")) == 2,
+        what="both replicas to answer",
+    )  # fmt: skip
+    b.process.send_signal(signal.SIGSTOP)
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    finally:
+        b.process.send_signal(signal.SIGCONT)
+    assert done.returncode == 1, done.stderr
+    assert [s["replica"] for s in json.loads(done.stdout)] == [a.zid]
+    assert f"replica {b.zid} is alive (its token) but did not answer" in done.stderr
