@@ -349,3 +349,30 @@ def test_a_slow_check_on_the_only_replica_is_computed_once(session_pair) -> None
         assert client.check(request).results[0].safe
         time.sleep(1.0)  # a hedge queued behind it would be computed by now
         assert server.status().counters["checks"] - before == 1
+
+
+def test_a_catch_up_sync_fills_what_only_a_peer_stored(session_pair) -> None:
+    """A restarted replica missed the writes its peers acknowledged while the writers were
+    still relinking to it, for good: one sync at start, and a synced row older than the
+    newest was refused. Its catch-up sync now puts them in the middle of its window."""
+    a, b = session_pair
+
+    def seen(t: float, *replicas: Predictor) -> None:
+        for p in replicas:
+            p.observe(Observation(obstacle="car", t=t, position=(t, 0), velocity=(1, 0)))
+
+    first = Predictor()
+    with Server(first, a):
+        for t in (0.0, 0.1, 0.2):
+            seen(t, first)
+        second = Predictor()
+        with Server(second, b, ServerConfig(catch_up=(1.0,))) as late:
+            assert late.synced and second.tube("car").window == 3
+            for t in (0.3, 0.4, 0.5):  # acknowledged by the first only, during the relink
+                seen(t, first)
+            for t in (0.6, 0.7):  # then both get the stream again
+                seen(t, first, second)
+            assert second.tube("car").window == 5
+            wait_for(lambda: second.tube("car").window == 8, what="the catch-up sync")
+            mine, theirs = second.tube("car"), first.tube("car")
+            assert mine.mean_x == theirs.mean_x and mine.version >= theirs.version
