@@ -212,7 +212,8 @@ class ObstacleStore:
                     f"after the newest observation of {obstacle!r} (t={track.window[-1][0]!r})"
                 )
             if track is not None and track.intention == intention:
-                return  # the same intention again (a resend, a resync): nothing changes
+                self._track(obstacle)  # a resend is a sign of life (the TTL), not new data
+                return
             track = self._track(obstacle)
             track.intention = intention
             track.version += 1
@@ -415,6 +416,8 @@ class ObstacleStore:
             if self.config.ttl is not None and idle >= self.config.ttl:
                 continue  # the peer would evict it at its next sweep
             window = entry.get("window", [])
+            if self._holds(name, window, entry.get("intention"), entry.get("version")):
+                continue  # what it has already (every resync, mostly): no validation
             peer = [r for r in map(_synced_row, window if isinstance(window, list) else []) if r]
             raw_i = entry.get("intention")
             intention = _synced_intention(raw_i) if raw_i else None
@@ -426,6 +429,17 @@ class ObstacleStore:
             rows += took[0]
             intents += took[1]
         return rows, intents
+
+    def _holds(self, name: str, window: Any, intention: Any, version: Any) -> bool:
+        """Whether a peer's entry is exactly what is held here, at no newer version (then
+        absorbing it would change nothing; 10,000 obstacles took 1.1 s to find that out)."""
+        with self._lock:
+            track = self._tracks.get(name)
+            if track is None or not isinstance(version, int) or version > track.version:
+                return False
+            held = track.intention
+            mine = None if held is None else [held[0], *map(list, held[1:])]
+            return window == [list(r) for r in track.window] and intention == mine
 
     def _merge(
         self, name: str, peer: list[Row], intention: IntentionRow | None, version: int, idle: float
@@ -461,13 +475,18 @@ class ObstacleStore:
         kept = set(merged)
         taken = sum(1 for r in fresh if r in kept)
         if merged == old and (track is None or wanted == track.intention):
-            return 0, 0  # nothing new here: not even the version moves
+            if track is not None and version > track.version:
+                # the same data under a newer number (history from the publishers' caches
+                # came first): take the peer's, so replicas holding the same data agree
+                track.version = version
+                track.tube = None
+            return 0, 0
         if track is None:
             track = self._track(name)  # the cap may evict another; the clock says idle
             track.last_seen = self._clock() - idle
-        else:
+        else:  # renewed no more than the peer's idle time says (rows from a dead obstacle)
             self._tracks.move_to_end(name)
-            track.last_seen = self._clock()
+            track.last_seen = max(track.last_seen, self._clock() - idle)
         track.window = deque(merged, maxlen=maxlen)
         track.added += taken
         track.intention = wanted

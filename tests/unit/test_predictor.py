@@ -655,6 +655,50 @@ def test_a_sync_of_what_is_held_changes_nothing() -> None:
     assert p.store.absorb(older) == (0, 0) and p.tube("car").version == before
 
 
+def test_syncs_and_resends_keep_the_ttl_honest() -> None:
+    """A resent identical intention is a sign of life (it renewed nothing after the no-op
+    rule); a gap filled from a peer that reports the obstacle idle renews it no further."""
+    from tubecast.service.store import ObstacleStore
+
+    now = [1000.0]
+    store = ObstacleStore(StoreConfig(ttl=10.0), clock=lambda: now[0])
+    src = Predictor()
+    src.store = store
+    src.set_intention(intention("lonely", t=3.0))
+    now[0] += 8.0
+    src.set_intention(intention("lonely", t=3.0))  # the same again: renews, no new version
+    version = store.snapshot("lonely").version
+    now[0] += 5.0
+    store.evict_expired()
+    assert "lonely" in store and store.snapshot("lonely").version == version
+    feed(src, "car")
+    state = store.export()
+    rows = state["car"]["window"]
+    dst = ObstacleStore(StoreConfig(ttl=10.0), clock=lambda: now[0])
+    dst.absorb({"car": {**state["car"], "window": rows[:5]}})
+    now[0] += 6.0
+    dst.absorb({"car": {**state["car"], "idle_s": 6.0}})  # a gap filled, the peer idle 6 s
+    now[0] += 4.5
+    dst.evict_expired()
+    assert "car" not in dst, "renewed only to the peer's idle time, so gone at 10.5 s"
+
+
+def test_the_same_data_under_a_newer_number_takes_it() -> None:
+    """History from the publishers' caches came before the sync: the rows were all there,
+    the merge changed nothing, and the replica kept reporting version 10 against 1,000."""
+    src = Predictor()
+    feed(src)
+    state = src.store.export()
+    dst = Predictor()
+    feed(dst)
+    state["car"]["version"] = 1000
+    assert dst.store.absorb(state) == (0, 0)
+    assert dst.tube("car").version == 1000
+    state["car"]["version"] = 5  # an older number never goes back
+    dst.store.absorb(state)
+    assert dst.tube("car").version == 1000
+
+
 def test_a_synced_row_a_hair_from_one_held_loses_to_it() -> None:
     """One time, two measurements: the row held here stays (as a put of it would be refused),
     and rows older than a full window fall off instead of pushing newer ones out."""
