@@ -87,9 +87,6 @@ class WireModel(BaseModel):
         use_attribute_docstrings=True,
         populate_by_name=True,
         frozen=False,
-        # a planner reusing one request each cycle assigns to it: the rules hold then too
-        # (without this, t of 3 times for 2 positions went to the engine unchecked)
-        validate_assignment=True,
     )
 
 
@@ -424,9 +421,10 @@ class Status(WireModel):
     uptime_s: float
     """Seconds since start."""
     synced: bool = True
-    """Whether a sync has taken the state of a live peer replica, or found none to take
-    (``sync.peers`` counts peers whose state arrived whole, ``sync.expected`` the live
-    peers seen). While False the replica refuses checks that name no obstacles."""
+    """Whether a sync has taken the whole state of a synced peer replica, or found no peer
+    to take it from. While False the replica refuses checks that name no obstacles. The
+    ``sync.*`` counters add up every round: ``peers`` whose state arrived whole,
+    ``expected`` live peers seen, ``failed`` replies."""
     counters: dict[str, int] = Field(default_factory=dict)
     """Monotonic counters (observations accepted/rejected, checks, errors by code, evictions)."""
     latency_ms: dict[str, float] = Field(default_factory=dict)

@@ -33,7 +33,7 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.schemas.keys import OBSTACLE_ID_PATTERN, is_obstacle_id
-from tubecast.schemas.models import MAX_KAPPA, MAX_TIME
+from tubecast.schemas.models import MAX_COORDINATE, MAX_KAPPA, MAX_TIME
 
 from . import result_bytes
 from .core.collision import Solution, search, solution
@@ -369,6 +369,7 @@ class Predictor:
     def _inputs(self, request: CheckRequest) -> Inputs:
         """The tubes (request order, each once), paths and κ of a check; unknown obstacles,
         bad trajectories, a check past ``max_check_work`` and a check of nothing raise."""
+        _held(request)
         unobserved: list[str] = []
         self.store.sweep_if_due()
         if request.obstacles is None:
@@ -486,6 +487,21 @@ class Inputs:
     kappa: float
     unobserved: list[str]
     """Obstacles a default check left out: an intention but no observation (no tube)."""
+
+
+def _held(request: CheckRequest) -> None:
+    """The schema's bounds on a check's numbers, again: a caller may have assigned to the
+    model since it was built (pydantic checks construction only), and the engine would take
+    a negative Δ or a confidence of 1.5 as they come."""
+    d, k, c = request.safety_distance, request.kappa, request.confidence
+    if not (isinstance(d, (int, float)) and 0 < d <= MAX_COORDINATE):
+        raise InvalidRequest(
+            f"safety_distance: expected a value in (0, {MAX_COORDINATE:g}], got {d!r}"
+        )
+    if k is not None and not (isinstance(k, (int, float)) and 0 < k <= MAX_KAPPA):
+        raise InvalidRequest(f"kappa: expected a value in (0, {MAX_KAPPA:g}], got {k!r}")
+    if c is not None and not (isinstance(c, (int, float)) and 0 < c < 1):
+        raise InvalidRequest(f"confidence: expected a value in (0, 1), got {c!r}")
 
 
 def _valid_id(obstacle: str) -> None:

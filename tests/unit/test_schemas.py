@@ -313,23 +313,24 @@ def test_json_dumps_is_plain_json_and_refuses_non_finite_floats() -> None:
             codec.dumps({"nested": [{"d": bad}]}, codec.JSON)
 
 
-def test_an_assignment_is_held_to_the_rules_of_construction() -> None:
+def test_a_model_changed_after_it_was_built_is_refused_by_the_engine() -> None:
     """A planner reusing one request assigned 3 times to 2 positions: the engine's compiled
-    loop then read past the positions, and the check answered."""
-    from pydantic import ValidationError
-
+    loop then read past the positions, and the check answered. Assignments are not
+    validated (linked fields, t then position, could not be changed one at a time), so
+    the engine holds what it relies on itself."""
     from tubecast.client import trajectories as tr
     from tubecast.schemas import CheckRequest, InvalidRequest
     from tubecast.service import Predictor
 
-    r = CheckRequest(trajectories=[tr.straight(1, 4, (0, 0), (30, 0))], safety_distance=2)
-    for field, value in (("safety_distance", -1.0), ("confidence", 1.5), ("kappa", math.nan)):
-        with pytest.raises(ValidationError, match=field):
-            setattr(r, field, value)
-        assert getattr(r, field) != value
-    with pytest.raises(ValidationError, match=r"one position per time \(3\)"):
-        r.trajectories[0].t = [1.0, 2.0, 4.0]  # pydantic keeps it: the engine refuses it
     p = Predictor()
     p.observe(Observation(obstacle="car", t=0.0, position=(50, 50), velocity=(0, 0)))
+    for field, value in (("safety_distance", -1.0), ("confidence", 1.5), ("kappa", math.nan)):
+        r = CheckRequest(trajectories=[tr.straight(1, 4, (0, 0), (30, 0))], safety_distance=2)
+        setattr(r, field, value)
+        with pytest.raises(InvalidRequest, match=f"{field}: expected"):
+            p.check(r)
+    r = CheckRequest(trajectories=[tr.straight(1, 4, (0, 0), (30, 0))], safety_distance=2)
+    r.trajectories[0].t = [1.0, 2.0, 4.0]
     with pytest.raises(InvalidRequest, match=r"trajectories\.0: expected one position"):
         p.check(r)
+    assert p.check(r.model_copy(update={"trajectories": [tr.straight(1, 4, (0, 0), (30, 0))]}))
