@@ -685,8 +685,11 @@ def _answer(reply: zenoh.Reply) -> zenoh.Sample | TubecastError | None:
 
 
 def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
-    """An error that asking again, or elsewhere, would not change."""
-    return isinstance(answer, TubecastError) and answer.code not in errors.RETRYABLE_CODES
+    """An error that asking again, or elsewhere, would not change (a replica that refuses a
+    check because it has not synced says so in ``details``: another one may answer)."""
+    if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
+        return False
+    return not (answer.details or {}).get("retry_elsewhere")
 
 
 def _zenoh_timeout(err: zenoh.ReplyError) -> bool:

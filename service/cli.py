@@ -115,7 +115,7 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="S",
-        help="answer a query queued longer than S s overloaded, without computing it (5)",
+        help="answer a query queued longer than S s overloaded, without computing it (5; 0: never)",
     )
     p.add_argument(
         "--hyper", default=None, metavar="FILE", help="service θ from `tubecast fit` (paper's)"

@@ -206,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
         namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
         workers=1 if workers is None else workers,
         sync_wait=ServerConfig.sync_wait if sync_wait is None else sync_wait,
-        max_wait=ServerConfig.max_wait if max_wait is None else max_wait,
+        max_wait=ServerConfig.max_wait if max_wait is None else (max_wait or None),
         history=store.window,
         # idle obstacles leave within ttl + ttl/10 (the sweep's period), not ttl + 5 s
         evict_every=min(5.0, max(0.05, store.ttl / 10)) if store.ttl else 5.0,
@@ -220,10 +220,19 @@ def run(args: argparse.Namespace) -> int:
     warm_up()  # compile (or load) the numba kernels before taking queries
     conf = zenoh_config(mode=mode, listen=listen, connect=connect, config=config_file)
     done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
     with _cpu_latency(latency_us), zenoh.open(conf) as session:
-        with Server(Predictor(predictor_config), session, server_config) as server:
+        server = Server(Predictor(predictor_config), session, server_config)
+
+        def on_signal(*_: object) -> None:  # also while start() still syncs (up to --sync-wait)
+            done.set()
+            server.request_stop()
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, on_signal)
+        with server:
+            if done.is_set():
+                log.info("shutting down before serving")
+                return 0
             log.info(
                 "tubecast %s ready: mode=%s listen=%s connect=%s",
                 server.zid,

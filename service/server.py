@@ -97,13 +97,15 @@ class ServerConfig:
     sync_wait: float = 15.0
     """How long a starting replica retries a sync that no live peer completed before it
     serves checks anyway (refusing, until a later sync succeeds, those that name no
-    obstacles: they could miss one), s. A hung peer's token goes with its lease (10 s)."""
+    obstacles: they could miss one), s. A stopped peer's token goes with its lease (10 s);
+    one whose process runs but cannot answer keeps it, so syncs go on while unsynced."""
     catch_up: tuple[float, ...] = (2.0, 6.0)
     """Seconds after start of extra syncs: writes the peers acknowledged while this
     replica's writers were still relinking to it reach it only through them."""
-    max_wait: float = 5.0
+    max_wait: float | None = 5.0
     """A query that waited longer than this in its lane is answered ``overloaded`` without
-    being computed (its caller, at the client's default timeout of 5 s, is gone), s."""
+    being computed (its caller, at the client's default timeout of 5 s, is gone), s; None:
+    every query is answered however long it waited."""
 
 
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
@@ -133,6 +135,9 @@ class Server:
         self._subscribers: list[Any] = []
         self._token: Any = None
         self._stop = threading.Event()
+        self._life = threading.Lock()
+        """Held while ``start`` declares its routes, so a ``stop`` meanwhile waits for them."""
+        self._stopped = False
         self._peer_appeared = threading.Event()
         self._started = time.monotonic()
         self.synced = False
@@ -185,6 +190,15 @@ class Server:
         for key, answer in early:
             self._declare(key, answer)
         self._first_sync()
+        with self._life:  # stop() waits for this block, then undeclares all it declared
+            if self._stop.is_set():
+                log.info("stopped while syncing: replica %s never served checks", self.zid)
+                return
+            self._serve()
+
+    def _serve(self) -> None:
+        """Declare the check routes, the token and the background threads (``start``)."""
+        k = self.keys
         routes: list[tuple[str, Handler, bool]] = [
             (k.all_tubes, self._tube, False),
             (k.check, self._check, True),
@@ -198,9 +212,12 @@ class Server:
             self._declare(key, handler, complete)
         self._token = self.session.liveliness().declare_token(k.replica(self.zid))
         # a peer that appears later (this replica restarted with nobody reachable to sync
-        # from, or a partition healed) is synced from then: else checks here miss its data
+        # from, or a partition healed) is synced from then: else checks here miss its data;
+        # one that leaves may have been the one an unsynced replica waited for
         self._subscribers.append(
-            self.session.liveliness().declare_subscriber(k.all_replicas, self._on_peer)
+            self.session.liveliness().declare_subscriber(
+                k.all_replicas, self._on_peer, history=False
+            )
         )
         threading.Thread(target=self._resync_loop, name="tubecast-resync", daemon=True).start()
         threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
@@ -208,12 +225,19 @@ class Server:
         threading.Thread(target=self._fit_loop, name="tubecast-fit", daemon=True).start()
         log.info("serving namespace %r as replica %s", self.config.namespace, self.zid)
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Stop taking queries, answer those already queued, then release zenoh entities."""
-        if self._stop.is_set():
-            return
+    def request_stop(self) -> None:
+        """Ask a starting or running server to stop: sets flags only (a signal handler may
+        call it); ``start`` then declares nothing more, and ``stop`` releases the rest."""
         self._stop.set()
         self._peer_appeared.set()  # the resync thread ends
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop taking queries, answer those already queued, then release zenoh entities."""
+        with self._life:
+            if self._stopped:
+                return
+            self._stopped = True
+            self.request_stop()
         if self._token is not None:
             self._token.undeclare()
         for q in self._declared:
@@ -245,13 +269,15 @@ class Server:
         )
 
     def _on_peer(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
         try:
             zid = self.keys.parse_replica(str(sample.key_expr))
         except ValueError:
             return
-        if zid != self.zid:
+        if zid == self.zid:
+            return
+        # a peer that appears brings data; one that leaves matters only to a replica still
+        # waiting for a complete sync (it may have been the peer it waited for)
+        if sample.kind == zenoh.SampleKind.PUT or not self.synced:
             self._peer_appeared.set()
 
     def _first_sync(self) -> None:
@@ -293,16 +319,21 @@ class Server:
         ``catch_up`` times after start."""
         start = time.monotonic()
         due = sorted(self.config.catch_up)
+        retry = RETRY_S[0]
         while True:
             wait = max(0.0, start + due[0] - time.monotonic()) if due else None
+            if not self.synced:  # keep trying: a replica alone now must not refuse for ever
+                wait = retry if wait is None else min(wait, retry)
             appeared = self._peer_appeared.wait(wait)  # stop() sets it too
             if self._stop.is_set():
                 return
             if appeared:
                 self._stop.wait(0.2)  # the peer's queryables come with its token
                 self._peer_appeared.clear()
-            else:
+            elif due and time.monotonic() >= start + due[0]:
                 due.pop(0)
+            if not self.synced:
+                retry = min(2 * retry, RETRY_S[1])
             if self._stop.is_set():
                 return
             report = self._sync()
@@ -343,6 +374,7 @@ class Server:
                     self.keys.state,
                     timeout=self.config.sync_timeout,
                     consolidation=zenoh.ConsolidationMode.NONE,
+                    allowed_destination=zenoh.Locality.REMOTE,  # not its own state
                 )
             )
         except Exception as e:  # sync is best effort; serving without it is still correct
@@ -351,6 +383,7 @@ class Server:
             return report
         report["expected"] = len(expected)
         parts: dict[str, tuple[Any, set[Any]]] = {}
+        unsynced: set[str] = set()
         for reply in replies:
             if reply.ok is None:  # a peer that could not answer (overloaded, say)
                 report["failed"] += 1
@@ -371,6 +404,11 @@ class Server:
                 log.warning("ignored a malformed state reply: %s", e)
                 report["failed"] += 1
                 continue
+            if data.get("synced", True) is not True:
+                # its rows are taken, but a replica that has not synced itself may lack
+                # what a failed peer holds: it completes nothing (nor fails)
+                unsynced.add(replica)
+                continue
             count, seen = parts.setdefault(replica, (data.get("parts", 1), set()))
             seen.add(data.get("part", 0))
             report["observations"] += got[0]
@@ -383,7 +421,7 @@ class Server:
                 log.warning(
                     "state of replica %s incomplete: %d of %s parts", replica, len(seen), count
                 )
-        silent = sorted(expected - set(parts))
+        silent = sorted(expected - set(parts) - unsynced)
         if silent:
             log.log(
                 logging.INFO if report["peers"] else logging.WARNING,
@@ -457,7 +495,8 @@ class Server:
         started = time.perf_counter()
         if handler == self._check:
             self.metrics.observe(wait=started - enqueued)
-        if started - enqueued > self.config.max_wait:  # its caller has most likely given up
+        limit = self.config.max_wait
+        if limit is not None and started - enqueued > limit:  # its caller has likely gone
             waited = started - enqueued
             self._overloaded(query, f"waited {waited:.1f} s in the queue of replica {self.zid}")
             return
@@ -512,13 +551,16 @@ class Server:
             data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
         except (TubecastError, ValueError) as e:
             self.metrics.inc("observations.rejected")
-            self._drop_warning("dropped observation on %s: %s", sample.key_expr, e)
+            self._drop_warning("observation", "dropped observation on %s: %s", sample.key_expr, e)
             return
         items = data if isinstance(data, list) else [data]
         if len(items) > MAX_INGEST_ITEMS:
             self.metrics.inc("observations.rejected", len(items))
             self._drop_warning(
-                "dropped %d observations on %s: over the cap", len(items), sample.key_expr
+                "observation",
+                "dropped %d observations on %s: over the cap",
+                len(items),
+                sample.key_expr,
             )
             return
         bad, first = 0, ""
@@ -532,7 +574,12 @@ class Server:
         if bad:  # one line per sample, however many of its items were bad
             self.metrics.inc("observations.rejected", bad)
             self._drop_warning(
-                "dropped %d of %d observations on %s (%s)", bad, len(items), sample.key_expr, first
+                "observation",
+                "dropped %d of %d observations on %s (%s)",
+                bad,
+                len(items),
+                sample.key_expr,
+                first,
             )
 
     def _on_intention(self, sample: zenoh.Sample) -> None:
@@ -546,11 +593,11 @@ class Server:
             self.metrics.inc("intentions.accepted")
         except (TubecastError, ValueError) as e:
             self.metrics.inc("intentions.rejected")
-            self._drop_warning("dropped intention on %s: %s", sample.key_expr, e)
+            self._drop_warning("intention", "dropped intention on %s: %s", sample.key_expr, e)
 
-    def _drop_warning(self, message: str, *args: object) -> None:
-        """A rejected put, logged at most every 10 s (the counters have every one)."""
-        suffix = self._warned("dropped")
+    def _drop_warning(self, kind: str, message: str, *args: object) -> None:
+        """A rejected put, logged at most every 10 s per kind (the counters have every one)."""
+        suffix = self._warned(f"dropped {kind}")
         if suffix is not None:
             log.warning(message + "%s", *args, suffix)
 
@@ -623,7 +670,8 @@ class Server:
             raise InsufficientData(
                 f"replica {self.zid} has not synced the state of its peers: a check of every "
                 "obstacle here could miss some, and that is never 'safe'; name the "
-                "obstacles, or ask another replica"
+                "obstacles, or ask another replica",
+                details={"synced": False, "retry_elsewhere": True},
             )
         if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
             data = self.predictor.check_bytes(req)
@@ -680,7 +728,14 @@ class Server:
         chunks = [items[i : i + size] for i in range(0, len(items), size)] or [[]]
         replies = [
             codec.dumps(
-                {"replica": self.zid, "part": i, "parts": len(chunks), "obstacles": dict(c)}, enc
+                {
+                    "replica": self.zid,
+                    "synced": self.synced,
+                    "part": i,
+                    "parts": len(chunks),
+                    "obstacles": dict(c),
+                },
+                enc,
             )
             for i, c in enumerate(chunks)
         ]
@@ -744,6 +799,9 @@ def _complete(report: dict[str, int]) -> bool:
     there is no peer (no live token, no reply)."""
     return bool(report["peers"]) or not (report["expected"] or report["failed"])
 
+
+RETRY_S = (2.0, 30.0)
+"""First and longest pause between the syncs of a replica serving unsynced (doubling)."""
 
 STATE_ROWS = 4000
 """Window rows per ``state`` reply (about 350 kB in msgpack)."""

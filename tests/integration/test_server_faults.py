@@ -376,3 +376,99 @@ def test_a_catch_up_sync_fills_what_only_a_peer_stored(session_pair) -> None:
             wait_for(lambda: second.tube("car").window == 8, what="the catch-up sync")
             mine, theirs = second.tube("car"), first.tube("car")
             assert mine.mean_x == theirs.mean_x and mine.version >= theirs.version
+
+
+def _fake_peer(session: zenoh.Session, state):
+    """A live replica token, and a ``state`` queryable answering ``state(query)``."""
+    from tubecast.schemas import Keys
+
+    token = session.liveliness().declare_token(Keys("tubecast").replica("fakepeer"))
+    queryable = session.declare_queryable("tubecast/@v1/state", state)
+    return token, queryable
+
+
+def _failing(query: zenoh.Query) -> None:
+    with query:
+        query.reply_err(codec.encode(Error(code="overloaded", message="busy")))
+
+
+def test_an_unsynced_peer_completes_no_sync(endpoint, open_session) -> None:
+    """A replica serving unsynced answered ``state`` like any other, and a third replica
+    took it as a complete sync: it then said "safe" without the failed peer's obstacles."""
+    a, b, c = three_sessions(endpoint, open_session)
+    token, failing = _fake_peer(a, _failing)
+    unsynced_state = {
+        "replica": "unsyncedpeer", "synced": False, "part": 0, "parts": 1,
+        "obstacles": observed().store.export(),
+    }  # fmt: skip
+
+    def answer(query: zenoh.Query) -> None:
+        with query:
+            query.reply("tubecast/@v1/state", codec.dumps(unsynced_state))
+
+    other = c.declare_queryable("tubecast/@v1/state", answer)
+    try:
+        predictor = Predictor()
+        with Server(predictor, b, ServerConfig(sync_timeout=0.5, sync_wait=0.5)) as server:
+            assert not server.synced, "an unsynced peer's state proves nothing"
+            assert predictor.obstacles == ["car"], "its rows are taken all the same"
+    finally:
+        other.undeclare()
+        failing.undeclare()
+        token.undeclare()
+
+
+def test_a_replica_left_alone_syncs_and_serves_every_check(session_pair) -> None:
+    """Only a peer appearing woke the resync: once the peer it waited for was gone, an
+    unsynced replica refused checks of every obstacle until it was restarted."""
+    a, b = session_pair
+    token, failing = _fake_peer(a, _failing)
+    config = ServerConfig(sync_timeout=0.3, sync_wait=0.5, catch_up=())
+    with Server(observed(), b, config) as server:
+        assert not server.synced
+        (reply,) = ask(a)
+        assert reply.err is not None
+        failing.undeclare()
+        token.undeclare()  # its DELETE wakes the resync: nobody left to wait for
+        wait_for(lambda: server.synced, timeout=5.0, what="the replica alone to sync")
+        assert codes(ask(a)) == ["ok"]
+
+
+def test_a_client_asks_the_next_replica_when_one_has_not_synced(endpoint, open_session) -> None:
+    """``insufficient_data`` was final: every other check of a client failed while one of
+    its replicas served unsynced, though the next replica could answer."""
+    from tubecast.client import Client
+
+    slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
+    request = codec.decode(CheckRequest, REQ)
+    with (
+        Server(observed(), slow_s) as stale,
+        Server(observed(), fast_s),
+        Client(session=client_s, timeout=5.0) as client,
+    ):
+        wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
+        stale.synced = False  # as if its sync had failed
+        assert all(client.check(request).results[0].safe for _ in range(6))
+        assert stale.status().counters["errors.insufficient_data"] >= 2
+
+
+def test_stop_while_syncing_declares_nothing_more(session_pair) -> None:
+    """``stop()`` during the first sync undeclared what existed, then ``start()`` went on to
+    declare the check routes and the token: clients sent checks nobody would answer."""
+    a, b = session_pair
+    token, failing = _fake_peer(a, _failing)
+    try:
+        server = Server(observed(), b, ServerConfig(sync_timeout=0.3, sync_wait=30.0))
+        starting = threading.Thread(target=server.start)
+        starting.start()
+        time.sleep(0.8)
+        began = time.monotonic()
+        server.stop()
+        starting.join(10)
+        assert not starting.is_alive() and time.monotonic() - began < 3.0
+        tokens = [r.ok for r in a.liveliness().get("tubecast/@v1/replicas/*", timeout=1.0)]
+        assert [str(t.key_expr) for t in tokens if t] == ["tubecast/@v1/replicas/fakepeer"]
+        assert ask(a) == [], "no check queryable was left behind"
+    finally:
+        failing.undeclare()
+        token.undeclare()
