@@ -250,3 +250,43 @@ def test_a_client_left_unclosed_is_collected_with_its_session(service) -> None:
     gc.collect()
     wait_for(lambda: all(r() is None for r in refs), timeout=5.0, what="the clients to go")
     wait_for(lambda: fds() <= base + 2, timeout=5.0, what="their sessions' sockets to close")
+
+
+def test_sigterm_while_the_first_sync_retries_ends_serve_at_once(tmp_path, open_session) -> None:
+    """``serve`` ignored SIGTERM until its first sync gave up (up to ``--sync-wait``), then
+    said "ready" and exited; it now stops at once, without ever declaring its routes."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from tests.integration.conftest import tubecast_exe
+    from tubecast.schemas import Error, Keys, codec
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    s = open_session(listen=[ep])
+
+    def busy(query) -> None:
+        with query:
+            query.reply_err(codec.encode(Error(code="overloaded", message="busy")))
+
+    token = s.liveliness().declare_token(Keys("tubecast").replica("fakepeer"))
+    state = s.declare_queryable("tubecast/@v1/state", busy)
+    log = tmp_path / "serve.log"
+    proc = subprocess.Popen(
+        [*tubecast_exe(), "serve", "--connect", ep, "--sync-wait", "60"],
+        stdout=subprocess.PIPE, stderr=log.open("w"), text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    try:
+        wait_for(lambda: "retrying" in log.read_text(), timeout=60.0, what="the sync to retry")
+        began = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0
+        assert time.monotonic() - began < 5.0
+        assert "ready" not in (proc.stdout.read() if proc.stdout else "")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        state.undeclare()
+        token.undeclare()
