@@ -104,6 +104,13 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"
     )
     p.add_argument(
+        "--sync-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="how long one state sync round waits for the peers' replies (2)",
+    )
+    p.add_argument(
         "--sync-wait",
         type=float,
         default=None,

@@ -37,6 +37,7 @@ ENV = {
     "max_obstacles": "TUBECAST_MAX_OBSTACLES",
     "max_check_work": "TUBECAST_MAX_CHECK_WORK",
     "ttl": "TUBECAST_TTL",
+    "sync_timeout": "TUBECAST_SYNC_TIMEOUT",
     "sync_wait": "TUBECAST_SYNC_WAIT",
     "max_wait": "TUBECAST_MAX_WAIT",
     "hyper": "TUBECAST_HYPER",
@@ -200,11 +201,13 @@ def run(args: argparse.Namespace) -> int:
     if choice not in ("fixed", "fitted"):
         raise SystemExit(f"tubecast serve: hyper mode must be fixed or fitted, got {choice!r}")
     hyper_mode: Literal["fixed", "fitted"] = "fitted" if choice == "fitted" else "fixed"
+    sync_timeout = _number(args, "sync_timeout", float, 0.01)
     sync_wait = _number(args, "sync_wait", float, 0.0)
     max_wait = _number(args, "max_wait", float, 0.0)
     server_config = ServerConfig(
         namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
         workers=1 if workers is None else workers,
+        sync_timeout=ServerConfig.sync_timeout if sync_timeout is None else sync_timeout,
         sync_wait=ServerConfig.sync_wait if sync_wait is None else sync_wait,
         max_wait=ServerConfig.max_wait if max_wait is None else (max_wait or None),
         history=store.window,

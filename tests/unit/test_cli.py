@@ -65,6 +65,9 @@ def run_env(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
         ([], {"TUBECAST_WINDOW": "0"}, "TUBECAST_WINDOW: expected at least 1, got '0'"),
         ([], {"TUBECAST_TTL": "soon"}, "TUBECAST_TTL: expected a number, got 'soon'"),
         ([], {"TUBECAST_WORKERS": "2.5"}, "TUBECAST_WORKERS: expected an integer, got '2.5'"),
+        (["--sync-timeout", "0"], {}, "--sync-timeout: expected at least 0.01, got 0"),
+        (["--sync-wait", "-1"], {}, "--sync-wait: expected at least 0.0, got -1"),
+        ([], {"TUBECAST_MAX_WAIT": "later"}, "TUBECAST_MAX_WAIT: expected a number, got 'later'"),
     ],
 )
 def test_serve_refuses_bad_settings_before_starting(args, env, message) -> None:
