@@ -389,9 +389,6 @@ class Server:
                 report["failed"] += 1
                 log.warning("a peer's state reply is an error: %s", _error_text(reply.err))
                 continue
-            source = reply.replier_id
-            if source is not None and str(source.zid) == self.zid:
-                continue  # its own state: not worth decoding
             try:
                 data = codec.loads(
                     reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding), cap=None

@@ -201,9 +201,9 @@ def from_model(model: Any, index: int) -> Path:
     if model.kind == "waypoints":
         v = None if model.velocity is None else np.array(model.velocity, dtype=float)
         t, p = np.array(model.t, dtype=float), np.array(model.position, dtype=float)
-        # the model checked these when it was built, but a caller may have changed a field
-        # since (the assignment raises, and leaves the value): the compiled loop reads
-        # p[i + 1] without bounds checks, so lengths are held here too
+        # the model checked these when it was built, but a caller may have assigned to a
+        # field since (assignments are not validated): the compiled loop reads p[i + 1]
+        # without bounds checks, so lengths are held here too
         if p.shape != (len(t), 2) or (v is not None and v.shape != p.shape):
             raise ValueError(f"expected one position (and velocity) per time ({len(t)})")
         if len(t) < 2 or not (t[1:] > t[:-1]).all():
