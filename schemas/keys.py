@@ -21,6 +21,13 @@ def is_obstacle_id(value: str) -> bool:
     return bool(_OBSTACLE_ID.match(value))
 
 
+def check_obstacle_id(value: object) -> str:
+    """``value`` when it is an obstacle id; else ``ValueError`` saying what one is."""
+    if not isinstance(value, str) or not is_obstacle_id(value):
+        raise ValueError(f"expected an obstacle id matching {OBSTACLE_ID_PATTERN}, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class Keys:
     """Every key expression of one namespace.
@@ -42,11 +49,7 @@ class Keys:
         return f"{self.namespace}/{VERSION}"
 
     def _obstacle(self, obstacle: str, leaf: str) -> str:
-        if not is_obstacle_id(obstacle):
-            raise ValueError(
-                f"expected an obstacle id matching {OBSTACLE_ID_PATTERN}, got {obstacle!r}"
-            )
-        return f"{self.root}/obstacles/{obstacle}/{leaf}"
+        return f"{self.root}/obstacles/{check_obstacle_id(obstacle)}/{leaf}"
 
     def observation(self, obstacle: str) -> str:
         return self._obstacle(obstacle, "observation")

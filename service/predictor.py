@@ -32,7 +32,7 @@ from tubecast.schemas import (
     UnknownObstacle,
     codec,
 )
-from tubecast.schemas.keys import OBSTACLE_ID_PATTERN, is_obstacle_id
+from tubecast.schemas.keys import check_obstacle_id
 from tubecast.schemas.models import MAX_COORDINATE, MAX_KAPPA, MAX_TIME
 
 from . import result_bytes
@@ -506,11 +506,10 @@ def _held(request: CheckRequest) -> None:
 
 def _valid_id(obstacle: str) -> None:
     """``InvalidRequest`` for a string that is no obstacle id (the Client's error for it)."""
-    if not isinstance(obstacle, str) or not is_obstacle_id(obstacle):
-        raise InvalidRequest(
-            f"obstacle: expected an obstacle id matching {OBSTACLE_ID_PATTERN}, got {obstacle!r}",
-            details={"obstacle": obstacle},
-        )
+    try:
+        check_obstacle_id(obstacle)
+    except ValueError as e:
+        raise InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
 
 
 def _why_empty(path: Path, tube: TubeModel, horizon: tuple[float, float] | None) -> str:
