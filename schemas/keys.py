@@ -18,7 +18,8 @@ _NAMESPACE = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
 
 def is_obstacle_id(value: str) -> bool:
     """True when ``value`` is a valid obstacle id (and therefore a safe key chunk)."""
-    return bool(_OBSTACLE_ID.match(value))
+    # fullmatch: with ``match``, ``$`` also matches before a final newline ("abc\n")
+    return _OBSTACLE_ID.fullmatch(value) is not None
 
 
 def check_obstacle_id(value: object) -> str:
@@ -39,7 +40,7 @@ class Keys:
     namespace: str = DEFAULT_NAMESPACE
 
     def __post_init__(self) -> None:
-        if not _NAMESPACE.match(self.namespace):
+        if not _NAMESPACE.fullmatch(self.namespace):
             raise ValueError(
                 f"expected a namespace of plain key chunks separated by '/', got {self.namespace!r}"
             )

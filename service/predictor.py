@@ -124,6 +124,7 @@ class Predictor:
         name = obstacle or obs.obstacle
         if name is None:
             raise InvalidRequest("observation.obstacle: an observation must name its obstacle")
+        _valid_id(name)  # a keyword or an assigned field is not checked by the schema
         if obstacle is not None and obs.obstacle is not None and obs.obstacle != obstacle:
             raise InvalidRequest(
                 f"observation.obstacle: {obs.obstacle!r} does not match {obstacle!r}, the "
@@ -200,6 +201,7 @@ class Predictor:
         name = obstacle or intention.obstacle
         if name is None:
             raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
+        _valid_id(name)
         if obstacle is not None and intention.obstacle is not None and intention.obstacle != name:
             raise InvalidRequest(
                 f"intention.obstacle: {intention.obstacle!r} does not match {obstacle!r}, the "

@@ -162,6 +162,24 @@ def test_a_payload_in_another_format_says_which_encodings_are_read(
         assert codec.loads(reply.ok.payload.to_bytes())["accepted"] in (0, 10)
 
 
+def test_a_key_whose_id_ends_in_a_newline_is_refused(service: Service, open_session) -> None:
+    # Python's ``$`` matches before a final newline: "abc\n" got in through the key and then
+    # broke every default check of every Client (its reply failed the client's own schema)
+    s = open_session(connect=[service.endpoint])
+    rows = [o.model_dump(mode="json", exclude={"obstacle"}) for o in window("x")]
+    _put_json(s, "tubecast/@v1/obstacles/abc\n/observation", rows)
+    _put_json(s, "tubecast/@v1/obstacles/ok/observation", rows)
+    with client(service) as c:
+        wait_for(lambda: c.status()[0].obstacles >= 1, what="the good put to be stored")
+        wait_for(
+            lambda: c.status()[0].counters["observations.rejected"] >= 1,
+            what="the put under the bad key to be rejected",
+        )
+        assert c.status()[0].obstacles == 1
+        result = c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
+        assert [o.obstacle for o in result.results[0].obstacles] == ["ok"]
+
+
 def test_an_intention_naming_another_obstacle_is_refused(service: Service, open_session) -> None:
     s = open_session(connect=[service.endpoint])
     intention = {

@@ -12,6 +12,7 @@ from tubecast.schemas import (
     CheckRequest,
     IngestRequest,
     InsufficientData,
+    Intention,
     InvalidRequest,
     Observation,
     UnknownObstacle,
@@ -624,9 +625,24 @@ def test_an_id_that_is_none_is_invalid_as_over_the_wire() -> None:
     """Predictor and Client answer the same: no such key can exist, so it is the request's
     fault (Predictor said unknown_obstacle for tube and False for clear_intention)."""
     p = Predictor()
-    for call in (lambda: p.tube("bad id"), lambda: p.clear_intention("a/b")):
+    obs = Observation(t=0.0, position=(0.0, 0.0), velocity=(0.0, 0.0))
+    named = Observation(obstacle="car", t=0.0, position=(0.0, 0.0), velocity=(0.0, 0.0))
+    named.obstacle = "abc\n"  # assignment is not validated
+    aim = Intention(
+        t=3.0, position=(0, 0), velocity=(0, 0), position_variance=(1, 1), velocity_variance=(1, 1)
+    )
+    calls = (
+        lambda: p.tube("bad id"),
+        lambda: p.clear_intention("a/b"),
+        lambda: p.tube("abc\n"),  # Python's $ matches before a final newline
+        lambda: p.observe(obs, obstacle="abc\n"),
+        lambda: p.observe(named),
+        lambda: p.set_intention(aim, obstacle="a*"),
+    )
+    for call in calls:
         with pytest.raises(InvalidRequest, match="expected an obstacle id"):
             call()
+    assert p.obstacles == []
 
 
 def test_keywords_do_not_change_the_config_they_came_with() -> None:

@@ -204,13 +204,17 @@ def test_keys_build_and_parse() -> None:
     assert k.parse_obstacle(k.tube("x.y")) == ("x.y", "tube")
     assert k.parse_replica(k.replica_check("abc")) == "abc"
     assert k.tube("a..b") == "fleet/a/@v1/obstacles/a..b/tube"  # SPEC's pattern allows it
-    for bad in ("a*", "a/b", "$x", "..", ".a", ""):
+    for bad in ("a*", "a/b", "$x", "..", ".a", "", "abc\n", "a\nb", "x" * 65):
         with pytest.raises(ValueError, match="expected"):
             k.tube(bad)
     with pytest.raises(ValueError):
         k.parse_obstacle("other/@v1/obstacles/a/tube")
     with pytest.raises(ValueError):
         Keys("bad*ns")
+    with pytest.raises(ValueError):
+        Keys("ns\n")
+    with pytest.raises(ValueError):  # a key's id is held to the pattern exactly, as payloads are
+        k.parse_obstacle("fleet/a/@v1/obstacles/abc\n/observation")
 
 
 finite = st.floats(-1e6, 1e6, allow_nan=False)
