@@ -220,11 +220,18 @@ def _check_increasing(values: list[float], name: str) -> None:
             )
 
 
+def _kind_required(schema: dict[str, Any]) -> None:
+    """``kind`` is required on the wire (the union picks by it), though Python fills it in."""
+    schema["required"] = ["kind", *(f for f in schema.get("required", []) if f != "kind")]
+
+
 class PPolyTrajectory(WireModel):
     """A trajectory as piecewise polynomials in ``PPoly`` layout (degree ≤ 7)."""
 
+    model_config = ConfigDict(json_schema_extra=_kind_required)
+
     kind: Literal["ppoly"] = "ppoly"
-    """Discriminator."""
+    """Discriminator: required on the wire, filled in when built in Python."""
     name: str | None = Field(default=None, max_length=128)
     """Label echoed in the result; the index is used when omitted."""
     breakpoints: list[Time] = Field(min_length=2, max_length=MAX_PIECES + 1)
@@ -252,8 +259,10 @@ class PPolyTrajectory(WireModel):
 class BernsteinTrajectory(WireModel):
     """A Bézier curve on ``[t0, t1]``: ``ψ(t) = Σ_i P_i b_{i,n}((t − t0)/(t1 − t0))``."""
 
+    model_config = ConfigDict(json_schema_extra=_kind_required)
+
     kind: Literal["bernstein"] = "bernstein"
-    """Discriminator."""
+    """Discriminator: required on the wire, filled in when built in Python."""
     name: str | None = Field(default=None, max_length=128)
     """Label echoed in the result; the index is used when omitted."""
     t0: Time
@@ -273,8 +282,10 @@ class BernsteinTrajectory(WireModel):
 class WaypointsTrajectory(WireModel):
     """Timed waypoints: linear between them, or cubic Hermite when velocities are given."""
 
+    model_config = ConfigDict(json_schema_extra=_kind_required)
+
     kind: Literal["waypoints"] = "waypoints"
-    """Discriminator."""
+    """Discriminator: required on the wire, filled in when built in Python."""
     name: str | None = Field(default=None, max_length=128)
     """Label echoed in the result; the index is used when omitted."""
     t: list[Time] = Field(min_length=2, max_length=MAX_PIECES + 1)

@@ -260,6 +260,12 @@ def test_json_schemas_validate_example_messages() -> None:
         jsonschema.validate({**OBS, "obstacle": "a/b"}, load("Observation"))
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(check(trajectories=[]), load("CheckRequest"))
+    # without kind the service cannot pick the union's member
+    kindless = check(trajectories=[{k: v for k, v in TRAJ.items() if k != "kind"}])
+    with pytest.raises(jsonschema.ValidationError, match="not valid under any"):
+        jsonschema.validate(kindless, load("CheckRequest"))
+    with pytest.raises(InvalidRequest, match="kind"):
+        codec.decode(CheckRequest, json.dumps(kindless).encode(), codec.JSON)
     result = CheckResult.model_validate(
         {
             "results": [
