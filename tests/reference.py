@@ -6,9 +6,20 @@ posterior), sharing no code with ``tubecast.service``.
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import mpmath
 import numpy as np
 from scipy.optimize import minimize_scalar
+
+
+def de_casteljau(points, w):
+    """The Bézier curve of ``points`` (rows of numbers of any exact kind: ``Fraction``,
+    ``mpmath.mpf``) at ``w`` in [0, 1], computed in that kind's arithmetic."""
+    pts = [list(p) for p in points]
+    while len(pts) > 1:
+        pts = [[(1 - w) * a + w * b for a, b in zip(p, q, strict=True)] for p, q in pairwise(pts)]
+    return pts[0]
 
 
 def _blocks(u: np.ndarray, w: np.ndarray, tf: float, tv: float):

@@ -112,11 +112,14 @@ def from_bernstein(t0: float, t1: float, control_points: Any, name: str | int = 
         raise ValueError(f"expected t1 > t0, got t0={t0!r}, t1={t1!r}")
     n = len(p) - 1
     width = t1 - t0
-    # b_{i,n}(w) = C(n,i) w^i (1-w)^(n-i) = Σ_k C(n,i) C(n-i,k-i) (-1)^(k-i) w^k
-    asc = np.zeros((n + 1, 2))
-    for i in range(n + 1):
-        for k in range(i, n + 1):
-            asc[k] += math.comb(n, i) * math.comb(n - i, k - i) * (-1) ** (k - i) * p[i]
+    # Σ_i P_i b_{i,n}(w) = Σ_k C(n,k) Δ^k P_0 w^k, with forward differences of the points:
+    # nearby points subtract exactly, whereas the alternating binomial sums this replaced
+    # cancelled terms 35× the coordinates (2·10⁻⁸ m off at 10⁶ m: a 2·10⁻⁹ m graze missed)
+    asc = np.empty((n + 1, 2))
+    diff = p.copy()
+    for k in range(n + 1):
+        asc[k] = math.comb(n, k) * diff[0]
+        diff = diff[1:] - diff[:-1]
     asc /= (width ** np.arange(n + 1))[:, None]  # w = (t − t0)/width
     coef = asc[::-1].T[:, :, None]  # (2, n + 1, 1)
     return Path(np.array([t0, t1], dtype=float), coef, name)

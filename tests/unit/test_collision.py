@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from scipy.interpolate import PPoly
 from scipy.special import comb
 
-from tests.reference import DenseWorld
+from tests.reference import DenseWorld, de_casteljau
 from tubecast.service.core.collision import MIN_TOL, check_pairs
 from tubecast.service.core.trajectory import from_bernstein, from_ppoly, from_waypoints
 from tubecast.service.core.tube import build_tube
@@ -234,6 +234,53 @@ def test_far_from_the_origin_a_graze_a_few_ulps_deep_is_found(origin, direction)
     (res,) = check_pairs([tube], [path], [(0, 0)], 2.0)
     assert not res.collision
     assert abs(res.min_distance - (2.0 + 8 * ulp)) < 8 * ulp
+
+
+def test_a_degree_7_bezier_graze_far_from_the_origin_is_found() -> None:
+    """Found by review: 2·10⁻⁹ m deep at 10⁶ m (16 ulps), and "safe" while the control points
+    went to powers by alternating sums. The truth here is the tube's PPoly and de Casteljau
+    on the control points at 50 digits."""
+    import mpmath as mp
+
+    from tubecast.schemas import BernsteinTrajectory, CheckRequest, Observation
+    from tubecast.service import Predictor
+
+    x0, pr = 1e6, Predictor()
+    for t in (0.0, 0.5, 1.0):
+        v = (10.0, 2.0)
+        pr.observe(Observation(obstacle="car", t=t, position=(x0 + 10 * t, x0 + 2 * t), velocity=v))
+    cp = [
+        [1000039.7425208689, 1000001.9935948551], [1000029.1832755168, 1000002.2793853962],
+        [1000025.7096641108, 1000002.5651759374], [1000028.6923025609, 1000002.8509664785],
+        [1000037.6685487246, 1000003.1367570197], [1000052.342502406, 1000003.4225475608],
+        [1000072.5850053559, 1000003.7083381019], [1000098.4336412725, 1000003.9941286431],
+    ]  # fmt: skip
+    traj = BernsteinTrajectory(t0=1.0, t1=4.0, control_points=cp)
+    r = pr.check(CheckRequest(trajectories=[traj], safety_distance=1.0)).results[0]
+    tube = pr.tube("car", until=5.0)
+    assert tube.breakpoints[-2] <= 1.0  # after t_b: the last piece
+
+    def horner(coefs: list[float], x: mp.mpf) -> mp.mpf:  # highest power first
+        out = mp.mpf(0)
+        for c in coefs:
+            out = out * x + mp.mpf(c)
+        return out
+
+    def d(t: float) -> mp.mpf:
+        i = len(tube.breakpoints) - 2
+        x, w = mp.mpf(t) - mp.mpf(tube.breakpoints[i]), (mp.mpf(t) - 1) / 3
+        here = de_casteljau([[mp.mpf(a), mp.mpf(b)] for a, b in cp], w)
+        out = []
+        for ax, (mc, vc) in enumerate(((tube.mean_x, tube.var_x), (tube.mean_y, tube.var_y))):
+            mu = horner([row[i] for row in mc], x)
+            sd = mp.sqrt(horner([row[i] for row in vc], x))
+            out.append(max(mp.mpf(0), abs(here[ax] - mu) - 2 * sd))
+        return mp.sqrt(out[0] ** 2 + out[1] ** 2)
+
+    with mp.workdps(50):
+        truth = float(d(r.min_distance_time) - 1)
+    assert truth < -1.9e-9  # the graze is real, and the engine's time is inside it
+    assert not r.safe and abs((r.min_distance - 1.0) - truth) < 1e-10
 
 
 def test_agent_inside_the_tube_for_the_whole_span() -> None:

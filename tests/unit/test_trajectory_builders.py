@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import CubicSpline
 
+from tests.reference import de_casteljau
 from tubecast.client import trajectories as tr
 from tubecast.service.core.trajectory import from_model
 
@@ -86,3 +87,23 @@ def test_waypoint_paths_match_scipy_densely(hermite: bool) -> None:
         np.testing.assert_allclose(path.at(q), ref, rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="finite"):  # a coefficient overflows
         from_waypoints([0.0, 1e-300], [[0.0, 0.0], [1e10, 0.0]])
+
+
+@pytest.mark.parametrize("origin", [0.0, 1e5, 1e6])
+def test_a_bezier_far_from_the_origin_is_the_curve_to_a_few_ulps(origin: float) -> None:
+    """The control points' conversion to powers lost 2·10⁻⁸ m at 10⁶ m (alternating binomial
+    sums 35× the coordinates): a graze 2·10⁻⁹ m deep came back "safe"."""
+    from fractions import Fraction
+
+    rng = np.random.default_rng(7)
+    cp = origin + np.cumsum(rng.uniform(-20, 20, (8, 2)), axis=0)
+    t0, t1 = 1.0, 4.0
+    path = from_model(tr.bezier(t0, t1, cp), 0)
+    q = np.linspace(t0, t1, 41)
+    worst = 0.0
+    for t, got in zip(q, path.at(q), strict=True):
+        w = (Fraction(t) - Fraction(t0)) / Fraction(t1 - t0)
+        exact = de_casteljau([[Fraction(a), Fraction(b)] for a, b in cp], w)
+        worst = max(worst, *(abs(float(Fraction(g) - e)) for g, e in zip(got, exact, strict=True)))
+    # a few ulps of the coordinates, plus the power form's own rounding near the origin
+    assert worst <= 16 * np.spacing(np.abs(cp).max()) + 1e-12, worst
