@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -67,7 +68,7 @@ def from_scipy(x: Any, y: Any, *, name: str | None = None) -> PPolyTrajectory:
     axes = []
     for label, spline in (("x", x), ("y", y)):
         if isinstance(spline, BPoly):
-            spline = PPoly.from_bernstein_basis(spline)
+            spline = _powers(spline, PPoly)
         if not isinstance(spline, PPoly):
             raise TypeError(
                 f"{label}: expected a scipy.interpolate.PPoly (CubicSpline, ...) or BPoly, "
@@ -88,6 +89,21 @@ def from_scipy(x: Any, y: Any, *, name: str | None = None) -> PPolyTrajectory:
         x=px.c.tolist(),
         y=py.c.tolist(),
     )
+
+
+def _powers(spline: Any, ppoly: Any) -> Any:
+    """A 1-D ``BPoly`` as the ``PPoly`` of the same curve, by forward differences of its
+    coefficients (``PPoly.from_bernstein_basis`` sums them with alternating binomial
+    weights, which far from the origin rounds the curve by many ulps: 2·10⁻⁸ m at 10⁶ m)."""
+    c = np.asarray(spline.c, dtype=float)
+    if c.ndim != 2:
+        return ppoly.from_bernstein_basis(spline)  # refused by the shape check that follows
+    k, widths = len(c) - 1, np.diff(spline.x)
+    out, diff = np.empty_like(c), c.copy()
+    for n in range(k + 1):  # Σ_a c_a b_{a,k}(w) = Σ_n C(k, n) Δⁿc_0 wⁿ, w = (t − x_j) / h_j
+        out[k - n] = math.comb(k, n) * diff[0] / widths**n
+        diff = diff[1:] - diff[:-1]
+    return ppoly(out, spline.x)
 
 
 def _floats(values: ArrayLike) -> list[float]:

@@ -107,3 +107,23 @@ def test_a_bezier_far_from_the_origin_is_the_curve_to_a_few_ulps(origin: float) 
         worst = max(worst, *(abs(float(Fraction(g) - e)) for g, e in zip(got, exact, strict=True)))
     # a few ulps of the coordinates, plus the power form's own rounding near the origin
     assert worst <= 16 * np.spacing(np.abs(cp).max()) + 1e-12, worst
+
+
+def test_a_bpoly_far_from_the_origin_is_the_curve_to_a_few_ulps() -> None:
+    """scipy's ``PPoly.from_bernstein_basis`` rounds as the engine's old Bézier conversion did."""
+    from fractions import Fraction
+
+    from scipy.interpolate import BPoly
+
+    rng = np.random.default_rng(3)
+    bps = np.array([1.0, 2.5, 4.0])
+    cx, cy = (1e6 + np.cumsum(rng.uniform(-20, 20, (8, 2)), axis=0) for _ in range(2))
+    path = from_model(tr.from_scipy(BPoly(cx, bps), BPoly(cy, bps)), 0)
+    worst = 0.0
+    for t in np.linspace(1.0, 4.0, 41):
+        j = min(int(t >= bps[1]), 1)
+        w = (Fraction(t) - Fraction(bps[j])) / Fraction(bps[j + 1] - bps[j])
+        exact = [de_casteljau([[Fraction(v)] for v in c[:, j]], w)[0] for c in (cx, cy)]
+        got = path.at(np.array([t]))[0]
+        worst = max(worst, *(abs(float(Fraction(g) - e)) for g, e in zip(got, exact, strict=True)))
+    assert worst <= 16 * np.spacing(1e6), worst
