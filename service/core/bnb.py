@@ -447,6 +447,17 @@ def _axis_set(
         if definite and (h_lo > 0 or h_hi < 0):
             ok &= _monotone(pw, ne, ns, axis, axis, kappa, lim, zl, zr, tol_z, zbuf, zcount)
             continue
+        if h_lo > -math.inf:
+            # mean-value form: near a tangency of |e| − κσ (e' = κσ' there) the ranges are
+            # loose by the node's width times |e'| + κ|σ'|, this by its square; without it
+            # a clearance of 10⁻⁷ m (10⁻⁴ at κ = 1000) reached leaves and counted as inside
+            dm = _value(pw, ne, ns, axis, 0.5 * (zl + zr), kappa)
+            half = 0.5 * max(abs(h_lo), abs(h_hi))
+            if dm - half > lim:
+                continue
+            if dm + half <= lim:
+                ok &= _append(zbuf, zcount, axis, zl, zr)
+                continue
         if zr - zl < eps_z or top + 2 > CAP:
             ok &= _append(zbuf, zcount, axis, zl, zr)
             continue

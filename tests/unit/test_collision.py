@@ -283,6 +283,44 @@ def test_a_degree_7_bezier_graze_far_from_the_origin_is_found() -> None:
     assert not r.safe and abs((r.min_distance - 1.0) - truth) < 1e-10
 
 
+@pytest.mark.parametrize(
+    ("kappa", "x"),
+    [
+        (2.0, [0.27484132699328756, -1.27510831579398, 6.833719091354119, 11.970065084782318,
+               7.6581678784878235]),
+        (1000.0, [137.42066349664378, -637.55415789699, 2917.8595456770595, 6151.27802359613,
+                  2044.1192461923038]),
+    ],
+)  # fmt: skip
+def test_a_near_graze_of_one_axis_adds_no_axis_or_box_intervals(kappa: float, x: list) -> None:
+    """Found by review: d_x stays 10⁻⁷ m (κ = 2) or 10⁻⁵ m (κ = 1000) above Δ near t = 2, yet
+    the axis set's plain range bounds left nodes undecided down to leaves, reported as 9 and
+    3,891 spurious x and box intervals (the Euclidean set was right)."""
+    from tubecast.schemas import CheckRequest, Observation, PPolyTrajectory
+    from tubecast.service import Predictor
+
+    pr = Predictor()
+    for t in (0.0, 0.5, 1.0):
+        pr.observe(Observation(obstacle="car", t=t, position=(2 * t, 0.4 * t), velocity=(2, 0.4)))
+    y = [[0.0], [0.0], [0.0], [0.13336854460722616], [0.46541669460986296]]  # on mean_y
+    path = PPolyTrajectory(breakpoints=[1.5, 2.5], x=[[c] for c in x], y=y)
+    req = CheckRequest(trajectories=[path], safety_distance=1.0, kappa=kappa)
+    o = pr.check(req).results[0].obstacles[0]
+    tube = pr.tube("car", until=3.0)
+    q = np.linspace(1.9, 2.1, 200_001)  # the near graze, densely: it never reaches Δ
+    mean, var = (
+        PPoly(np.array(tube.mean_x), tube.breakpoints),
+        PPoly(np.array(tube.var_x), tube.breakpoints),
+    )
+    dx = np.abs(PPoly(np.array([[c] for c in x]), [1.5, 2.5])(q) - mean(q)) - kappa * np.sqrt(
+        var(q)
+    )
+    assert dx.min() - 1.0 > 0.5 * (1e-7 if kappa == 2 else 1e-5)
+    near = [iv for iv in o.axis_intervals.x if iv[1] > 1.9]
+    assert near == [] and all(b < 1.9 for _, b in o.box_intervals)
+    assert len(o.axis_intervals.x) == len(o.box_intervals) == (0 if kappa == 2 else 1)
+
+
 def test_agent_inside_the_tube_for_the_whole_span() -> None:
     tube, _ = paper_tube(intention=False)
     ts = np.array([1.0, 4.0])
