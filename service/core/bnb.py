@@ -498,6 +498,28 @@ def _euclid_set(
     return ok
 
 
+def _golden(
+    pw: Any, ne: int, ns: int, kappa: float, a: float, b: float, tol_z: float
+) -> tuple[float, float]:
+    """A local minimum of d on [a, b] by golden section, and its value (attained, so never
+    below the true minimum; only leaves of ``_minimum`` ask, 25–40 steps)."""
+    g = 0.3819660112501051
+    c, e = a + g * (b - a), b - g * (b - a)
+    fc, fe = _value(pw, ne, ns, 2, c, kappa), _value(pw, ne, ns, 2, e, kappa)
+    for _ in range(64):
+        if b - a <= tol_z:
+            break
+        if fc <= fe:
+            b, e, fe = e, c, fc
+            c = a + g * (b - a)
+            fc = _value(pw, ne, ns, 2, c, kappa)
+        else:
+            a, c, fc = c, e, fe
+            e = b - g * (b - a)
+            fe = _value(pw, ne, ns, 2, e, kappa)
+    return (c, fc) if fc <= fe else (e, fe)
+
+
 def _minimum(
     pw: Any, b0: Any, ne: int, ns: int, kappa: float, eps_z: float, tol: float,
     best: float, best_z: float, st: Any, sl: Any, sr: Any, tol_z: float,
@@ -531,7 +553,15 @@ def _minimum(
             lo, _, dm, num_lo, num_hi, smooth = _joint(st, 4 * top, ne, ns, pw, zm, kappa)
         if dm < best:
             best, best_z = dm, zm + 2.0
-        if lo >= best - tol * (1.0 + best) or zr - zl < eps_z or top + 2 > CAP:
+        if lo >= best - tol * (1.0 + best):
+            continue
+        if zr - zl < eps_z or top + 2 > CAP:
+            # a leaf that may still hold less: a kink no bound settles (an axis distance
+            # reaching 0, the path through a box corner), where its middle erred by the
+            # leaf's width times the speed; its least attained value instead
+            z, d = _golden(pw, ne, ns, kappa, zl, zr, tol_z)
+            if d < best:
+                best, best_z = d, z + 2.0
             continue
         if num_lo > 0 or num_hi < 0:  # monotone: the least value is at an end
             z = zl if num_lo > 0 else zr
@@ -739,7 +769,7 @@ if njit is not None:
                   "_convexity", "_slope", "_push", "_degree", "_shift", "_to_bernstein",
                   "_cross", "_valley", "_illinois", "_split", "_monotone"):  # fmt: skip
         globals()[_name] = _inline(globals()[_name])
-    for _name in ("_restrict", "_at", "_axis_set", "_euclid_set",
+    for _name in ("_restrict", "_at", "_axis_set", "_euclid_set", "_golden",
                   "_minimum"):  # fmt: skip
         globals()[_name] = _fn(globals()[_name])
     check: Any = njit(cache=True, error_model="numpy", nogil=True)(_check)

@@ -321,6 +321,26 @@ def test_a_near_graze_of_one_axis_adds_no_axis_or_box_intervals(kappa: float, x:
     assert len(o.axis_intervals.x) == len(o.box_intervals) == (0 if kappa == 2 else 1)
 
 
+@pytest.mark.parametrize("speed", [1e2, 1e3, 1e4, 1e5])
+def test_a_path_through_a_box_corner_reports_its_minimum(speed: float) -> None:
+    """Found by review: through a corner of the κσ box d has a V-shaped zero (one axis is 0
+    on each side), which no bound settles; the leaf's middle was reported, off by the leaf's
+    2·10⁻⁸ s times the speed (2.4·10⁻⁶ m at 1 km/s), past the 10⁻⁷ m promised."""
+    t = np.array([0.0, 0.5, 1.0])
+    var = np.full((3, 2), 0.01)
+    tube = build_tube(t, t[:, None] * [2.0, 0.4], np.tile([2.0, 0.4], (3, 1)), var, var)
+    tc = 2.0123
+    at = np.array([tc])
+    corner = tube.mean_at(at)[0] + 2.0 * tube.sigma_at(at)[0]
+    for angle in np.linspace(0.2, 1.3, 12):
+        step = speed * np.array([np.cos(angle), -np.sin(angle)])
+        path = from_waypoints([tc - 0.3, tc + 0.7], [corner - 0.3 * step, corner + 0.7 * step])
+        (res,) = check_pairs([tube], [path], [(0, 0)], 1.0, 2.0)
+        gap = np.maximum(0, np.abs(path.at(at)[0] - tube.mean_at(at)[0]) - 2 * tube.sigma_at(at)[0])
+        truth = float(np.hypot(*gap))  # the path is on the corner at tc: ≈ 0
+        assert res.collision and 0 <= res.min_distance <= truth + MIN_TOL, angle
+
+
 def test_agent_inside_the_tube_for_the_whole_span() -> None:
     tube, _ = paper_tube(intention=False)
     ts = np.array([1.0, 4.0])
