@@ -95,6 +95,8 @@ def _powers(spline: Any, ppoly: Any) -> Any:
     """A 1-D ``BPoly`` as the ``PPoly`` of the same curve, by forward differences of its
     coefficients (``PPoly.from_bernstein_basis`` sums them with alternating binomial
     weights, which far from the origin rounds the curve by many ulps: 2·10⁻⁸ m at 10⁶ m)."""
+    if np.iscomplexobj(spline.c):  # float() would keep the real parts: another curve
+        raise TypeError("expected a real BPoly, got complex coefficients")
     c = np.asarray(spline.c, dtype=float)
     if c.ndim != 2:
         return ppoly.from_bernstein_basis(spline)  # refused by the shape check that follows

@@ -226,6 +226,7 @@ class Predictor:
 
     def set_hyper(self, obstacle: str, hyper: Hyper | None) -> None:
         """Per-obstacle kernel hyperparameters (None restores the service's)."""
+        _valid_id(obstacle)  # it makes a track: a bad id would hold a slot of max_obstacles
         self.store.set_hyper(obstacle, hyper)
 
     def set_hyper_mode(self, obstacle: str, mode: Literal["fixed", "fitted"] | None) -> None:
@@ -233,6 +234,7 @@ class Predictor:
         θ even in a ``fitted`` service; None: follow the service's ``hyper_mode``."""
         if mode not in ("fixed", "fitted", None):
             raise ValueError(f"expected mode 'fixed', 'fitted' or None, got {mode!r}")
+        _valid_id(obstacle)
         self.store.set_mode(obstacle, mode)
 
     def refit(self, limit: int | None = None) -> int:

@@ -319,6 +319,14 @@ def test_a_near_graze_of_one_axis_adds_no_axis_or_box_intervals(kappa: float, x:
     near = [iv for iv in o.axis_intervals.x if iv[1] > 1.9]
     assert near == [] and all(b < 1.9 for _, b in o.box_intervals)
     assert len(o.axis_intervals.x) == len(o.box_intervals) == (0 if kappa == 2 else 1)
+    # the other way: moved 10⁻⁹ m inside Δ, the mean-value bound must not drop the graze
+    t_star = float(q[np.argmin(dx)])
+    inside = [*x[:-1], x[-1] - (dx.min() - 1.0) - 1e-9]
+    path = PPolyTrajectory(breakpoints=[1.5, 2.5], x=[[c] for c in inside], y=y)
+    req = CheckRequest(trajectories=[path], safety_distance=1.0, kappa=kappa)
+    o = pr.check(req).results[0].obstacles[0]
+    for sets in (o.axis_intervals.x, o.box_intervals, o.intervals):
+        assert any(a - 1e-6 <= t_star <= b + 1e-6 for a, b in sets), sets
 
 
 @pytest.mark.parametrize("speed", [1e2, 1e3, 1e4, 1e5])

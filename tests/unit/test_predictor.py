@@ -615,7 +615,7 @@ def test_the_ttl_holds_in_process_too() -> None:
     feed(p, "gone")
     assert p.obstacles == ["gone"]
     time.sleep(0.3)
-    assert p.obstacles == []
+    assert p.obstacles == [] and p.store.names() == []
     with pytest.raises(InsufficientData, match="no obstacle is tracked"):
         p.check(request())
     assert p.store.ttl_evictions == 1
@@ -638,11 +638,13 @@ def test_an_id_that_is_none_is_invalid_as_over_the_wire() -> None:
         lambda: p.observe(obs, obstacle="abc\n"),
         lambda: p.observe(named),
         lambda: p.set_intention(aim, obstacle="a*"),
+        lambda: p.set_hyper("abc\n", Hyper()),  # a track, holding a slot of max_obstacles
+        lambda: p.set_hyper_mode("bad id*", "fixed"),
     )
     for call in calls:
         with pytest.raises(InvalidRequest, match="expected an obstacle id"):
             call()
-    assert p.obstacles == []
+    assert p.obstacles == [] and p.store.names() == []
 
 
 def test_keywords_do_not_change_the_config_they_came_with() -> None:

@@ -55,6 +55,9 @@ def test_from_scipy_reads_a_bpoly_as_the_curve_it_is() -> None:
     ts = np.linspace(0, 3, 7)
     ak = Akima1DInterpolator(ts, np.sin(ts))  # a PPoly subclass: taken as it is
     np.testing.assert_allclose(from_model(tr.from_scipy(ak, ak), 0).at(q)[:, 0], ak(q))
+    complex_bpoly = BPoly(np.array([[1 + 1j, 2], [3, 4], [5, 6]]), [0, 1, 2])
+    with pytest.raises(TypeError, match="complex"):  # its real parts are another curve
+        tr.from_scipy(complex_bpoly, complex_bpoly)
     spline = BSpline(np.r_[[0] * 4, [1.5], [3] * 4], np.ones(5), 3)
     with pytest.raises(TypeError, match=r"x: expected a scipy\.interpolate\.PPoly.*got BSpline"):
         tr.from_scipy(spline, ak)
