@@ -125,20 +125,38 @@ def from_bernstein(t0: float, t1: float, control_points: Any, name: str | int = 
     return Path(np.array([t0, t1], dtype=float), coef, name)
 
 
-def from_waypoints(t: Any, position: Any, velocity: Any | None = None, name: str | int = 0) -> Path:
-    """Linear between waypoints, or cubic Hermite when velocities are given."""
+def from_waypoints(
+    t: Any,
+    position: Any,
+    velocity: Any | None = None,
+    name: str | int = 0,
+    *,
+    reach: float = math.inf,
+) -> Path:
+    """Linear between waypoints, or cubic Hermite when velocities are given; a path whose
+    Bézier hull leaves ``±reach`` raises."""
     t = np.ascontiguousarray(t, dtype=float)
     p = np.ascontiguousarray(position, dtype=float)
     if p.shape != (len(t), 2):
-        raise ValueError(f"expected positions of shape ({len(t)}, 2), got {p.shape}")
-    if t.ndim != 1 or len(t) < 2 or not np.isfinite(t).all() or not (t[1:] > t[:-1]).all():
+        raise ValueError(
+            f"expected one position per time, of shape ({len(t)}, 2) in all, got {p.shape}"
+        )
+    # increasing (NaN fails it) between finite ends: every time is finite
+    if (
+        t.ndim != 1
+        or len(t) < 2
+        or not (t[1:] > t[:-1]).all()
+        or not (math.isfinite(t[0]) and math.isfinite(t[-1]))
+    ):
         raise ValueError("expected at least 2 finite, strictly increasing waypoint times")
     v = None
     if velocity is not None:
         v = np.ascontiguousarray(velocity, dtype=float)
         if v.shape != (len(t), 2):
-            raise ValueError(f"expected velocities of shape ({len(t)}, 2), got {v.shape}")
-    return _waypoints(t, p, v, name)
+            raise ValueError(
+                f"expected one velocity per time, of shape ({len(t)}, 2) in all, got {v.shape}"
+            )
+    return _waypoints(t, p, v, name, reach)
 
 
 _NO_VELOCITY = np.empty((0, 2))
@@ -202,16 +220,10 @@ def from_model(model: Any, index: int) -> Path:
     if model.kind == "bernstein":  # its control points are its hull: the schema bounds them
         return from_bernstein(model.t0, model.t1, model.control_points, name)
     if model.kind == "waypoints":
-        v = None if model.velocity is None else np.array(model.velocity, dtype=float)
-        t, p = np.array(model.t, dtype=float), np.array(model.position, dtype=float)
-        # the model checked these when it was built, but a caller may have assigned to a
-        # field since (assignments are not validated): the compiled loop reads p[i + 1]
-        # without bounds checks, so lengths are held here too
-        if p.shape != (len(t), 2) or (v is not None and v.shape != p.shape):
-            raise ValueError(f"expected one position (and velocity) per time ({len(t)})")
-        if len(t) < 2 or not (t[1:] > t[:-1]).all():
-            raise ValueError("expected at least 2 strictly increasing times")
-        return _waypoints(t, p, v, name, MAX_REACH)
+        # checked again, though the model was when built: a caller may have assigned to a
+        # field since (assignments are not validated), and the compiled loop reads p[i + 1]
+        # without bounds checks
+        return from_waypoints(model.t, model.position, model.velocity, name, reach=MAX_REACH)
     raise ValueError(f"expected kind ppoly, bernstein or waypoints, got {model.kind!r}")
 
 
