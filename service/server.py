@@ -394,8 +394,6 @@ class Server:
                     reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding), cap=None
                 )
                 replica = str(data.get("replica"))
-                if replica == self.zid:
-                    continue
                 got = self.predictor.store.absorb(data.get("obstacles", {}))
             except Exception as e:
                 log.warning("ignored a malformed state reply: %s", e)
@@ -406,8 +404,7 @@ class Server:
                 # what a failed peer holds: it completes nothing (nor fails)
                 unsynced.add(replica)
                 continue
-            count, seen = parts.setdefault(replica, (data.get("parts", 1), set()))
-            seen.add(data.get("part", 0))
+            parts.setdefault(replica, (data.get("parts", 1), set()))[1].add(data.get("part", 0))
             report["observations"] += got[0]
             report["intentions"] += got[1]
         for replica, (count, seen) in parts.items():
