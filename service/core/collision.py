@@ -181,17 +181,35 @@ def _path_arrays(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 ROOM = 64
 """Intervals a set may have on one piece before ``search`` retries with more room."""
 
-_LOCAL = threading.local()
+SMALL = 64
+"""Checks of at most this many pairs reuse their thread's output arrays (``_Work``)."""
 
 
-def _scratch(room: int) -> np.ndarray:
-    """This thread's scratch for ``bnb.check`` (kept for the usual ``room`` only)."""
-    if room != ROOM:
-        return np.empty(bnb.scratch_size(room))
-    ws = getattr(_LOCAL, "scratch", None)
-    if ws is None:
-        ws = _LOCAL.scratch = np.empty(bnb.scratch_size(ROOM))
-    return ws
+class _Work(threading.local):
+    """This thread's buffers for ``bnb.check``: its scratch, and the output arrays of the
+    last few small pair counts (allocating them was a fifth of a 1 × 1 call's Python).
+
+    What ``search`` returns from them holds until this thread's next search: every
+    caller turns it into lists or bytes first.
+    """
+
+    def __init__(self) -> None:
+        self.scratch = np.empty(bnb.scratch_size(ROOM))
+        self.outputs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def arrays(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``res`` (4, n), ``cuts`` (5n + 1,) and ``ends`` (16n + 64, 2) for ``n`` pairs."""
+        out = self.outputs.get(n)
+        if out is None:
+            out = np.empty((4, n)), np.empty(5 * n + 1, np.int64), np.empty((16 * n + 64, 2))
+            if n <= SMALL:
+                if len(self.outputs) >= 8:  # ≤ 8 × 23 kB a thread, whatever is asked
+                    self.outputs.clear()
+                self.outputs[n] = out
+        return out
+
+
+_WORK = _Work()
 
 
 _EVER = (-np.inf, np.inf)
@@ -229,7 +247,11 @@ def search(
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> Raw:
-    """The compiled pass of ``solve``, its arrays as written (for ``result_bytes``)."""
+    """The compiled pass of ``solve``, its arrays as written (for ``result_bytes``).
+
+    Small checks write into this thread's arrays (``_Work``): read them before the
+    thread's next search.
+    """
     if not delta > 0:
         raise ValueError(f"expected a safety distance > 0, got {delta!r}")
     if not kappa >= 0:
@@ -244,20 +266,23 @@ def search(
     n = idx.shape[1]
     if not n:
         return np.empty((4, 0)), np.empty((0, 2)), 0, np.zeros(1, np.int64), 0, 0
-    res, cuts = np.empty((4, n)), np.empty(5 * n + 1, np.int64)
+    work = _WORK
+    res, cuts, ends = work.arrays(n)
+    scratch = work.scratch
     tk, toff, tmean, tvar, asof = _packed(tubes)
     pb, poff, pcoef = _path_arrays(paths)
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
-    room, cap = ROOM, 16 * n + 64
+    room = ROOM
     while True:
-        ends = np.empty((cap, 2))
         status, count, n_touched, n_empty = bnb.check(
             tk, toff, tmean, tvar, asof, pb, poff, pcoef, idx, h_lo, h_hi, float(kappa),
-            float(delta), EPS_T, MIN_TOL, room, _scratch(room), res, ends, cuts,
+            float(delta), EPS_T, MIN_TOL, room, scratch, res, ends, cuts,
         )  # fmt: skip
         if status == bnb.STATUS_OK:
             return res, ends, count, cuts, n_touched, n_empty
-        room, cap = room * 8, cap * 8
+        # a pair with more intervals than the buffers hold (rare): retry, allocating
+        room *= 8
+        scratch, ends = np.empty(bnb.scratch_size(room)), np.empty((8 * len(ends), 2))
 
 
 def solution(
