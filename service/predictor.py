@@ -426,14 +426,14 @@ class Predictor:
         tubes, paths, kappa = inputs.tubes, inputs.paths, inputs.kappa
         width = len(tubes)
         if sol.empty:
-            k = next(k for k, (lo, hi) in enumerate(sol.spans) if hi < lo)
+            k = next(k for k, (lo, hi) in enumerate(zip(sol.lo, sol.hi, strict=True)) if hi < lo)
             j, i = divmod(k, width)
             raise InvalidRequest(
                 f"trajectories.{j}: {_why_empty(paths[j], tubes[i], request.horizon)}",
                 details={"trajectory": j, "obstacle": tubes[i].obstacle},
             )
         out: list[dict[str, Any]] = []
-        least, where, spans = sol.least, sol.where, sol.spans
+        least, where, span_lo, span_hi = sol.least, sol.where, sol.lo, sol.hi
         for j, path in enumerate(paths):
             obstacles = []
             first = math.inf
@@ -454,7 +454,7 @@ class Predictor:
                         "axis_intervals": {"x": ax, "y": ay},
                         "min_distance": least[k],
                         "min_distance_time": where[k],
-                        "span": spans[k],
+                        "span": (span_lo[k], span_hi[k]),
                     }
                 )
             trajectory: dict[str, Any] = {"trajectory": path.name, "safe": first == math.inf}
@@ -469,7 +469,9 @@ class Predictor:
             out.append(trajectory)
         wire: dict[str, Any] = {"results": out}
         if request.include_tubes:
-            end = max((hi for lo, hi in spans if hi >= lo), default=None)
+            end = max(
+                (hi for lo, hi in zip(span_lo, span_hi, strict=True) if hi >= lo), default=None
+            )
             wire["tubes"] = [
                 t.to_wire(max(end or 0.0, self.default_until(t)), kappa).model_dump(
                     mode="json", exclude_none=True

@@ -97,8 +97,11 @@ class Solution:
     empty slice is the shared empty tuple and far-apart pairs allocate nothing.
     """
 
-    spans: list[Interval]
-    """(n,) checked spans ``(lo, hi)``; ``hi < lo`` where the span is empty."""
+    lo: list[float]
+    """(n,) starts of the checked spans."""
+    hi: list[float]
+    """(n,) their ends; ``hi < lo`` where the span is empty (two lists: pairing them
+    was a twentieth of a 1 × 1 call)."""
     empty: int
     """How many spans are empty."""
     least: list[float]
@@ -292,7 +295,8 @@ def solution(
     n = res.shape[1]
     lo, hi, least, where = res.tolist()
     sol = Solution(
-        list(zip(lo, hi, strict=True)),
+        lo,
+        hi,
         n_empty,
         least,
         where,
@@ -335,7 +339,7 @@ def check_pairs(
     """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each."""
     sol = solve(tubes, paths, pairs, delta, kappa, horizon)
     c, out = sol.cuts, []
-    for k, ((lo, hi), d, t) in enumerate(zip(sol.spans, sol.least, sol.where, strict=True)):
+    for k, (lo, hi, d, t) in enumerate(zip(sol.lo, sol.hi, sol.least, sol.where, strict=True)):
         span = (lo, hi) if hi >= lo else None
         if c[4 * k] == c[4 * k + 4] and k not in sol.touched:
             out.append(PairResult(span, d, t))  # far apart: every set empty
