@@ -44,7 +44,8 @@ def test_a_replica_restarted_alone_syncs_once_a_peer_comes_back(spawn) -> None:
 
         wait_for(lambda: restarted().obstacles == 2, timeout=20.0, what="A to resync from B")
         st = restarted()
-        assert st.synced and st.counters["sync.rounds"] >= 1 and st.counters["sync.peers"] >= 1
+        # from B, whether B reconnected in time for A's first sync or only for a later round
+        assert st.synced and st.counters["sync.peers"] >= 1
         req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
         for _ in range(6):  # round-robin: A answers some of these
             assert not c.check(req).results[0].safe
