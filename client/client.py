@@ -36,6 +36,7 @@ from tubecast.schemas import (
     Keys,
     NoReplica,
     Observation,
+    Rejection,
     Status,
     Timeout,
     TransportError,
@@ -478,19 +479,121 @@ class Client:
         return self._query(self._check_targets(), codec.encode(request, self.encoding), CheckResult)
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
-        """The exact tube of one obstacle."""
+        """The exact tube of one obstacle: the newest any replica holds (every replica is
+        asked; one that does not track it yet does not hide another's)."""
         # float(): numpy 2 writes a np.float64's repr as "np.float64(5.0)"
         params = [f"kappa={float(kappa)!r}"]
         if until is not None:
             params.append(f"until={float(until)!r}")
         if self.encoding == codec.JSON:
             params.append("encoding=json")
-        return self._query([_obstacle_key(self.keys.tube, obstacle)], None, Tube, ";".join(params))
+        key = _obstacle_key(self.keys.tube, obstacle)
+
+        def newest(
+            good: dict[str, zenoh.Sample], bad: dict[str, TubecastError]
+        ) -> Tube | TubecastError | None:
+            tubes = [_decode_reply(Tube, s) for s in good.values()]
+            if tubes:
+                return max(tubes, key=lambda t: (t.as_of, t.version))
+            return _first_error(bad)
+
+        return self._every(key, None, ";".join(params), newest)
 
     def ingest(self, request: IngestRequest) -> IngestReply:
         """Acknowledged write: every item stored or rejected with its reason (one that names
-        no obstacle too, as ``Predictor.ingest`` rejects it)."""
-        return self._query([self.keys.ingest], codec.encode(request, self.encoding), IngestReply)
+        no obstacle too, as ``Predictor.ingest`` rejects it), by every live replica.
+
+        Every replica answers the write; it is acknowledged when each replica alive
+        stored it (a retry is harmless: duplicates count as accepted). One that refused
+        it (``overloaded``) or stayed silent is asked again, and when it never
+        acknowledges the write the error says which replicas have it.
+        """
+        payload = codec.encode(request, self.encoding)
+        total = len(request.observations) + len(request.intentions)
+
+        def acknowledged(
+            good: dict[str, zenoh.Sample], bad: dict[str, TubecastError]
+        ) -> IngestReply | TubecastError | None:
+            replies = {zid: _decode_reply(IngestReply, s) for zid, s in good.items()}
+            seen = set(replies) | set(bad)
+            # a reply without its replier's id (none seen here) cannot be matched to a token
+            attributed = not any(z.startswith(_UNATTRIBUTED) for z in seen)
+            missing = sorted(set(self.replicas) - seen) if attributed else []
+            if (bad or missing) and replies:
+                where = f"stored by replica {', '.join(sorted(replies))}, not by "
+                e = _first_error(bad)
+                if e is not None:
+                    zid = next(z for z, x in bad.items() if x is e)
+                    return type(e)(f"{e.message} ({where}{zid})", details=e.details)
+                return Timeout(f"write {where}{', '.join(missing)} (no answer)")
+            if bad:
+                return _first_error(bad)
+            return _merged(list(replies.items()), total) if replies else None
+
+        return self._every(self.keys.ingest, payload, "", acknowledged)
+
+    def _every(
+        self,
+        key: str,
+        payload: bytes | None,
+        params: str,
+        decide: Callable[[dict[str, zenoh.Sample], dict[str, TubecastError]], Any],
+    ) -> Any:
+        """Ask every replica answering ``key`` (consolidation NONE) and let ``decide`` read
+        their replies by replica: an answer, an error (raised when no retry would change
+        it), or None (nothing yet); with bounded retries as ``_query``."""
+        self._ensure_open()
+        deadline = time.monotonic() + self.timeout * (self.retries + 1)
+        last: TubecastError | None = None
+        for attempt in range(self.retries + 1):
+            try:
+                good, bad = self._replies(key, payload, params, deadline)
+            except zenoh.ZError:
+                self._ensure_open()  # closed by another thread while this query was out
+                raise
+            outcome = decide(good, bad)
+            if isinstance(outcome, TubecastError):
+                if _final(outcome) and not isinstance(outcome, TransportError):
+                    raise outcome
+                last = outcome
+            elif outcome is not None:
+                return outcome
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5))
+        if last is not None:
+            raise last
+        raise NoReplica(
+            f"no tubecast service answered on {key}{self._where}: is one running there?"
+        )
+
+    def _replies(
+        self, key: str, payload: bytes | None, params: str, deadline: float
+    ) -> tuple[dict[str, zenoh.Sample], dict[str, TubecastError]]:
+        """One query on ``key``: the good replies and the errors, by replica zenoh id."""
+        kwargs: dict[str, Any] = {
+            "timeout": max(0.01, min(self.timeout, deadline - time.monotonic())),
+            # every replica replies on the same key: the default consolidation keeps one
+            # (a refusal could then hide behind another replica's acknowledgement)
+            "consolidation": zenoh.ConsolidationMode.NONE,
+        }
+        if payload is not None:
+            kwargs["payload"] = payload
+            kwargs["encoding"] = self._encoding
+        good: dict[str, zenoh.Sample] = {}
+        bad: dict[str, TubecastError] = {}
+        for reply in self.session.get(_selector(key, params), **kwargs):
+            answer = _answer(reply)
+            if answer is None:
+                continue
+            rid = reply.replier_id
+            zid = str(rid.zid) if rid is not None else f"{_UNATTRIBUTED}{len(good) + len(bad)}"
+            if isinstance(answer, zenoh.Sample):
+                good[zid] = answer
+                bad.pop(zid, None)
+            elif zid not in good:
+                bad[zid] = answer
+        return good, bad
 
     def status(self) -> list[Status]:
         """``Status`` of every replica that answers within the timeout."""
@@ -591,6 +694,9 @@ class _Round:
     """Hedges the hedger thread is sending right now (outside its lock)."""
 
 
+_UNATTRIBUTED = "unattributed-"
+"""Stands in for the zenoh id of a reply that does not carry its replier's."""
+
 _IP_PROTOCOLS = ("tcp/", "udp/", "tls/", "quic/", "ws/")
 
 
@@ -690,6 +796,33 @@ def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
     if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
         return False
     return not (answer.details or {}).get("retry_elsewhere")
+
+
+def _first_error(bad: dict[str, TubecastError]) -> TubecastError | None:
+    """The error to act on among replicas' refusals: one a retry may change first."""
+    return min(bad.values(), key=_final, default=None)
+
+
+def _merged(replies: list[tuple[str, IngestReply]], total: int) -> IngestReply:
+    """One ``IngestReply`` for the replicas' own: the same when they agree; otherwise
+    an item any replica rejected is rejected (naming that replica), so ``accepted``
+    counts what every replica stored."""
+    first = replies[0][1]
+    if all(r == first for _, r in replies[1:]):
+        return first
+    rejected: dict[tuple[str, int], Rejection] = {}
+    for zid, r in replies:
+        for x in r.rejected:
+            if (x.item, x.index) not in rejected:
+                rejected[(x.item, x.index)] = x.model_copy(
+                    update={"message": f"{x.message} (replica {zid})"}
+                )
+    order = sorted(rejected, key=lambda k: (k[0] != "observations", k[1]))
+    return IngestReply(
+        accepted=total - len(rejected),
+        duplicates=min(r.duplicates for _, r in replies),
+        rejected=[rejected[k] for k in order],
+    )
 
 
 def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
