@@ -142,6 +142,9 @@ class ObstacleStore:
         self.ttl_evictions = 0
         """Those the TTL evicted."""
         self._swept = clock()
+        self._floor = 0
+        """The highest version of any obstacle evicted so far: one seen again starts above it,
+        so a version never names two different windows of one obstacle."""
         self.modes_set = False
         """Whether any obstacle ever got its own mode (else a fixed service never fits)."""
 
@@ -151,9 +154,9 @@ class ObstacleStore:
         track = self._tracks.get(obstacle)
         if track is None:
             while len(self._tracks) >= self.config.max_obstacles:
-                self._tracks.popitem(last=False)
+                self._floor = max(self._floor, self._tracks.popitem(last=False)[1].version)
                 self.evictions += 1
-            track = Track(window=deque(maxlen=self.config.window))
+            track = Track(window=deque(maxlen=self.config.window), version=self._floor)
             self._tracks[obstacle] = track
         else:
             self._tracks.move_to_end(obstacle)
@@ -268,11 +271,10 @@ class ObstacleStore:
         cutoff = self._clock() - ttl
         gone = 0
         with self._lock:
-            while self._tracks:
-                name, track = next(iter(self._tracks.items()))
-                if track.last_seen >= cutoff:
-                    break
-                del self._tracks[name]
+            # every entry, not up to the first live one: an obstacle a sync brought in goes
+            # last with its peer's older idle time, so the order is not the age
+            for name in [n for n, t in self._tracks.items() if t.last_seen < cutoff]:
+                self._floor = max(self._floor, self._tracks.pop(name).version)
                 gone += 1
             self.evictions += gone
             self.ttl_evictions += gone

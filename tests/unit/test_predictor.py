@@ -826,3 +826,43 @@ def test_a_collision_never_reports_a_minimum_above_delta(depth) -> None:
     assert any(a <= o.min_distance_time <= b for a, b in o.intervals), o
     assert any(a <= t_star <= b for a, b in o.intervals)  # the graze itself is in the set
     assert codec.decode(type(pred.check(req)), pred.check_bytes(req)) == pred.check(req)
+
+
+def test_an_obstacle_seen_again_after_its_eviction_never_reuses_a_version() -> None:
+    """Versions began at 1 again after an eviction (cap or TTL): the same (obstacle, version)
+    then named two different tubes, and a consumer caching by it kept the old one."""
+    now = [0.0]
+    p = Predictor(PredictorConfig(store=StoreConfig(max_obstacles=1, ttl=10.0)))
+    p.store._clock = lambda: now[0]
+    obs = lambda name, t, y=0.0: Observation(  # noqa: E731
+        obstacle=name, t=t, position=(t, y), velocity=(1.0, 0.0)
+    )
+    for t in (0.0, 1.0, 2.0):
+        p.observe(obs("car", t))
+    seen = {p.tube("car").version}
+    p.observe(obs("other", 0.0))  # the cap evicts car
+    assert "car" not in p.store
+    for t in (100.0, 101.0, 102.0):
+        p.observe(obs("car", t, 50.0))  # another car under the same id
+    v = p.tube("car").version
+    assert v > max(seen)
+    seen.add(v)
+    now[0] += 20.0
+    assert p.store.evict_expired() == 1  # the TTL evicts car
+    p.observe(obs("car", 200.0))
+    assert p.tube("car").version > max(seen)
+
+
+def test_the_ttl_evicts_a_synced_obstacle_behind_a_fresh_one() -> None:
+    """A synced obstacle goes last with its peer's idle time, so the sweep, which stopped at
+    the first live entry, kept it up to twice the TTL."""
+    from tubecast.service.store import ObstacleStore
+
+    now = [1000.0]
+    store = ObstacleStore(StoreConfig(ttl=300.0), clock=lambda: now[0])
+    row = [0.0, 5.0, 5.0, 0.0, 0.0, 0.01, 0.01, 0.01, 0.01]
+    store.add("live", (0.0, 0.0, 0.0, 0.0, 0.0, 0.01, 0.01, 0.01, 0.01))
+    store.absorb({"dead": {"window": [row], "intention": None, "version": 3, "idle_s": 290.0}})
+    now[0] += 60.0  # dead idle 350 s, live 60 s
+    assert store.evict_expired() == 1
+    assert "dead" not in store and "live" in store
