@@ -171,12 +171,14 @@ class Client:
             hedger = self._hedger
         if hedger is not None:
             hedger.join(1.0)
-        for p in pubs:
-            p.undeclare()
-        self._finalizer.detach()
-        self._liveliness.undeclare()
-        if self._owns_session:
-            self.session.close()
+        try:
+            for p in pubs:
+                _undeclare(p)
+            self._finalizer.detach()
+            self._liveliness.undeclare()
+        finally:
+            if self._owns_session:  # it releases whatever is left declared on it
+                self.session.close()
 
     def _ensure_open(self) -> None:
         if self._closed:
@@ -639,7 +641,7 @@ class Client:
                 )
                 self._publishers[key] = pub
         for p in old:
-            p.undeclare()
+            _undeclare(p)
         return pub
 
     def observe(self, observation: Observation | Sequence[Observation]) -> int:
@@ -653,22 +655,39 @@ class Client:
                 )
             by_obstacle.setdefault(obs.obstacle, []).append(obs)
         for name, group in by_obstacle.items():
-            pub = self._publisher(self.keys.observation(name))
+            key = self.keys.observation(name)
+            pub = self._publisher(key)
             for obs in group:  # one sample each, so the per-key cache holds the window
-                pub.put(codec.encode(obs, self.encoding))
+                pub = self._put(key, pub, codec.encode(obs, self.encoding))
         return len(items)
+
+    def _put(self, key: str, pub: Any, data: bytes | None) -> Any:
+        """``data`` on ``pub`` (None: a delete); when another thread's new obstacles evicted
+        ``pub`` meanwhile, on a fresh publisher of ``key``. Returns the publisher used."""
+        for attempt in range(2):
+            try:
+                if data is None:
+                    pub.delete()
+                else:
+                    pub.put(data)
+                return pub
+            except zenoh.ZError:
+                if attempt:
+                    raise
+                pub = self._publisher(key)  # TransportError if the client closed meanwhile
+        return pub
 
     def set_intention(self, intention: Intention) -> None:
         """Publish an obstacle's intention (replaces the previous one)."""
         if intention.obstacle is None:
             raise errors.InvalidRequest("intention.obstacle: an intention must name its obstacle")
-        self._publisher(self.keys.intention(intention.obstacle)).put(
-            codec.encode(intention, self.encoding)
-        )
+        key = self.keys.intention(intention.obstacle)
+        self._put(key, self._publisher(key), codec.encode(intention, self.encoding))
 
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
-        self._publisher(_obstacle_key(self.keys.intention, obstacle)).delete()
+        key = _obstacle_key(self.keys.intention, obstacle)
+        self._put(key, self._publisher(key), None)
 
 
 @dataclass(eq=False)
@@ -796,6 +815,15 @@ def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
     if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
         return False
     return not (answer.details or {}).get("retry_elsewhere")
+
+
+def _undeclare(publisher: Any) -> None:
+    """Undeclare a publisher another thread may be putting on right now (pyo3 then refuses
+    it, "Already borrowed"): that one is left to the session's close."""
+    try:
+        publisher.undeclare()
+    except Exception:
+        log.debug("publisher in use by another thread: left to the session", exc_info=True)
 
 
 def _first_error(bad: dict[str, TubecastError]) -> TubecastError | None:
