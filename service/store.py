@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import bisect
+import math
 import threading
 import time
 from collections import OrderedDict, deque
@@ -78,6 +79,9 @@ class Track:
 
     window: deque[Row]
     intention: IntentionRow | None = None
+    intention_at: float = -math.inf
+    """Wall-clock time this replica took the current intention, or its clearing (a
+    tombstone): a sync takes a peer's intention only when the peer's is newer."""
     version: int = 0
     hyper: Hyper | None = None
     last_seen: float = 0.0
@@ -127,7 +131,10 @@ class ObstacleStore:
     """
 
     def __init__(
-        self, config: StoreConfig | None = None, clock: Callable[[], float] = time.monotonic
+        self,
+        config: StoreConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
     ) -> None:
         self.config = config or StoreConfig()
         if self.config.window < 1:
@@ -135,6 +142,8 @@ class ObstacleStore:
                 f"expected a window of at least 1 observation, got {self.config.window}"
             )
         self._clock = clock
+        self._wall = wall
+        """Stamps intentions; replicas compare the stamps, so it is the hosts' shared clock."""
         self._lock = threading.Lock()
         self._tracks: OrderedDict[str, Track] = OrderedDict()
         self.evictions = 0
@@ -219,6 +228,7 @@ class ObstacleStore:
                 return
             track = self._track(obstacle)
             track.intention = intention
+            track.intention_at = self._wall()
             track.version += 1
             track.tube = None
 
@@ -229,6 +239,7 @@ class ObstacleStore:
             if track is None or track.intention is None:
                 return False
             track.intention = None
+            track.intention_at = self._wall()
             track.version += 1
             track.tube = None
             return True
@@ -426,8 +437,10 @@ class ObstacleStore:
             version = entry.get("version")
             if not isinstance(version, int) or isinstance(version, bool) or version < 0:
                 version = 0
+            at = entry.get("intention_at")
+            at = float(at) if isinstance(at, (int, float)) and math.isfinite(at) else -math.inf
             with self._lock:
-                took = self._merge(name, peer, intention, version, idle)
+                took = self._merge(name, peer, intention, at, version, idle)
             rows += took[0]
             intents += took[1]
         return rows, intents
@@ -444,9 +457,21 @@ class ObstacleStore:
             return window == [list(r) for r in track.window] and intention == mine
 
     def _merge(
-        self, name: str, peer: list[Row], intention: IntentionRow | None, version: int, idle: float
+        self,
+        name: str,
+        peer: list[Row],
+        intention: IntentionRow | None,
+        intention_at: float,
+        version: int,
+        idle: float,
     ) -> tuple[int, int]:
-        """``absorb`` of one obstacle, under the lock."""
+        """``absorb`` of one obstacle, under the lock.
+
+        The newer intention wins, the clearing of one too (its stamp stays behind): a
+        peer that missed an intention put, or a clear, offered the older one, and a
+        mutual sync swapped two replicas' intentions. Peers that send no stamps (older
+        versions) are taken as before, when neither side has one.
+        """
         track = self._tracks.get(name)
         old = list(track.window) if track is not None else []
         times = [r[0] for r in old]
@@ -468,12 +493,16 @@ class ObstacleStore:
         current = track.intention if track is not None else None
         if current is not None and newest is not None and current[0] - newest < MIN_SPACING_S:
             current = None  # a row the peer had has passed it (as ``add`` would)
+        held_at = track.intention_at if track is not None else -math.inf
+        newer = intention_at > held_at or intention_at == held_at == -math.inf
         take_intention = (
-            intention is not None
+            newer
+            and intention is not None
             and intention != current
             and (newest is None or intention[0] - newest >= MIN_SPACING_S)
         )
-        wanted = intention if take_intention else current
+        take_clear = intention is None and current is not None and intention_at > held_at
+        wanted = intention if take_intention else None if take_clear else current
         kept = set(merged)
         taken = sum(1 for r in fresh if r in kept)
         if merged == old and (track is None or wanted == track.intention):
@@ -492,6 +521,8 @@ class ObstacleStore:
         track.window = deque(merged, maxlen=maxlen)
         track.added += taken
         track.intention = wanted
+        if take_intention or take_clear:
+            track.intention_at = intention_at
         track.version = max(track.version + 1, version)
         track.tube = None
         return taken, int(take_intention)
@@ -505,6 +536,7 @@ class ObstacleStore:
                 name: {
                     "window": [list(r) for r in t.window],
                     "intention": t.intention,
+                    "intention_at": t.intention_at if t.intention_at > -math.inf else None,
                     "version": t.version,
                     "idle_s": now - t.last_seen,
                 }

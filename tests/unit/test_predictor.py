@@ -866,3 +866,43 @@ def test_the_ttl_evicts_a_synced_obstacle_behind_a_fresh_one() -> None:
     now[0] += 60.0  # dead idle 350 s, live 60 s
     assert store.evict_expired() == 1
     assert "dead" not in store and "live" in store
+
+
+def test_a_sync_keeps_the_newer_intention_and_the_newer_clearing() -> None:
+    """A sync took the peer's intention whenever it differed: a peer that missed the newer
+    put turned the car back to its old goal, a cleared intention came back, and a mutual
+    sync swapped two replicas' intentions (still disagreeing)."""
+    clock = iter(range(1, 1000))
+
+    def replica() -> Predictor:
+        p = Predictor()
+        p.store._wall = lambda: float(next(clock))
+        for t in (0.0, 0.5, 1.0):
+            p.observe(Observation(obstacle="car", t=t, position=(10 * t, 0), velocity=(10, 0)))
+        return p
+
+    def goal(p: Predictor) -> object:
+        held = p.store.snapshot("car").intention
+        return None if held is None else held[1]
+
+    old, new = intention("car", t=3.0), intention("car", t=3.0)
+    new = new.model_copy(update={"position": (10.0, 20.0)})  # it turns left
+    a, b = replica(), replica()
+    a.set_intention(old)
+    b.set_intention(old)
+    b.set_intention(new)  # a missed it
+    b.store.absorb(a.store.export())
+    assert goal(b) == (10.0, 20.0)
+    a.store.absorb(b.store.export())
+    assert goal(a) == (10.0, 20.0)  # and a catches up
+    b.clear_intention("car")
+    b.store.absorb(a.store.export())
+    assert goal(b) is None  # the clearing is newer than a's intention
+    a.store.absorb(b.store.export())
+    assert goal(a) is None  # and reaches a
+    legacy = a.store.export()  # a peer of an older version sends no stamps
+    for entry in legacy.values():
+        entry.pop("intention_at")
+        entry["intention"] = [3.0, [30.0, 0.0], [10.0, 0.0], [1.0, 1.0], [1.0, 1.0]]
+    fresh = Predictor()
+    assert fresh.store.absorb(legacy)[1] == 1  # taken, as before, by one with no stamp either
