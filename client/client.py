@@ -565,6 +565,11 @@ class Client:
             time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5))
         if last is not None:
             raise last
+        if time.monotonic() >= deadline:
+            raise Timeout(
+                f"no reply from {key} within {self.timeout * (self.retries + 1):g} s "
+                f"({self.retries + 1} tries of up to {self.timeout:g} s)"
+            )
         raise NoReplica(
             f"no tubecast service answered on {key}{self._where}: is one running there?"
         )
