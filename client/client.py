@@ -666,15 +666,19 @@ class Client:
                 pub = self._put(key, pub, codec.encode(obs, self.encoding))
         return len(items)
 
-    def _put(self, key: str, pub: Any, data: bytes | None) -> Any:
+    def _put(self, key: str, pub: Any, data: bytes | None, stamped: bool = False) -> Any:
         """``data`` on ``pub`` (None: a delete); when another thread's new obstacles evicted
-        ``pub`` meanwhile, on a fresh publisher of ``key``. Returns the publisher used."""
+        ``pub`` meanwhile, on a fresh publisher of ``key``. Returns the publisher used.
+
+        ``stamped``: with this session's timestamp, which the publisher's cache keeps, so
+        a replica that gets it replayed later knows how old it is (intentions)."""
+        kwargs = {"timestamp": self.session.new_timestamp()} if stamped else {}
         for attempt in range(2):
             try:
                 if data is None:
-                    pub.delete()
+                    pub.delete(**kwargs)
                 else:
-                    pub.put(data)
+                    pub.put(data, **kwargs)
                 return pub
             except zenoh.ZError:
                 if attempt:
@@ -687,12 +691,12 @@ class Client:
         if intention.obstacle is None:
             raise errors.InvalidRequest("intention.obstacle: an intention must name its obstacle")
         key = self.keys.intention(intention.obstacle)
-        self._put(key, self._publisher(key), codec.encode(intention, self.encoding))
+        self._put(key, self._publisher(key), codec.encode(intention, self.encoding), True)
 
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
         key = _obstacle_key(self.keys.intention, obstacle)
-        self._put(key, self._publisher(key), None)
+        self._put(key, self._publisher(key), None, True)
 
 
 @dataclass(eq=False)

@@ -196,8 +196,14 @@ class Predictor:
         accepted = len(request.observations) + len(request.intentions) - len(rejected)
         return IngestReply(accepted=accepted, duplicates=duplicates, rejected=rejected)
 
-    def set_intention(self, intention: Intention, *, obstacle: str | None = None) -> None:
-        """Set (or replace) an obstacle's intention; the tube version increases."""
+    def set_intention(
+        self, intention: Intention, *, obstacle: str | None = None, at: float | None = None
+    ) -> None:
+        """Set (or replace) an obstacle's intention; the tube version increases.
+
+        ``at``: when it was sent (a put's source timestamp, wall-clock seconds); one older
+        than the intention or clearing held is ignored (history replayed after a sync).
+        None: now."""
         name = obstacle or intention.obstacle
         if name is None:
             raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
@@ -215,14 +221,15 @@ class Predictor:
             as_pair(intention.velocity_variance),
         )
         try:
-            self.store.set_intention(name, row)
+            self.store.set_intention(name, row, at)
         except StaleObservation as e:
             raise InvalidRequest(f"intention.t: {e}") from None
 
-    def clear_intention(self, obstacle: str) -> bool:
-        """Drop an obstacle's intention; False when it had none."""
+    def clear_intention(self, obstacle: str, *, at: float | None = None) -> bool:
+        """Drop an obstacle's intention; False when it had none (or ``at``, as for
+        ``set_intention``, is older than the one held)."""
         _valid_id(obstacle)
-        return self.store.clear_intention(obstacle)
+        return self.store.clear_intention(obstacle, at)
 
     def set_hyper(self, obstacle: str, hyper: Hyper | None) -> None:
         """Per-obstacle kernel hyperparameters (None restores the service's)."""

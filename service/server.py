@@ -579,11 +579,16 @@ class Server:
     def _on_intention(self, sample: zenoh.Sample) -> None:
         try:
             obstacle, _ = self.keys.parse_obstacle(str(sample.key_expr))
+            # the publisher's own time: a sample replayed from its cache keeps it, so it
+            # cannot pass a newer intention this replica synced meanwhile
+            ts = sample.timestamp
+            at = ts.get_time().timestamp() if ts is not None else None
             if sample.kind == zenoh.SampleKind.DELETE:
-                self.predictor.clear_intention(obstacle)
+                self.predictor.clear_intention(obstacle, at=at)
             else:
                 data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
-                self.predictor.set_intention(codec.validate(Intention, data), obstacle=obstacle)
+                intention = codec.validate(Intention, data)
+                self.predictor.set_intention(intention, obstacle=obstacle, at=at)
             self.metrics.inc("intentions.accepted")
         except (TubecastError, ValueError) as e:
             self.metrics.inc("intentions.rejected")

@@ -211,9 +211,17 @@ class ObstacleStore:
             track.tube = None
             return True
 
-    def set_intention(self, obstacle: str, intention: IntentionRow) -> None:
+    def set_intention(
+        self, obstacle: str, intention: IntentionRow, at: float | None = None
+    ) -> None:
+        """Set an intention sent at ``at`` (wall-clock seconds; None: now). One sent before
+        the intention or clearing held is ignored: a publisher's cache replays its last
+        intention to a starting replica, which may have synced a newer one already."""
         with self._lock:
             track = self._tracks.get(obstacle)
+            stamp = self._wall() if at is None else at
+            if track is not None and stamp < track.intention_at:
+                return
             if (
                 track is not None
                 and track.window
@@ -228,18 +236,22 @@ class ObstacleStore:
                 return
             track = self._track(obstacle)
             track.intention = intention
-            track.intention_at = self._wall()
+            track.intention_at = stamp
             track.version += 1
             track.tube = None
 
-    def clear_intention(self, obstacle: str) -> bool:
-        """Drop the obstacle's intention; False when it had none."""
+    def clear_intention(self, obstacle: str, at: float | None = None) -> bool:
+        """Drop the obstacle's intention (cleared at ``at``, as ``set_intention``); False when
+        it had none, or one set after ``at``."""
         with self._lock:
             track = self._tracks.get(obstacle)
             if track is None or track.intention is None:
                 return False
+            stamp = self._wall() if at is None else at
+            if stamp < track.intention_at:
+                return False
             track.intention = None
-            track.intention_at = self._wall()
+            track.intention_at = stamp
             track.version += 1
             track.tube = None
             return True

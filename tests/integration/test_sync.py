@@ -7,7 +7,7 @@ import time
 from tests.conftest import free_port, wait_for
 from tests.integration.test_service import candidates, intention, window
 from tubecast.client import Client
-from tubecast.schemas import CheckRequest, codec
+from tubecast.schemas import CheckRequest, IngestRequest, codec
 
 
 def test_late_replica_syncs_plain_puts_from_a_peer(spawn, open_session) -> None:
@@ -72,3 +72,42 @@ def test_a_state_past_the_payload_cap_syncs_in_parts(spawn) -> None:
         time.sleep(0.5)  # a resyncs from b when b's token appears (its own part is skipped)
         st_a = next(st for st in c.status() if st.replica == a.zid)
         assert st_a.synced and st_a.counters["sync.failed"] == 0, st_a.counters
+
+
+def _intentions(endpoints: list[str], open_session) -> dict[str, list[float]]:
+    """Each replica's held intention position of "car", from its ``state`` reply."""
+    import zenoh
+
+    s = open_session(connect=endpoints)
+    wait_for(lambda: len(list(s.info.peers_zid())) >= len(endpoints), what="the replicas")
+    out = {}
+    replies = s.get("tubecast/@v1/state", timeout=3.0, consolidation=zenoh.ConsolidationMode.NONE)
+    for reply in replies:
+        if reply.ok is not None:
+            data = codec.loads(reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding))
+            held = data["obstacles"]["car"]["intention"]
+            out[data["replica"]] = held[1] if held else None
+    return out
+
+
+def test_an_intention_replayed_from_a_cache_does_not_pass_a_newer_one(spawn, open_session) -> None:
+    """A starting replica got the car's old intention from the publisher's cache, stamped it
+    when it arrived, so it beat the newer one its peer had acknowledged, and the peer took
+    the old one back at its next sync: both turned the car back to its old goal."""
+    old = intention("car")
+    new = old.model_copy(update={"position": (10.0, 20.0)})
+    a = spawn()
+    sensor_ep = f"tcp/127.0.0.1:{free_port()}"
+    with Client(connect=[a.endpoint], listen=[sensor_ep], timeout=3.0) as c:
+        wait_for(lambda: bool(c.replicas), what="replica a")
+        c.ingest(IngestRequest(observations=window("car")))
+        c.set_intention(old)  # a put: the client's publisher caches it
+        wait_for(lambda: _intentions([a.endpoint], open_session) == {a.zid: [30.0, 0.0]})
+        c.ingest(IngestRequest(intentions=[new]))  # acknowledged, and newer
+        b = spawn("--connect", a.endpoint, "--connect", sensor_ep)
+        wait_for(lambda: len(c.replicas) == 2, what="replica b")
+        time.sleep(2.5)  # b's history, its sync, a's resync when b's token appeared
+        assert _intentions([a.endpoint, b.endpoint], open_session) == {
+            a.zid: [10.0, 20.0],
+            b.zid: [10.0, 20.0],
+        }

@@ -900,6 +900,12 @@ def test_a_sync_keeps_the_newer_intention_and_the_newer_clearing() -> None:
     assert goal(b) is None  # the clearing is newer than a's intention
     a.store.absorb(b.store.export())
     assert goal(a) is None  # and reaches a
+    a.set_intention(old, at=0.5)  # sent before the clearing (a cache's replay): ignored
+    assert goal(a) is None
+    a.set_intention(new, at=1e6)  # sent after it
+    assert goal(a) == (10.0, 20.0)
+    a.clear_intention("car", at=0.5)
+    assert goal(a) == (10.0, 20.0)
     legacy = a.store.export()  # a peer of an older version sends no stamps
     for entry in legacy.values():
         entry.pop("intention_at")
