@@ -405,8 +405,8 @@ class Client:
                 r.pending.discard(key)
                 if key not in r.answered:
                     self._mark_suspect(key)
-                    if r.todo:
-                        self._launch(r)
+                if r.todo:  # silent, or refused as another replica may not: ask the next
+                    self._launch(r)
                 continue
             answer = _answer(reply)
             if answer is None:

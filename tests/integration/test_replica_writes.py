@@ -18,8 +18,10 @@ import zenoh
 
 from tests.conftest import wait_for
 from tests.integration.conftest import Service
+from tests.integration.test_service import candidates
 from tubecast.client import Client
 from tubecast.schemas import (
+    CheckRequest,
     Error,
     IngestReply,
     IngestRequest,
@@ -155,3 +157,38 @@ def test_a_tube_comes_from_the_replica_that_tracks_it(service, open_session) -> 
             assert KEYS.all_tubes in asked  # asked too, and its refusal did not win
             with pytest.raises(UnknownObstacle):
                 c.tube("bus")  # no replica tracks it: the refusal is the answer
+
+
+def test_a_check_goes_on_past_two_replicas_that_say_ask_elsewhere(service, open_session) -> None:
+    """With two unsynced replicas asked first, the round stopped after the second one's
+    refusal and raised it, though the third (synced) was never asked: one check in three."""
+
+    def unsynced(query: zenoh.Query, n: int) -> None:
+        refusal = Error(
+            code="insufficient_data",
+            message="not synced",
+            details={"synced": False, "retry_elsewhere": True},
+        )
+        query.reply_err(codec.encode(refusal))
+
+    with client_of(service, 1) as c:
+        c.ingest(request())  # before the fake replicas appear: they store nothing
+    s1, s2 = (open_session(connect=[service.endpoint]) for _ in range(2))
+    fakes = []
+    for s in (s1, s2):
+        zid = str(s.info.zid())
+        fakes.append(s.liveliness().declare_token(KEYS.replica(zid)))
+        fakes.append(s.declare_queryable(KEYS.replica_check(zid), lambda q: _answer(q, unsynced)))
+    try:
+        with client_of(service, 3) as c:
+            req = CheckRequest(trajectories=candidates(), safety_distance=2.0)
+            for _ in range(6):  # round robin: every order of the three comes up
+                assert len(c.check(req).results) == 2
+    finally:
+        for f in fakes:
+            f.undeclare()
+
+
+def _answer(query: zenoh.Query, answer: Callable[[zenoh.Query, int], None]) -> None:
+    with query:
+        answer(query, 0)
