@@ -200,7 +200,7 @@ def status(args: argparse.Namespace) -> int:
         if not st.synced:
             print(
                 f"tubecast status: replica {st.replica} has not synced its peers' state "
-                "(synced: false): it refuses checks that name no obstacles",
+                "(synced: false): it refuses every check",
                 file=sys.stderr,
             )
     return 1 if silent else 0

@@ -285,7 +285,7 @@ class Server:
 
         A replica that served checks without its peers' windows answered "safe" for
         obstacles it had not heard of. After ``sync_wait`` it serves anyway, says so,
-        and refuses checks that name no obstacles until a later sync succeeds.
+        and refuses every check until a later sync succeeds.
         """
         deadline = time.monotonic() + self.config.sync_wait
         pause = 0.25
@@ -305,8 +305,8 @@ class Server:
             self._stop.wait(min(pause, left))
             pause = min(2 * pause, 2.0)
         log.warning(
-            "serving without a state sync after %g s: checks that name no obstacles are "
-            "refused until a sync succeeds (status: synced false)",
+            "serving without a state sync after %g s: every check is refused until a "
+            "sync succeeds (status: synced false)",
             self.config.sync_wait,
         )
 
@@ -366,7 +366,10 @@ class Server:
         sends its state in parts (``STATE_ROWS`` rows each); it counts in
         ``peers`` when every part arrived. ``expected`` counts the live tokens.
         """
-        report = {"expected": 0, "peers": 0, "observations": 0, "intentions": 0, "failed": 0}
+        report = {
+            "expected": 0, "peers": 0, "unsynced_peers": 0, "observations": 0,
+            "intentions": 0, "failed": 0,
+        }  # fmt: skip
         try:
             expected = self._live_peers()
             replies = list(
@@ -383,6 +386,7 @@ class Server:
             return report
         report["expected"] = len(expected)
         parts: dict[str, tuple[Any, set[Any]]] = {}
+        whole: dict[str, tuple[Any, set[Any]]] = {}  # the unsynced peers' parts
         unsynced: set[str] = set()
         for reply in replies:
             if reply.ok is None:  # a peer that could not answer (overloaded, say)
@@ -401,8 +405,9 @@ class Server:
                 continue
             if data.get("synced", True) is not True:
                 # its rows are taken, but a replica that has not synced itself may lack
-                # what a failed peer holds: it completes nothing (nor fails)
+                # what a failed peer holds: alone it completes nothing (nor fails)
                 unsynced.add(replica)
+                whole.setdefault(replica, (data.get("parts", 1), set()))[1].add(data.get("part", 0))
                 continue
             parts.setdefault(replica, (data.get("parts", 1), set()))[1].add(data.get("part", 0))
             report["observations"] += got[0]
@@ -415,6 +420,13 @@ class Server:
                 log.warning(
                     "state of replica %s incomplete: %d of %s parts", replica, len(seen), count
                 )
+        # every live peer sent all it holds, none synced (they started together, or the one
+        # they waited for is gone): this replica now holds all that exists, as they will
+        complete = {
+            r for r, (n, seen) in whole.items() if isinstance(n, int) and seen >= set(range(n))
+        }
+        if expected and not report["failed"] and not report["peers"] and expected <= complete:
+            report["unsynced_peers"] = len(complete)
         silent = sorted(expected - set(parts) - unsynced)
         if silent:
             log.log(
@@ -665,11 +677,13 @@ class Server:
         start = time.perf_counter()
         req = codec.decode(CheckRequest, _payload(query), _request_encoding(query))
         decoded = time.perf_counter()
-        if req.obstacles is None and not self.synced:
+        if not self.synced:
+            # named obstacles too: what a peer acknowledged (an intention, later rows) may
+            # be missing here while an older copy is held, and that check said "safe"
             raise InsufficientData(
-                f"replica {self.zid} has not synced the state of its peers: a check of every "
-                "obstacle here could miss some, and that is never 'safe'; name the "
-                "obstacles, or ask another replica",
+                f"replica {self.zid} has not synced the state of its peers: its data may "
+                "lack what they hold, for any obstacle, and that is never 'safe'; ask "
+                "another replica",
                 details={"synced": False, "retry_elsewhere": True},
             )
         if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
@@ -794,9 +808,12 @@ def _request_encoding(query: zenoh.Query) -> str:
 
 
 def _complete(report: dict[str, int]) -> bool:
-    """Whether a sync round leaves nothing to wait for: a peer sent all of its state, or
-    there is no peer (no live token, no reply)."""
-    return bool(report["peers"]) or not (report["expected"] or report["failed"])
+    """Whether a sync round leaves nothing to wait for: a synced peer sent all of its
+    state, every live peer did though none is synced, or there is no peer (no live token,
+    no reply)."""
+    if report["peers"] or report.get("unsynced_peers"):
+        return True
+    return not (report["expected"] or report["failed"])
 
 
 RETRY_S = (2.0, 30.0)

@@ -231,8 +231,8 @@ def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -
 def test_a_sync_a_peer_could_not_answer_is_not_synced(session_pair) -> None:
     """A peer that answers ``state`` with an error (overloaded, say) leaves the replica
     unsynced: it retries for ``sync_wait``, then serves with ``Status.synced`` False and
-    refuses checks of every obstacle (which could miss the peer's) until a later sync
-    succeeds; checks naming their obstacles are answered. A clean start is synced."""
+    refuses every check (one of every obstacle could miss the peer's, a named one could
+    lack what the peer acknowledged) until a later sync succeeds. A clean start is synced."""
     a, b = session_pair
     every = codec.decode(CheckRequest, REQ)
     named = codec.encode(every.model_copy(update={"obstacles": ["car"]}))
@@ -252,8 +252,15 @@ def test_a_sync_a_peer_could_not_answer_is_not_synced(session_pair) -> None:
         err = codec.decode(Error, reply.err.payload.to_bytes()) if reply.err else None
         assert err is not None and err.code == "insufficient_data", reply
         assert "has not synced" in err.message
+        # named obstacles too: an acknowledged intention or later rows may be missing here
+        # while an older copy is held (such a check answered "safe")
         (reply,) = a.get("tubecast/@v1/check", payload=named, timeout=5.0)
-        assert reply.ok is not None
+        assert reply.err is not None
+        err = codec.decode(Error, reply.err.payload.to_bytes())
+        assert err.code == "insufficient_data" and err.details == {
+            "synced": False,
+            "retry_elsewhere": True,
+        }
         busy_state.undeclare()  # the peer recovers: the catch-up sync finds nobody to wait for
         wait_for(lambda: server.synced, timeout=10.0, what="the catch-up sync")
         assert codes(ask(a)) == ["ok"]
@@ -416,6 +423,27 @@ def test_an_unsynced_peer_completes_no_sync(endpoint, open_session) -> None:
         other.undeclare()
         failing.undeclare()
         token.undeclare()
+
+
+def test_replicas_all_unsynced_sync_from_each_other_once_the_one_they_waited_for_goes(
+    endpoint, open_session
+) -> None:
+    """Only a synced peer completed a sync: two replicas serving unsynced (the peer they
+    waited for was wedged) waited for each other for ever once it was gone, and refused
+    every check. Every live peer's whole state, none synced, is all there is."""
+    a, b, c = three_sessions(endpoint, open_session)
+    token, failing = _fake_peer(a, _failing)
+    bus = Predictor()
+    for t in (0.0, 0.25, 0.5):
+        bus.observe(Observation(obstacle="bus", t=t, position=(t, 0.0), velocity=(1.0, 0.0)))
+    config = ServerConfig(sync_timeout=0.3, sync_wait=0.5, catch_up=())
+    with Server(observed(), b, config) as one, Server(bus, c, config) as two:
+        assert not one.synced and not two.synced
+        failing.undeclare()
+        token.undeclare()  # the wedged peer goes: its DELETE wakes both resyncs
+        wait_for(lambda: one.synced and two.synced, timeout=10.0, what="both to sync")
+        assert sorted(one.predictor.obstacles) == sorted(two.predictor.obstacles) == ["bus", "car"]
+        assert codes(ask(a)) == ["ok"]
 
 
 def test_a_replica_left_alone_syncs_and_serves_every_check(session_pair) -> None:
