@@ -270,21 +270,38 @@ class Client:
         then costs ``hedge_after``, not the whole timeout), and so on. The
         first successful reply wins. Empty answers are retried with backoff.
         """
+
+        def once(deadline: float) -> M | TubecastError | None:
+            outcome = self._round(keys, payload, params, deadline)
+            return _decode_reply(model, outcome) if isinstance(outcome, zenoh.Sample) else outcome
+
+        return self._retrying(once, str(list(keys)), lambda e: e.code in errors.RETRYABLE_CODES)
+
+    def _retrying(
+        self,
+        once: Callable[[float], Any],
+        where: str,
+        retryable: Callable[[TubecastError], bool],
+    ) -> Any:
+        """``once(deadline)`` up to ``retries + 1`` times, with backoff, within
+        ``timeout × (retries + 1)``: it returns an answer, an error (raised unless
+        ``retryable``; the last one is raised when the tries run out) or None (silence:
+        ``Timeout`` past the deadline, else ``NoReplica``)."""
         self._ensure_open()
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         last: TubecastError | None = None
         for attempt in range(self.retries + 1):
             try:
-                outcome = self._round(keys, payload, params, deadline)
+                outcome = once(deadline)
             except zenoh.ZError:
                 self._ensure_open()  # closed by another thread while this query was out
                 raise
-            if isinstance(outcome, zenoh.Sample):
-                return _decode_reply(model, outcome)
             if isinstance(outcome, TubecastError):
-                if outcome.code not in errors.RETRYABLE_CODES:
+                if not retryable(outcome):
                     raise outcome
                 last = outcome
+            elif outcome is not None:
+                return outcome
             if time.monotonic() >= deadline:
                 break
             time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5))
@@ -292,11 +309,11 @@ class Client:
             raise last
         if time.monotonic() >= deadline:
             raise Timeout(
-                f"no reply from {list(keys)} within {self.timeout * (self.retries + 1):g} s "
+                f"no reply from {where} within {self.timeout * (self.retries + 1):g} s "
                 f"({self.retries + 1} tries of up to {self.timeout:g} s)"
             )
         raise NoReplica(
-            f"no tubecast service answered on {list(keys)}{self._where}: is one running there?"
+            f"no tubecast service answered on {where}{self._where}: is one running there?"
         )
 
     def _round(
@@ -544,35 +561,12 @@ class Client:
         """Ask every replica answering ``key`` (consolidation NONE) and let ``decide`` read
         their replies by replica: an answer, an error (raised when no retry would change
         it), or None (nothing yet); with bounded retries as ``_query``."""
-        self._ensure_open()
-        deadline = time.monotonic() + self.timeout * (self.retries + 1)
-        last: TubecastError | None = None
-        for attempt in range(self.retries + 1):
-            try:
-                good, bad = self._replies(key, payload, params, deadline)
-            except zenoh.ZError:
-                self._ensure_open()  # closed by another thread while this query was out
-                raise
-            outcome = decide(good, bad)
-            if isinstance(outcome, TubecastError):
-                if _final(outcome) and not isinstance(outcome, TransportError):
-                    raise outcome
-                last = outcome
-            elif outcome is not None:
-                return outcome
-            if time.monotonic() >= deadline:
-                break
-            time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5))
-        if last is not None:
-            raise last
-        if time.monotonic() >= deadline:
-            raise Timeout(
-                f"no reply from {key} within {self.timeout * (self.retries + 1):g} s "
-                f"({self.retries + 1} tries of up to {self.timeout:g} s)"
-            )
-        raise NoReplica(
-            f"no tubecast service answered on {key}{self._where}: is one running there?"
-        )
+
+        def once(deadline: float) -> Any:
+            return decide(*self._replies(key, payload, params, deadline))
+
+        # a replica still silent or refusing (TransportError, overloaded) is asked again
+        return self._retrying(once, key, lambda e: not _final(e) or isinstance(e, TransportError))
 
     def _replies(
         self, key: str, payload: bytes | None, params: str, deadline: float
