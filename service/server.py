@@ -413,7 +413,7 @@ class Server:
             report["observations"] += got[0]
             report["intentions"] += got[1]
         for replica, (count, seen) in parts.items():
-            if isinstance(count, int) and len(seen) >= count:
+            if _whole(count, seen):
                 report["peers"] += 1
             else:
                 report["failed"] += 1
@@ -422,9 +422,7 @@ class Server:
                 )
         # every live peer sent all it holds, none synced (they started together, or the one
         # they waited for is gone): this replica now holds all that exists, as they will
-        complete = {
-            r for r, (n, seen) in whole.items() if isinstance(n, int) and seen >= set(range(n))
-        }
+        complete = {r for r, (n, seen) in whole.items() if _whole(n, seen)}
         if expected and not report["failed"] and not report["peers"] and expected <= complete:
             report["unsynced_peers"] = len(complete)
         silent = sorted(expected - set(parts) - unsynced)
@@ -805,6 +803,12 @@ def _payload(query: zenoh.Query) -> bytes:
 
 def _request_encoding(query: zenoh.Query) -> str:
     return codec.request_media_type(query.encoding)
+
+
+def _whole(count: Any, seen: set[Any]) -> bool:
+    """Whether parts ``seen`` are each of the ``count`` a peer announced (a count alone let
+    parts 0 and 5 of 2 pass; the length test first keeps a huge ``count`` cheap)."""
+    return isinstance(count, int) and 0 < count <= len(seen) and seen >= set(range(count))
 
 
 def _complete(report: dict[str, int]) -> bool:

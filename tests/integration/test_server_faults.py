@@ -446,6 +446,32 @@ def test_replicas_all_unsynced_sync_from_each_other_once_the_one_they_waited_for
         assert codes(ask(a)) == ["ok"]
 
 
+def test_a_state_with_parts_out_of_range_completes_no_sync(session_pair) -> None:
+    """A peer's state counted as whole when as many parts arrived as it announced, whichever
+    they were: parts 0 and 5 of 2 completed the sync, part 1 never came."""
+    from tubecast.schemas import Keys
+
+    a, b = session_pair
+    token = a.liveliness().declare_token(Keys("tubecast").replica("oddpeer"))
+    held = observed().store.export()
+
+    def odd(query: zenoh.Query) -> None:
+        with query:
+            for part in (0, 5):
+                data = {"replica": "oddpeer", "synced": True, "part": part, "parts": 2}
+                query.reply("tubecast/@v1/state", codec.dumps({**data, "obstacles": held}))
+
+    state = a.declare_queryable("tubecast/@v1/state", odd)
+    try:
+        config = ServerConfig(sync_timeout=0.5, sync_wait=0.5, catch_up=())
+        with Server(Predictor(), b, config) as server:
+            assert not server.synced
+            assert server.status().counters["sync.failed"] >= 1
+    finally:
+        state.undeclare()
+        token.undeclare()
+
+
 def test_a_replica_left_alone_syncs_and_serves_every_check(session_pair) -> None:
     """Only a peer appearing woke the resync: once the peer it waited for was gone, an
     unsynced replica refused checks of every obstacle until it was restarted."""
