@@ -514,7 +514,8 @@ class Client:
             tubes = [_decode_reply(Tube, s) for s in good.values()]
             if tubes:
                 return max(tubes, key=lambda t: (t.as_of, t.version))
-            return _first_error(bad)
+            refusal = _first_error(bad)
+            return None if refusal is None else refusal[1]
 
         return self._every(key, None, ";".join(params), newest)
 
@@ -538,15 +539,15 @@ class Client:
             # a reply without its replier's id (none seen here) cannot be matched to a token
             attributed = not any(z.startswith(_UNATTRIBUTED) for z in seen)
             missing = sorted(set(self.replicas) - seen) if attributed else []
-            if (bad or missing) and replies:
+            refusal = _first_error(bad)
+            if (refusal or missing) and replies:
                 where = f"stored by replica {', '.join(sorted(replies))}, not by "
-                e = _first_error(bad)
-                if e is not None:
-                    zid = next(z for z, x in bad.items() if x is e)
+                if refusal is not None:
+                    zid, e = refusal
                     return type(e)(f"{e.message} ({where}{zid})", details=e.details)
                 return Timeout(f"write {where}{', '.join(missing)} (no answer)")
-            if bad:
-                return _first_error(bad)
+            if refusal is not None:
+                return refusal[1]
             return _merged(list(replies.items()), total) if replies else None
 
         return self._every(self.keys.ingest, payload, "", acknowledged)
@@ -667,17 +668,18 @@ class Client:
         ``stamped``: with this session's timestamp, which the publisher's cache keeps, so
         a replica that gets it replayed later knows how old it is (intentions)."""
         kwargs = {"timestamp": self.session.new_timestamp()} if stamped else {}
-        for attempt in range(2):
-            try:
-                if data is None:
-                    pub.delete(**kwargs)
-                else:
-                    pub.put(data, **kwargs)
-                return pub
-            except zenoh.ZError:
-                if attempt:
-                    raise
-                pub = self._publisher(key)  # TransportError if the client closed meanwhile
+
+        def send(p: Any) -> None:
+            if data is None:
+                p.delete(**kwargs)
+            else:
+                p.put(data, **kwargs)
+
+        try:
+            send(pub)
+        except zenoh.ZError:
+            pub = self._publisher(key)  # TransportError if the client closed meanwhile
+            send(pub)
         return pub
 
     def set_intention(self, intention: Intention) -> None:
@@ -829,9 +831,10 @@ def _undeclare(publisher: Any) -> None:
         log.debug("publisher in use by another thread: left to the session", exc_info=True)
 
 
-def _first_error(bad: dict[str, TubecastError]) -> TubecastError | None:
-    """The error to act on among replicas' refusals: one a retry may change first."""
-    return min(bad.values(), key=_final, default=None)
+def _first_error(bad: dict[str, TubecastError]) -> tuple[str, TubecastError] | None:
+    """The refusal to act on among replicas' (their zenoh id and error): one a retry may
+    change first."""
+    return min(bad.items(), key=lambda refusal: _final(refusal[1]), default=None)
 
 
 def _merged(replies: list[tuple[str, IngestReply]], total: int) -> IngestReply:

@@ -387,7 +387,6 @@ class Server:
         report["expected"] = len(expected)
         parts: dict[str, tuple[Any, set[Any]]] = {}
         whole: dict[str, tuple[Any, set[Any]]] = {}  # the unsynced peers' parts
-        unsynced: set[str] = set()
         for reply in replies:
             if reply.ok is None:  # a peer that could not answer (overloaded, say)
                 report["failed"] += 1
@@ -403,13 +402,13 @@ class Server:
                 log.warning("ignored a malformed state reply: %s", e)
                 report["failed"] += 1
                 continue
-            if data.get("synced", True) is not True:
-                # its rows are taken, but a replica that has not synced itself may lack
-                # what a failed peer holds: alone it completes nothing (nor fails)
-                unsynced.add(replica)
-                whole.setdefault(replica, (data.get("parts", 1), set()))[1].add(data.get("part", 0))
+            # an unsynced peer's rows are taken, but it may lack what a failed peer holds:
+            # alone it completes nothing (nor fails)
+            synced = data.get("synced", True) is True
+            held = (parts if synced else whole).setdefault(replica, (data.get("parts", 1), set()))
+            held[1].add(data.get("part", 0))
+            if not synced:
                 continue
-            parts.setdefault(replica, (data.get("parts", 1), set()))[1].add(data.get("part", 0))
             report["observations"] += got[0]
             report["intentions"] += got[1]
         for replica, (count, seen) in parts.items():
@@ -425,7 +424,7 @@ class Server:
         complete = {r for r, (n, seen) in whole.items() if _whole(n, seen)}
         if expected and not report["failed"] and not report["peers"] and expected <= complete:
             report["unsynced_peers"] = len(complete)
-        silent = sorted(expected - set(parts) - unsynced)
+        silent = sorted(expected - set(parts) - set(whole))
         if silent:
             log.log(
                 logging.INFO if report["peers"] else logging.WARNING,
@@ -815,7 +814,7 @@ def _complete(report: dict[str, int]) -> bool:
     """Whether a sync round leaves nothing to wait for: a synced peer sent all of its
     state, every live peer did though none is synced, or there is no peer (no live token,
     no reply)."""
-    if report["peers"] or report.get("unsynced_peers"):
+    if report["peers"] or report["unsynced_peers"]:
         return True
     return not (report["expected"] or report["failed"])
 

@@ -80,8 +80,9 @@ class Track:
     window: deque[Row]
     intention: IntentionRow | None = None
     intention_at: float = -math.inf
-    """Wall-clock time this replica took the current intention, or its clearing (a
-    tombstone): a sync takes a peer's intention only when the peer's is newer."""
+    """When the current intention, or its clearing (a tombstone), was sent (wall-clock
+    seconds: a put's timestamp, else when this replica took it); an older one, by a
+    put or a sync, is ignored."""
     version: int = 0
     hyper: Hyper | None = None
     last_seen: float = 0.0
