@@ -436,6 +436,9 @@ class Status(WireModel):
     to take it from. While False the replica refuses checks that name no obstacles. The
     ``sync.*`` counters add up every round: ``peers`` whose state arrived whole,
     ``expected`` live peers seen, ``failed`` replies."""
+    prior_mean: Literal["zero", "window"] = "zero"
+    """The GP's prior mean of position: ``zero`` (SPEC §2), or ``window`` (the oldest
+    observation's position in each window, so tubes do not depend on the frame's origin)."""
     counters: dict[str, int] = Field(default_factory=dict)
     """Monotonic counters (observations accepted/rejected, checks, errors by code, evictions)."""
     latency_ms: dict[str, float] = Field(default_factory=dict)

@@ -134,6 +134,13 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         help="fixed θ, or refit each obstacle's θ to its window in the background (fixed)",
     )
     p.add_argument(
+        "--prior-mean",
+        choices=("zero", "window"),
+        default=None,
+        help="the GP's prior mean of position: zero (SPEC §2) or the oldest observation's "
+        "position in each window, for world coordinates such as UTM (zero)",
+    )
+    p.add_argument(
         "--cpu-latency",
         type=int,
         default=None,

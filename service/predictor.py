@@ -52,13 +52,17 @@ def kappa_for(kappa: float | None, confidence: float | None) -> float:
     if kappa is not None:
         return float(kappa)
     if confidence is not None:
-        return NormalDist().inv_cdf((1.0 + math.sqrt(confidence)) / 2.0)
+        # Φ⁻¹((1 + √p)/2) = −Φ⁻¹((1 − √p)/2), with 1 − √p = (1 − p)/(1 + √p): for p a float
+        # step below 1, √p and (1 + √p)/2 round to 1, where Φ⁻¹ is infinite
+        # (abs: the lower quantile is ≤ 0, and −0.0 would be echoed as such)
+        return abs(NormalDist().inv_cdf((1.0 - confidence) / (2.0 * (1.0 + math.sqrt(confidence)))))
     return DEFAULT_KAPPA
 
 
 def axis_kappa(confidence: float) -> float:
-    """Per-axis κ for a confidence ``p``: ``Φ⁻¹((1 + p)/2)`` (SPEC §2)."""
-    return NormalDist().inv_cdf((1.0 + confidence) / 2.0)
+    """Per-axis κ for a confidence ``p``: ``Φ⁻¹((1 + p)/2)`` (SPEC §2), as ``−Φ⁻¹((1 − p)/2)``
+    (exact for every p < 1: ``(1 + p)/2`` rounds to 1 a float step below it)."""
+    return abs(NormalDist().inv_cdf((1.0 - confidence) / 2.0))
 
 
 @dataclass
@@ -281,6 +285,8 @@ class Predictor:
             raise InsufficientData(f"obstacle {obstacle!r} has no observation to fit")
         a = np.array(rows, dtype=float)
         s = a[:, 0] - a[0, 0]
+        if self.config.store.prior_mean == "window":  # the fit sees the data as the tube does
+            a[:, 1:3] -= a[0, 1:3]
         current = snap.hyper or self.config.store.hyper
         axes = [
             fit_axis(

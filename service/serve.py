@@ -17,6 +17,7 @@ import zenoh
 
 from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
+from .core.tube import PRIOR_MEANS
 from .predictor import Predictor, PredictorConfig
 from .server import Server, ServerConfig
 from .store import StoreConfig
@@ -42,6 +43,7 @@ ENV = {
     "max_wait": "TUBECAST_MAX_WAIT",
     "hyper": "TUBECAST_HYPER",
     "hyper_mode": "TUBECAST_HYPER_MODE",
+    "prior_mean": "TUBECAST_PRIOR_MEAN",
     "log_level": "TUBECAST_LOG",
     "cpu_latency": "TUBECAST_CPU_LATENCY",
 }
@@ -201,6 +203,10 @@ def run(args: argparse.Namespace) -> int:
     if choice not in ("fixed", "fitted"):
         raise SystemExit(f"tubecast serve: hyper mode must be fixed or fitted, got {choice!r}")
     hyper_mode: Literal["fixed", "fitted"] = "fitted" if choice == "fitted" else "fixed"
+    prior = args.prior_mean or os.environ.get(ENV["prior_mean"]) or "zero"
+    if prior not in PRIOR_MEANS:
+        raise SystemExit(f"tubecast serve: prior mean must be zero or window, got {prior!r}")
+    store.prior_mean = "window" if prior == "window" else "zero"
     sync_timeout = _number(args, "sync_timeout", float, 0.01)
     sync_wait = _number(args, "sync_wait", float, 0.0)
     max_wait = _number(args, "max_wait", float, 0.0)

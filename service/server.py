@@ -722,6 +722,7 @@ class Server:
             obstacles=len(self.predictor.obstacles),
             uptime_s=time.monotonic() - self._started,
             synced=self.synced,
+            prior_mean=self.predictor.store.config.prior_mean,
             counters=counters,
             latency_ms=self.metrics.summary_ms("service"),
             stages_ms={n: s for n in CHECK_STAGES if (s := self.metrics.summary_ms(n))},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import bisect
+import logging
 import math
 import threading
 import time
@@ -17,7 +18,13 @@ from tubecast.schemas.keys import is_obstacle_id
 from tubecast.schemas.models import Intention, Observation
 
 from .core.hyper import Hyper
-from .core.tube import TubeModel, build_tube
+from .core.tube import PRIOR_MEANS, PriorMean, TubeModel, build_tube
+
+log = logging.getLogger("tubecast.store")
+
+FAR_FROM_ORIGIN = 1e4
+"""Positions farther than this (m) from the origin, under the zero prior mean, are pulled
+towards it by more than a centimetre at one observation: ``ObstacleStore`` warns once."""
 
 Row = tuple[float, float, float, float, float, float, float, float, float]
 """(t, px, py, vx, vy, pvar_x, pvar_y, vvar_x, vvar_y)"""
@@ -122,6 +129,10 @@ class StoreConfig:
     """Track at most this many obstacles; the least recently updated goes first."""
     hyper: Hyper = field(default_factory=Hyper)
     """Service-wide kernel hyperparameters; per-obstacle overrides win."""
+    prior_mean: PriorMean = "zero"
+    """The GP's prior mean of position (``tube.PRIOR_MEANS``): ``zero`` as SPEC §2, or
+    ``window``, the oldest observation's position, so tubes do not depend on the frame's
+    origin (use it for world coordinates such as UTM)."""
 
 
 class ObstacleStore:
@@ -142,6 +153,11 @@ class ObstacleStore:
             raise ValueError(
                 f"expected a window of at least 1 observation, got {self.config.window}"
             )
+        if self.config.prior_mean not in PRIOR_MEANS:
+            raise ValueError(
+                f"expected prior_mean in {PRIOR_MEANS}, got {self.config.prior_mean!r}"
+            )
+        self._warned_far = False
         self._clock = clock
         self._wall = wall
         """Stamps intentions; replicas compare the stamps, so it is the hosts' shared clock."""
@@ -399,6 +415,18 @@ class ObstacleStore:
         if snap.intention is not None and snap.intention[0] > a[-1, 0]:
             ti, pos, vel, pv, vv = snap.intention
             intent = (ti, np.array(pos), np.array(vel), np.array(pv), np.array(vv))
+        if self.config.prior_mean == "zero" and not self._warned_far:
+            far = float(np.abs(a[:, 1:3]).max())
+            if far > FAR_FROM_ORIGIN:
+                self._warned_far = True  # once: a fleet in world coordinates is all far
+                log.warning(
+                    "obstacle %r is observed %.3g m from the origin: under the zero prior "
+                    "mean (SPEC §2) its tube is pulled towards the origin, by about 1e-6 of "
+                    "that distance with one observation; send positions in a local frame "
+                    "or use the window prior mean (--prior-mean window)",
+                    snap.obstacle,
+                    far,
+                )
         try:
             tube = build_tube(
                 a[:, 0],
@@ -410,6 +438,7 @@ class ObstacleStore:
                 intent,
                 obstacle=snap.obstacle,
                 version=snap.version,
+                prior_mean=self.config.prior_mean,
             )
         except (ArithmeticError, np.linalg.LinAlgError) as e:
             # ingestion keeps such data out (spacing, magnitudes); should any get past it,

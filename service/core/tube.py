@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -31,6 +31,14 @@ USE_COMPILED = True
 
 if TYPE_CHECKING:
     from tubecast.schemas import Tube
+
+
+PriorMean = Literal["zero", "window"]
+PRIOR_MEANS: tuple[PriorMean, ...] = ("zero", "window")
+"""The GP's prior mean of position. ``zero`` is SPEC §2's (the paper's): positions far from
+the origin are pulled towards it, by ≈ 10⁻⁶ of their distance with one observation (5 m at a
+UTM northing of 5·10⁶ m, 1 mm with ten). ``window``: the oldest observation's position in the
+window, so a tube does not depend on where the frame's origin is."""
 
 
 @dataclass(frozen=True)
@@ -178,6 +186,7 @@ def build_tube(
     *,
     obstacle: str = "",
     version: int = 0,
+    prior_mean: PriorMean = "zero",
 ) -> TubeModel:
     """Condition the GP on a window (and optional intention) and return its exact tube.
 
@@ -188,6 +197,9 @@ def build_tube(
         hyper: kernel hyperparameters per axis.
         intention: ``(t_I, position (2,), velocity (2,), pos var (2,), vel var (2,))``
             with ``t_I > t[-1]``, appended as one more observation.
+        prior_mean: ``"zero"`` (SPEC §2, the paper's) or ``"window"``: the prior mean is
+            the oldest observation's position, so the tube moves with the data
+            (``PRIOR_MEANS``).
     """
     hyper = hyper or Hyper()
     t = np.asarray(t, dtype=float)
@@ -218,6 +230,13 @@ def build_tube(
             raise ValueError("expected finite intention values and positive intention variances")
         block = np.vstack([block, row])
     cols = np.ascontiguousarray(block.T)  # (9, m): contiguous rows for the kernel
+    if prior_mean == "window":
+        origin = cols[1:3, 0].copy()
+        cols[1:3] -= origin[:, None]
+    elif prior_mean == "zero":
+        origin = np.zeros(2)
+    else:
+        raise ValueError(f"expected prior_mean in {PRIOR_MEANS}, got {prior_mean!r}")
     knots = cols[0].copy()
     s = cols[0] - cols[0, 0]
     m = len(knots)
@@ -226,6 +245,7 @@ def build_tube(
     for axis, h in enumerate((hyper.x, hyper.y)):
         data = AxisData(s, cols[1 + axis], cols[3 + axis], cols[5 + axis], cols[7 + axis])
         mean[axis], var[axis] = axis_pieces(data, h)
+        mean[axis, 3] += origin[axis]  # the constant term (PPoly rows: highest power first)
     return TubeModel(
         knots=knots,
         mean=mean,

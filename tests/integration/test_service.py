@@ -507,6 +507,37 @@ def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:
     assert done.returncode != 0 and "--hyper" in done.stderr
 
 
+def test_serve_prior_mean_window_tracks_far_obstacles(spawn, tmp_path) -> None:
+    """``--prior-mean window``: the tube of an obstacle seen at a UTM northing is where it
+    was seen (the service's Status says which prior it uses); a bad value stops ``serve``."""
+    from tubecast.service import PredictorConfig, StoreConfig
+
+    svc = spawn("--prior-mean", "window")
+    far = [
+        Observation(
+            obstacle="car", t=1.7e9 + 0.1 * k, position=(4.5e5 + k, 5.2e6), velocity=(10, 0)
+        )
+        for k in range(2)
+    ]
+    local = Predictor(PredictorConfig(store=StoreConfig(prior_mean="window")))
+    local.observe(far)
+    with client(svc) as c:
+        assert c.status()[0].prior_mean == "window"
+        c.ingest(IngestRequest(observations=far))
+        got, want = c.tube("car"), local.tube("car")
+        np.testing.assert_allclose(got.mean_y, want.mean_y, rtol=1e-12)
+        assert abs(got.mean_y[-1][1] - 5.2e6) < 1e-3  # at t_b, where the car was seen
+    done = subprocess.run(
+        [*tubecast_exe(), "serve"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+        env={**os.environ, "TUBECAST_PRIOR_MEAN": "first"},
+    )
+    assert done.returncode != 0 and "prior mean" in done.stderr
+
+
 def _cpu_latency_now() -> int:
     with open(CPU_LATENCY_DEVICE, "rb") as f:  # reads the limit in force, µs
         return struct.unpack("=i", f.read(4))[0]

@@ -20,6 +20,7 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.service import Hyper, Predictor, PredictorConfig, StoreConfig, kappa_for
+from tubecast.service.predictor import axis_kappa
 from tubecast.service.core.tube import build_tube
 
 
@@ -293,6 +294,25 @@ def test_confidence_sets_the_joint_box_kappa() -> None:
     feed(p)
     res = p.check(request(confidence=0.9))
     assert res.results[0].obstacles[0].kappa == pytest.approx(kappa_for(None, 0.9))
+
+
+@pytest.mark.parametrize("p", [0.5, 0.99, 1 - 1e-9, 1 - 2**-52, 1 - 2**-53, 1e-300])
+def test_confidence_gives_a_finite_kappa_up_to_a_float_step_below_one(p: float) -> None:
+    """(1 + √p)/2 and (1 + p)/2 round to 1 a step below p = 1, where Φ⁻¹ is infinite: the
+    schema's largest confidences were ``internal`` errors. Against mpmath's quantiles."""
+    import mpmath
+
+    mpmath.mp.dps = 40
+    q = mpmath.mpf(p)
+    joint = -mpmath.sqrt(2) * mpmath.erfinv(-mpmath.sqrt(q))  # Φ⁻¹((1 + √p)/2)
+    axis = mpmath.sqrt(2) * mpmath.erfinv(q)  # Φ⁻¹((1 + p)/2)
+    assert kappa_for(None, p) == pytest.approx(float(abs(joint)), rel=1e-12, abs=1e-15)
+    assert axis_kappa(p) == pytest.approx(float(axis), rel=1e-12, abs=1e-15)
+    assert math.copysign(1.0, kappa_for(None, p)) == 1.0  # never −0.0
+    predictor = Predictor()
+    feed(predictor)
+    result = predictor.check(request(confidence=p))
+    assert result.results[0].obstacles[0].kappa == kappa_for(None, p)
 
 
 def test_store_is_bounded_by_cap_and_ttl() -> None:
@@ -912,3 +932,26 @@ def test_a_sync_keeps_the_newer_intention_and_the_newer_clearing() -> None:
         entry["intention"] = [3.0, [30.0, 0.0], [10.0, 0.0], [1.0, 1.0], [1.0, 1.0]]
     fresh = Predictor()
     assert fresh.store.absorb(legacy)[1] == 1  # taken, as before, by one with no stamp either
+
+
+@pytest.mark.parametrize("y", [200.0, 5.2e6])
+def test_window_prior_mean_checks_far_obstacles_where_they_were_seen(y, caplog) -> None:
+    """One observation of a car at a UTM northing, an agent standing on that point: under
+    the window prior mean it collides, as at 200 m; the zero prior mean (SPEC §2) pulls the
+    tube metres towards the origin, and the store says so in the log."""
+    stand = CheckRequest(
+        trajectories=[WaypointsTrajectory(t=[1.7e9, 1.7e9 + 0.05], position=[(450.0, y)] * 2)],
+        safety_distance=2.0,
+    )
+    seen = Observation(obstacle="car", t=1.7e9, position=(450.0, y), velocity=(10.0, 0.0))
+    window = Predictor(PredictorConfig(store=StoreConfig(prior_mean="window")))
+    window.observe(seen)
+    result = window.check(stand).results[0]
+    assert not result.safe and result.min_distance == 0.0
+    zero = Predictor()
+    with caplog.at_level("WARNING", logger="tubecast.store"):
+        zero.observe(seen)
+        zero.check(stand)
+    assert ("window prior mean" in caplog.text) == (y > 1e4)
+    with pytest.raises(ValueError, match="prior_mean"):
+        Predictor(PredictorConfig(store=StoreConfig(prior_mean="first")))  # type: ignore[arg-type]

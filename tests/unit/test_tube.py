@@ -242,3 +242,41 @@ def test_compiled_kernel_equals_the_python_path(n, intention, hx, hy, seed) -> N
     scale = 1.0 + np.abs(np.concatenate([d.ravel() for d in data[1:3]])).max()
     assert np.max(np.abs(fast.mean_at(q) - slow.mean_at(q))) <= 1e-10 * scale
     np.testing.assert_allclose(fast.sigma_at(q), slow.sigma_at(q), rtol=1e-9)
+
+
+@pytest.mark.parametrize("origin", [(0.0, 0.0), (4.5e5, 5.2e6), (-1e8, 3e7)])
+@pytest.mark.parametrize("n", [1, 3, 12])
+def test_window_prior_mean_is_equation_1_in_the_windows_frame(origin, n) -> None:
+    """``prior_mean="window"``: equation (1) on the data less the oldest position, plus it
+    back (so the tube moves with the data, wherever the frame's origin is)."""
+    rng = np.random.default_rng(n)
+    t, pos, vel, pvar, vvar, intent = random_window(rng, n, 1.7e9, intention=n > 1)
+    pos = pos + np.asarray(origin)
+    if intent is not None:
+        intent = (intent[0], intent[1] + np.asarray(origin), *intent[2:])
+    tube = build_tube(t, pos, vel, pvar, vvar, intention=intent, prior_mean="window")
+    p0 = pos[0]
+    q_abs = query_times(rng, tube.knots)
+    mean, var = tube.mean_at(q_abs), tube.var_at(q_abs)
+    for axis in (0, 1):
+        local = (pos - p0, vel, pvar, vvar)
+        li = None if intent is None else (intent[0], intent[1] - p0, *intent[2:])
+        s, (p, v, rp, rv) = axis_data(t, *local, li, axis)
+        mu_r, var_r = dense_posterior(s, p, v, rp, rv, q_abs - tube.knots[0])
+        scale = 1.0 + np.max(np.abs(np.concatenate([p, v])))
+        err = np.max(np.abs(mean[:, axis] - p0[axis] - mu_r))
+        assert err <= MEAN_TOL * scale + 4 * np.spacing(abs(p0[axis])), (axis, err)
+        np.testing.assert_allclose(np.sqrt(var[:, axis]), np.sqrt(var_r), rtol=SIGMA_TOL)
+
+
+def test_zero_prior_mean_pulls_far_data_towards_the_origin() -> None:
+    """Why ``window`` exists: one observation at a UTM northing, under SPEC's zero prior mean,
+    leaves the tube's mean metres short of where the obstacle was measured."""
+    args = (np.array([1.7e9]), np.array([[4.5e5, 5.2e6]]), np.array([[10.0, 0.0]]))
+    noise = (np.full((1, 2), 0.01), np.full((1, 2), 0.01))
+    zero = build_tube(*args, *noise).mean_at(np.array([1.7e9]))[0]
+    window = build_tube(*args, *noise, prior_mean="window").mean_at(np.array([1.7e9]))[0]
+    assert 1.0 < 5.2e6 - zero[1] < 10.0  # 4.7 m towards the origin
+    assert abs(window[1] - 5.2e6) < 1e-6
+    with pytest.raises(ValueError, match="prior_mean"):
+        build_tube(*args, *noise, prior_mean="first")  # type: ignore[arg-type]
