@@ -636,6 +636,15 @@ class Server:
                 f"tube parameters {', '.join(map(repr, unknown))} unknown: expected "
                 + ", ".join(TUBE_PARAMETERS)
             )
+        twice = sorted({k for k in names if names.count(k) > 1})
+        if twice:  # `kappa=3;kappa=500` was a tube at the first, silently
+            raise InvalidRequest(f"tube parameters {', '.join(map(repr, twice))} given twice")
+        asked = params.get("encoding")
+        if asked is not None and asked not in REPLY_ENCODINGS:
+            raise InvalidRequest(
+                f"encoding: expected {' or '.join(REPLY_ENCODINGS)}, got {asked!r}",
+                details={"supported": list(REPLY_ENCODINGS)},
+            )
         until = _float_param(params, "until")
         kappa = _float_param(params, "kappa")
         confidence = _float_param(params, "confidence")
@@ -840,6 +849,8 @@ def _error_text(err: zenoh.ReplyError | None) -> str:
 
 TUBE_PARAMETERS = ("until", "kappa", "confidence", "encoding")
 """Selector parameters a ``tube`` query takes (README, Semantics)."""
+REPLY_ENCODINGS = ("json", codec.JSON, "msgpack", codec.MSGPACK)
+"""What ``?encoding=`` may ask for."""
 
 
 def _reply_encoding(query: zenoh.Query) -> str:
@@ -852,8 +863,10 @@ def _reply_encoding(query: zenoh.Query) -> str:
 
 def _float_param(params: zenoh.Parameters, name: str) -> float | None:
     raw = params.get(name)
-    if raw is None or raw == "":
+    if raw is None:
         return None
+    if raw == "":  # a bare `kappa` was a tube at the default κ
+        raise InvalidRequest(f"{name}: expected a number, got nothing")
     try:
         value = float(raw)
     except ValueError:

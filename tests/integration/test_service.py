@@ -237,9 +237,19 @@ def test_every_error_code_is_reachable(service: Service, open_session) -> None:
             c.tube("nobody")
         with pytest.raises(InvalidRequest, match="until"):
             c.tube("car", until=0.5)
-    (misspelt,) = s.get("tubecast/@v1/obstacles/car/tube?kapa=3", timeout=5.0)
-    assert misspelt.err is not None  # not the tube at the default κ
-    assert "'kapa'" in codec.decode(Error, misspelt.err.payload.to_bytes()).message
+    # none of these is the tube at some κ the caller did not mean
+    for params, says in [
+        ("kapa=3", "'kapa'"),
+        ("kappa=3;kappa=500", "'kappa' given twice"),
+        ("kappa", "kappa: expected a number"),
+        ("kappa=", "kappa: expected a number"),
+        ("encoding=xml", "encoding: expected"),
+    ]:
+        (bad,) = s.get(f"tubecast/@v1/obstacles/car/tube?{params}", timeout=5.0)
+        assert bad.err is not None, params
+        assert says in codec.decode(Error, bad.err.payload.to_bytes()).message, params
+    (good,) = s.get("tubecast/@v1/obstacles/car/tube?kappa=3;encoding=msgpack", timeout=5.0)
+    assert codec.decode(Tube, good.ok.payload.to_bytes()).kappa == 3.0
     codes_seen = {}
     for key, payload in [
         ("tubecast/@v1/check", b"\xc1"),
