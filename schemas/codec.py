@@ -85,7 +85,8 @@ def loads(payload: bytes, encoding: str = MSGPACK, cap: int | None = MAX_PAYLOAD
         return msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as e:
         kind = "JSON" if encoding == JSON else "msgpack"
-        raise InvalidRequest(f"payload is not valid {kind}: {e}") from None
+        why = str(e) or type(e).__name__  # msgpack's FormatError (byte 0xc1) has no message
+        raise InvalidRequest(f"payload is not valid {kind}: {why}") from None
     except RecursionError:  # the json module parses nesting by recursion
         raise InvalidRequest("payload is nested too deeply") from None
 

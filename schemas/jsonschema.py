@@ -9,13 +9,18 @@ from typing import Any
 
 from .models import MESSAGES
 
+DIALECT = "https://json-schema.org/draft/2020-12/schema"
+"""The schemas' JSON Schema version, named in each (pairs use 2020-12's ``prefixItems``,
+which an older validator ignores: it would pass ``["x", null]`` as a position)."""
 SCHEMA_DIR = Path(__file__).parent / "json"
 """Where the committed schemas live inside the package."""
 
 
 def schemas() -> dict[str, dict[str, Any]]:
     """``{message name: JSON Schema}`` for every message of SPEC §4."""
-    return {m.__name__: m.model_json_schema(mode="validation") for m in MESSAGES}
+    return {
+        m.__name__: {"$schema": DIALECT, **m.model_json_schema(mode="validation")} for m in MESSAGES
+    }
 
 
 def render(schema: dict[str, Any]) -> str:

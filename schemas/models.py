@@ -127,8 +127,18 @@ class Intention(WireModel):
     """Variance of the intended velocity per axis, (m/s)²."""
 
 
+def _items_named(schema: dict[str, Any]) -> None:
+    """Each item of an ``IngestRequest`` names its obstacle (SPEC §4), though a put on an
+    obstacle's own key need not: required here, in the schema, not in the shared item."""
+    for field_name in ("observations", "intentions"):
+        prop = schema["properties"][field_name]
+        prop["items"] = {"allOf": [prop["items"], {"required": ["obstacle"]}]}
+
+
 class IngestRequest(WireModel):
     """Acknowledged write of observations and intentions; each item names its obstacle."""
+
+    model_config = ConfigDict(json_schema_extra=_items_named)
 
     observations: list[Observation] = Field(default_factory=list, max_length=MAX_INGEST_ITEMS)
     """Observations to add, in any obstacle order; times per obstacle must increase."""

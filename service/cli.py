@@ -59,7 +59,13 @@ def _command_module(name: str) -> Handler:
 def _schema(args: argparse.Namespace) -> int:
     from tubecast.schemas.jsonschema import write_schemas
 
-    written = write_schemas(args.out)
+    try:
+        written = write_schemas(args.out)
+    except OSError as e:  # --out an existing file, or somewhere unwritable
+        if args.out is None:  # stdout closed by its reader: the pipe's own exit
+            raise
+        print(f"tubecast schema: cannot write to {args.out}: {e}", file=sys.stderr)
+        return 2
     for path in written:
         print(path)
     return 0

@@ -46,10 +46,19 @@ def _request(command: str, path: str, model: type[M]) -> M | None:
     except (OSError, UnicodeDecodeError) as e:
         print(f"tubecast {command}: cannot read {path}: {e}", file=sys.stderr)
         return None
+    name = "stdin" if path == "-" else path
     try:
-        return codec.validate(model, json.loads(raw))
-    except (ValueError, TubecastError) as e:
-        print(f"tubecast {command}: {getattr(e, 'message', e)}", file=sys.stderr)
+        data = json.loads(raw)
+    except ValueError as e:
+        print(f"tubecast {command}: {name} is not JSON: {e}", file=sys.stderr)
+        return None
+    except RecursionError:  # the json module parses nesting by recursion
+        print(f"tubecast {command}: {name} is nested too deeply to be a request", file=sys.stderr)
+        return None
+    try:
+        return codec.validate(model, data)
+    except TubecastError as e:
+        print(f"tubecast {command}: {name}: {e.message}", file=sys.stderr)
         return None
 
 

@@ -85,6 +85,36 @@ def test_check_names_an_unreadable_file() -> None:
 
 
 @pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("", "request.json is not JSON: Expecting value"),
+        ("trajectories: []", "request.json is not JSON"),
+        ("[" * 100_000, "request.json is nested too deeply"),
+        ('{"safety_distance": 2}', "request.json: invalid CheckRequest: trajectories"),
+    ],
+)
+def test_check_says_why_a_file_is_not_a_request(tmp_path, text: str, message: str) -> None:
+    (tmp_path / "request.json").write_text(text)
+    done = subprocess.run(
+        [sys.executable, "-m", "tubecast.service.cli", "check", "request.json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert done.returncode == 2 and message in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_schema_out_somewhere_unwritable_is_a_usage_error(tmp_path) -> None:
+    (tmp_path / "file").write_text("")
+    for out in (tmp_path / "file", tmp_path / "file" / "below"):
+        done = run("schema", "--out", str(out))
+        assert done.returncode == 2 and f"cannot write to {out}" in done.stderr, done.stderr
+        assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(
     ("args", "message"),
     [
         (["loadtest", "--agents", "0"], "--agents: expected at least 1, got '0'"),

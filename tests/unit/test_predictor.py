@@ -20,8 +20,8 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.service import Hyper, Predictor, PredictorConfig, StoreConfig, kappa_for
-from tubecast.service.predictor import axis_kappa
 from tubecast.service.core.tube import build_tube
+from tubecast.service.predictor import axis_kappa
 
 
 def feed(p: Predictor, name: str = "car", epoch: float = 0.0, n: int = 10) -> None:

@@ -170,7 +170,7 @@ def test_every_rule_names_its_field(model, data, field: str, reason: str) -> Non
 
 
 def test_bad_bytes_and_big_payloads_are_coded() -> None:
-    with pytest.raises(InvalidRequest, match="not valid msgpack"):
+    with pytest.raises(InvalidRequest, match=r"not valid msgpack: FormatError$"):
         codec.decode(CheckRequest, b"\xc1\xc1", codec.MSGPACK)
     with pytest.raises(InvalidRequest, match="not valid JSON"):
         codec.decode(CheckRequest, b"{nope", codec.JSON)
@@ -258,6 +258,19 @@ def test_json_schemas_validate_example_messages() -> None:
     jsonschema.validate(check(horizon=[0, 1]), load("CheckRequest"))
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({**OBS, "obstacle": "a/b"}, load("Observation"))
+    # a validator picked by the schema's own dialect checks pairs (a draft-07 one ignored
+    # prefixItems and passed this)
+    obs = load("Observation")
+    assert obs["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validators.validator_for(obs)(obs).validate({**OBS, "position": ["x", None]})
+    # an ingest item names its obstacle (a put on its own key need not)
+    unnamed = {k: v for k, v in OBS.items() if k != "obstacle"}
+    jsonschema.validate(unnamed, obs)
+    jsonschema.validate({"observations": [OBS]}, load("IngestRequest"))
+    for field in ("observations", "intentions"):
+        with pytest.raises(jsonschema.ValidationError, match="'obstacle' is a required"):
+            jsonschema.validate({field: [unnamed]}, load("IngestRequest"))
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(check(trajectories=[]), load("CheckRequest"))
     # without kind the service cannot pick the union's member
