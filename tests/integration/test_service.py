@@ -537,15 +537,20 @@ def test_serve_prior_mean_window_tracks_far_obstacles(spawn, tmp_path) -> None:
         got, want = c.tube("car"), local.tube("car")
         np.testing.assert_allclose(got.mean_y, want.mean_y, rtol=1e-12)
         assert abs(got.mean_y[-1][1] - 5.2e6) < 1e-3  # at t_b, where the car was seen
-    done = subprocess.run(
+    done = _serve_with(tmp_path, TUBECAST_PRIOR_MEAN="first")
+    assert done.returncode != 0 and "prior mean" in done.stderr
+
+
+def _serve_with(tmp_path: Path, **env: str) -> subprocess.CompletedProcess[str]:
+    """``tubecast serve`` with these environment settings (for ones that stop it at once)."""
+    return subprocess.run(
         [*tubecast_exe(), "serve"],
         capture_output=True,
         text=True,
         timeout=60,
         cwd=tmp_path,
-        env={**os.environ, "TUBECAST_PRIOR_MEAN": "first"},
+        env={**os.environ, **env},
     )
-    assert done.returncode != 0 and "prior mean" in done.stderr
 
 
 def _cpu_latency_now() -> int:
@@ -570,14 +575,7 @@ def test_cpu_latency_is_held_while_serving_and_released_after(spawn) -> None:
 
 @pytest.mark.parametrize("value", ["-1", str(2**31), "fast"])
 def test_cpu_latency_rejects_a_bad_limit_before_starting(tmp_path, value: str) -> None:
-    done = subprocess.run(
-        [*tubecast_exe(), "serve"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=tmp_path,
-        env={**os.environ, "TUBECAST_CPU_LATENCY": value},
-    )
+    done = _serve_with(tmp_path, TUBECAST_CPU_LATENCY=value)
     assert done.returncode != 0
     assert "tubecast serve: --cpu-latency: expected" in done.stderr
     assert repr(value) in done.stderr or value in done.stderr
