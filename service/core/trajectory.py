@@ -168,8 +168,12 @@ def _waypoints(
     """``from_waypoints`` on contiguous arrays of checked shapes and increasing times; a path
     whose Bézier hull leaves ``±reach`` raises."""
     asc, hull = _pieces(t, p, _NO_VELOCITY if v is None else v)
-    if not math.isfinite(hull):
-        raise ValueError("expected finite breakpoints and coefficients")
+    if not math.isfinite(hull):  # the times and positions are finite: a slope overflowed
+        gap = float(np.diff(t).min())
+        raise ValueError(
+            f"expected waypoint times far enough apart for a finite speed, got two {gap:.3g} s "
+            "apart"
+        )
     if hull > reach:
         raise ValueError(
             f"expected a trajectory within ±{reach:g} m, got one whose hull reaches {hull:.3g} m"

@@ -88,8 +88,8 @@ def test_waypoint_paths_match_scipy_densely(hermite: bool) -> None:
         else:
             ref = np.c_[np.interp(q, t, p[:, 0]), np.interp(q, t, p[:, 1])]
         np.testing.assert_allclose(path.at(q), ref, rtol=1e-9, atol=1e-9)
-    with pytest.raises(ValueError, match="finite"):  # a coefficient overflows
-        from_waypoints([0.0, 1e-300], [[0.0, 0.0], [1e10, 0.0]])
+    with pytest.raises(ValueError, match="far enough apart for a finite speed, got two 1e-300"):
+        from_waypoints([0.0, 1e-300], [[0.0, 0.0], [1e10, 0.0]])  # a slope overflows
 
 
 @pytest.mark.parametrize("origin", [0.0, 1e5, 1e6])
