@@ -15,6 +15,7 @@ import math
 import queue
 import threading
 import time
+import warnings
 import weakref
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -44,12 +45,27 @@ from tubecast.schemas import (
     TubecastError,
     codec,
     errors,
+    ignored_fields,
 )
 
 from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config, zenoh_message
 
 M = TypeVar("M", bound=BaseModel)
 log = logging.getLogger("tubecast.client")
+
+
+def _encode(model: BaseModel, encoding: str) -> bytes:
+    """``codec.encode``, warning first about fields no message defines: the service ignores
+    them, so a misspelt optional one (``kapa``) takes its default."""
+    names = ignored_fields(model)
+    if names:
+        warnings.warn(
+            f"{type(model).__name__}: {', '.join(names)} not part of the message: the service "
+            "ignores them (a misspelt optional field takes its default)",
+            UserWarning,
+            stacklevel=3,
+        )
+    return codec.encode(model, encoding)
 
 
 class Client:
@@ -495,7 +511,7 @@ class Client:
 
     def check(self, request: CheckRequest) -> CheckResult:
         """Check candidate trajectories against the tubes (SPEC §3)."""
-        return self._query(self._check_targets(), codec.encode(request, self.encoding), CheckResult)
+        return self._query(self._check_targets(), _encode(request, self.encoding), CheckResult)
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
         """The exact tube of one obstacle: the newest any replica holds (every replica is
@@ -528,7 +544,7 @@ class Client:
         it (``overloaded``) or stayed silent is asked again, and when it never
         acknowledges the write the error says which replicas have it.
         """
-        payload = codec.encode(request, self.encoding)
+        payload = _encode(request, self.encoding)
         total = len(request.observations) + len(request.intentions)
 
         def acknowledged(
@@ -658,7 +674,7 @@ class Client:
             key = self.keys.observation(name)
             pub = self._publisher(key)
             for obs in group:  # one sample each, so the per-key cache holds the window
-                pub = self._put(key, pub, codec.encode(obs, self.encoding))
+                pub = self._put(key, pub, _encode(obs, self.encoding))
         return len(items)
 
     def _put(self, key: str, pub: Any, data: bytes | None, stamped: bool = False) -> Any:
@@ -687,7 +703,7 @@ class Client:
         if intention.obstacle is None:
             raise errors.InvalidRequest("intention.obstacle: an intention must name its obstacle")
         key = self.keys.intention(intention.obstacle)
-        self._put(key, self._publisher(key), codec.encode(intention, self.encoding), True)
+        self._put(key, self._publisher(key), _encode(intention, self.encoding), True)
 
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
@@ -856,6 +872,7 @@ def _merged(replies: list[tuple[str, IngestReply]], total: int) -> IngestReply:
         accepted=total - len(rejected),
         duplicates=min(r.duplicates for _, r in replies),
         rejected=[rejected[k] for k in order],
+        ignored=first.ignored,  # the request's fields: the same for every replica
     )
 
 

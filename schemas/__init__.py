@@ -30,12 +30,14 @@ from .models import (
     ObstacleResult,
     PPolyTrajectory,
     Rejection,
+    RequestModel,
     Status,
     Trajectory,
     TrajectoryResult,
     Tube,
     WaypointsTrajectory,
     WireModel,
+    ignored_fields,
 )
 
 __all__ = [
@@ -59,6 +61,7 @@ __all__ = [
     "Overloaded",
     "PPolyTrajectory",
     "Rejection",
+    "RequestModel",
     "Status",
     "Timeout",
     "TooLarge",
@@ -73,5 +76,6 @@ __all__ = [
     "WireModel",
     "codec",
     "errors",
+    "ignored_fields",
     "keys",
 ]

@@ -90,10 +90,41 @@ class WireModel(BaseModel):
     )
 
 
+class RequestModel(WireModel):
+    """Base of what clients send: fields it does not define are kept, not dropped.
+
+    SPEC §4 lets a message carry extra fields, so they are no error; but a misspelt
+    optional one (``kapa``, ``position_varience``) would silently take its default, so
+    ``ignored_fields`` lists them and replies say which were ignored.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+
+MAX_IGNORED: Final = 32
+"""Ignored fields a reply lists at most."""
+
+
+def ignored_fields(request: BaseModel) -> list[str]:
+    """Paths of the fields of ``request`` (and of the items of its lists) that no model
+    defines, such as ``kapa`` or ``trajectories.0.velocty``; at most ``MAX_IGNORED``."""
+    out = [str(k) for k in request.__pydantic_extra__ or ()]
+    for name in type(request).model_fields:
+        value = getattr(request, name)
+        if isinstance(value, list) and value and isinstance(value[0], BaseModel):  # not ids
+            for i, item in enumerate(value):
+                extra = getattr(item, "__pydantic_extra__", None)
+                if extra:
+                    out.extend(f"{name}.{i}.{k}" for k in extra)
+                    if len(out) >= MAX_IGNORED:
+                        return out[:MAX_IGNORED]
+    return out[:MAX_IGNORED]
+
+
 # --- obstacle data -----------------------------------------------------------
 
 
-class Observation(WireModel):
+class Observation(RequestModel):
     """One measurement of an obstacle's position and velocity."""
 
     obstacle: ObstacleId | None = None
@@ -110,7 +141,7 @@ class Observation(WireModel):
     """Measurement noise variance of the velocity per axis, (m/s)²; service default when omitted."""
 
 
-class Intention(WireModel):
+class Intention(RequestModel):
     """A Gaussian belief about where the obstacle will be at a future time ``t``."""
 
     obstacle: ObstacleId | None = None
@@ -135,7 +166,7 @@ def _items_named(schema: dict[str, Any]) -> None:
         prop["items"] = {"allOf": [prop["items"], {"required": ["obstacle"]}]}
 
 
-class IngestRequest(WireModel):
+class IngestRequest(RequestModel):
     """Acknowledged write of observations and intentions; each item names its obstacle."""
 
     model_config = ConfigDict(json_schema_extra=_items_named)
@@ -169,6 +200,10 @@ class IngestReply(WireModel):
     """How many of ``accepted`` were such duplicates, already stored."""
     rejected: list[Rejection] = Field(default_factory=list)
     """Items not stored, with their reasons."""
+    ignored: list[str] | None = None
+    """Fields of the request no message defines, which the service ignored (a misspelt
+    optional one took its default), as paths such as ``observations.3.position_varience``;
+    at most 32."""
 
 
 # --- tubes --------------------------------------------------------------------
@@ -235,7 +270,7 @@ def _kind_required(schema: dict[str, Any]) -> None:
     schema["required"] = ["kind", *(f for f in schema.get("required", []) if f != "kind")]
 
 
-class PPolyTrajectory(WireModel):
+class PPolyTrajectory(RequestModel):
     """A trajectory as piecewise polynomials in ``PPoly`` layout (degree ≤ 7)."""
 
     model_config = ConfigDict(json_schema_extra=_kind_required)
@@ -266,7 +301,7 @@ class PPolyTrajectory(WireModel):
         return self
 
 
-class BernsteinTrajectory(WireModel):
+class BernsteinTrajectory(RequestModel):
     """A Bézier curve on ``[t0, t1]``: ``ψ(t) = Σ_i P_i b_{i,n}((t − t0)/(t1 − t0))``."""
 
     model_config = ConfigDict(json_schema_extra=_kind_required)
@@ -289,7 +324,7 @@ class BernsteinTrajectory(WireModel):
         return self
 
 
-class WaypointsTrajectory(WireModel):
+class WaypointsTrajectory(RequestModel):
     """Timed waypoints: linear between them, or cubic Hermite when velocities are given."""
 
     model_config = ConfigDict(json_schema_extra=_kind_required)
@@ -329,7 +364,7 @@ Trajectory = Annotated[
 # --- checks -------------------------------------------------------------------
 
 
-class CheckRequest(WireModel):
+class CheckRequest(RequestModel):
     """Ask whether candidate trajectories come within ``safety_distance`` of the tubes."""
 
     trajectories: list[Trajectory] = Field(min_length=1, max_length=MAX_TRAJECTORIES)
@@ -423,6 +458,10 @@ class CheckResult(WireModel):
     unobserved: list[EchoedId] | None = None
     """Obstacles a check without ``obstacles`` could not check: they have an intention but
     no observation yet, so no tube. ``safe`` says nothing about them."""
+    ignored: list[str] | None = None
+    """Fields of the request no message defines, which the service ignored (a misspelt
+    optional one took its default: ``kapa`` checks at κ = 2), as paths such as
+    ``trajectories.0.velocty``; at most 32."""
 
 
 # --- service ------------------------------------------------------------------

@@ -31,6 +31,7 @@ from tubecast.schemas import (
     TubecastError,
     UnknownObstacle,
     codec,
+    ignored_fields,
 )
 from tubecast.schemas.keys import check_obstacle_id
 from tubecast.schemas.models import MAX_COORDINATE, MAX_KAPPA, MAX_TIME
@@ -198,7 +199,12 @@ class Predictor:
                 tally[key] = tally.get(key, 0) + 1
                 duplicates += new is False
         accepted = len(request.observations) + len(request.intentions) - len(rejected)
-        return IngestReply(accepted=accepted, duplicates=duplicates, rejected=rejected)
+        return IngestReply(
+            accepted=accepted,
+            duplicates=duplicates,
+            rejected=rejected,
+            ignored=ignored_fields(request) or None,
+        )
 
     def set_intention(
         self, intention: Intention, *, obstacle: str | None = None, at: float | None = None
@@ -366,9 +372,10 @@ class Predictor:
         """
         inputs, raw = self._search(request)
         res, ends, count, cuts, n_touched, n_empty = raw
-        rare = n_empty or n_touched or request.include_tubes or inputs.unobserved
+        rare = n_empty or n_touched or request.include_tubes or inputs.unobserved or inputs.ignored
         if rare or not result_bytes.SUPPORTED:
-            # errors, mended sets, tubes and unobserved obstacles are rare: the dicts say them
+            # errors, mended sets, tubes, unobserved obstacles and ignored fields are rare:
+            # the dicts say them
             return codec.dumps(self._assemble(request, inputs, solution(*raw)))
         return result_bytes.pack(inputs.tubes, inputs.paths, inputs.kappa, res, ends, count, cuts)
 
@@ -432,7 +439,8 @@ class Predictor:
                 raise UnknownObstacle(
                     f"obstacle {n!r} was evicted while checking", details={"obstacles": [n]}
                 ) from None
-        return Inputs(tubes, paths, kappa_for(request.kappa, request.confidence), unobserved)
+        kappa = kappa_for(request.kappa, request.confidence)
+        return Inputs(tubes, paths, kappa, unobserved, ignored_fields(request))
 
     def _assemble(self, request: CheckRequest, inputs: Inputs, sol: Solution) -> dict[str, Any]:
         """The wire dicts of a solved check (or the error of a span left empty)."""
@@ -493,6 +501,8 @@ class Predictor:
             ]
         if inputs.unobserved:
             wire["unobserved"] = inputs.unobserved
+        if inputs.ignored:
+            wire["ignored"] = inputs.ignored
         return wire
 
 
@@ -506,6 +516,8 @@ class Inputs:
     kappa: float
     unobserved: list[str]
     """Obstacles a default check left out: an intention but no observation (no tube)."""
+    ignored: list[str]
+    """Fields of the request no model defines (``ignored_fields``)."""
 
 
 def _held(request: CheckRequest) -> None:

@@ -47,7 +47,7 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.schemas import errors as codes
-from tubecast.schemas.models import MAX_INGEST_ITEMS
+from tubecast.schemas.models import MAX_IGNORED, MAX_INGEST_ITEMS, ignored_fields
 
 from .metrics import CHECK_STAGES, Metrics, Throttle
 from .predictor import Predictor, axis_kappa
@@ -572,6 +572,7 @@ class Server:
                 obs = codec.validate(Observation, item)
                 new = self.predictor.observe(obs, obstacle=obstacle)
                 self.metrics.inc("observations.accepted" if new else "observations.duplicate")
+                self._ignored("observation", sample, obs)
             except (TubecastError, ValueError) as e:
                 bad, first = bad + 1, first or f"{i}: {e}"
         if bad:  # one line per sample, however many of its items were bad
@@ -598,6 +599,7 @@ class Server:
                 data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
                 intention = codec.validate(Intention, data)
                 self.predictor.set_intention(intention, obstacle=obstacle, at=at)
+                self._ignored("intention", sample, intention)
             self.metrics.inc("intentions.accepted")
         except (TubecastError, ValueError) as e:
             self.metrics.inc("intentions.rejected")
@@ -608,6 +610,23 @@ class Server:
         suffix = self._warned(f"dropped {kind}")
         if suffix is not None:
             log.warning(message + "%s", *args, suffix)
+
+    def _ignored(self, kind: str, sample: zenoh.Sample, item: WireModel) -> None:
+        """A put's fields no message defines: counted, and logged at most every 10 s (a put
+        has no reply to list them in, and a misspelt optional field took its default)."""
+        names = ignored_fields(item)
+        if names:
+            self.metrics.inc(f"{kind}s.ignored_fields")
+            suffix = self._warned(f"ignored {kind}")
+            if suffix is not None:
+                log.warning(
+                    "%s on %s: fields %s ignored (no message defines them: a misspelt optional "
+                    "field takes its default)%s",
+                    kind,
+                    sample.key_expr,
+                    ", ".join(names),
+                    suffix,
+                )
 
     # --- queryables -----------------------------------------------------------------
 
@@ -797,6 +816,11 @@ def _itemwise(
     reply = predictor.ingest(request, counts=counts)
     for r in reply.rejected:  # indices into the items that were valid: back to the request's
         r.index = where[r.item][r.index]
+    ignored = [str(k) for k in data if k not in IngestRequest.model_fields]
+    for path in reply.ignored or ():
+        kind, j, name = path.split(".", 2)
+        ignored.append(f"{kind}.{where[kind][int(j)]}.{name}")
+    reply.ignored = ignored[:MAX_IGNORED] or None
     # the order of the usual path: observations, then intentions, each by index
     reply.rejected = sorted(
         rejected + reply.rejected, key=lambda r: (r.item != "observations", r.index)

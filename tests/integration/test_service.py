@@ -517,6 +517,50 @@ def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:
     assert done.returncode != 0 and "--hyper" in done.stderr
 
 
+def test_fields_no_message_defines_are_named_not_silently_defaulted(
+    service: Service, open_session
+) -> None:
+    """A client in any language that misspells an optional field is told which fields the
+    service ignored: in the check's and the ingest's replies, and, for puts (no reply), in
+    the counters; the Python client warns before it sends."""
+    s = open_session(connect=[service.endpoint])
+    obs = window("car")[0].model_dump(mode="json", exclude_none=True)
+    good = window("car")[1].model_dump(mode="json", exclude_none=True)
+    typo = {**good, "position_varience": [25, 25]}
+    bad = {**good, "t": "soon"}
+    (reply,) = s.get(
+        "tubecast/@v1/ingest",
+        payload=codec.dumps({"observations": [obs, bad, typo], "source": "lidar"}),
+        timeout=5.0,
+    )
+    ingested = codec.decode(IngestReply, reply.ok.payload.to_bytes())
+    # the index is the request's own, past the rejected item (the item-by-item path)
+    assert ingested.ignored == ["source", "observations.2.position_varience"]
+    assert [r.index for r in ingested.rejected] == [1]
+    wire = CheckRequest(trajectories=candidates(), safety_distance=2.0).model_dump(
+        mode="json", exclude_none=True
+    )
+    for enc in (codec.MSGPACK, codec.JSON):
+        (reply,) = s.get(
+            "tubecast/@v1/check",
+            payload=codec.dumps({**wire, "kapa": 3}, enc),
+            encoding=enc,
+            timeout=5.0,
+        )
+        result = codec.decode(CheckResult, reply.ok.payload.to_bytes(), enc)
+        assert result.ignored == ["kapa"], enc
+        assert {o.kappa for r in result.results for o in r.obstacles} == {2.0}
+    later = {**good, "t": 0.5, "headding": 0.3}
+    s.put("tubecast/@v1/obstacles/car/observation", codec.dumps(later))
+    with client(service) as c:
+        wait_for(
+            lambda: c.status()[0].counters.get("observations.ignored_fields") == 1,
+            what="the put's ignored field counted",
+        )
+        with pytest.warns(UserWarning, match="kapa not part of the message"):
+            c.check(CheckRequest.model_validate({**wire, "kapa": 3}))
+
+
 def test_serve_prior_mean_window_tracks_far_obstacles(spawn, tmp_path) -> None:
     """``--prior-mean window``: the tube of an obstacle seen at a UTM northing is where it
     was seen (the service's Status says which prior it uses); a bad value stops ``serve``."""

@@ -10,6 +10,7 @@ import pytest
 from tests.data import paper_intention as intention
 from tubecast.schemas import (
     CheckRequest,
+    CheckResult,
     IngestRequest,
     InsufficientData,
     Intention,
@@ -955,3 +956,28 @@ def test_window_prior_mean_checks_far_obstacles_where_they_were_seen(y, caplog) 
     assert ("window prior mean" in caplog.text) == (y > 1e4)
     with pytest.raises(ValueError, match="prior_mean"):
         Predictor(PredictorConfig(store=StoreConfig(prior_mean="first")))  # type: ignore[arg-type]
+
+
+def test_fields_no_message_defines_are_listed_in_the_reply() -> None:
+    """SPEC §4 lets messages carry extra fields, but a misspelt optional one takes its
+    default unseen (``kapa`` checked at κ = 2): the reply lists every one it ignored."""
+    p = Predictor()
+    typo = Observation.model_validate(
+        {"obstacle": "car", "t": 0.0, "position": [0, 3.5], "velocity": [10, 0],
+         "position_varience": [25, 25]}
+    )  # fmt: skip
+    reply = p.ingest(IngestRequest(observations=[typo]))
+    assert reply.accepted == 1 and reply.ignored == ["observations.0.position_varience"]
+    feed(p, epoch=0.5)
+    assert p.ingest(IngestRequest(observations=[])).ignored is None
+    wire = request().model_dump(mode="json", exclude_none=True)
+    wire["kapa"] = 3
+    wire["trajectories"][0]["velocty"] = [[1, 0], [1, 0]]
+    asked = CheckRequest.model_validate(wire)
+    result = p.check(asked)
+    assert result.ignored == ["kapa", "trajectories.0.velocty"]
+    assert result.results[0].obstacles[0].kappa == 2.0  # what the typo cost
+    assert codec.decode(CheckResult, p.check_bytes(asked)) == result  # the service's bytes
+    assert p.check(request()).ignored is None
+    wide = {**wire, **{f"x{i}": i for i in range(40)}}
+    assert len(p.check(CheckRequest.model_validate(wide)).ignored or []) == 32
