@@ -106,19 +106,22 @@ MAX_IGNORED: Final = 32
 
 
 def ignored_fields(request: BaseModel) -> list[str]:
-    """Paths of the fields of ``request`` (and of the items of its lists) that no model
-    defines, such as ``kapa`` or ``trajectories.0.velocty``; at most ``MAX_IGNORED``."""
+    """Paths of the fields of ``request`` (and of the items of its lists of messages) that
+    no model defines, such as ``kapa`` or ``trajectories.0.velocty``; at most
+    ``MAX_IGNORED``."""
     out = [str(k) for k in request.__pydantic_extra__ or ()]
-    for name in type(request).model_fields:
-        value = getattr(request, name)
-        if isinstance(value, list) and value and isinstance(value[0], BaseModel):  # not ids
-            for i, item in enumerate(value):
-                extra = getattr(item, "__pydantic_extra__", None)
-                if extra:
-                    out.extend(f"{name}.{i}.{k}" for k in extra)
-                    if len(out) >= MAX_IGNORED:
-                        return out[:MAX_IGNORED]
+    for name in _ITEMS.get(type(request).__name__, ()):  # every check asks: no field scan
+        for i, item in enumerate(getattr(request, name)):
+            extra = item.__pydantic_extra__
+            if extra:
+                out.extend(f"{name}.{i}.{k}" for k in extra)
+                if len(out) >= MAX_IGNORED:
+                    break
     return out[:MAX_IGNORED]
+
+
+_ITEMS: Final = {"CheckRequest": ("trajectories",), "IngestRequest": ("observations", "intentions")}
+"""The fields of requests that hold lists of messages."""
 
 
 # --- obstacle data -----------------------------------------------------------

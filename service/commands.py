@@ -94,7 +94,7 @@ def ingest(args: argparse.Namespace) -> int:
     reply = _send("ingest", args, IngestRequest, lambda c, r: c.ingest(r))
     if isinstance(reply, int):
         return reply
-    print(reply.model_dump_json(indent=2))
+    print(reply.model_dump_json(indent=2, exclude_none=True))
     return 1 if reply.rejected else 0
 
 
