@@ -280,6 +280,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step", type=int, default=None, help="rows between windows (= window)")
     p.add_argument("--max-speed", type=float, default=None, help="physical bound, m/s")
     p.add_argument("--max-accel", type=float, default=None, help="physical bound, m/s²")
+    p.add_argument(
+        "--prior-mean",
+        choices=("zero", "window"),
+        default="zero",
+        help="fit under this prior mean of position: the one the service will use (zero)",
+    )
     p.set_defaults(run=_command("fit"), needs_service=True)
 
     p = sub.add_parser("router", help="a zenoh router in Python (where no zenohd is at hand)")

@@ -157,6 +157,7 @@ def fit(args: argparse.Namespace) -> int:
             step=args.step,
             bounds=bounds,
             progress=lambda line: print(f"tubecast fit: {line}", file=sys.stderr),
+            prior_mean="window" if args.prior_mean == "window" else "zero",
         )
     except (OSError, ValueError) as e:
         print(f"tubecast fit: {e}", file=sys.stderr)

@@ -20,6 +20,7 @@ from tubecast.schemas import InvalidRequest, Observation, codec
 
 from .core.fit import Bounds, Window, fit_axis_windows, log_likelihood
 from .core.hyper import AxisHyper, Hyper
+from .core.tube import PriorMean
 from .predictor import Predictor, PredictorConfig
 
 
@@ -52,14 +53,19 @@ def read_recording(
     return out
 
 
-def windows(track: np.ndarray, window: int, step: int | None = None) -> list[tuple[Window, Window]]:
-    """(x, y) windows of ``window`` consecutive rows every ``step`` rows (default: disjoint)."""
+def windows(
+    track: np.ndarray, window: int, step: int | None = None, prior_mean: PriorMean = "zero"
+) -> list[tuple[Window, Window]]:
+    """(x, y) windows of ``window`` consecutive rows every ``step`` rows (default: disjoint);
+    under the ``window`` prior mean, positions relative to each window's first (as the
+    service's tubes and fits see them)."""
     step = step or window
     out = []
     for start in range(0, len(track) - window + 1, step):
         w = track[start : start + window]
         s = w[:, 0] - w[0, 0]
-        out.append(tuple((s, w[:, 1 + k], w[:, 3 + k], w[:, 5 + k], w[:, 7 + k]) for k in (0, 1)))
+        p = w[:, 1:3] - w[0, 1:3] if prior_mean == "window" else w[:, 1:3]
+        out.append(tuple((s, p[:, k], w[:, 3 + k], w[:, 5 + k], w[:, 7 + k]) for k in (0, 1)))
     return out  # type: ignore[return-value]
 
 
@@ -70,10 +76,12 @@ def fit_recording(
     step: int | None = None,
     bounds: Bounds | None = None,
     progress: Callable[[str], None] | None = None,
+    prior_mean: PriorMean = "zero",
 ) -> tuple[Hyper, dict[str, Any]]:
-    """Fit one θ set per axis to every window of the recording; returns it and a summary."""
+    """Fit one θ set per axis to every window of the recording (under the service's prior
+    mean: ``tube.PRIOR_MEANS``); returns it and a summary."""
     tracks = read_recording(path)
-    cut = [w for track in tracks.values() for w in windows(track, window, step)]
+    cut = [w for track in tracks.values() for w in windows(track, window, step, prior_mean)]
     if not cut:
         raise ValueError(f"{path}: no track has {window} observations; nothing to fit")
     if progress:
@@ -93,6 +101,7 @@ def fit_recording(
         "tracks": len(tracks),
         "windows": len(cut),
         "window": window,
+        "prior_mean": prior_mean,
         "log_likelihood": {
             name: sum(log_likelihood(*w[k], axes[k]) for w in cut) for k, name in enumerate("xy")
         },

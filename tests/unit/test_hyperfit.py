@@ -128,3 +128,32 @@ def test_the_mode_is_selectable_per_obstacle() -> None:
     assert fitted_service.store.snapshot("bus").hyper is None  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="expected mode"):
         fitted_service.set_hyper_mode("bus", "sometimes")  # type: ignore[arg-type]
+
+
+def test_a_fit_under_the_window_prior_mean_does_not_depend_on_the_origin(tmp_path) -> None:
+    """``tubecast fit --prior-mean window`` fits the data as a ``window`` service sees it:
+    the same θ for a recording moved 5·10⁶ m away; under ``zero`` the move changes them."""
+    from tubecast.service.hyperfit import fit_recording, windows
+
+    near = record(tmp_path / "near.jsonl", tracks=12)
+    far = tmp_path / "far.jsonl"
+    with near.open() as src, far.open("w") as dst:
+        for line in src:
+            obs = Observation.model_validate_json(line)
+            x, y = obs.position
+            dst.write(obs.model_copy(update={"position": (x + 4.5e5, y + 5.2e6)}).model_dump_json())
+            dst.write("\n")
+    track = read_recording(far)["car-0"]
+    (wx, wy), *_ = windows(track, 5, prior_mean="window")
+    assert wx[1][0] == 0.0 and wy[1][0] == 0.0 and abs(wy[1]).max() < 1e3
+    fits = {
+        (name, mode): fit_recording(path, window=5, prior_mean=mode)[0]
+        for name, path in (("near", near), ("far", far))
+        for mode in ("window", "zero")
+    }
+    a, b = fits["near", "window"], fits["far", "window"]
+    for got, want in ((b.x, a.x), (b.y, a.y)):
+        np.testing.assert_allclose(
+            [got.theta_f, got.theta_v, got.tau], [want.theta_f, want.theta_v, want.tau], rtol=1e-4
+        )
+    assert not np.isclose(fits["far", "zero"].y.theta_f, fits["near", "zero"].y.theta_f, rtol=0.1)
