@@ -10,6 +10,7 @@ import pydantic_core
 from pydantic import BaseModel, ValidationError
 
 from .errors import InvalidRequest, TooLarge
+from .models import RequestModel
 
 MSGPACK: Final = "application/msgpack"
 JSON: Final = "application/json"
@@ -94,11 +95,18 @@ def loads(payload: bytes, encoding: str = MSGPACK, cap: int | None = MAX_PAYLOAD
 def encode(model: BaseModel, encoding: str = MSGPACK) -> bytes:
     """Serialise a wire model (``None`` fields are dropped).
 
-    JSON goes straight through pydantic's serializer (no intermediate dicts).
+    JSON goes straight through pydantic's serializer (no intermediate dicts). A request
+    that cannot be written (a field it does not define, nested hundreds deep: such fields
+    are kept and sent) is ``InvalidRequest``.
     """
-    if encoding == JSON:
-        return model.model_dump_json(exclude_none=True).encode()
-    return dumps(model.model_dump(mode="json", exclude_none=True), encoding)
+    try:
+        if encoding == JSON:
+            return model.model_dump_json(exclude_none=True).encode()
+        return dumps(model.model_dump(mode="json", exclude_none=True), encoding)
+    except ValueError as e:  # pydantic's and msgpack's depth limits, non-finite floats
+        if not isinstance(model, RequestModel):
+            raise  # a reply that cannot be written is the service's fault, not the caller's
+        raise InvalidRequest(f"{type(model).__name__} cannot be encoded: {e}") from None
 
 
 def validate(model: type[M], data: Any) -> M:

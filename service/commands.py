@@ -56,7 +56,9 @@ def _request(command: str, path: str, model: type[M]) -> M | None:
         print(f"tubecast {command}: {name} is nested too deeply to be a request", file=sys.stderr)
         return None
     try:
-        return codec.validate(model, data)
+        request = codec.validate(model, data)
+        codec.encode(request)  # a field it does not define may be too deep to send
+        return request
     except TubecastError as e:
         print(f"tubecast {command}: {name}: {e.message}", file=sys.stderr)
         return None

@@ -91,6 +91,11 @@ def test_check_names_an_unreadable_file() -> None:
         ("trajectories: []", "request.json is not JSON"),
         ("[" * 100_000, "request.json is nested too deeply"),
         ('{"safety_distance": 2}', "request.json: invalid CheckRequest: trajectories"),
+        (
+            '{"trajectories": [{"kind": "waypoints", "t": [0, 1], "position": [[0, 0], [1, 1]]}],'
+            ' "safety_distance": 1, "meta": ' + "[" * 400 + "]" * 400 + "}",
+            "request.json: CheckRequest cannot be encoded",
+        ),
     ],
 )
 def test_check_says_why_a_file_is_not_a_request(tmp_path, text: str, message: str) -> None:

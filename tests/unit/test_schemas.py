@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import jsonschema
 import pytest
@@ -357,3 +358,15 @@ def test_a_model_changed_after_it_was_built_is_refused_by_the_engine() -> None:
     with pytest.raises(InvalidRequest, match=r"trajectories\.0: expected one position"):
         p.check(r)
     assert p.check(r.model_copy(update={"trajectories": [tr.straight(1, 4, (0, 0), (30, 0))]}))
+
+
+def test_a_request_that_cannot_be_encoded_is_the_callers_invalid_request() -> None:
+    """Fields no message defines are kept and sent, so one nested past the serializers'
+    depth limits must fail as the caller's request, not as a bare ``ValueError``."""
+    deep: Any = 1
+    for _ in range(400):
+        deep = [deep]
+    request = CheckRequest.model_validate({**check(), "meta": deep})
+    for encoding in (codec.MSGPACK, codec.JSON):
+        with pytest.raises(InvalidRequest, match="CheckRequest cannot be encoded"):
+            codec.encode(request, encoding)
