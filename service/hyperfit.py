@@ -20,7 +20,7 @@ from tubecast.schemas import InvalidRequest, Observation, codec
 
 from .core.fit import Bounds, Window, fit_axis_windows, log_likelihood
 from .core.hyper import AxisHyper, Hyper
-from .core.tube import PriorMean
+from .core.tube import PriorMean, prior_origin
 from .predictor import Predictor, PredictorConfig
 
 
@@ -64,7 +64,7 @@ def windows(
     for start in range(0, len(track) - window + 1, step):
         w = track[start : start + window]
         s = w[:, 0] - w[0, 0]
-        p = w[:, 1:3] - w[0, 1:3] if prior_mean == "window" else w[:, 1:3]
+        p = w[:, 1:3] - prior_origin(w[0, 1:3], prior_mean)
         out.append(tuple((s, p[:, k], w[:, 3 + k], w[:, 5 + k], w[:, 7 + k]) for k in (0, 1)))
     return out  # type: ignore[return-value]
 

@@ -41,7 +41,7 @@ from .core.collision import Solution, search, solution
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
-from .core.tube import TubeModel
+from .core.tube import TubeModel, prior_origin
 from .store import IntentionRow, ObstacleStore, Row, StaleObservation, StoreConfig, as_pair
 
 DEFAULT_KAPPA = 2.0
@@ -291,8 +291,7 @@ class Predictor:
             raise InsufficientData(f"obstacle {obstacle!r} has no observation to fit")
         a = np.array(rows, dtype=float)
         s = a[:, 0] - a[0, 0]
-        if self.config.store.prior_mean == "window":  # the fit sees the data as the tube does
-            a[:, 1:3] -= a[0, 1:3]
+        a[:, 1:3] -= prior_origin(a[0, 1:3], self.config.store.prior_mean)  # as the tube
         current = snap.hyper or self.config.store.hyper
         axes = [
             fit_axis(

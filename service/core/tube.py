@@ -41,6 +41,16 @@ UTM northing of 5·10⁶ m, 1 mm with ten). ``window``: the oldest observation's
 window, so a tube does not depend on where the frame's origin is."""
 
 
+def prior_origin(first: np.ndarray, prior_mean: PriorMean) -> np.ndarray:
+    """(2,) the prior mean of position of a window whose oldest observation is at ``first``
+    (2,): the tube, the service's fits and ``tubecast fit`` take positions relative to it."""
+    if prior_mean == "window":
+        return np.array(first, dtype=float)
+    if prior_mean == "zero":
+        return np.zeros(2)
+    raise ValueError(f"expected prior_mean in {PRIOR_MEANS}, got {prior_mean!r}")
+
+
 @dataclass(frozen=True)
 class AxisData:
     """Data of one axis: (n,) local times, positions, velocities and noise variances."""
@@ -230,13 +240,8 @@ def build_tube(
             raise ValueError("expected finite intention values and positive intention variances")
         block = np.vstack([block, row])
     cols = np.ascontiguousarray(block.T)  # (9, m): contiguous rows for the kernel
-    if prior_mean == "window":
-        origin = cols[1:3, 0].copy()
-        cols[1:3] -= origin[:, None]
-    elif prior_mean == "zero":
-        origin = np.zeros(2)
-    else:
-        raise ValueError(f"expected prior_mean in {PRIOR_MEANS}, got {prior_mean!r}")
+    origin = prior_origin(cols[1:3, 0], prior_mean)
+    cols[1:3] -= origin[:, None]
     knots = cols[0].copy()
     s = cols[0] - cols[0, 0]
     m = len(knots)
