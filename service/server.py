@@ -873,8 +873,13 @@ def _error_text(err: zenoh.ReplyError | None) -> str:
 
 TUBE_PARAMETERS = ("until", "kappa", "confidence", "encoding")
 """Selector parameters a ``tube`` query takes (README, Semantics)."""
-REPLY_ENCODINGS = ("json", codec.JSON, "msgpack", codec.MSGPACK)
-"""What ``?encoding=`` may ask for."""
+REPLY_ENCODINGS = {
+    "json": codec.JSON,
+    codec.JSON: codec.JSON,
+    "msgpack": codec.MSGPACK,
+    codec.MSGPACK: codec.MSGPACK,
+}
+"""What ``?encoding=`` may ask for, and the encoding each names."""
 
 
 def _reply_encoding(query: zenoh.Query) -> str:
@@ -882,7 +887,7 @@ def _reply_encoding(query: zenoh.Query) -> str:
     if query.payload is not None:
         return codec.media_type(query.encoding)
     asked = query.parameters.get("encoding")
-    return codec.JSON if asked in ("json", codec.JSON) else codec.MSGPACK
+    return REPLY_ENCODINGS.get(asked or "", codec.MSGPACK)
 
 
 def _float_param(params: zenoh.Parameters, name: str) -> float | None:
