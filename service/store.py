@@ -416,7 +416,7 @@ class ObstacleStore:
             ti, pos, vel, pv, vv = snap.intention
             intent = (ti, np.array(pos), np.array(vel), np.array(pv), np.array(vv))
         if self.config.prior_mean == "zero" and not self._warned_far:
-            far = float(np.abs(a[:, 1:3]).max())
+            far = max(abs(a[-1, 1]), abs(a[-1, 2]))  # the newest: every build asks (0.4 µs)
             if far > FAR_FROM_ORIGIN:
                 self._warned_far = True  # once: a fleet in world coordinates is all far
                 log.warning(
