@@ -100,13 +100,7 @@ def test_check_names_an_unreadable_file() -> None:
 )
 def test_check_says_why_a_file_is_not_a_request(tmp_path, text: str, message: str) -> None:
     (tmp_path / "request.json").write_text(text)
-    done = subprocess.run(
-        [sys.executable, "-m", "tubecast.service.cli", "check", "request.json"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )
+    done = run("check", str(tmp_path / "request.json"))
     assert done.returncode == 2 and message in done.stderr, done.stderr
     assert "Traceback" not in done.stderr
 
