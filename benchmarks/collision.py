@@ -77,7 +77,7 @@ def main() -> None:
         for n_c in (1, 2, 8):
             tubes, paths = world(n_obs, n_c)
             pairs = [(i, j) for j in range(n_c) for i in range(n_obs)]
-            exact = rate(lambda: solve(tubes, paths, None, 2.0), len(pairs))  # noqa: B023
+            exact = rate(lambda: solve(tubes, paths, 2.0), len(pairs))  # noqa: B023
             objects = rate(lambda: check_pairs(tubes, paths, pairs, 2.0), len(pairs))  # noqa: B023
             samp = rate(lambda: sampled(tubes, paths, 2.0), len(pairs))  # noqa: B023
             print(

@@ -382,7 +382,7 @@ class Predictor:
         """A check's ``_inputs`` and the compiled pass over them."""
         inputs = self._inputs(request)
         raw = search(
-            inputs.tubes, inputs.paths, None, request.safety_distance, inputs.kappa, request.horizon
+            inputs.tubes, inputs.paths, request.safety_distance, inputs.kappa, request.horizon
         )
         if not raw[5] and not np.isfinite(raw[0][2:]).all():  # spans fine, a distance is not
             # the schema's bounds keep every distance finite; never send one that is not

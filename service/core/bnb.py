@@ -37,6 +37,11 @@ CAP = 160
 SEEDS = 8
 """Grid intervals per piece that seed the minimum search (so pruning starts early)."""
 
+EPS_T = 2e-8
+"""Width (s) below which a branch-and-bound leaf is no longer split."""
+MIN_TOL = 1e-7
+"""Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
+
 TOUCH = 1e-12
 """Relative slack in ``d ≤ Δ`` so exact tangencies (``d = Δ``) count as contact."""
 
@@ -600,33 +605,96 @@ def scratch_size(room: int) -> int:
     return 16 * room + (4 * CAP + 18) * W + 2 * (CAP + 1)
 
 
-def _check(
-    tk: Any, toff: Any, tmean: Any, tvar: Any, asof: Any, pb: Any, poff: Any, pcoef: Any,
-    pairs: Any, h_lo: float, h_hi: float, kappa: float, delta: float, eps_t: float, tol: float,
-    room: int, scratch: Any, res: Any, bounds: Any, cuts: Any,
-) -> tuple[int, int, int, int]:  # fmt: skip
-    """Every pair: span, the four interval lists and the minimum distance.
+TUBE_COLUMNS = 3 + 4 * W
+"""Columns of a tube's rows (``tube_rows``): knot, t_b, last-row flag, then the power
+coefficients of mean x, mean y, variance x, variance y (W each)."""
+PATH_COLUMNS = 2 + 2 * W
+"""Columns of a path's rows (``path_rows``): breakpoint, last-row flag, then the power
+coefficients of x and y of the piece that starts there (zero on the last row)."""
 
-    Tubes: knots ``tk[toff[i]:toff[i+1]]``, power coefficients ``tmean``/``tvar``
-    (K, 2, W) per knot. Paths: breakpoints ``pb[poff[j]:poff[j+1]]``, pieces
-    ``pcoef[poff[j] - j : poff[j + 1] - j - 1]`` (2, W) (a path has one piece
-    fewer than breakpoints). ``res`` (4, n) gets each pair's span start and
-    end, minimum distance and its time. Intervals ``[a, b]`` go to ``bounds``,
-    pair k's set s (0 x, 1 y, 2 box, 3 Euclidean) in rows ``cuts[4k + s] :
-    cuts[4k + s + 1]``; after those 4n + 1 offsets ``cuts`` lists the pairs whose
-    minimum is ≤ Δ (1 + ``TOUCH``) with no Euclidean interval. A pair that collides
-    reports a minimum ≤ ``delta``, at a time inside its collision set (the minimum's
-    tolerance is coarser than the set's, so it is also taken at each interval's
-    middle, and at most Δ). ``pairs`` (2, n) holds each
-    pair's tube and path index; ``scratch`` (≥ ``scratch_size(room)``,) is
-    overwritten (a caller's buffer, kept between calls: a dozen allocations
-    here were a fifth of a one-pair call). Returns (status, interval count,
-    count of those pairs, count of pairs with an empty span).
+
+def int_size(n_pairs: int) -> int:
+    """Integers ``check`` needs in ``ints`` for ``n_pairs`` pairs (of at most as many tubes)."""
+    return 6 * n_pairs + 10
+
+
+def tube_rows(knots: np.ndarray, mean: np.ndarray, var: np.ndarray, as_of: float) -> np.ndarray:
+    """One tube's rows (K, ``TUBE_COLUMNS``) from its K knots and ascending power
+    coefficients ``mean`` and ``var`` (K, 2, W)."""
+    k = len(knots)
+    rows = np.zeros((k, TUBE_COLUMNS))
+    rows[:, 0] = knots
+    rows[:, 1] = as_of
+    rows[k - 1, 2] = 1.0
+    rows[:, 3 : 3 + 2 * W] = mean.reshape(k, 2 * W)
+    rows[:, 3 + 2 * W :] = var.reshape(k, 2 * W)
+    return rows
+
+
+def path_rows(breakpoints: np.ndarray, ascending: np.ndarray) -> np.ndarray:
+    """One path's rows (m + 1, ``PATH_COLUMNS``) from its breakpoints and the ascending
+    power coefficients (m, 2, W) of its pieces."""
+    m = len(breakpoints) - 1
+    rows = np.zeros((m + 1, PATH_COLUMNS))
+    rows[:, 0] = breakpoints
+    rows[m, 1] = 1.0
+    rows[:m, 2:] = ascending.reshape(m, 2 * W)
+    return rows
+
+
+def float_size(n_pairs: int, n_ends: int, room: int) -> int:
+    """Floats ``check`` needs in ``floats``."""
+    return 4 * n_pairs + 2 * n_ends + scratch_size(room)
+
+
+def _check(
+    tubes: Any, paths: Any, ints: Any, floats: Any, width: int, h_lo: float, h_hi: float,
+    kappa: float, delta: float, room: int, n_ends: int,
+) -> tuple[int, int, int, int]:  # fmt: skip
+    """Every pair of ``width`` tubes and the paths: span, the four interval lists and the
+    minimum distance.
+
+    Tubes: rows of ``TUBE_COLUMNS``, one per knot, each tube's block ending in a
+    flagged row (piece ``i`` starts at knot ``i``; a tube's last piece extends to
+    infinity). Paths: rows of ``PATH_COLUMNS``, one per breakpoint, each path's block
+    ending in a flagged row (a path has one piece fewer than breakpoints). Pair
+    ``k = j · width + i`` is tube i against path j. Few arrays, because each array a
+    compiled call is handed costs ~75 ns to unbox (13 of them were a fifth of a 1 × 1
+    check).
+
+    ``floats`` (≥ ``float_size``) gets ``res`` (4, n) first: each pair's span start
+    and end, minimum distance and its time; then ``bounds`` (n_ends, 2) the intervals
+    [a, b], pair k's set s (0 x, 1 y, 2 box, 3 Euclidean) in rows ``cuts[4k + s] :
+    cuts[4k + s + 1]``; the rest is scratch. ``ints`` (≥ ``int_size``) gets ``cuts``
+    (5n + 1,): after those 4n + 1 offsets it lists the pairs whose minimum is
+    ≤ Δ (1 + ``TOUCH``) with no Euclidean interval; the rest is scratch. A pair that
+    collides reports a minimum ≤ ``delta``, at a time inside its collision set (the
+    minimum's tolerance is coarser than the set's, so it is also taken at each
+    interval's middle, and at most Δ). Returns (status, interval count, count of
+    those pairs, count of pairs with an empty span).
     """
     m = TABLES
+    eps_t, tol = EPS_T, MIN_TOL
     lim = delta * (1.0 + TOUCH)
+    n_paths = 0
+    for r in range(paths.shape[0]):
+        if paths[r, 1] != 0.0:
+            n_paths += 1
+    n_pairs = width * n_paths
+    res = floats[: 4 * n_pairs].reshape((4, n_pairs))
     span_lo, span_hi, best_d, best_t = res[0], res[1], res[2], res[3]
-    n_pairs = pairs.shape[1]
+    o = 4 * n_pairs
+    bounds = floats[o : o + 2 * n_ends].reshape((n_ends, 2))
+    scratch = floats[o + 2 * n_ends :]
+    o = 5 * n_pairs + 1
+    cuts = ints[:o]
+    zcount, tcount, toff = ints[o : o + 4], ints[o + 4 : o + 8], ints[o + 8 : o + 9 + width]
+    toff[0] = 0
+    i = 0
+    for r in range(tubes.shape[0]):
+        if tubes[r, 2] != 0.0:
+            i += 1
+            toff[i] = r + 1
     out = n_touched = n_empty = 0
     cuts[0] = 0
     # views into the scratch (contiguous slices keep numba's C layout)
@@ -638,14 +706,17 @@ def _check(
     b0, work, st = rows[8:12], rows[12:14], rows[14:]
     o += (4 * CAP + 18) * W
     sl, sr = scratch[o : o + CAP + 1], scratch[o + CAP + 1 : o + 2 * CAP + 2]
-    counts = np.zeros(8, np.int64)
-    zcount, tcount = counts[:4], counts[4:]
+    j0 = j1 = 0
     for k in range(n_pairs):
-        ti, pj = pairs[0, k], pairs[1, k]
+        ti = k % width
+        if ti == 0:  # the next path: its rows run to its flagged row
+            j0 = j1
+            while paths[j1, 1] == 0.0:
+                j1 += 1
+            j1 += 1
         k0, k1 = toff[ti], toff[ti + 1]
-        j0, j1 = poff[pj], poff[pj + 1]
-        lo = max(pb[j0], asof[ti], h_lo)
-        hi = min(pb[j1 - 1], h_hi)
+        lo = max(paths[j0, 0], tubes[k0, 1], h_lo)
+        hi = min(paths[j1 - 1, 0], h_hi)
         span_lo[k], span_hi[k] = lo, hi
         best_d[k], best_t[k] = math.inf, math.nan
         if hi < lo:
@@ -657,31 +728,30 @@ def _check(
             tcount[kind] = 0
         mid_d, mid_t = math.inf, math.nan  # the least d at a Euclidean interval's middle
         kt = k0
-        while kt + 1 < k1 and tk[kt + 1] <= lo:
+        while kt + 1 < k1 and tubes[kt + 1, 0] <= lo:
             kt += 1
         kp = j0
-        while kp + 1 < j1 - 1 and pb[kp + 1] <= lo:
+        while kp + 1 < j1 - 1 and paths[kp + 1, 0] <= lo:
             kp += 1
         a = lo
         while True:
-            nt = tk[kt + 1] if kt + 1 < k1 else math.inf
-            np_ = pb[kp + 1] if kp + 1 < j1 - 1 else math.inf
+            nt = tubes[kt + 1, 0] if kt + 1 < k1 else math.inf
+            np_ = paths[kp + 1, 0] if kp + 1 < j1 - 1 else math.inf
             b = min(nt, np_, hi)
             w = b - a
-            q = kp - pj
             ne = ns = 0
             for ax in range(2):
                 for i in range(W):
                     raw[0, i], raw[1, i], raw[2, i] = (
-                        pcoef[q, ax, i],
-                        tmean[kt, ax, i],
-                        tvar[kt, ax, i],
+                        paths[kp, 2 + ax * W + i],
+                        tubes[kt, 3 + ax * W + i],
+                        tubes[kt, 3 + (2 + ax) * W + i],
                     )
-                _shift(raw, 0, _degree(raw, 0), a - pb[kp], w, pw, ax)
-                _shift(raw, 1, _degree(raw, 1), a - tk[kt], w, tmp, 0)
+                _shift(raw, 0, _degree(raw, 0), a - paths[kp, 0], w, pw, ax)
+                _shift(raw, 1, _degree(raw, 1), a - tubes[kt, 0], w, tmp, 0)
                 for i in range(W):
                     pw[ax, i] -= tmp[0, i]
-                _shift(raw, 2, _degree(raw, 2), a - tk[kt], w, pw, 2 + ax)
+                _shift(raw, 2, _degree(raw, 2), a - tubes[kt, 0], w, pw, 2 + ax)
                 ne, ns = max(ne, _degree(pw, ax)), max(ns, _degree(pw, 2 + ax))
             if w <= 0.0:  # a single instant
                 for ax in range(3):

@@ -30,10 +30,8 @@ from .intervals import Interval, merge
 from .trajectory import Path
 from .tube import TubeModel
 
-EPS_T = 2e-8
-"""Width (s) below which a branch-and-bound leaf is no longer split."""
-MIN_TOL = 1e-7
-"""Absolute tolerance (m, plus the same relative) of the reported minimum distance."""
+EPS_T = bnb.EPS_T
+MIN_TOL = bnb.MIN_TOL
 
 
 NONE: tuple[()] = ()
@@ -60,28 +58,6 @@ class PairResult:
     @property
     def collision(self) -> bool:
         return bool(self.intervals)
-
-
-def _cat(blocks: Sequence[np.ndarray]) -> np.ndarray:
-    return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-
-
-_OFFSETS: dict[int | tuple[int, ...], np.ndarray] = {}
-
-
-def _offsets(blocks: list[np.ndarray]) -> np.ndarray:
-    """(n + 1,) row offsets of ``_cat(blocks)`` (kept for the few shapes asked: never write
-    to them; a read-only flag would be another compiled signature)."""
-    # one block, the common case, is keyed by its length alone: no tuple to build
-    key = len(blocks[0]) if len(blocks) == 1 else tuple(map(len, blocks))
-    out = _OFFSETS.get(key)
-    if out is None:
-        out = np.cumsum([0, *map(len, blocks)], dtype=np.int64)
-        if len(_OFFSETS) >= 4096:  # many shapes asked: start over rather than stop caching
-            _OFFSETS.clear()
-        if len(blocks) <= 64:
-            _OFFSETS[key] = out
-    return out
 
 
 Sets = tuple[Sequence[Interval], Sequence[Interval], Sequence[Interval], Sequence[Interval]]
@@ -137,8 +113,8 @@ _PACKED_LOCK = threading.Lock()
 _packed_bytes = 0
 
 
-def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
-    """Tubes concatenated for ``bnb``: their ``TubeModel.packed``, joined.
+def _tube_rows(tubes: list[TubeModel]) -> np.ndarray:
+    """Tubes concatenated for ``bnb``: their ``TubeModel.packed`` rows, joined.
 
     Agents of one fleet ask about the same obstacles between observations, so
     the last few packings are kept (at most 32 and 16 MB), keyed by the
@@ -155,60 +131,64 @@ def _packed(tubes: list[TubeModel]) -> tuple[np.ndarray, ...]:
         except KeyError:  # evicted by another thread just now: it was still valid
             pass
         return hit[2]
-    knots, _, mean, var, asof = zip(*(t.packed for t in tubes), strict=True)
-    offsets = np.cumsum([0, *map(len, knots)], dtype=np.int64)  # the packing itself is cached
-    out = (_cat(knots), offsets, _cat(mean), _cat(var), _cat(asof))
-    size = sum(a.nbytes for a in out)
-    if size > _PACKED_BYTES // 4:
+    out = np.concatenate([t.packed for t in tubes])
+    if out.nbytes > _PACKED_BYTES // 4:
         return out  # a huge check: packing it again costs little next to its search
     with _PACKED_LOCK:
         global _packed_bytes
         if key in _PACKED:  # another worker packed the same tubes meanwhile: keep its entry
             return out
-        _PACKED[key] = (size, tuple(tubes), out)
-        _packed_bytes += size
+        _PACKED[key] = (out.nbytes, tuple(tubes), out)
+        _packed_bytes += out.nbytes
         while len(_PACKED) > _PACKED_SIZE or _packed_bytes > _PACKED_BYTES:
             _packed_bytes -= _PACKED.popitem(last=False)[1][0]
     return out
 
 
-def _path_arrays(paths: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Breakpoints, their offsets and the pieces of ``paths``, concatenated for ``bnb``."""
-    if len(paths) == 1:  # the common case: no lists, no joins
-        p = paths[0]
-        return p.breakpoints, _offsets([p.breakpoints]), p.ascending
-    bps = [p.breakpoints for p in paths]
-    return _cat(bps), _offsets(bps), _cat([p.ascending for p in paths])
+def _path_rows(paths: list[Path]) -> np.ndarray:
+    """The paths' rows (``Path.rows``) concatenated for ``bnb``."""
+    return paths[0].rows if len(paths) == 1 else np.concatenate([p.rows for p in paths])
 
 
 ROOM = 64
 """Intervals a set may have on one piece before ``search`` retries with more room."""
 
 SMALL = 64
-"""Checks of at most this many pairs reuse their thread's output arrays (``_Work``)."""
+"""Checks of at most this many pairs reuse their thread's buffers (``_Work``)."""
+
+Buffers = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""``bnb.check``'s ``ints`` and ``floats``, and views of them: ``res`` (4, n), ``ends``
+(n_ends, 2) and ``cuts`` (5n + 1,)."""
+
+
+def _buffers(n: int, n_ends: int, room: int) -> Buffers:
+    ints = np.empty(bnb.int_size(n), np.int64)
+    floats = np.empty(bnb.float_size(n, n_ends, room))
+    res = floats[: 4 * n].reshape(4, n)
+    ends = floats[4 * n : 4 * n + 2 * n_ends].reshape(n_ends, 2)
+    return ints, floats, res, ends, ints[: 5 * n + 1]
 
 
 class _Work(threading.local):
-    """This thread's buffers for ``bnb.check``: its scratch, and the output arrays of the
-    last few small pair counts (allocating them was a fifth of a 1 × 1 call's Python).
+    """This thread's buffers for ``bnb.check`` for the last few small pair counts
+    (allocating them was a fifth of a 1 × 1 call's Python).
 
     What ``search`` returns from them holds until this thread's next search: every
     caller turns it into lists or bytes first.
     """
 
     def __init__(self) -> None:
-        self.scratch = np.empty(bnb.scratch_size(ROOM))
-        self.outputs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.buffers: dict[int, Buffers] = {}
 
-    def arrays(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``res`` (4, n), ``cuts`` (5n + 1,) and ``ends`` (16n + 64, 2) for ``n`` pairs."""
-        out = self.outputs.get(n)
+    def get(self, n: int) -> Buffers:
+        """Buffers for ``n`` pairs: 16n + 64 intervals, ``ROOM`` a piece."""
+        out = self.buffers.get(n)
         if out is None:
-            out = np.empty((4, n)), np.empty(5 * n + 1, np.int64), np.empty((16 * n + 64, 2))
+            out = _buffers(n, 16 * n + 64, ROOM)
             if n <= SMALL:
-                if len(self.outputs) >= 8:  # ≤ 8 × 23 kB a thread, whatever is asked
-                    self.outputs.clear()
-                self.outputs[n] = out
+                if len(self.buffers) >= 8:  # ≤ 8 × 70 kB a thread, whatever is asked
+                    self.buffers.clear()
+                self.buffers[n] = out
         return out
 
 
@@ -217,20 +197,6 @@ _WORK = _Work()
 
 _EVER = (-np.inf, np.inf)
 """No horizon."""
-
-_ALL_PAIRS: dict[tuple[int, int], np.ndarray] = {}
-
-
-def _every_pair(n_tubes: int, n_paths: int) -> np.ndarray:
-    """(2, n_tubes · n_paths): tube and path index of every pair, path-major."""
-    idx = _ALL_PAIRS.get((n_tubes, n_paths))
-    if idx is None:
-        idx = np.stack(
-            [np.tile(np.arange(n_tubes), n_paths), np.repeat(np.arange(n_paths), n_tubes)]
-        ).astype(np.int64)
-        if n_tubes * n_paths <= 1024 and len(_ALL_PAIRS) < 256:  # ≤ 4 MB, whatever is asked
-            _ALL_PAIRS[(n_tubes, n_paths)] = idx
-    return idx
 
 
 Raw = tuple[np.ndarray, np.ndarray, int, np.ndarray, int, int]
@@ -245,7 +211,6 @@ A plain tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 c
 def search(
     tubes: list[TubeModel],
     paths: list[Path],
-    pairs: list[tuple[int, int]] | None,
     delta: float,
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
@@ -259,33 +224,24 @@ def search(
         raise ValueError(f"expected a safety distance > 0, got {delta!r}")
     if not kappa >= 0:
         raise ValueError(f"expected kappa ≥ 0, got {kappa!r}")
-    if pairs is None:
-        idx = _every_pair(len(tubes), len(paths))
-    else:
-        # one contiguous array per column: a strided view would be another compiled
-        # signature (with one pair numpy calls the view contiguous, so warm-up would
-        # not have built it)
-        idx = np.array(pairs, dtype=np.int64).reshape(-1, 2).T.copy()
-    n = idx.shape[1]
+    width = len(tubes)
+    n = width * len(paths)
     if not n:
         return np.empty((4, 0)), np.empty((0, 2)), 0, np.zeros(1, np.int64), 0, 0
-    work = _WORK
-    res, cuts, ends = work.arrays(n)
-    scratch = work.scratch
-    tk, toff, tmean, tvar, asof = _packed(tubes)
-    pb, poff, pcoef = _path_arrays(paths)
+    ints, floats, res, ends, cuts = _WORK.get(n)
+    rows, prows = _tube_rows(tubes), _path_rows(paths)
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     room = ROOM
     while True:
         status, count, n_touched, n_empty = bnb.check(
-            tk, toff, tmean, tvar, asof, pb, poff, pcoef, idx, h_lo, h_hi, float(kappa),
-            float(delta), EPS_T, MIN_TOL, room, scratch, res, ends, cuts,
+            rows, prows, ints, floats, width, h_lo, h_hi, float(kappa), float(delta), room,
+            len(ends),
         )  # fmt: skip
         if status == bnb.STATUS_OK:
             return res, ends, count, cuts, n_touched, n_empty
         # a pair with more intervals than the buffers hold (rare): retry, allocating
         room *= 8
-        scratch, ends = np.empty(bnb.scratch_size(room)), np.empty((8 * len(ends), 2))
+        ints, floats, res, ends, cuts = _buffers(n, 8 * len(ends), room)
 
 
 def solution(
@@ -315,17 +271,13 @@ def solution(
 def solve(
     tubes: list[TubeModel],
     paths: list[Path],
-    pairs: list[tuple[int, int]] | None,
     delta: float,
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> Solution:
-    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, in one compiled pass.
-
-    ``pairs=None`` means every pair, path-major: pair ``j · len(tubes) + i`` is
-    tube i against path j.
-    """
-    return solution(*search(tubes, paths, pairs, delta, kappa, horizon))
+    """SPEC §3 for every pair, path-major (pair ``j · len(tubes) + i`` is tube i against
+    path j), in one compiled pass."""
+    return solution(*search(tubes, paths, delta, kappa, horizon))
 
 
 def check_pairs(
@@ -336,10 +288,13 @@ def check_pairs(
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> list[PairResult]:
-    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each."""
-    sol = solve(tubes, paths, pairs, delta, kappa, horizon)
-    c, out = sol.cuts, []
-    for k, (lo, hi, d, t) in enumerate(zip(sol.lo, sol.hi, sol.least, sol.where, strict=True)):
+    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each
+    (every pair is searched: the compiled pass takes them all)."""
+    sol = solve(tubes, paths, delta, kappa, horizon)
+    c, out, width = sol.cuts, [], len(tubes)
+    for i, j in pairs:
+        k = j * width + i
+        lo, hi, d, t = sol.lo[k], sol.hi[k], sol.least[k], sol.where[k]
         span = (lo, hi) if hi >= lo else None
         if c[4 * k] == c[4 * k + 4] and k not in sol.touched:
             out.append(PairResult(span, d, t))  # far apart: every set empty

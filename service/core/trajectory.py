@@ -12,6 +12,7 @@ import numpy as np
 from tubecast.schemas.models import MAX_COORDINATE
 
 from .bnb import TABLES as BERNSTEIN
+from .bnb import path_rows
 from .poly import DEG, ascending_pieces
 from .statespace import njit
 
@@ -68,6 +69,11 @@ class Path:
     def ascending(self) -> np.ndarray:
         """Coefficients as ascending powers, (m, 2, 8), for ``bnb``."""
         return ascending_pieces(self.coef)
+
+    @cached_property
+    def rows(self) -> np.ndarray:
+        """Breakpoints and pieces in ``bnb``'s layout (``bnb.path_rows``)."""
+        return path_rows(self.breakpoints, self.ascending)
 
     @property
     def t0(self) -> float:

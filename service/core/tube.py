@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from . import poly, statespace
+from . import bnb, poly, statespace
 from .hyper import AxisHyper, Hyper
 
 USE_COMPILED = True
@@ -113,11 +113,9 @@ class TubeModel:
         return poly.ascending_pieces(self.mean), poly.ascending_pieces(self.var)
 
     @cached_property
-    def packed(self) -> tuple[np.ndarray, ...]:
-        """This tube alone in ``bnb``'s layout: knots, offsets, mean, variance, t_b."""
-        mean, var = self.ascending
-        offsets = np.array([0, len(self.knots)], dtype=np.int64)
-        return self.knots, offsets, mean, var, np.array([self.as_of], dtype=float)
+    def packed(self) -> np.ndarray:
+        """This tube's rows in ``bnb``'s layout (``bnb.tube_rows``)."""
+        return bnb.tube_rows(self.knots, *self.ascending, self.as_of)
 
     def _locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)

@@ -404,13 +404,13 @@ def test_threads_searching_at_once_agree_with_one_thread() -> None:
         t_b = max(t.as_of for t in tubes)
         paths = [random_path(rng, tubes[0], t_b, t_b + 3.0, "bernstein") for _ in range(3)]
         worlds.append((tubes, paths))
-    serial = [solve(tubes, [p for p, _ in paths], None, 1.5) for tubes, paths in worlds]
+    serial = [solve(tubes, [p for p, _ in paths], 1.5) for tubes, paths in worlds]
     assert sum(len(s.ends) for s in serial) > 0, "the worlds should have intervals to compare"
     found: dict[int, list] = {}
 
     def run(w: int) -> None:
         tubes, paths = worlds[w]
-        found[w] = [solve(tubes, [p for p, _ in paths], None, 1.5) for _ in range(40)]
+        found[w] = [solve(tubes, [p for p, _ in paths], 1.5) for _ in range(40)]
 
     threads = [threading.Thread(target=run, args=(w,)) for w in range(len(worlds))]
     for t in threads:
@@ -545,11 +545,11 @@ def test_the_packing_cache_stays_bounded() -> None:
     rng = np.random.default_rng(6)
     tubes = [build_tube(*window(rng, False)[:5]) for _ in range(40)]
     for t in tubes:  # 40 different tube lists (one tube alone is its own packing)
-        collision._packed([t, tubes[0]])
+        collision._tube_rows([t, tubes[0]])
     assert len(collision._PACKED) == collision._PACKED_SIZE, "the cache should fill and evict"
     big = tubes * 200  # 8,000 tubes: several MB packed
     before = dict(collision._PACKED)
-    collision._packed(big)
+    collision._tube_rows(big)
     assert dict(collision._PACKED).keys() == before.keys(), "a huge packing is not kept"
     held = sum(entry[0] for entry in collision._PACKED.values())
     assert held == collision._packed_bytes <= collision._PACKED_BYTES
