@@ -370,8 +370,8 @@ class Predictor:
         the dicts and their packing); identical bytes, held so by the tests.
         """
         inputs, raw = self._search(request)
-        res, ends, count, cuts, n_touched, n_empty = raw
-        rare = n_empty or n_touched or request.include_tubes or inputs.unobserved or inputs.ignored
+        res, ends, count, cuts, touched, n_empty = raw
+        rare = n_empty or touched or request.include_tubes or inputs.unobserved or inputs.ignored
         if rare or not result_bytes.SUPPORTED:
             # errors, mended sets, tubes, unobserved obstacles and ignored fields are rare:
             # the dicts say them

@@ -681,31 +681,28 @@ def _check(
         if paths[r, 1] != 0.0:
             n_paths += 1
     n_pairs = width * n_paths
-    res = floats[: 4 * n_pairs].reshape((4, n_pairs))
-    span_lo, span_hi, best_d, best_t = res[0], res[1], res[2], res[3]
-    o = 4 * n_pairs
-    bounds = floats[o : o + 2 * n_ends].reshape((n_ends, 2))
-    scratch = floats[o + 2 * n_ends :]
-    o = 5 * n_pairs + 1
-    cuts = ints[:o]
-    zcount, tcount, toff = ints[o : o + 4], ints[o + 4 : o + 8], ints[o + 8 : o + 9 + width]
-    toff[0] = 0
+    ob = 4 * n_pairs  # res (4, n) flat before it: span start, end, minimum, its time
+    # few views (each costs ~17 ns a call, and 27 were a tenth of a 1 × 1 check);
+    # contiguous slices keep numba's C layout
+    o = ob + 2 * n_ends
+    lists = floats[o : o + 16 * room].reshape((8, room, 2))  # 0-3: the piece's, 4-7: the pair's
+    o += 16 * room
+    rows = floats[o : o + (4 * CAP + 18) * W].reshape((4 * CAP + 18, W))
+    pw = rows  # rows 0-3: e_x, e_y, S_x, S_y (powers); 4: scratch; 5-7: the raw pieces
+    b0, work, st = rows[8:12], rows[12:14], rows[14:]
+    o += (4 * CAP + 18) * W
+    sl, sr = floats[o : o + CAP + 1], floats[o + CAP + 1 : o + 2 * CAP + 2]
+    oc = 5 * n_pairs + 1  # ints: cuts before it, then the 8 lists' counts, the tube offsets
+    counts = ints[oc : oc + 8]
+    ot = oc + 8
+    ints[ot] = 0
     i = 0
     for r in range(tubes.shape[0]):
         if tubes[r, 2] != 0.0:
             i += 1
-            toff[i] = r + 1
+            ints[ot + i] = r + 1
     out = n_touched = n_empty = 0
-    cuts[0] = 0
-    # views into the scratch (contiguous slices keep numba's C layout)
-    zbuf = scratch[: 8 * room].reshape((4, room, 2))
-    tbuf = scratch[8 * room : 16 * room].reshape((4, room, 2))
-    o = 16 * room
-    rows = scratch[o : o + (4 * CAP + 18) * W].reshape((4 * CAP + 18, W))
-    pw, tmp, raw = rows[0:4], rows[4:5], rows[5:8]  # pw: e_x, e_y, S_x, S_y (powers)
-    b0, work, st = rows[8:12], rows[12:14], rows[14:]
-    o += (4 * CAP + 18) * W
-    sl, sr = scratch[o : o + CAP + 1], scratch[o + CAP + 1 : o + 2 * CAP + 2]
+    ints[0] = 0
     j0 = j1 = 0
     for k in range(n_pairs):
         ti = k % width
@@ -714,18 +711,18 @@ def _check(
             while paths[j1, 1] == 0.0:
                 j1 += 1
             j1 += 1
-        k0, k1 = toff[ti], toff[ti + 1]
+        k0, k1 = ints[ot + ti], ints[ot + ti + 1]
         lo = max(paths[j0, 0], tubes[k0, 1], h_lo)
         hi = min(paths[j1 - 1, 0], h_hi)
-        span_lo[k], span_hi[k] = lo, hi
-        best_d[k], best_t[k] = math.inf, math.nan
+        floats[k], floats[n_pairs + k] = lo, hi
+        floats[2 * n_pairs + k], floats[3 * n_pairs + k] = math.inf, math.nan
         if hi < lo:
             n_empty += 1
             for kind in range(4):
-                cuts[4 * k + kind + 1] = out
+                ints[4 * k + kind + 1] = out
             continue
         for kind in range(4):
-            tcount[kind] = 0
+            counts[4 + kind] = 0
         mid_d, mid_t = math.inf, math.nan  # the least d at a Euclidean interval's middle
         kt = k0
         while kt + 1 < k1 and tubes[kt + 1, 0] <= lo:
@@ -742,67 +739,70 @@ def _check(
             ne = ns = 0
             for ax in range(2):
                 for i in range(W):
-                    raw[0, i], raw[1, i], raw[2, i] = (
+                    rows[5, i], rows[6, i], rows[7, i] = (
                         paths[kp, 2 + ax * W + i],
                         tubes[kt, 3 + ax * W + i],
                         tubes[kt, 3 + (2 + ax) * W + i],
                     )
-                _shift(raw, 0, _degree(raw, 0), a - paths[kp, 0], w, pw, ax)
-                _shift(raw, 1, _degree(raw, 1), a - tubes[kt, 0], w, tmp, 0)
+                _shift(rows, 5, _degree(rows, 5), a - paths[kp, 0], w, pw, ax)
+                _shift(rows, 6, _degree(rows, 6), a - tubes[kt, 0], w, rows, 4)
                 for i in range(W):
-                    pw[ax, i] -= tmp[0, i]
-                _shift(raw, 2, _degree(raw, 2), a - tubes[kt, 0], w, pw, 2 + ax)
+                    pw[ax, i] -= pw[4, i]
+                _shift(rows, 7, _degree(rows, 7), a - tubes[kt, 0], w, pw, 2 + ax)
                 ne, ns = max(ne, _degree(pw, ax)), max(ns, _degree(pw, 2 + ax))
             if w <= 0.0:  # a single instant
                 for ax in range(3):
                     if _value(pw, ne, ns, ax, 0.0, kappa) <= lim:
-                        _append(tbuf, tcount, ax if ax < 2 else 3, a, a)
-                if tcount[0] > 0 and tcount[1] > 0:
-                    _append(tbuf, tcount, 2, a, a)
-                best_d[k], best_t[k] = _value(pw, ne, ns, 2, 0.0, kappa), a
-                mid_d, mid_t = best_d[k], a
+                        _append(lists, counts, 4 + (ax if ax < 2 else 3), a, a)
+                if counts[4] > 0 and counts[5] > 0:
+                    _append(lists, counts, 6, a, a)
+                floats[2 * n_pairs + k], floats[3 * n_pairs + k] = (
+                    _value(pw, ne, ns, 2, 0.0, kappa),
+                    a,
+                )
+                mid_d, mid_t = floats[2 * n_pairs + k], a
                 break
             for ax in range(2):
                 _to_bernstein(pw, ax, ne, m, b0, ax)
                 _to_bernstein(pw, 2 + ax, ns, m, b0, 2 + ax)
             eps_z, tol_z = eps_t / w, max(1e-13 / w, 4e-16)
             for kind in range(4):
-                zcount[kind] = 0
+                counts[kind] = 0
             ok = True
             for ax in range(2):
                 ok &= _axis_set(
-                    pw, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, zbuf, zcount, st, sl, sr
+                    pw, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, lists, counts, st, sl, sr
                 )
             ix = iy = 0
-            while ix < zcount[0] and iy < zcount[1]:
-                za = max(zbuf[0, ix, 0], zbuf[1, iy, 0])
-                zb = min(zbuf[0, ix, 1], zbuf[1, iy, 1])
+            while ix < counts[0] and iy < counts[1]:
+                za = max(lists[0, ix, 0], lists[1, iy, 0])
+                zb = min(lists[0, ix, 1], lists[1, iy, 1])
                 if za <= zb:
-                    ok &= _append(zbuf, zcount, 2, za, zb)
+                    ok &= _append(lists, counts, 2, za, zb)
                     ok &= _euclid_set(
-                        pw, b0, ne, ns, kappa, lim, za, zb, eps_z, tol_z, zbuf, zcount,
+                        pw, b0, ne, ns, kappa, lim, za, zb, eps_z, tol_z, lists, counts,
                         st, sl, sr, work,
                     )  # fmt: skip
-                if zbuf[0, ix, 1] < zbuf[1, iy, 1]:
+                if lists[0, ix, 1] < lists[1, iy, 1]:
                     ix += 1
                 else:
                     iy += 1
             if not ok:
                 return STATUS_OVERFLOW, out, n_touched, n_empty
             d, z = _minimum(
-                pw, b0, ne, ns, kappa, eps_z, tol, best_d[k], -1.0, st, sl, sr, tol_z,
+                pw, b0, ne, ns, kappa, eps_z, tol, floats[2 * n_pairs + k], -1.0, st, sl, sr, tol_z,
             )  # fmt: skip
             if z >= 2.0:
-                best_d[k], best_t[k] = d, _at(a, b, z - 2.0)
-            for i in range(zcount[3]):
-                z = 0.5 * (zbuf[3, i, 0] + zbuf[3, i, 1])
+                floats[2 * n_pairs + k], floats[3 * n_pairs + k] = d, _at(a, b, z - 2.0)
+            for i in range(counts[3]):
+                z = 0.5 * (lists[3, i, 0] + lists[3, i, 1])
                 d = _value(pw, ne, ns, 2, z, kappa)
                 if d < mid_d:
                     mid_d, mid_t = d, _at(a, b, z)
             for kind in range(4):
-                for i in range(zcount[kind]):
-                    ta, tb = _at(a, b, zbuf[kind, i, 0]), _at(a, b, zbuf[kind, i, 1])
-                    if not _append(tbuf, tcount, kind, ta, tb):
+                for i in range(counts[kind]):
+                    ta, tb = _at(a, b, lists[kind, i, 0]), _at(a, b, lists[kind, i, 1])
+                    if not _append(lists, counts, 4 + kind, ta, tb):
                         return STATUS_OVERFLOW, out, n_touched, n_empty
             if b >= hi:
                 break
@@ -812,20 +812,27 @@ def _check(
                 kp += 1
             a = b
         for kind in range(4):
-            for i in range(tcount[kind]):
-                if out >= len(bounds):
+            for i in range(counts[4 + kind]):
+                if out >= n_ends:
                     return STATUS_OVERFLOW, out, n_touched, n_empty
-                bounds[out, 0], bounds[out, 1] = tbuf[kind, i, 0], tbuf[kind, i, 1]
+                floats[ob + 2 * out], floats[ob + 2 * out + 1] = (
+                    lists[4 + kind, i, 0],
+                    lists[4 + kind, i, 1],
+                )
                 out += 1
-            cuts[4 * k + kind + 1] = out
-        if mid_d < best_d[k]:
-            best_d[k], best_t[k] = mid_d, mid_t
-        if tcount[3] > 0 and best_d[k] > delta:  # a contact within the slack, or a leaf
-            best_d[k], best_t[k] = delta, mid_t
-        if best_d[k] <= lim and tcount[3] == 0:
-            cuts[4 * n_pairs + 1 + n_touched] = k
+            ints[4 * k + kind + 1] = out
+        if mid_d < floats[2 * n_pairs + k]:
+            floats[2 * n_pairs + k], floats[3 * n_pairs + k] = mid_d, mid_t
+        if (
+            counts[7] > 0 and floats[2 * n_pairs + k] > delta
+        ):  # a contact within the slack, or a leaf
+            floats[2 * n_pairs + k], floats[3 * n_pairs + k] = delta, mid_t
+        if floats[2 * n_pairs + k] <= lim and counts[7] == 0:
+            ints[4 * n_pairs + 1 + n_touched] = k
             n_touched += 1
-            best_d[k] = min(best_d[k], delta)  # its contact, [t, t], is added by the caller
+            floats[2 * n_pairs + k] = min(
+                floats[2 * n_pairs + k], delta
+            )  # its contact, [t, t], is added by the caller
     return STATUS_OK, out, n_touched, n_empty
 
 

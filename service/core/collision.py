@@ -158,7 +158,7 @@ SMALL = 64
 
 Buffers = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 """``bnb.check``'s ``ints`` and ``floats``, and views of them: ``res`` (4, n), ``ends``
-(n_ends, 2) and ``cuts`` (5n + 1,)."""
+(n_ends, 2) and ``cuts`` (4n + 1,)."""
 
 
 def _buffers(n: int, n_ends: int, room: int) -> Buffers:
@@ -166,7 +166,7 @@ def _buffers(n: int, n_ends: int, room: int) -> Buffers:
     floats = np.empty(bnb.float_size(n, n_ends, room))
     res = floats[: 4 * n].reshape(4, n)
     ends = floats[4 * n : 4 * n + 2 * n_ends].reshape(n_ends, 2)
-    return ints, floats, res, ends, ints[: 5 * n + 1]
+    return ints, floats, res, ends, ints[: 4 * n + 1]
 
 
 class _Work(threading.local):
@@ -199,13 +199,13 @@ _EVER = (-np.inf, np.inf)
 """No horizon."""
 
 
-Raw = tuple[np.ndarray, np.ndarray, int, np.ndarray, int, int]
+Raw = tuple[np.ndarray, np.ndarray, int, np.ndarray, tuple[int, ...], int]
 """What the compiled pass wrote for ``n`` pairs (``bnb.check``): ``res`` (4, n) span
 start and end, minimum distance and its time; ``ends`` (≥ count, 2) every interval
-of every set in pair then set order; ``count`` rows of it in use; ``cuts`` (5n + 1,)
-the offsets of pair k's set s at ``4k + s``, then the touched pairs (minimum at Δ
-where the set search found nothing); how many are touched; how many spans are empty.
-A plain tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 check."""
+of every set in pair then set order; ``count`` rows of it in use; ``cuts`` (4n + 1,)
+the offsets of pair k's set s at ``4k + s``; the touched pairs (minimum at Δ where
+the set search found nothing, usually none); how many spans are empty. A plain
+tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 check."""
 
 
 def search(
@@ -227,8 +227,9 @@ def search(
     width = len(tubes)
     n = width * len(paths)
     if not n:
-        return np.empty((4, 0)), np.empty((0, 2)), 0, np.zeros(1, np.int64), 0, 0
-    ints, floats, res, ends, cuts = _WORK.get(n)
+        return np.empty((4, 0)), np.empty((0, 2)), 0, np.zeros(1, np.int64), (), 0
+    bufs = _WORK.buffers.get(n)
+    ints, floats, res, ends, cuts = bufs if bufs is not None else _WORK.get(n)
     rows, prows = _tube_rows(tubes), _path_rows(paths)
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     room = ROOM
@@ -238,17 +239,22 @@ def search(
             len(ends),
         )  # fmt: skip
         if status == bnb.STATUS_OK:
-            return res, ends, count, cuts, n_touched, n_empty
+            touched = tuple(ints[4 * n + 1 : 4 * n + 1 + n_touched].tolist()) if n_touched else ()
+            return res, ends, count, cuts, touched, n_empty
         # a pair with more intervals than the buffers hold (rare): retry, allocating
         room *= 8
         ints, floats, res, ends, cuts = _buffers(n, 8 * len(ends), room)
 
 
 def solution(
-    res: np.ndarray, ends: np.ndarray, count: int, cuts: np.ndarray, n_touched: int, n_empty: int
+    res: np.ndarray,
+    ends: np.ndarray,
+    count: int,
+    cuts: np.ndarray,
+    touched: tuple[int, ...],
+    n_empty: int,
 ) -> Solution:
     """A ``Raw`` as plain Python data, with the touched pairs' sets mended."""
-    n = res.shape[1]
     lo, hi, least, where = res.tolist()
     sol = Solution(
         lo,
@@ -256,11 +262,11 @@ def solution(
         n_empty,
         least,
         where,
-        cuts[: 4 * n + 1].tolist(),
+        cuts.tolist(),
         tuple(map(tuple, ends[:count].tolist())) if count else NONE,
         {},
     )
-    for k in cuts[4 * n + 1 : 4 * n + 1 + n_touched].tolist() if n_touched else ():
+    for k in touched:
         # the minimum search touched Δ where the set search found nothing: report it
         t = sol.where[k]
         x, y, box, hit = (merge([*s, (t, t)]) for s in sol.sets(k))
