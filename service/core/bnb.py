@@ -13,7 +13,10 @@ at grazes.
   as inside: endpoints err by at most ``eps_t`` on the safe side and no set is
   ever missed. The Euclidean search runs only inside the box set.
 * Minimum distance: depth-first branch and bound on the same bounds to
-  ``tol`` (absolute plus relative), seeded from a grid. A node on which d is
+  ``tol`` (absolute plus relative), seeded first from the ends and middle of
+  every piece of the span (so a piece far from the closest approach is pruned
+  at its root: a third to two fifths of a far pair's search) and then from a
+  grid on each piece. A node on which d is
   certified monotone, or d² convex (interval bounds on d''), is settled
   exactly: at an end, or at the root of the slope.
 
@@ -600,6 +603,50 @@ def _at(a: float, b: float, z: float) -> float:
     return a + (b - a) * z
 
 
+def _d_abs(tubes: Any, paths: Any, kt: int, kp: int, t: float, kappa: float) -> float:
+    """d at absolute time ``t`` from tube piece ``kt`` and path piece ``kp``'s raw rows."""
+    total = 0.0
+    xt, xp = t - tubes[kt, 0], t - paths[kp, 0]
+    for ax in range(2):
+        e = s = 0.0
+        for j in range(W - 1, -1, -1):
+            e = e * xp + paths[kp, 2 + ax * W + j]
+        mu = 0.0
+        for j in range(W - 1, -1, -1):
+            mu = mu * xt + tubes[kt, 3 + ax * W + j]
+            s = s * xt + tubes[kt, 3 + (2 + ax) * W + j]
+        d = max(0.0, abs(e - mu) - kappa * math.sqrt(max(s, 0.0)))
+        total += d * d
+    return math.sqrt(total)
+
+
+def _preseed(
+    tubes: Any, paths: Any, kt: int, k1: int, kp: int, j1: int, lo: float, hi: float,
+    kappa: float,
+) -> tuple[float, float]:  # fmt: skip
+    """The least d at the ends and middle of every piece of [lo, hi]: a first bound for
+    the minimum search, so pieces far from the closest approach are pruned at their root."""
+    best, best_t = _d_abs(tubes, paths, kt, kp, lo, kappa), lo
+    a = lo
+    while True:
+        nt = tubes[kt + 1, 0] if kt + 1 < k1 else math.inf
+        np_ = paths[kp + 1, 0] if kp + 1 < j1 - 1 else math.inf
+        b = min(nt, np_, hi)
+        for g in range(2):
+            t = b if g else 0.5 * (a + b)
+            d = _d_abs(tubes, paths, kt, kp, t, kappa)
+            if d < best:
+                best, best_t = d, t
+        if b >= hi:
+            break
+        if b == nt:
+            kt += 1
+        if b == np_:
+            kp += 1
+        a = b
+    return best, best_t
+
+
 def scratch_size(room: int) -> int:
     """Floats of the scratch ``check`` needs when a piece's lists hold ``room`` intervals."""
     return 16 * room + (4 * CAP + 18) * W + 2 * (CAP + 1)
@@ -730,6 +777,10 @@ def _check(
         kp = j0
         while kp + 1 < j1 - 1 and paths[kp + 1, 0] <= lo:
             kp += 1
+        if hi > lo:
+            floats[2 * n_pairs + k], floats[3 * n_pairs + k] = _preseed(
+                tubes, paths, kt, k1, kp, j1, lo, hi, kappa
+            )
         a = lo
         while True:
             nt = tubes[kt + 1, 0] if kt + 1 < k1 else math.inf
@@ -844,7 +895,8 @@ if njit is not None:
     _inline = njit(cache=True, error_model="numpy", inline="always")
     for _name in ("_range1", "_axis", "_joint", "_middle", "_value", "_append", "_ranges",
                   "_convexity", "_slope", "_push", "_degree", "_shift", "_to_bernstein",
-                  "_cross", "_valley", "_illinois", "_split", "_monotone"):  # fmt: skip
+                  "_cross", "_valley", "_illinois", "_split", "_monotone", "_d_abs",
+                  "_preseed"):  # fmt: skip
         globals()[_name] = _inline(globals()[_name])
     for _name in ("_restrict", "_at", "_axis_set", "_euclid_set", "_golden",
                   "_minimum"):  # fmt: skip
