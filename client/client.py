@@ -693,7 +693,11 @@ class Client:
 
         try:
             send(pub)
-        except zenoh.ZError:
+        except (zenoh.ZError, RuntimeError) as e:
+            # undeclared (ZError), or being undeclared right now (pyo3's "Already mutably
+            # borrowed"): the sample was not sent either way
+            if isinstance(e, RuntimeError) and "borrowed" not in str(e):
+                raise
             pub = self._publisher(key)  # TransportError if the client closed meanwhile
             send(pub)
         return pub

@@ -1,8 +1,10 @@
 """One Client shared by threads: publishers undeclared while another thread puts on them.
 
-pyo3 refuses to undeclare a publisher another thread is putting on ("Already borrowed").
-``close()`` raised it and left the session open (a second close did nothing), and a
-thread whose new obstacle evicted a publisher in use got a RuntimeError.
+pyo3 refuses to undeclare a publisher another thread is putting on ("Already borrowed"),
+and a put on one being undeclared ("Already mutably borrowed"). ``close()`` raised it
+and left the session open (a second close did nothing), and a thread whose new obstacle
+evicted a publisher in use got a RuntimeError, as did (session 13) a thread putting on
+the publisher another one was undeclaring.
 """
 
 from __future__ import annotations
@@ -82,3 +84,33 @@ def test_a_publisher_evicted_while_in_use_fails_no_thread(service, monkeypatch) 
         for th in threads:
             th.join(15)
         assert failures == [] and sent[0] > 0
+
+
+class _BeingUndeclared:
+    """A publisher another thread evicted and is undeclaring right now: pyo3 refuses the
+    put ("Already mutably borrowed"), the race the test above runs into now and then."""
+
+    def __init__(self, client: Client, key: str, message: str) -> None:
+        self.client, self.key, self.message = client, key, message
+
+    def put(self, *args: object, **kwargs: object) -> None:
+        self.client._publishers.pop(self.key, None)  # the evicting thread popped it first
+        raise RuntimeError(self.message)
+
+
+def test_a_put_refused_mid_undeclare_is_sent_on_a_fresh_publisher(service) -> None:
+    with Client(connect=[service.endpoint], timeout=3.0) as c:
+        wait_for(lambda: bool(c.replicas), what="the replica")
+        c.observe(window("car", 1))
+        key = c.keys.observation("car")
+        c._publishers[key] = _BeingUndeclared(c, key, "Already mutably borrowed")
+        assert c.observe(window("car", 1, t0=5.0)) == 1
+        wait_for(lambda: c.tube("car").as_of == 5.0, what="the resent observation")
+        # any other RuntimeError is not that race: it surfaces
+        c._publishers[key] = _BeingUndeclared(c, key, "something else")
+        try:
+            c.observe(window("car", 1, t0=6.0))
+        except RuntimeError as e:
+            assert str(e) == "something else"
+        else:
+            raise AssertionError("expected the RuntimeError to surface")
