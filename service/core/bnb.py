@@ -629,9 +629,7 @@ def _preseed(
     best, best_t = _d_abs(tubes, paths, kt, kp, lo, kappa), lo
     a = lo
     while True:
-        nt = tubes[kt + 1, 0] if kt + 1 < k1 else math.inf
-        np_ = paths[kp + 1, 0] if kp + 1 < j1 - 1 else math.inf
-        b = min(nt, np_, hi)
+        b, kt_next, kp_next = _cut(tubes, paths, kt, k1, kp, j1, hi)
         for g in range(2):
             t = b if g else 0.5 * (a + b)
             d = _d_abs(tubes, paths, kt, kp, t, kappa)
@@ -639,12 +637,19 @@ def _preseed(
                 best, best_t = d, t
         if b >= hi:
             break
-        if b == nt:
-            kt += 1
-        if b == np_:
-            kp += 1
-        a = b
+        kt, kp, a = kt_next, kp_next, b
     return best, best_t
+
+
+def _cut(
+    tubes: Any, paths: Any, kt: int, k1: int, kp: int, j1: int, hi: float
+) -> tuple[float, int, int]:
+    """The end of the piece that starts in tube piece ``kt`` and path piece ``kp`` (the
+    next knot, breakpoint or ``hi``), and the tube and path pieces of the next one."""
+    nt = tubes[kt + 1, 0] if kt + 1 < k1 else math.inf
+    np_ = paths[kp + 1, 0] if kp + 1 < j1 - 1 else math.inf
+    b = min(nt, np_, hi)
+    return b, kt + (b == nt), kp + (b == np_)
 
 
 def scratch_size(room: int) -> int:
@@ -783,9 +788,7 @@ def _check(
             )
         a = lo
         while True:
-            nt = tubes[kt + 1, 0] if kt + 1 < k1 else math.inf
-            np_ = paths[kp + 1, 0] if kp + 1 < j1 - 1 else math.inf
-            b = min(nt, np_, hi)
+            b, kt_next, kp_next = _cut(tubes, paths, kt, k1, kp, j1, hi)
             w = b - a
             ne = ns = 0
             for ax in range(2):
@@ -857,11 +860,7 @@ def _check(
                         return STATUS_OVERFLOW, out, n_touched, n_empty
             if b >= hi:
                 break
-            if b == nt:
-                kt += 1
-            if b == np_:
-                kp += 1
-            a = b
+            kt, kp, a = kt_next, kp_next, b
         for kind in range(4):
             for i in range(counts[4 + kind]):
                 if out >= n_ends:
@@ -896,7 +895,7 @@ if njit is not None:
     for _name in ("_range1", "_axis", "_joint", "_middle", "_value", "_append", "_ranges",
                   "_convexity", "_slope", "_push", "_degree", "_shift", "_to_bernstein",
                   "_cross", "_valley", "_illinois", "_split", "_monotone", "_d_abs",
-                  "_preseed"):  # fmt: skip
+                  "_preseed", "_cut"):  # fmt: skip
         globals()[_name] = _inline(globals()[_name])
     for _name in ("_restrict", "_at", "_axis_set", "_euclid_set", "_golden",
                   "_minimum"):  # fmt: skip
