@@ -131,6 +131,11 @@ def _restrict(src: Any, r: int, n: int, zl: float, zr: float, out: Any, ro: int,
 # --- bounds -------------------------------------------------------------------
 
 
+def _axis_d(e: float, s: float, kappa: float) -> float:
+    """d_axis = max(0, |e| − κσ) from the error ``e`` and the variance ``s`` (σ²)."""
+    return max(0.0, abs(e) - kappa * math.sqrt(max(s, 0.0)))
+
+
 def _axis(
     b: Any, re: int, rs: int, ne: int, ns: int, em: float, sm: float, kappa: float
 ) -> tuple[float, float, float, float, float, bool]:
@@ -144,7 +149,7 @@ def _axis(
     abs_hi = max(abs(elo), abs(ehi))
     dlo = max(0.0, abs_lo - kappa * sig_hi)
     dhi = max(0.0, abs_hi - kappa * sig_lo)
-    dmid = max(0.0, abs(em) - kappa * math.sqrt(max(sm, 0.0)))
+    dmid = _axis_d(em, sm, kappa)
     if pos:
         a_lo, a_hi = e1lo, e1hi
     elif neg:
@@ -225,10 +230,9 @@ def _value(pw: Any, ne: int, ns: int, mode: int, z: float, kappa: float) -> floa
             e = e * z + pw[mode, j]
         for j in range(ns, -1, -1):
             s = s * z + pw[2 + mode, j]
-        return max(0.0, abs(e) - kappa * math.sqrt(max(s, 0.0)))
+        return _axis_d(e, s, kappa)
     ex, ey, sx, sy = _middle(pw, ne, ns, z)
-    dx = max(0.0, abs(ex) - kappa * math.sqrt(max(sx, 0.0)))
-    dy = max(0.0, abs(ey) - kappa * math.sqrt(max(sy, 0.0)))
+    dx, dy = _axis_d(ex, sx, kappa), _axis_d(ey, sy, kappa)
     return math.sqrt(dx * dx + dy * dy)
 
 
@@ -615,7 +619,7 @@ def _d_abs(tubes: Any, paths: Any, kt: int, kp: int, t: float, kappa: float) -> 
         for j in range(W - 1, -1, -1):
             mu = mu * xt + tubes[kt, 3 + ax * W + j]
             s = s * xt + tubes[kt, 3 + (2 + ax) * W + j]
-        d = max(0.0, abs(e - mu) - kappa * math.sqrt(max(s, 0.0)))
+        d = _axis_d(e - mu, s, kappa)
         total += d * d
     return math.sqrt(total)
 
@@ -699,6 +703,22 @@ def float_size(n_pairs: int, n_ends: int, room: int) -> int:
     return 4 * n_pairs + 2 * n_ends + scratch_size(room)
 
 
+Buffers = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""``check``'s ``ints`` and ``floats``, and the views of what it writes there: ``res``
+(4, n), ``bounds`` (n_ends, 2), ``cuts`` (4n + 1,) and the touched pairs (n,)."""
+
+
+def buffers(n_pairs: int, n_ends: int, room: int) -> Buffers:
+    """New buffers for ``check`` of ``n_pairs`` pairs, ``n_ends`` intervals in all and
+    ``room`` a piece, with the views of its outputs (the layout ``_check`` writes)."""
+    n = n_pairs
+    ints = np.empty(int_size(n), np.int64)
+    floats = np.empty(float_size(n, n_ends, room))
+    res = floats[: 4 * n].reshape(4, n)
+    bounds = floats[4 * n : 4 * n + 2 * n_ends].reshape(n_ends, 2)
+    return ints, floats, res, bounds, ints[: 4 * n + 1], ints[4 * n + 1 : 5 * n + 1]
+
+
 def _check(
     tubes: Any, paths: Any, ints: Any, floats: Any, width: int, h_lo: float, h_hi: float,
     kappa: float, delta: float, room: int, n_ends: int,
@@ -767,9 +787,10 @@ def _check(
         lo = max(paths[j0, 0], tubes[k0, 1], h_lo)
         hi = min(paths[j1 - 1, 0], h_hi)
         floats[k], floats[n_pairs + k] = lo, hi
-        floats[2 * n_pairs + k], floats[3 * n_pairs + k] = math.inf, math.nan
+        least, at = math.inf, math.nan  # the minimum distance and its time, so far
         if hi < lo:
             n_empty += 1
+            floats[2 * n_pairs + k], floats[3 * n_pairs + k] = least, at
             for kind in range(4):
                 ints[4 * k + kind + 1] = out
             continue
@@ -783,9 +804,7 @@ def _check(
         while kp + 1 < j1 - 1 and paths[kp + 1, 0] <= lo:
             kp += 1
         if hi > lo:
-            floats[2 * n_pairs + k], floats[3 * n_pairs + k] = _preseed(
-                tubes, paths, kt, k1, kp, j1, lo, hi, kappa
-            )
+            least, at = _preseed(tubes, paths, kt, k1, kp, j1, lo, hi, kappa)
         a = lo
         while True:
             b, kt_next, kp_next = _cut(tubes, paths, kt, k1, kp, j1, hi)
@@ -810,11 +829,8 @@ def _check(
                         _append(lists, counts, 4 + (ax if ax < 2 else 3), a, a)
                 if counts[4] > 0 and counts[5] > 0:
                     _append(lists, counts, 6, a, a)
-                floats[2 * n_pairs + k], floats[3 * n_pairs + k] = (
-                    _value(pw, ne, ns, 2, 0.0, kappa),
-                    a,
-                )
-                mid_d, mid_t = floats[2 * n_pairs + k], a
+                least, at = _value(pw, ne, ns, 2, 0.0, kappa), a
+                mid_d, mid_t = least, a
                 break
             for ax in range(2):
                 _to_bernstein(pw, ax, ne, m, b0, ax)
@@ -844,10 +860,10 @@ def _check(
             if not ok:
                 return STATUS_OVERFLOW, out, n_touched, n_empty
             d, z = _minimum(
-                pw, b0, ne, ns, kappa, eps_z, tol, floats[2 * n_pairs + k], -1.0, st, sl, sr, tol_z,
+                pw, b0, ne, ns, kappa, eps_z, tol, least, -1.0, st, sl, sr, tol_z,
             )  # fmt: skip
             if z >= 2.0:
-                floats[2 * n_pairs + k], floats[3 * n_pairs + k] = d, _at(a, b, z - 2.0)
+                least, at = d, _at(a, b, z - 2.0)
             for i in range(counts[3]):
                 z = 0.5 * (lists[3, i, 0] + lists[3, i, 1])
                 d = _value(pw, ne, ns, 2, z, kappa)
@@ -871,18 +887,15 @@ def _check(
                 )
                 out += 1
             ints[4 * k + kind + 1] = out
-        if mid_d < floats[2 * n_pairs + k]:
-            floats[2 * n_pairs + k], floats[3 * n_pairs + k] = mid_d, mid_t
-        if (
-            counts[7] > 0 and floats[2 * n_pairs + k] > delta
-        ):  # a contact within the slack, or a leaf
-            floats[2 * n_pairs + k], floats[3 * n_pairs + k] = delta, mid_t
-        if floats[2 * n_pairs + k] <= lim and counts[7] == 0:
+        if mid_d < least:
+            least, at = mid_d, mid_t
+        if counts[7] > 0 and least > delta:  # a contact within the slack, or a leaf
+            least, at = delta, mid_t
+        if least <= lim and counts[7] == 0:
             ints[4 * n_pairs + 1 + n_touched] = k
             n_touched += 1
-            floats[2 * n_pairs + k] = min(
-                floats[2 * n_pairs + k], delta
-            )  # its contact, [t, t], is added by the caller
+            least = min(least, delta)  # its contact, [t, t], is added by the caller
+        floats[2 * n_pairs + k], floats[3 * n_pairs + k] = least, at
     return STATUS_OK, out, n_touched, n_empty
 
 
@@ -895,7 +908,7 @@ if njit is not None:
     for _name in ("_range1", "_axis", "_joint", "_middle", "_value", "_append", "_ranges",
                   "_convexity", "_slope", "_push", "_degree", "_shift", "_to_bernstein",
                   "_cross", "_valley", "_illinois", "_split", "_monotone", "_d_abs",
-                  "_preseed", "_cut"):  # fmt: skip
+                  "_preseed", "_cut", "_axis_d"):  # fmt: skip
         globals()[_name] = _inline(globals()[_name])
     for _name in ("_restrict", "_at", "_axis_set", "_euclid_set", "_golden",
                   "_minimum"):  # fmt: skip

@@ -156,18 +156,6 @@ ROOM = 64
 SMALL = 64
 """Checks of at most this many pairs reuse their thread's buffers (``_Work``)."""
 
-Buffers = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-"""``bnb.check``'s ``ints`` and ``floats``, and views of them: ``res`` (4, n), ``ends``
-(n_ends, 2) and ``cuts`` (4n + 1,)."""
-
-
-def _buffers(n: int, n_ends: int, room: int) -> Buffers:
-    ints = np.empty(bnb.int_size(n), np.int64)
-    floats = np.empty(bnb.float_size(n, n_ends, room))
-    res = floats[: 4 * n].reshape(4, n)
-    ends = floats[4 * n : 4 * n + 2 * n_ends].reshape(n_ends, 2)
-    return ints, floats, res, ends, ints[: 4 * n + 1]
-
 
 class _Work(threading.local):
     """This thread's buffers for ``bnb.check`` for the last few small pair counts
@@ -178,13 +166,13 @@ class _Work(threading.local):
     """
 
     def __init__(self) -> None:
-        self.buffers: dict[int, Buffers] = {}
+        self.buffers: dict[int, bnb.Buffers] = {}
 
-    def get(self, n: int) -> Buffers:
+    def get(self, n: int) -> bnb.Buffers:
         """Buffers for ``n`` pairs: 16n + 64 intervals, ``ROOM`` a piece."""
         out = self.buffers.get(n)
         if out is None:
-            out = _buffers(n, 16 * n + 64, ROOM)
+            out = bnb.buffers(n, 16 * n + 64, ROOM)
             if n <= SMALL:
                 if len(self.buffers) >= 8:  # ≤ 8 × 70 kB a thread, whatever is asked
                     self.buffers.clear()
@@ -228,8 +216,7 @@ def search(
     n = width * len(paths)
     if not n:
         return np.empty((4, 0)), np.empty((0, 2)), 0, np.zeros(1, np.int64), (), 0
-    bufs = _WORK.buffers.get(n)
-    ints, floats, res, ends, cuts = bufs if bufs is not None else _WORK.get(n)
+    ints, floats, res, ends, cuts, touched = _WORK.get(n)
     rows, prows = _tube_rows(tubes), _path_rows(paths)
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     room = ROOM
@@ -239,11 +226,11 @@ def search(
             len(ends),
         )  # fmt: skip
         if status == bnb.STATUS_OK:
-            touched = tuple(ints[4 * n + 1 : 4 * n + 1 + n_touched].tolist()) if n_touched else ()
-            return res, ends, count, cuts, touched, n_empty
+            pairs = tuple(touched[:n_touched].tolist()) if n_touched else ()
+            return res, ends, count, cuts, pairs, n_empty
         # a pair with more intervals than the buffers hold (rare): retry, allocating
         room *= 8
-        ints, floats, res, ends, cuts = _buffers(n, 8 * len(ends), room)
+        ints, floats, res, ends, cuts, touched = bnb.buffers(n, 8 * len(ends), room)
 
 
 def solution(
