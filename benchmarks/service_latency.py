@@ -24,12 +24,13 @@ import numpy as np
 from tubecast.service.loadtest import free_endpoint, start_service
 
 EMPTY = r"""
-import sys, threading, zenoh, signal
+import sys, threading, zenoh
 from tubecast.client import zenoh_config
+from tubecast.service import stopping
 size = int(sys.argv[2])
 conf = zenoh_config(mode="peer", connect=[sys.argv[1]])
 done = threading.Event()
-signal.signal(signal.SIGTERM, lambda *_: done.set())
+stopping.on_stop_signals(done.set)
 reply = b"x" * size
 with zenoh.open(conf) as s:
     def answer(q):
@@ -37,7 +38,7 @@ with zenoh.open(conf) as s:
             q.reply("bench/empty", reply)
     with s.declare_queryable("bench/empty", answer):
         print("ready", flush=True)
-        done.wait()
+        stopping.wait(done)
 """
 
 

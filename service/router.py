@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import threading
 
 import zenoh
 
 from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
+
+from . import stopping
 
 
 def run(args: argparse.Namespace) -> int:
@@ -20,10 +21,9 @@ def run(args: argparse.Namespace) -> int:
     listen = args.listen or ([] if own else [DEFAULT_ENDPOINT])
     conf = zenoh_config(mode="router", listen=listen, connect=args.connect, config=args.config)
     done = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: done.set())
+    stopping.on_stop_signals(done.set)
     with zenoh.open(conf) as session:
         where = listen or json.loads(conf.get_json("listen/endpoints"))
         print(f"tubecast router: ready zid={session.info.zid()} listen={where}", flush=True)
-        done.wait()
+        stopping.wait(done)
     return 0

@@ -7,7 +7,6 @@ import contextlib
 import json
 import logging
 import os
-import signal
 import stat
 import struct
 import threading
@@ -17,6 +16,7 @@ import zenoh
 
 from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
+from . import stopping
 from .core.tube import PRIOR_MEANS
 from .predictor import Predictor, PredictorConfig
 from .server import Server, ServerConfig
@@ -232,12 +232,11 @@ def run(args: argparse.Namespace) -> int:
     with _cpu_latency(latency_us), zenoh.open(conf) as session:
         server = Server(Predictor(predictor_config), session, server_config)
 
-        def on_signal(*_: object) -> None:  # also while start() still syncs (up to --sync-wait)
+        def on_signal() -> None:  # also while start() still syncs (up to --sync-wait)
             done.set()
             server.request_stop()
 
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, on_signal)
+        stopping.on_stop_signals(on_signal)
         with server:
             if done.is_set():
                 log.info("shutting down before serving")
@@ -253,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
             zid_file = _write_zid(server.zid)
             print(f"tubecast serve: ready replica={server.zid}", flush=True)
             try:
-                done.wait()
+                stopping.wait(done)
                 log.info("shutting down")
             finally:  # a stale id would let the next replica's health check pass for this one
                 if zid_file:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import sys
 import time
 from collections.abc import Callable, Iterator
 
@@ -24,6 +25,23 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def signal_a_zenoh_thread(pid: int, sig: int) -> str:
+    """Send ``sig`` to one of process ``pid``'s zenoh threads, not its main thread (Linux
+    ``tgkill``), as the kernel may pick any thread for a signal sent to the process.
+    Returns the thread's name."""
+    import ctypes
+    import os
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("tgkill is Linux's")
+    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid]
+    names = {t: open(f"/proc/{pid}/task/{t}/comm").read().strip() for t in tids}
+    tid = next(t for t in tids if names[t].startswith(("net", "rx", "tx", "acc", "app")))
+    if ctypes.CDLL(None, use_errno=True).syscall(234, pid, tid, sig) != 0:  # SYS_tgkill
+        raise OSError(ctypes.get_errno(), f"tgkill {pid} {tid}")
+    return names[tid]
 
 
 @pytest.fixture

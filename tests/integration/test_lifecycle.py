@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, signal_a_zenoh_thread, wait_for
 from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, feed
 from tubecast.client import Client, zenoh_config
@@ -291,3 +291,13 @@ def test_sigterm_while_the_first_sync_retries_ends_serve_at_once(tmp_path, open_
             proc.kill()
         state.undeclare()
         token.undeclare()
+
+
+def test_serve_stops_when_sigterm_lands_on_a_zenoh_thread(spawn) -> None:
+    """``docker stop`` signals the process, and the kernel may hand that to one of zenoh's
+    threads: serve then slept on until SIGKILL, 10 s later, dropping its clean exit."""
+    import signal
+
+    svc = spawn()
+    name = signal_a_zenoh_thread(svc.process.pid, signal.SIGTERM)
+    assert svc.process.wait(5) == 0, name

@@ -205,3 +205,25 @@ def test_the_router_listens_where_its_config_says(tmp_path) -> None:
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(10)
+
+
+def test_the_router_stops_when_sigterm_lands_on_a_zenoh_thread() -> None:
+    """The kernel gives a process's signal to any thread. When it picked one of zenoh's,
+    the main thread slept on in ``done.wait()`` and the router ran until SIGKILL (the
+    suite's slow-exit flake)."""
+    import signal
+
+    from tests.conftest import free_port, signal_a_zenoh_thread
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tubecast.service.cli", "router", "--listen", ep],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None and "ready" in proc.stdout.readline()
+        signal_a_zenoh_thread(proc.pid, signal.SIGTERM)
+        assert proc.wait(5) == 0
+    finally:
+        proc.kill()
+        proc.wait(10)
