@@ -6,7 +6,9 @@ Starts `tubecast serve` and an "empty" queryable (a subprocess that answers
 every query at once with a reply of the same size as a CheckResult) on
 loopback, feeds 10 obstacles, then interleaves: one sequential client doing a
 10-obstacle × 2-candidate check vs. the same payload to the empty queryable
-(p50, p99), and N agent processes hammering each in turn (throughput).
+(p50, p99), and N agent processes hammering each in turn (throughput). A
+third client, a bare ``get`` of the check plus the decode of its reply into a
+``CheckResult`` (SPEC §5's return type), shows what is left for any client.
 Ratios are what to read; absolute numbers depend on the machine.
 """
 
@@ -79,30 +81,43 @@ def feed(ep: str) -> int:
         return len(codec.encode(result))
 
 
-def one(ep: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+def one(ep: str, n: int) -> tuple[np.ndarray, ...]:
+    """Interleaved, per round: ``Client.check``; a bare ``get`` of the same check on the
+    replica's key (the service and zenoh, nothing of the client); the decode of that
+    reply into a ``CheckResult`` (what any client must do: SPEC §5 returns the models);
+    the empty queryable."""
     import zenoh
 
     from tubecast.client import Client, zenoh_config
-    from tubecast.schemas import codec
+    from tubecast.schemas import CheckResult, Keys, codec
 
     req = request()
     payload = codec.encode(req)
-    a, b = [], []
+    enc = zenoh.Encoding(codec.MSGPACK)
+    a, g, d, b = [], [], [], []
     with Client(connect=[ep]) as c, zenoh.open(zenoh_config(mode="peer", connect=[ep])) as s:
         while not c.replicas:
             time.sleep(0.05)
+        key = Keys().replica_check(c.replicas[0])
         for _ in range(20):
             c.check(req)
+            list(s.get(key, payload=payload, encoding=enc))
             list(s.get("bench/empty", payload=payload))
         for _ in range(n):
             t0 = time.perf_counter()
             c.check(req)
             t1 = time.perf_counter()
-            list(s.get("bench/empty", payload=payload))
+            reply = next(iter(s.get(key, payload=payload, encoding=enc)))
             t2 = time.perf_counter()
+            codec.decode(CheckResult, reply.ok.payload.to_bytes(), codec.MSGPACK)
+            t3 = time.perf_counter()
+            list(s.get("bench/empty", payload=payload))
+            t4 = time.perf_counter()
             a.append(t1 - t0)
-            b.append(t2 - t1)
-    return np.array(a), np.array(b)
+            g.append(t2 - t1)
+            d.append(t3 - t2)
+            b.append(t4 - t3)
+    return np.array(a), np.array(g), np.array(d), np.array(b)
 
 
 def stages(ep: str) -> dict[str, dict[str, float]]:
@@ -154,27 +169,39 @@ def plot(path: str, check_ms: float, empty_ms: float, st: dict[str, dict[str, fl
 
 
 def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
+    """``n`` sequential queries: ``check`` (``Client.check``), ``bare`` (a ``get`` of the
+    check on the replica's key and the decode of its reply, all a client must do) or
+    ``empty``; reports (n, CPU seconds of the process, of its main thread)."""
     import zenoh
 
     from tubecast.client import Client, zenoh_config
-    from tubecast.schemas import codec
+    from tubecast.schemas import CheckResult, Keys, codec
 
     req = request()
     payload = codec.encode(req)
+    enc = zenoh.Encoding(codec.MSGPACK)
     with Client(connect=[ep]) as c, zenoh.open(zenoh_config(mode="peer", connect=[ep])) as s:
         while not c.replicas:
             time.sleep(0.05)
-        for _ in range(3):  # connected and warm before the clock starts
-            c.check(req) if target == "check" else list(s.get("bench/empty", payload=payload))
-        ready.put(1)
-        go.wait()
-        cpu = time.process_time()
-        for _ in range(n):
+        key = Keys().replica_check(c.replicas[0])
+
+        def query() -> None:
             if target == "check":
                 c.check(req)
+            elif target == "bare":
+                reply = next(iter(s.get(key, payload=payload, encoding=enc)))
+                codec.decode(CheckResult, reply.ok.payload.to_bytes(), codec.MSGPACK)
             else:
                 list(s.get("bench/empty", payload=payload))
-        out.put((n, time.process_time() - cpu))
+
+        for _ in range(3):  # connected and warm before the clock starts
+            query()
+        ready.put(1)
+        go.wait()
+        cpu, main = time.process_time(), time.thread_time()
+        for _ in range(n):
+            query()
+        out.put((n, time.process_time() - cpu, time.thread_time() - main))
 
 
 def cpu_seconds(pid: int) -> float:
@@ -188,7 +215,8 @@ def cpu_seconds(pid: int) -> float:
 
 
 def throughput(ep: str, target: str, agents: int, n: int, server: int) -> tuple[float, ...]:
-    """(queries/s, server CPU per query, agent CPU per query), seconds."""
+    """(queries/s, server CPU per query, agent CPU per query, of which its main thread),
+    seconds."""
     ctx = mp.get_context("spawn")
     ready, go, out = ctx.Queue(), ctx.Event(), ctx.Queue()
     procs = [
@@ -204,8 +232,9 @@ def throughput(ep: str, target: str, agents: int, n: int, server: int) -> tuple[
     elapsed, cpu = time.perf_counter() - start, cpu_seconds(server) - cpu
     for p in procs:
         p.join()
-    total = sum(k for k, _ in done)
-    return total / elapsed, cpu / total, sum(c for _, c in done) / total
+    total = sum(k for k, _, _ in done)
+    agent, main = (sum(x[i] for x in done) / total for i in (1, 2))
+    return total / elapsed, cpu / total, agent, main
 
 
 def start_empty(ep: str, size: int) -> subprocess.Popen[str]:
@@ -231,33 +260,49 @@ def main() -> None:
     size = feed(ep)
     empty = start_empty(ep, size)
     try:
-        a, b = one(ep, args.requests)
+        a, g, d, b = one(ep, args.requests)
         print(f"one agent, 10 obstacles × 2 candidates, reply {size} bytes, {args.requests} each:")
-        for name, x in (("tubecast check", a), ("empty queryable", b)):
+        for name, x in (
+            ("tubecast check", a),
+            ("  bare get", g),
+            ("  its decode", d),
+            ("empty queryable", b),
+        ):
             print(
                 f"  {name:<16} p50 {np.median(x) * 1e3:7.3f} ms   p99 "
                 f"{np.percentile(x, 99) * 1e3:7.3f} ms"
             )
         print(f"  ratio p50 check/empty = {np.median(a) / np.median(b):.1f}  (target ≤ 2)")
+        print(
+            f"  a client doing nothing but get and decode: ratio "
+            f"{(np.median(g) + np.median(d)) / np.median(b):.1f}; the service and zenoh "
+            f"alone (bare get): {np.median(g) / np.median(b):.1f}"
+        )
         one_stages = stages(ep)
         print(breakdown(np.median(a) * 1e3, one_stages))
         if args.plot:
             plot(args.plot, np.median(a) * 1e3, np.median(b) * 1e3, one_stages)
-        tc, sc, ac = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
+        tc, sc, ac, am = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
         loaded = stages(ep)
-        te, se, ae = throughput(ep, "empty", args.agents, args.per_agent * 10, empty.pid)
+        tb, sb, ab, bm = throughput(ep, "bare", args.agents, args.per_agent, serve.pid)
+        te, se, ae, em = throughput(ep, "empty", args.agents, args.per_agent * 10, empty.pid)
         print(
             f"{args.agents} agent processes: check {tc:,.0f}/s, empty {te:,.0f}/s, "
-            f"ratio {tc / te:.3f}  (target ≥ 0.5)"
+            f"ratio {tc / te:.3f}  (target ≥ 0.5); bare get + decode {tb:,.0f}/s, "
+            f"ratio {tb / te:.3f}"
         )
-        print(
-            f"  CPU per query: check {sc * 1e3:.3f} ms in the service + {ac * 1e3:.3f} ms in "
-            f"the agent; empty {se * 1e3:.3f} + {ae * 1e3:.3f} ms"
-        )
+        print("  CPU per query, ms: service + agent (of which the agent's main thread)")
+        for name, srv, agent, main in (
+            ("check", sc, ac, am),
+            ("bare get + decode", sb, ab, bm),
+            ("empty", se, ae, em),
+        ):
+            print(f"    {name:<18} {srv * 1e3:.3f} + {agent * 1e3:.3f} ({main * 1e3:.3f})")
         # both runs are CPU-bound on the same cores, so throughput goes as 1 / CPU per query
         print(
             f"  ceiling set by the agents alone (a service costing nothing): ratio ≈ "
-            f"{(ae + se) / (ac + se):.2f}; by both sides as measured: {(ae + se) / (ac + sc):.2f}"
+            f"{(ae + se) / (ac + se):.2f}; with a client doing only get + decode: "
+            f"{(ae + se) / (ab + se):.2f}; by both sides as measured: {(ae + se) / (ac + sc):.2f}"
         )
         parts = ", ".join(f"{k} {v['p50']:.3f}" for k, v in loaded.items())
         print(f"  in the service under load, p50 per stage (its last 4,096 checks), ms: {parts}")
