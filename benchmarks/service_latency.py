@@ -139,8 +139,16 @@ def breakdown(total_ms: float, st: dict[str, dict[str, float]]) -> str:
     )
 
 
-def plot(path: str, check_ms: float, empty_ms: float, st: dict[str, dict[str, float]]) -> None:
-    """One bar per round trip: the empty queryable's, and the check's split by stage."""
+def plot(
+    path: str,
+    check_ms: float,
+    bare_ms: float,
+    decode_ms: float,
+    empty_ms: float,
+    st: dict[str, dict[str, float]],
+) -> None:
+    """One bar per round trip: the empty queryable's; a bare get of the check and the
+    decode of its reply; the check split by stage; and the target, 2× the empty one."""
     try:
         import matplotlib
 
@@ -149,20 +157,35 @@ def plot(path: str, check_ms: float, empty_ms: float, st: dict[str, dict[str, fl
     except ImportError:
         print("--plot needs matplotlib: pip install 'tubecast[plot]'", file=sys.stderr)
         return
-    parts = [(k, v["p50"]) for k, v in st.items() if v["p50"] > 0]
+    parts = [(f"service {k}", v["p50"]) for k, v in st.items() if v["p50"] > 0]
     parts.append(("zenoh both ways + client", check_ms - sum(v for _, v in parts)))
-    fig, ax = plt.subplots(figsize=(8, 2.6))
-    ax.barh([1], [empty_ms], color="0.6")
-    ax.text(empty_ms, 1, f"  {empty_ms:.2f} ms", va="center")
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    ax.barh([2], [empty_ms], color="0.6")
+    ax.text(empty_ms, 2, f"  {empty_ms:.2f} ms", va="center")
+    ax.barh([1], [bare_ms], color="0.75", label=f"bare get (service + zenoh) {bare_ms:.3f}")
+    ax.barh(
+        [1], [decode_ms], left=bare_ms, color="0.45", label=f"client: reply decode {decode_ms:.3f}"
+    )
+    ax.text(bare_ms + decode_ms, 1, f"  {bare_ms + decode_ms:.2f} ms", va="center")
     left = 0.0
     for (name, ms), color in zip(parts, plt.cm.tab10.colors, strict=False):
         ax.barh([0], [ms], left=left, color=color, label=f"{name} {ms:.3f}")
         left += ms
     ax.text(left, 0, f"  {check_ms:.2f} ms", va="center")
-    ax.set_yticks([0, 1], ["tubecast check\n(10 × 2)", "empty queryable\n(same reply size)"])
+    ax.axvline(2 * empty_ms, color="k", ls="--", lw=1)
+    ax.text(2 * empty_ms, 2.45, " target: 2 × empty", fontsize=7, va="bottom")
+    ax.set_yticks(
+        [0, 1, 2],
+        [
+            "Client.check\n(10 × 2)",
+            "bare get + decode\n(no client)",
+            "empty queryable\n(same reply size)",
+        ],
+    )
+    ax.set_ylim(-0.6, 2.9)
     ax.set_xlabel("p50 of one agent's round trip, ms (service stages: its own p50s)")
-    ax.set_xlim(0, left * 1.25)
-    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.35))
+    ax.set_xlim(0, max(left, bare_ms + decode_ms) * 1.25)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.3))
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     print(f"  figure: {path}")
@@ -281,7 +304,11 @@ def main() -> None:
         one_stages = stages(ep)
         print(breakdown(np.median(a) * 1e3, one_stages))
         if args.plot:
-            plot(args.plot, np.median(a) * 1e3, np.median(b) * 1e3, one_stages)
+            plot(
+                args.plot,
+                *(np.median(x) * 1e3 for x in (a, g, d, b)),
+                one_stages,
+            )
         tc, sc, ac, am = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
         loaded = stages(ep)
         tb, sb, ab, bm = throughput(ep, "bare", args.agents, args.per_agent, serve.pid)
