@@ -11,8 +11,8 @@ import numpy as np
 
 from tubecast.schemas.models import MAX_COORDINATE
 
+from .bnb import PATH_COLUMNS, path_rows
 from .bnb import TABLES as BERNSTEIN
-from .bnb import path_rows
 from .poly import DEG, ascending_pieces
 from .statespace import njit
 
@@ -41,27 +41,18 @@ class Path:
             raise ValueError(f"expected degree ≤ {DEG}, got {c.shape[1] - 1}")
 
     @classmethod
-    def _checked(
-        cls,
-        breakpoints: np.ndarray,
-        ascending: np.ndarray,
-        k1: int,
-        name: str | int,
-        finite: bool = False,
-    ) -> Path:
-        """From pieces (m, 2, DEG + 1) ascending, validated by the caller (one finiteness test,
-        skipped when the caller has made it: ``finite``).
-
-        Builders make the search layout directly; ``coef`` is a view of it.
-        """
-        if not (finite or np.isfinite(ascending).all()):
-            raise ValueError("expected finite breakpoints and coefficients")
-        path = object.__new__(cls)  # frozen: fill __dict__ (the cached_property's slot too)
+    def _from_rows(cls, rows: np.ndarray, k1: int, name: str | int) -> Path:
+        """From ``bnb``'s rows (m + 1, ``PATH_COLUMNS``), built and validated by the caller;
+        ``breakpoints``, ``ascending`` and ``coef`` are views of them."""
+        m = len(rows) - 1
+        ascending = rows[:m, 2:].reshape(m, 2, DEG + 1)
+        path = object.__new__(cls)  # frozen: fill __dict__ (the cached_properties' slots too)
         path.__dict__.update(
-            breakpoints=breakpoints,
+            breakpoints=rows[:, 0],
             coef=ascending[:, :, k1 - 1 :: -1].transpose(1, 2, 0),
             name=name,
             ascending=ascending,
+            rows=rows,
         )
         return path
 
@@ -143,18 +134,12 @@ def from_waypoints(
     Bézier hull leaves ``±reach`` raises."""
     t = np.ascontiguousarray(t, dtype=float)
     p = np.ascontiguousarray(position, dtype=float)
+    if t.ndim != 1 or len(t) < 2:
+        raise ValueError(_TIMES)
     if p.shape != (len(t), 2):
         raise ValueError(
             f"expected one position per time, of shape ({len(t)}, 2) in all, got {p.shape}"
         )
-    # increasing (NaN fails it) between finite ends: every time is finite
-    if (
-        t.ndim != 1
-        or len(t) < 2
-        or not (t[1:] > t[:-1]).all()
-        or not (math.isfinite(t[0]) and math.isfinite(t[-1]))
-    ):
-        raise ValueError("expected at least 2 finite, strictly increasing waypoint times")
     v = None
     if velocity is not None:
         v = np.ascontiguousarray(velocity, dtype=float)
@@ -165,16 +150,23 @@ def from_waypoints(
     return _waypoints(t, p, v, name, reach)
 
 
+_TIMES = "expected at least 2 finite, strictly increasing waypoint times"
 _NO_VELOCITY = np.empty((0, 2))
 
 
 def _waypoints(
     t: np.ndarray, p: np.ndarray, v: np.ndarray | None, name: str | int, reach: float = math.inf
 ) -> Path:
-    """``from_waypoints`` on contiguous arrays of checked shapes and increasing times; a path
-    whose Bézier hull leaves ``±reach`` raises."""
-    asc, hull = _pieces(t, p, _NO_VELOCITY if v is None else v)
-    if not math.isfinite(hull):  # the times and positions are finite: a slope overflowed
+    """``from_waypoints`` on contiguous arrays of checked shapes (at least 2 times); times
+    not strictly increasing between finite ends, and a path whose Bézier hull leaves
+    ``±reach``, raise."""
+    rows, hull = _pieces(t, p, _NO_VELOCITY if v is None else v)
+    if hull < 0:  # increasing (NaN fails it) between finite ends: every time is finite
+        raise ValueError(_TIMES)
+    if not math.isfinite(hull):
+        if not (np.isfinite(p).all() and (v is None or np.isfinite(v).all())):
+            raise ValueError("expected finite waypoint positions and velocities")
+        # the times and positions are finite: a slope overflowed
         gap = float(np.diff(t).min())
         raise ValueError(
             f"expected waypoint times far enough apart for a finite speed, got two {gap:.3g} s "
@@ -184,38 +176,48 @@ def _waypoints(
         raise ValueError(
             f"expected a trajectory within ±{reach:g} m, got one whose hull reaches {hull:.3g} m"
         )
-    return Path._checked(t, asc, 2 if v is None else 4, name, finite=True)
+    return Path._from_rows(rows, 2 if v is None else 4, name)
 
 
 def _pieces(t: Any, p: Any, v: Any) -> tuple[Any, float]:
-    """Ascending power coefficients (m, 2, DEG + 1) of the pieces between waypoints: linear
-    when ``v`` has no rows, else cubic Hermite; and the largest |coordinate| of their
-    Bézier control points (the path lies in their hull; NaN or inf when not finite).
+    """``bnb``'s rows (m + 1, ``PATH_COLUMNS``) of the pieces between waypoints (ascending
+    power coefficients): linear when ``v`` has no rows, else cubic Hermite; and the largest
+    |coordinate| of their Bézier control points (the path lies in their hull; NaN or inf
+    when not finite, −1 when the times are not strictly increasing between finite ends).
 
     Scalar loops, compiled: a request's candidates are built here, and numpy's dozen
     small array operations per path cost more than the search of a pair.
     """
     m = len(t) - 1
-    asc = np.zeros((m, 2, DEG + 1))
+    rows = np.zeros((m + 1, PATH_COLUMNS))
+    if not (math.isfinite(t[0]) and math.isfinite(t[m])):
+        return rows, -1.0
+    for i in range(m):
+        if not t[i + 1] > t[i]:
+            return rows, -1.0
     hull = 0.0
+    rows[m, 0] = t[m]
+    rows[m, 1] = 1.0
     for i in range(m):
         h = t[i + 1] - t[i]
+        rows[i, 0] = t[i]
         for a in range(2):
+            c = 2 + a * (DEG + 1)  # the axis's coefficients, ascending
             dp = p[i + 1, a] - p[i, a]
-            asc[i, a, 0] = p[i, a]
+            rows[i, c] = p[i, a]
             hull = max(hull, abs(p[i, a]), abs(p[i + 1, a]))
             if v.shape[0] == 0:
-                asc[i, a, 1] = dp / h
+                rows[i, c + 1] = dp / h
             else:
                 v0, v1 = v[i, a], v[i + 1, a]
-                asc[i, a, 1] = v0
-                asc[i, a, 2] = 3 * dp / (h * h) - (2 * v0 + v1) / h
-                asc[i, a, 3] = (v0 + v1) / (h * h) - 2 * dp / (h * h * h)
+                rows[i, c + 1] = v0
+                rows[i, c + 2] = 3 * dp / (h * h) - (2 * v0 + v1) / h
+                rows[i, c + 3] = (v0 + v1) / (h * h) - 2 * dp / (h * h * h)
                 hull = max(hull, abs(p[i, a] + v0 * h / 3), abs(p[i + 1, a] - v1 * h / 3))
             for j in range(4):
-                if not math.isfinite(asc[i, a, j]):
-                    return asc, math.nan
-    return asc, hull
+                if not math.isfinite(rows[i, c + j]):
+                    return rows, math.nan
+    return rows, hull
 
 
 if njit is not None:

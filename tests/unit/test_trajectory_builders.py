@@ -92,6 +92,48 @@ def test_waypoint_paths_match_scipy_densely(hermite: bool) -> None:
         from_waypoints([0.0, 1e-300], [[0.0, 0.0], [1e10, 0.0]])  # a slope overflows
 
 
+@pytest.mark.parametrize(
+    ("t", "p", "v", "message"),
+    [
+        ([0.0, np.nan], [[0, 0], [1, 1]], None, "strictly increasing waypoint times"),
+        ([np.inf, 1.0], [[0, 0], [1, 1]], None, "strictly increasing waypoint times"),
+        ([0.0, 1.0, np.inf], [[0, 0], [1, 1], [2, 2]], None, "strictly increasing waypoint"),
+        ([0.0, 1.0, 1.0], [[0, 0], [1, 1], [2, 2]], None, "strictly increasing waypoint times"),
+        ([0.0, 2.0, 1.0], [[0, 0], [1, 1], [2, 2]], None, "strictly increasing waypoint times"),
+        ([0.0], [[0, 0]], None, "at least 2 finite"),
+        (3.0, [[0, 0]], None, "at least 2 finite"),
+        ([[0.0, 1.0]], [[0, 0]], None, "at least 2 finite"),
+        ([0.0, 1.0], [[0, 0]], None, r"one position per time, of shape \(2, 2\)"),
+        ([0.0, 1.0], [[0, 0], [1, 1]], [[0, 0]], r"one velocity per time, of shape \(2, 2\)"),
+        ([0.0, 1.0], [[0, np.inf], [1, 1]], None, "finite waypoint positions and velocities"),
+        ([0.0, 1.0], [[0, 0], [1, 1]], [[0, np.nan], [1, 1]], "finite waypoint positions"),
+    ],
+)
+def test_bad_waypoints_say_what_is_wrong(t, p, v, message) -> None:
+    """The compiled builder checks the times itself: each mistake keeps its own message."""
+    from tubecast.service.core.trajectory import from_waypoints
+
+    with pytest.raises(ValueError, match=message):
+        from_waypoints(t, p, v)
+
+
+def test_waypoint_paths_are_built_in_the_search_layout() -> None:
+    """``rows`` are built first and ``breakpoints``, ``ascending`` and ``coef`` are views of
+    them: they must agree with the layout ``bnb.path_rows`` makes from the pieces."""
+    from tubecast.service.core.bnb import path_rows
+    from tubecast.service.core.trajectory import Path, from_waypoints
+
+    t = [0.0, 1.0, 3.0, 3.5]
+    p = [[0, 0], [1, 2], [5, 5], [6, 4]]
+    for v in (None, [[1, 0], [1, 1], [0, 2], [3, -1]]):
+        path = from_waypoints(t, p, v)
+        np.testing.assert_array_equal(path.breakpoints, t)
+        np.testing.assert_array_equal(path.rows, path_rows(path.breakpoints, path.ascending))
+        # the PPoly view, rebuilt by the public constructor, gives the same pieces
+        again = Path(np.array(t), np.ascontiguousarray(path.coef))
+        np.testing.assert_array_equal(again.rows, path.rows)
+
+
 @pytest.mark.parametrize("origin", [0.0, 1e5, 1e6])
 def test_a_bezier_far_from_the_origin_is_the_curve_to_a_few_ulps(origin: float) -> None:
     """The control points' conversion to powers lost 2·10⁻⁸ m at 10⁶ m (alternating binomial
