@@ -81,6 +81,15 @@ def feed(ep: str) -> int:
         return len(codec.encode(result))
 
 
+def bare_get(session, key: str, payload: bytes, encoding) -> bytes:
+    """The first reply's payload of a ``get`` (no client): what the service sent."""
+    for reply in session.get(key, payload=payload, encoding=encoding):
+        if reply.ok is None:
+            raise RuntimeError(f"{key}: error reply {reply.err.payload.to_bytes()!r}")
+        return reply.ok.payload.to_bytes()
+    raise RuntimeError(f"{key}: no reply")
+
+
 def one(ep: str, n: int) -> tuple[np.ndarray, ...]:
     """Interleaved, per round: ``Client.check``; a bare ``get`` of the same check on the
     replica's key (the service and zenoh, nothing of the client); the decode of that
@@ -107,9 +116,9 @@ def one(ep: str, n: int) -> tuple[np.ndarray, ...]:
             t0 = time.perf_counter()
             c.check(req)
             t1 = time.perf_counter()
-            reply = next(iter(s.get(key, payload=payload, encoding=enc)))
+            data = bare_get(s, key, payload, enc)
             t2 = time.perf_counter()
-            codec.decode(CheckResult, reply.ok.payload.to_bytes(), codec.MSGPACK)
+            codec.decode(CheckResult, data, codec.MSGPACK)
             t3 = time.perf_counter()
             list(s.get("bench/empty", payload=payload))
             t4 = time.perf_counter()
@@ -184,7 +193,7 @@ def plot(
     )
     ax.set_ylim(-0.6, 2.9)
     ax.set_xlabel("p50 of one agent's round trip, ms (service stages: its own p50s)")
-    ax.set_xlim(0, max(left, bare_ms + decode_ms) * 1.25)
+    ax.set_xlim(0, max(left, bare_ms + decode_ms, 2 * empty_ms) * 1.25)
     ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.3))
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -212,8 +221,7 @@ def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
             if target == "check":
                 c.check(req)
             elif target == "bare":
-                reply = next(iter(s.get(key, payload=payload, encoding=enc)))
-                codec.decode(CheckResult, reply.ok.payload.to_bytes(), codec.MSGPACK)
+                codec.decode(CheckResult, bare_get(s, key, payload, enc), codec.MSGPACK)
             else:
                 list(s.get("bench/empty", payload=payload))
 
@@ -225,6 +233,21 @@ def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
         for _ in range(n):
             query()
         out.put((n, time.process_time() - cpu, time.thread_time() - main))
+
+
+def collect(out, procs, timeout: float = 600.0):
+    """The next agent's report; an agent that died (its traceback is on stderr) ends the
+    run at once instead of after ``timeout``."""
+    import queue
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            return out.get(timeout=1.0)
+        except queue.Empty:
+            if any(p.exitcode not in (None, 0) for p in procs):
+                raise SystemExit("an agent process failed (see its traceback above)") from None
+    raise SystemExit(f"no agent report within {timeout:g} s")
 
 
 def cpu_seconds(pid: int) -> float:
@@ -251,7 +274,7 @@ def throughput(ep: str, target: str, agents: int, n: int, server: int) -> tuple[
         ready.get(timeout=300)
     start, cpu = time.perf_counter(), cpu_seconds(server)
     go.set()
-    done = [out.get(timeout=600) for _ in procs]
+    done = [collect(out, procs) for _ in procs]
     elapsed, cpu = time.perf_counter() - start, cpu_seconds(server) - cpu
     for p in procs:
         p.join()

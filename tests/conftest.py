@@ -34,12 +34,22 @@ def signal_a_zenoh_thread(pid: int, sig: int) -> str:
     import ctypes
     import os
 
-    if not sys.platform.startswith("linux"):
-        pytest.skip("tgkill is Linux's")
-    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid]
-    names = {t: open(f"/proc/{pid}/task/{t}/comm").read().strip() for t in tids}
-    tid = next(t for t in tids if names[t].startswith(("net", "rx", "tx", "acc", "app")))
-    if ctypes.CDLL(None, use_errno=True).syscall(234, pid, tid, sig) != 0:  # SYS_tgkill
+    libc = ctypes.CDLL(None, use_errno=True)
+    if not sys.platform.startswith("linux") or not hasattr(libc, "tgkill"):
+        pytest.skip("needs Linux's tgkill (glibc ≥ 2.30)")
+    names = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                names[int(tid)] = f.read().strip()
+        except OSError:  # the thread ended meanwhile
+            pass
+    zenoh_threads = [
+        t for t, name in names.items() if t != pid and name.startswith(("net", "rx", "tx", "acc"))
+    ]
+    assert zenoh_threads, f"no zenoh thread among {names}"
+    tid = zenoh_threads[0]
+    if libc.tgkill(pid, tid, sig) != 0:
         raise OSError(ctypes.get_errno(), f"tgkill {pid} {tid}")
     return names[tid]
 

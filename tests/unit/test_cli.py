@@ -227,3 +227,46 @@ def test_the_router_stops_when_sigterm_lands_on_a_zenoh_thread() -> None:
     finally:
         proc.kill()
         proc.wait(10)
+
+
+STOPS = """
+import os, random, signal, sys, threading, time
+from tubecast.service import stopping
+
+stopping.POLL = 0.0005
+current = [threading.Event()]
+stopping.on_stop_signals(lambda: current[0].set())
+signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])  # threads from here on block it
+target = {}
+
+def sleeper():  # stands in for a zenoh thread: the signal lands there
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGTERM])
+    target["id"] = threading.get_ident()
+    while True:
+        time.sleep(100)
+
+def sender():
+    while True:
+        time.sleep(random.uniform(0, 0.0015))
+        signal.pthread_kill(target["id"], signal.SIGTERM)
+
+threading.Thread(target=sleeper, daemon=True).start()
+while "id" not in target:
+    time.sleep(0.01)
+threading.Thread(target=sender, daemon=True).start()
+for n in range(int(sys.argv[1])):
+    current[0] = threading.Event()
+    stopping.wait(current[0])
+print("stopped", n + 1, "times", flush=True)
+os._exit(0)
+"""
+
+
+def test_a_stop_signal_never_deadlocks_the_waiting_main_thread() -> None:
+    """The handler ran on the main thread, possibly inside ``Event.wait`` holding the
+    event's lock, and set that event: the main thread waited for itself (≈ 1 stop in 100
+    with a 1 ms poll, 1 in 20,000 at 0.2 s). It now only enqueues for a relay thread."""
+    proc = subprocess.run(
+        [sys.executable, "-c", STOPS, "3000"], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0 and "stopped 3000 times" in proc.stdout, proc.stderr
