@@ -132,6 +132,7 @@ class Server:
         self._warned = Throttle(10.0)
         self._workers: list[tuple[threading.Thread, Lane]] = []
         self._declared: list[Any] = []
+        self._dropped: list[threading.Event] = []
         self._subscribers: list[Any] = []
         self._token: Any = None
         self._stop = threading.Event()
@@ -243,6 +244,10 @@ class Server:
         for q in self._declared:
             q.undeclare()
         deadline = time.monotonic() + timeout
+        # undeclare returns before zenoh's last calls of on_query: a query put in a lane
+        # after its end marker would never be answered (its caller waits out the timeout)
+        for dropped in self._dropped:
+            dropped.wait(max(0.0, deadline - time.monotonic()))
         for _, lane in self._workers:
             try:  # a full lane: its workers are daemons, the deadline still holds
                 lane.put(None, timeout=max(0.0, deadline - time.monotonic()))
@@ -262,11 +267,12 @@ class Server:
             lane = self._lanes["admin"]
         else:
             lane = self._lanes["control"]
-        self._declared.append(
-            self.session.declare_queryable(
-                key, self._enqueue(handler, lane, key), complete=complete
-            )
-        )
+        dropped = threading.Event()  # zenoh is done calling on_query: see stop()
+        # on zenoh's dispatch thread (the default): on its network thread, waiting for the
+        # GIL, one agent's check was 3.0–3.1× an empty query instead of 2.7–2.8×
+        callback = zenoh.handlers.Callback(self._enqueue(handler, lane, key), dropped.set)
+        self._declared.append(self.session.declare_queryable(key, callback, complete=complete))
+        self._dropped.append(dropped)
 
     def _on_peer(self, sample: zenoh.Sample) -> None:
         try:
@@ -336,7 +342,11 @@ class Server:
                 retry = min(2 * retry, RETRY_S[1])
             if self._stop.is_set():
                 return
-            report = self._sync()
+            try:
+                report = self._sync()
+            except Exception:  # a bug or a hostile peer: this thread must keep syncing
+                log.exception("state sync round failed")
+                continue
             self.metrics.inc("sync.rounds")
             self._count(report)
             if _complete(report) and not self.synced:
@@ -397,6 +407,9 @@ class Server:
                     reply.ok.payload.to_bytes(), codec.media_type(reply.ok.encoding), cap=None
                 )
                 replica = str(data.get("replica"))
+                part, count = data.get("part", 0), data.get("parts", 1)
+                if not (_index(part) and _index(count)):  # a list part killed the sync
+                    raise ValueError(f"expected integer part and parts, got {part!r}, {count!r}")
                 got = self.predictor.store.absorb(data.get("obstacles", {}))
             except Exception as e:
                 log.warning("ignored a malformed state reply: %s", e)
@@ -405,8 +418,8 @@ class Server:
             # an unsynced peer's rows are taken, but it may lack what a failed peer holds:
             # alone it completes nothing (nor fails)
             synced = data.get("synced", True) is True
-            held = (parts if synced else whole).setdefault(replica, (data.get("parts", 1), set()))
-            held[1].add(data.get("part", 0))
+            held = (parts if synced else whole).setdefault(replica, (count, set()))
+            held[1].add(part)
             if not synced:
                 continue
             report["observations"] += got[0]
@@ -836,6 +849,11 @@ def _payload(query: zenoh.Query) -> bytes:
 
 def _request_encoding(query: zenoh.Query) -> str:
     return codec.request_media_type(query.encoding)
+
+
+def _index(x: Any) -> bool:
+    """A part number or count as a peer must send it: a non-negative int (not a bool)."""
+    return type(x) is int and x >= 0
 
 
 def _whole(count: Any, seen: set[Any]) -> bool:

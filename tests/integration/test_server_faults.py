@@ -472,6 +472,38 @@ def test_a_state_with_parts_out_of_range_completes_no_sync(session_pair) -> None
         token.undeclare()
 
 
+@pytest.mark.parametrize(
+    "bad", [{"part": [0]}, {"parts": [2]}, {"part": "0"}, {"parts": True}, {"part": -1}]
+)
+def test_a_state_reply_with_malformed_parts_fails_that_peer_not_the_replica(
+    session_pair, bad
+) -> None:
+    """``"part": [0]`` (unhashable) raised out of the sync: ``start`` failed, so no replica
+    could start while such a peer was up, and later the resync thread died for good."""
+    from tubecast.schemas import Keys
+
+    a, b = session_pair
+    token = a.liveliness().declare_token(Keys("tubecast").replica("badpeer"))
+    held = observed().store.export()
+
+    def reply(query: zenoh.Query) -> None:
+        with query:
+            data = {"replica": "badpeer", "synced": True, "part": 0, "parts": 1, **bad}
+            query.reply("tubecast/@v1/state", codec.dumps({**data, "obstacles": held}))
+
+    state = a.declare_queryable("tubecast/@v1/state", reply)
+    try:
+        config = ServerConfig(sync_timeout=0.5, sync_wait=0.5, catch_up=(0.1,))
+        with Server(Predictor(), b, config) as server:
+            assert not server.synced
+            wait_for(lambda: server.status().counters.get("sync.rounds", 0) >= 1, what="a resync")
+            assert server.status().counters["sync.failed"] >= 2  # first sync and the resync
+            assert codes(ask(b, Keys("tubecast").status)) == ["ok"]  # it serves
+    finally:
+        state.undeclare()
+        token.undeclare()
+
+
 def test_a_replica_left_alone_syncs_and_serves_every_check(session_pair) -> None:
     """Only a peer appearing woke the resync: once the peer it waited for was gone, an
     unsynced replica refused checks of every obstacle until it was restarted."""
@@ -526,3 +558,41 @@ def test_stop_while_syncing_declares_nothing_more(session_pair) -> None:
     finally:
         failing.undeclare()
         token.undeclare()
+
+
+def test_a_query_zenoh_dispatches_after_stop_began_is_still_answered(
+    session_pair, monkeypatch
+) -> None:
+    """``undeclare`` returns before zenoh's dispatch thread has made its last calls: a
+    query it handed over after ``stop`` had ended the lanes was never answered, and its
+    caller waited out the whole timeout."""
+    a, b = session_pair
+    original = Server._enqueue
+
+    def lagging(self, handler, lane, key):
+        inner = original(self, handler, lane, key)
+
+        def on_query(query: zenoh.Query) -> None:
+            if "lag" in str(query.parameters):
+                time.sleep(0.3)  # a dispatch thread waiting for the GIL, say
+            inner(query)
+
+        return on_query
+
+    monkeypatch.setattr(Server, "_enqueue", lagging)
+    server = Server(Predictor(), a, ServerConfig(sync_timeout=0.2, sync_wait=0.0, catch_up=()))
+    server.start()
+    assert codes(ask(b, "tubecast/@v1/status")) == ["ok"]
+    out: dict[str, object] = {}
+
+    def asking() -> None:
+        t = time.monotonic()
+        out["codes"] = codes(list(b.get("tubecast/@v1/status?lag=1", timeout=4.0)))
+        out["took"] = time.monotonic() - t
+
+    caller = threading.Thread(target=asking)
+    caller.start()
+    time.sleep(0.1)  # it reached the queryable; its dispatch lags
+    server.stop()
+    caller.join()
+    assert out["codes"] == ["ok"] and out["took"] < 2.0, out
