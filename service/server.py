@@ -154,42 +154,47 @@ class Server:
         self.stop()
 
     def start(self) -> None:
-        k = self.keys
-        history = zext.HistoryConfig(detect_late_publishers=True, max_samples=self.config.history)
-        self._subscribers = [
-            zext.declare_advanced_subscriber(
-                self.session,
-                k.all_observations,
-                self._on_observation,
-                history=history,
-                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
-                subscriber_detection=True,
-            ),
-            zext.declare_advanced_subscriber(
-                self.session,
-                k.all_intentions,
-                self._on_intention,
-                history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1),
-                recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
-                subscriber_detection=True,
-            ),
-        ]
-        lanes = [self._lanes["check"]] * max(1, self.config.workers)
-        lanes += [self._lanes["control"], self._lanes["admin"]]
-        for lane in lanes:
-            t = threading.Thread(
-                target=self._work, args=(lane,), name="tubecast-worker", daemon=True
+        with self._life:  # a stop() meanwhile waits, then releases all of it
+            if self._stopped:
+                return
+            k = self.keys
+            history = zext.HistoryConfig(
+                detect_late_publishers=True, max_samples=self.config.history
             )
-            t.start()
-            self._workers.append((t, lane))
-        # before syncing: acknowledged writes (one that came in between the peers' snapshots
-        # and this queryable would reach every replica but this one), status (an operator
-        # sees a replica still syncing) and state (peers starting with it sync from it)
-        early: list[tuple[str, Handler]] = [
-            (k.ingest, self._ingest), (k.status, self._status), (k.state, self._state)
-        ]  # fmt: skip
-        for key, answer in early:
-            self._declare(key, answer)
+            self._subscribers = [
+                zext.declare_advanced_subscriber(
+                    self.session,
+                    k.all_observations,
+                    self._on_observation,
+                    history=history,
+                    recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                    subscriber_detection=True,
+                ),
+                zext.declare_advanced_subscriber(
+                    self.session,
+                    k.all_intentions,
+                    self._on_intention,
+                    history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+                    recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+                    subscriber_detection=True,
+                ),
+            ]
+            lanes = [self._lanes["check"]] * max(1, self.config.workers)
+            lanes += [self._lanes["control"], self._lanes["admin"]]
+            for lane in lanes:
+                t = threading.Thread(
+                    target=self._work, args=(lane,), name="tubecast-worker", daemon=True
+                )
+                t.start()
+                self._workers.append((t, lane))
+            # before syncing: acknowledged writes (one that came in between the peers' snapshots
+            # and this queryable would reach every replica but this one), status (an operator
+            # sees a replica still syncing) and state (peers starting with it sync from it)
+            early: list[tuple[str, Handler]] = [
+                (k.ingest, self._ingest), (k.status, self._status), (k.state, self._state)
+            ]  # fmt: skip
+            for key, answer in early:
+                self._declare(key, answer)
         self._first_sync()
         with self._life:  # stop() waits for this block, then undeclares all it declared
             if self._stop.is_set():
@@ -755,7 +760,8 @@ class Server:
         # the store counts every eviction (TTL and cap); "evictions.ttl" is the TTL share
         counters["evictions"] = self.predictor.store.evictions
         counters["evictions.ttl"] = self.predictor.store.ttl_evictions
-        for key, value in self.sync_report.items():
+        # a copy made under the GIL: the first sync adds its keys while status is answered
+        for key, value in list(self.sync_report.items()):
             counters[f"sync.{key}"] = value
         return Status(
             version=VERSION,

@@ -276,9 +276,12 @@ class ObstacleStore:
     def set_hyper(self, obstacle: str, hyper: Hyper | None, fitted: int | None = None) -> None:
         """Per-obstacle hyperparameters (None: the service's).
 
-        ``fitted``: the ``added`` count of the snapshot they were fitted to.
+        ``fitted``: the ``added`` count of the snapshot they were fitted to; such a fit
+        of an obstacle evicted meanwhile is dropped (it brought the obstacle back, empty).
         """
         with self._lock:
+            if fitted is not None and obstacle not in self._tracks:
+                return
             track = self._track(obstacle)
             track.hyper = hyper
             if fitted is not None:

@@ -596,3 +596,14 @@ def test_a_query_zenoh_dispatches_after_stop_began_is_still_answered(
     server.stop()
     caller.join()
     assert out["codes"] == ["ok"] and out["took"] < 2.0, out
+
+
+def test_a_server_stopped_before_it_starts_declares_nothing(session_pair) -> None:
+    """``stop`` racing the very start of ``start`` missed what start declared after it:
+    queryables and workers stayed up, and ``status`` still answered after ``stop``."""
+    a, b = session_pair
+    server = Server(Predictor(), a, ServerConfig(sync_timeout=0.2, sync_wait=0.0, catch_up=()))
+    server.stop()
+    server.start()
+    assert list(b.get("tubecast/@v1/status", timeout=0.5)) == []
+    assert not any(t.is_alive() for t, _ in server._workers)

@@ -981,3 +981,17 @@ def test_fields_no_message_defines_are_listed_in_the_reply() -> None:
     assert p.check(request()).ignored is None
     wide = {**wire, **{f"x{i}": i for i in range(40)}}
     assert len(p.check(CheckRequest.model_validate(wide)).ignored or []) == 32
+
+
+def test_a_fit_of_an_obstacle_evicted_meanwhile_does_not_bring_it_back() -> None:
+    """A refit ends after its snapshot: if the obstacle was evicted in between, storing the
+    fit made it a track again, empty, holding a slot of ``max_obstacles`` until the TTL."""
+    p = Predictor(PredictorConfig(store=StoreConfig(max_obstacles=1)))
+    feed(p, "car")
+    feed(p, "bus")  # the cap evicts car
+    hyper = Hyper.same(theta_f=5.0, theta_v=5.0, tau=3.0)
+    p.store.set_hyper("car", hyper, fitted=10)
+    assert "car" not in p.store and p.obstacles == ["bus"]
+    before = p.model("bus").version
+    p.store.set_hyper("bus", hyper, fitted=10)  # a tracked one takes its fit
+    assert p.model("bus").version == before + 1
