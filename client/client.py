@@ -108,8 +108,8 @@ class Client:
             raise ValueError(
                 f"expected encoding {codec.MSGPACK!r} or {codec.JSON!r}, got {encoding!r}"
             )
-        if not timeout > 0:
-            raise ValueError(f"expected a timeout > 0, got {timeout!r}")
+        if not 0 < timeout <= MAX_TIMEOUT:  # inf passed, then every query failed in zenoh
+            raise ValueError(f"expected a timeout in (0, {MAX_TIMEOUT:g}] s, got {timeout!r}")
         self.keys = Keys(namespace)
         self.timeout = float(timeout)
         self.encoding = encoding
@@ -260,6 +260,8 @@ class Client:
         except ValueError:
             return
         with self._lock:
+            if zid not in self._replicas:  # its token is gone: kept, it would stay for good
+                return
             period = min(2 * self._suspect.get(zid, _NEVER)[1], SUSPECT_MAX_S)
             self._suspect[zid] = (time.monotonic() + period, period)
 
@@ -277,7 +279,11 @@ class Client:
     # --- queries ----------------------------------------------------------------------
 
     def _query(
-        self, keys: Sequence[str], payload: bytes | None, model: type[M], params: str = ""
+        self,
+        keys: Sequence[str] | Callable[[], Sequence[str]],
+        payload: bytes | None,
+        model: type[M],
+        params: str = "",
     ) -> M:
         """First good reply among ``keys``, hedged, with bounded retries.
 
@@ -287,16 +293,26 @@ class Client:
         first successful reply wins. Empty answers are retried with backoff.
         """
 
+        asked: list[Sequence[str]] = []
+
         def once(deadline: float) -> M | TubecastError | None:
-            outcome = self._round(keys, payload, params, deadline)
+            # each attempt asks the replicas known now: one that came up during the first
+            # attempt's timeout, or the rest after a crash, is tried at once
+            targets = keys() if callable(keys) else keys
+            asked.append(targets)
+            outcome = self._round(targets, payload, params, deadline)
             return _decode_reply(model, outcome) if isinstance(outcome, zenoh.Sample) else outcome
 
-        return self._retrying(once, str(list(keys)), lambda e: e.code in errors.RETRYABLE_CODES)
+        return self._retrying(
+            once,
+            lambda: str(list(dict.fromkeys(k for ks in asked for k in ks))),
+            lambda e: e.code in errors.RETRYABLE_CODES,
+        )
 
     def _retrying(
         self,
         once: Callable[[float], Any],
-        where: str,
+        where: str | Callable[[], str],
         retryable: Callable[[TubecastError], bool],
     ) -> Any:
         """``once(deadline)`` up to ``retries + 1`` times, with backoff, within
@@ -307,6 +323,8 @@ class Client:
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         last: TubecastError | None = None
         for attempt in range(self.retries + 1):
+            if attempt:  # closed meanwhile, also when its session was given and stays open
+                self._ensure_open()
             try:
                 outcome = once(deadline)
             except zenoh.ZError:
@@ -318,11 +336,14 @@ class Client:
                 last = outcome
             elif outcome is not None:
                 return outcome
-            if time.monotonic() >= deadline:
+            left = deadline - time.monotonic()
+            if attempt == self.retries or left <= 0:  # no sleep after the last try
                 break
-            time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5))
+            time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5, left))
         if last is not None:
             raise last
+        if callable(where):
+            where = where()
         if time.monotonic() >= deadline:
             raise Timeout(
                 f"no reply from {where} within {self.timeout * (self.retries + 1):g} s "
@@ -511,7 +532,7 @@ class Client:
 
     def check(self, request: CheckRequest) -> CheckResult:
         """Check candidate trajectories against the tubes (SPEC §3)."""
-        return self._query(self._check_targets(), _encode(request, self.encoding), CheckResult)
+        return self._query(self._check_targets, _encode(request, self.encoding), CheckResult)
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
         """The exact tube of one obstacle: the newest any replica holds (every replica is
@@ -779,6 +800,8 @@ def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
         raise errors.InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
 
 
+MAX_TIMEOUT = 1e6
+"""Largest per-try timeout a Client takes, s (zenoh refuses an infinite one)."""
 DISCOVERY_S = 1.0
 """Longest a fresh client waits to see a replica before its first query or put (never more
 than its ``timeout``); with none in sight it goes on, and the query fails as it would."""

@@ -30,8 +30,8 @@ def zenoh_config(
     Multicast scouting is off unless asked for: tubecast talks to explicit
     endpoints, which keeps tests and deployments on the addresses they name.
     """
-    if isinstance(config, zenoh.Config):
-        conf = config
+    if isinstance(config, zenoh.Config):  # a copy: the caller's may serve another client
+        conf = zenoh.Config.from_json5(str(config))
     elif config is not None:
         conf = zenoh.Config.from_file(str(config))
     else:

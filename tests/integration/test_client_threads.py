@@ -114,3 +114,45 @@ def test_a_put_refused_mid_undeclare_is_sent_on_a_fresh_publisher(service) -> No
             assert str(e) == "something else"
         else:
             raise AssertionError("expected the RuntimeError to surface")
+
+
+def test_close_ends_a_retrying_call_on_a_session_the_client_was_given(session_pair) -> None:
+    """With ``session=``, ``close`` leaves the session open, and a call in flight checked
+    for ``close`` only before its first try: it went on retrying for its whole budget and
+    raised ``Timeout`` instead of ``TransportError``."""
+    import zenoh
+
+    from tubecast.client import trajectories as tr
+    from tubecast.schemas import CheckRequest, Keys
+
+    a, b = session_pair
+    token = a.liveliness().declare_token(Keys().replica("mute"))
+
+    def mute(query: zenoh.Query) -> None:
+        query.drop()  # an empty answer: the client retries
+
+    queryable = a.declare_queryable(Keys().replica_check("mute"), mute)
+    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
+    out: dict[str, object] = {}
+    client = Client(session=b, timeout=1.0, retries=40)
+
+    def call() -> None:
+        t = time.monotonic()
+        try:
+            client.check(request)
+        except Exception as e:  # the type is the point
+            out["error"] = e
+        out["took"] = time.monotonic() - t
+
+    try:
+        wait_for(lambda: client.replicas == ["mute"], what="the fake replica")
+        caller = threading.Thread(target=call)
+        caller.start()
+        time.sleep(0.3)
+        client.close()
+        caller.join(30)
+        assert isinstance(out.get("error"), TransportError), out
+        assert out["took"] < 5.0, out  # not the 41-try budget
+    finally:
+        queryable.undeclare()
+        token.undeclare()

@@ -270,3 +270,39 @@ def test_a_stop_signal_never_deadlocks_the_waiting_main_thread() -> None:
         [sys.executable, "-c", STOPS, "3000"], capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 0 and "stopped 3000 times" in proc.stdout, proc.stderr
+
+
+def test_a_client_refuses_an_unusable_timeout_and_keeps_its_callers_config() -> None:
+    """``timeout=inf`` passed, then every query failed inside zenoh; a ``zenoh.Config``
+    handed to ``zenoh_config`` was edited in place, so a second client reused the first
+    one's endpoints."""
+    import json
+    import math
+
+    import pytest
+    import zenoh
+
+    from tubecast.client import Client, zenoh_config
+
+    for bad in (math.inf, 1e300, 0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match="expected a timeout in"):
+            Client(timeout=bad)
+    mine = zenoh.Config()
+    zenoh_config(mode="client", connect=["tcp/127.0.0.1:7999"], config=mine)
+    assert json.loads(mine.get_json("connect/endpoints")) == []
+
+
+def test_a_client_with_no_service_says_no_replica_within_its_budget() -> None:
+    """It slept its backoff after the last try too, past its deadline, and then called the
+    silence a ``Timeout``."""
+    import pytest
+
+    from tests.conftest import free_port
+    from tubecast.client import Client
+    from tubecast.client import trajectories as tr
+    from tubecast.schemas import CheckRequest, NoReplica
+
+    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
+    with Client(listen=[f"tcp/127.0.0.1:{free_port()}"], timeout=0.05, retries=0) as c:
+        with pytest.raises(NoReplica):
+            c.check(request)
