@@ -131,8 +131,8 @@ class Server:
         }
         self._warned = Throttle(10.0)
         self._workers: list[tuple[threading.Thread, Lane]] = []
-        self._declared: list[Any] = []
-        self._dropped: list[threading.Event] = []
+        self._declared: list[tuple[Any, threading.Event]] = []
+        """Queryables, each with the event its drop callback sets."""
         self._subscribers: list[Any] = []
         self._token: Any = None
         self._stop = threading.Event()
@@ -246,12 +246,12 @@ class Server:
             self.request_stop()
         if self._token is not None:
             self._token.undeclare()
-        for q in self._declared:
+        for q, _ in self._declared:
             q.undeclare()
         deadline = time.monotonic() + timeout
         # undeclare returns before zenoh's last calls of on_query: a query put in a lane
         # after its end marker would never be answered (its caller waits out the timeout)
-        for dropped in self._dropped:
+        for _, dropped in self._declared:
             dropped.wait(max(0.0, deadline - time.monotonic()))
         for _, lane in self._workers:
             try:  # a full lane: its workers are daemons, the deadline still holds
@@ -276,8 +276,8 @@ class Server:
         # on zenoh's dispatch thread (the default): on its network thread, waiting for the
         # GIL, one agent's check was 3.0–3.1× an empty query instead of 2.7–2.8×
         callback = zenoh.handlers.Callback(self._enqueue(handler, lane, key), dropped.set)
-        self._declared.append(self.session.declare_queryable(key, callback, complete=complete))
-        self._dropped.append(dropped)
+        queryable = self.session.declare_queryable(key, callback, complete=complete)
+        self._declared.append((queryable, dropped))
 
     def _on_peer(self, sample: zenoh.Sample) -> None:
         try:
@@ -400,8 +400,8 @@ class Server:
             report["failed"] += 1
             return report
         report["expected"] = len(expected)
-        parts: dict[str, tuple[Any, set[Any]]] = {}
-        whole: dict[str, tuple[Any, set[Any]]] = {}  # the unsynced peers' parts
+        parts: dict[str, tuple[int, set[int]]] = {}
+        whole: dict[str, tuple[int, set[int]]] = {}  # the unsynced peers' parts
         for reply in replies:
             if reply.ok is None:  # a peer that could not answer (overloaded, say)
                 report["failed"] += 1
@@ -862,10 +862,11 @@ def _index(x: Any) -> bool:
     return type(x) is int and x >= 0
 
 
-def _whole(count: Any, seen: set[Any]) -> bool:
+def _whole(count: int, seen: set[int]) -> bool:
     """Whether parts ``seen`` are each of the ``count`` a peer announced (a count alone let
-    parts 0 and 5 of 2 pass; the length test first keeps a huge ``count`` cheap)."""
-    return isinstance(count, int) and 0 < count <= len(seen) and seen >= set(range(count))
+    parts 0 and 5 of 2 pass; the length test first keeps a huge ``count`` cheap). ``_sync``
+    took only counts and parts that pass ``_index``."""
+    return 0 < count <= len(seen) and seen >= set(range(count))
 
 
 def _complete(report: dict[str, int]) -> bool:
