@@ -188,8 +188,7 @@ class Client:
         if hedger is not None:
             hedger.join(1.0)
         try:
-            for p in pubs:
-                _undeclare(p)
+            _drop(pubs)
             self._finalizer.detach()
             self._liveliness.undeclare()
         finally:
@@ -677,8 +676,7 @@ class Client:
                     publisher_detection=True,
                 )
                 self._publishers[key] = pub
-        for p in old:
-            _undeclare(p)
+        _drop(old)
         return pub
 
     def observe(self, observation: Observation | Sequence[Observation]) -> int:
@@ -695,45 +693,36 @@ class Client:
             key = self.keys.observation(name)
             pub = self._publisher(key)
             for obs in group:  # one sample each, so the per-key cache holds the window
-                pub = self._put(key, pub, _encode(obs, self.encoding))
+                self._put(pub, _encode(obs, self.encoding))
         return len(items)
 
-    def _put(self, key: str, pub: Any, data: bytes | None, stamped: bool = False) -> Any:
-        """``data`` on ``pub`` (None: a delete); when another thread's new obstacles evicted
-        ``pub`` meanwhile, on a fresh publisher of ``key``. Returns the publisher used.
+    def _put(self, pub: Any, data: bytes | None, stamped: bool = False) -> None:
+        """``data`` on ``pub`` (None: a delete). One that another thread's new obstacles
+        evicted meanwhile still sends: it lives until this put ends (see ``_drop``).
 
         ``stamped``: with this session's timestamp, which the publisher's cache keeps, so
         a replica that gets it replayed later knows how old it is (intentions)."""
         kwargs = {"timestamp": self.session.new_timestamp()} if stamped else {}
-
-        def send(p: Any) -> None:
-            if data is None:
-                p.delete(**kwargs)
-            else:
-                p.put(data, **kwargs)
-
         try:
-            send(pub)
-        except (zenoh.ZError, RuntimeError) as e:
-            # undeclared (ZError), or being undeclared right now (pyo3's "Already mutably
-            # borrowed"): the sample was not sent either way
-            if isinstance(e, RuntimeError) and "borrowed" not in str(e):
-                raise
-            pub = self._publisher(key)  # TransportError if the client closed meanwhile
-            send(pub)
-        return pub
+            if data is None:
+                pub.delete(**kwargs)
+            else:
+                pub.put(data, **kwargs)
+        except zenoh.ZError:
+            self._ensure_open()  # closed by another thread meanwhile: TransportError
+            raise
 
     def set_intention(self, intention: Intention) -> None:
         """Publish an obstacle's intention (replaces the previous one)."""
         if intention.obstacle is None:
             raise errors.InvalidRequest("intention.obstacle: an intention must name its obstacle")
         key = self.keys.intention(intention.obstacle)
-        self._put(key, self._publisher(key), _encode(intention, self.encoding), True)
+        self._put(self._publisher(key), _encode(intention, self.encoding), True)
 
     def clear_intention(self, obstacle: str) -> None:
         """Delete an obstacle's intention."""
         key = _obstacle_key(self.keys.intention, obstacle)
-        self._put(key, self._publisher(key), None, True)
+        self._put(self._publisher(key), None, True)
 
 
 @dataclass(eq=False)
@@ -865,13 +854,15 @@ def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
     return not (answer.details or {}).get("retry_elsewhere")
 
 
-def _undeclare(publisher: Any) -> None:
-    """Undeclare a publisher another thread may be putting on right now (pyo3 then refuses
-    it, "Already borrowed"): that one is left to the session's close."""
-    try:
-        publisher.undeclare()
-    except Exception:
-        log.debug("publisher in use by another thread: left to the session", exc_info=True)
+def _drop(publishers: list[Any]) -> None:
+    """Release publishers by dropping the last references, which undeclares them.
+
+    Never with ``undeclare()``: in zenoh-python 1.10 it stops an advanced publisher's
+    heartbeat task holding the GIL, waiting for a zenoh thread that may itself wait for
+    the GIL (the direct callbacks here), so every Python thread stalled for zenoh's 10 s.
+    A drop does the same with the GIL released. One that another thread is putting on
+    goes when that put ends; one left over goes with the session."""
+    publishers.clear()
 
 
 def _first_error(bad: dict[str, TubecastError]) -> tuple[str, TubecastError] | None:
@@ -910,11 +901,7 @@ def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
 
 def _release(publishers: OrderedDict[str, Any], liveliness: Any, session: Any) -> None:
     """What ``close`` releases, for a client never closed (run at exit or collection)."""
-    for p in list(publishers.values()):
-        try:
-            p.undeclare()
-        except Exception:  # already gone with its session
-            pass
+    publishers.clear()  # dropped, not undeclared: see _drop
     try:
         liveliness.undeclare()
         if session is not None:

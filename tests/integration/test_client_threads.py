@@ -1,10 +1,9 @@
-"""One Client shared by threads: publishers undeclared while another thread puts on them.
+"""One Client shared by threads: publishers released while another thread puts on them.
 
-pyo3 refuses to undeclare a publisher another thread is putting on ("Already borrowed"),
-and a put on one being undeclared ("Already mutably borrowed"). ``close()`` raised it
-and left the session open (a second close did nothing), and a thread whose new obstacle
-evicted a publisher in use got a RuntimeError, as did (session 13) a thread putting on
-the publisher another one was undeclaring.
+pyo3 refused to undeclare a publisher another thread was putting on ("Already borrowed"):
+``close()`` raised it and left the session open, and a thread whose new obstacle evicted
+a publisher in use got a RuntimeError. Publishers are now released by dropping them
+(``client._drop``), which also ends a GIL stall of explicit undeclares.
 """
 
 from __future__ import annotations
@@ -86,34 +85,74 @@ def test_a_publisher_evicted_while_in_use_fails_no_thread(service, monkeypatch) 
         assert failures == [] and sent[0] > 0
 
 
-class _BeingUndeclared:
-    """A publisher another thread evicted and is undeclaring right now: pyo3 refuses the
-    put ("Already mutably borrowed"), the race the test above runs into now and then."""
+def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, monkeypatch):
+    """zenoh-python 1.10's ``AdvancedPublisher.undeclare()`` stops the publisher's
+    heartbeat task while holding the GIL. Hedges that time out run their direct callbacks
+    on zenoh's two ``net`` threads, which wait for the GIL. So each eviction, and
+    ``close()``, stalled every Python thread for zenoh's 10 s. Publishers are now
+    dropped instead. Before, the first stall came within about 300 observations; now
+    the worst is ≈ 50 ms."""
+    import zenoh
 
-    def __init__(self, client: Client, key: str, message: str) -> None:
-        self.client, self.key, self.message = client, key, message
+    from tubecast.client import trajectories as tr
+    from tubecast.schemas import CheckRequest, Keys, TubecastError
 
-    def put(self, *args: object, **kwargs: object) -> None:
-        self.client._publishers.pop(self.key, None)  # the evicting thread popped it first
-        raise RuntimeError(self.message)
+    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
+    a, b = session_pair
+    held: list[zenoh.Query] = []  # queries never answered: zenoh times them out
 
+    def hold(query: zenoh.Query) -> None:
+        if len(held) < 5000:
+            held.append(query)
 
-def test_a_put_refused_mid_undeclare_is_sent_on_a_fresh_publisher(service) -> None:
-    with Client(connect=[service.endpoint], timeout=3.0) as c:
-        wait_for(lambda: bool(c.replicas), what="the replica")
-        c.observe(window("car", 1))
-        key = c.keys.observation("car")
-        c._publishers[key] = _BeingUndeclared(c, key, "Already mutably borrowed")
-        assert c.observe(window("car", 1, t0=5.0)) == 1
-        wait_for(lambda: c.tube("car").as_of == 5.0, what="the resent observation")
-        # any other RuntimeError is not that race: it surfaces
-        c._publishers[key] = _BeingUndeclared(c, key, "something else")
-        try:
-            c.observe(window("car", 1, t0=6.0))
-        except RuntimeError as e:
-            assert str(e) == "something else"
-        else:
-            raise AssertionError("expected the RuntimeError to surface")
+    names = ["mute0", "mute1", "mute2"]
+    tokens = [a.liveliness().declare_token(Keys().replica(n)) for n in names]
+    queryables = [a.declare_queryable(Keys().replica_check(n), hold) for n in names]
+    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
+    client = Client(session=b, timeout=0.1, retries=0, hedge_after=0.005)
+    stop = time.monotonic() + 3.0
+
+    def checks() -> None:
+        while time.monotonic() < stop:
+            try:
+                client.check(request)  # each round hedges to all three, and times out
+            except TubecastError:
+                pass
+
+    checkers = [threading.Thread(target=checks) for _ in range(6)]
+    try:
+        wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
+        for th in checkers:
+            th.start()
+        worst, n = 0.0, 0
+        while time.monotonic() < stop:
+            t = time.monotonic()
+            client.observe(window(f"o{n}", 1))
+            worst, n = max(worst, time.monotonic() - t), n + 1
+        for th in checkers:
+            th.join(15)
+        assert worst < 5.0, f"an observation took {worst:.1f} s (after {n})"
+        assert n > 300, n
+        # and close(), releasing 64 publishers, while hedges still time out
+        monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 64)
+        client.observe([o for i in range(64) for o in window(f"c{i}", 1)])
+        stop = time.monotonic() + 3.0
+        checkers = [threading.Thread(target=checks) for _ in range(6)]
+        for th in checkers:
+            th.start()
+        time.sleep(0.5)
+        t = time.monotonic()
+        client.close()
+        assert time.monotonic() - t < 5.0
+    finally:
+        client.close()
+        for th in checkers:
+            th.join(15)
+        held.clear()
+        for q in queryables:
+            q.undeclare()
+        for tok in tokens:
+            tok.undeclare()
 
 
 def test_close_ends_a_retrying_call_on_a_session_the_client_was_given(session_pair) -> None:
