@@ -339,6 +339,8 @@ class Client:
             if attempt == self.retries or left <= 0:  # no sleep after the last try
                 break
             time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5, left))
+        if self._closed:  # closed by another thread: the silence was not the replicas'
+            raise TransportError("client is closed")
         if last is not None:
             raise last
         if callable(where):
@@ -638,15 +640,21 @@ class Client:
         self._ensure_open()
         params = "encoding=json" if self.encoding == codec.JSON else ""
         out = []
-        replies = self.session.get(
-            _selector(self.keys.status, params),
-            timeout=self.timeout,
-            # replicas reply on one key; the default consolidation would keep one
-            consolidation=zenoh.ConsolidationMode.NONE,
-        )
-        for reply in replies:
-            if reply.ok is not None:
-                out.append(_decode_reply(Status, reply.ok))
+        try:
+            replies = self.session.get(
+                _selector(self.keys.status, params),
+                timeout=self.timeout,
+                # replicas reply on one key; the default consolidation would keep one
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+            for reply in replies:
+                if reply.ok is not None:
+                    out.append(_decode_reply(Status, reply.ok))
+        except zenoh.ZError:
+            self._ensure_open()  # closed by another thread meanwhile: TransportError
+            raise
+        if self._closed:  # its session closed under it: the replies stopped, not the replicas
+            raise TransportError("client is closed")
         return out
 
     # --- writes ------------------------------------------------------------------------

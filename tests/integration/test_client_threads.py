@@ -11,6 +11,8 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
+
 from tests.conftest import wait_for
 from tubecast.client import Client
 from tubecast.client import client as client_module
@@ -190,8 +192,53 @@ def test_close_ends_a_retrying_call_on_a_session_the_client_was_given(session_pa
         time.sleep(0.3)
         client.close()
         caller.join(30)
-        assert isinstance(out.get("error"), TransportError), out
+        assert type(out.get("error")) is TransportError, out  # not its Timeout
         assert out["took"] < 5.0, out  # not the 41-try budget
     finally:
         queryable.undeclare()
+        token.undeclare()
+
+
+@pytest.mark.parametrize("call", ["status", "check", "tube"])
+def test_close_during_a_call_raises_instead_of_answering_no_replicas(endpoint, open_session, call):
+    """``close()`` from another thread ends a call in flight: its session closes and the
+    replies stop. ``status()`` returned ``[]`` ("no replica answered") and, without
+    retries left, ``check`` and ``tube`` raised ``NoReplica``; they raise
+    ``TransportError`` now."""
+    import zenoh
+
+    from tubecast.client import trajectories as tr
+    from tubecast.schemas import CheckRequest, Keys
+
+    a = open_session(listen=[endpoint])
+    held: list[zenoh.Query] = []  # never answered
+    token = a.liveliness().declare_token(Keys().replica("mute"))
+    queryables = [
+        a.declare_queryable(key, held.append)
+        for key in (Keys().status, Keys().replica_check("mute"), Keys().tube("car"))
+    ]
+    client = Client(connect=[endpoint], timeout=5.0, retries=0)
+    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
+    calls = {"status": client.status, "check": lambda: client.check(request)}
+    calls["tube"] = lambda: client.tube("car")
+    out: dict[str, object] = {}
+
+    def run() -> None:
+        try:
+            out["answer"] = calls[call]()
+        except Exception as e:  # the type is the point
+            out["error"] = e
+
+    try:
+        caller = threading.Thread(target=run)
+        caller.start()
+        wait_for(lambda: bool(held), what="the query")
+        client.close()
+        caller.join(10)
+        assert type(out.get("error")) is TransportError, out  # not its NoReplica or Timeout
+    finally:
+        client.close()
+        held.clear()
+        for q in queryables:
+            q.undeclare()
         token.undeclare()
