@@ -163,7 +163,7 @@ class Client:
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
         self._finalizer = weakref.finalize(
-            self, _release, self._publishers, self._liveliness, owned
+            self, _release, self._publishers, self._lock, self._closing, self._liveliness, owned
         )
 
     # --- lifecycle ----------------------------------------------------------------
@@ -177,7 +177,7 @@ class Client:
     def close(self) -> None:
         """Undeclare publishers and close the session (when this client opened it)."""
         with self._lock:
-            if self._closed:
+            if self._closed or not self._finalizer.alive:  # closed, or released (_release)
                 return
             self._closed = True
             self._closing.set()
@@ -196,8 +196,10 @@ class Client:
                 self.session.close()
 
     def _ensure_open(self) -> None:
-        if self._closed:
+        if self._closing.is_set():  # close(), or the release at exit of one never closed
             raise TransportError("client is closed")
+        if self.session.is_closed():  # a session it was given, closed by its owner
+            raise TransportError("the client's zenoh session is closed")
         if not self._discovered:
             self._discover()
 
@@ -233,7 +235,7 @@ class Client:
         """Zenoh ids of the replicas currently alive (from their liveliness tokens); none
         once the client is closed (it no longer hears of them)."""
         with self._lock:
-            return [] if self._closed else sorted(self._replicas)
+            return [] if self._closing.is_set() else sorted(self._replicas)
 
     def _check_targets(self) -> list[str]:
         """Replica check keys, round-robin, suspects last; the shared key when no replica is
@@ -338,9 +340,8 @@ class Client:
             left = deadline - time.monotonic()
             if attempt == self.retries or left <= 0:  # no sleep after the last try
                 break
-            time.sleep(min(0.05 * 2 ** (attempt + 1), 0.5, left))
-        if self._closed:  # closed by another thread: the silence was not the replicas'
-            raise TransportError("client is closed")
+            self._closing.wait(min(0.05 * 2 ** (attempt + 1), 0.5, left))  # close() ends it
+        self._ensure_open()  # closed by another thread: the silence was not the replicas'
         if last is not None:
             raise last
         if callable(where):
@@ -430,7 +431,10 @@ class Client:
         self.session.get(_selector(key, r.params), handler, **self._get_args(r))
 
     def _launch(self, r: _Round) -> None:
-        """Ask the next key of ``r`` (from the caller's thread)."""
+        """Ask the next key of ``r`` (from the caller's thread); none once closing."""
+        if self._closing.is_set():  # on a session it was given, hedges went on after close()
+            r.todo.clear()
+            return
         key, handler = self._claim(r)
         try:
             self._send(r, key, handler)
@@ -653,8 +657,7 @@ class Client:
         except zenoh.ZError:
             self._ensure_open()  # closed by another thread meanwhile: TransportError
             raise
-        if self._closed:  # its session closed under it: the replies stopped, not the replicas
-            raise TransportError("client is closed")
+        self._ensure_open()  # its session closed under it: the replies stopped, not the replicas
         return out
 
     # --- writes ------------------------------------------------------------------------
@@ -663,7 +666,7 @@ class Client:
         old: list[Any] = []
         self._ensure_open()  # the first put waits for the replicas (not under the lock)
         with self._lock:
-            if self._closed:  # closed by another thread meanwhile
+            if self._closing.is_set():  # closed by another thread meanwhile
                 raise TransportError("client is closed")
             pub = self._publishers.get(key)
             if pub is not None:
@@ -907,9 +910,23 @@ def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
     return err.payload.to_bytes() == b"Timeout"
 
 
-def _release(publishers: OrderedDict[str, Any], liveliness: Any, session: Any) -> None:
-    """What ``close`` releases, for a client never closed (run at exit or collection)."""
-    publishers.clear()  # dropped, not undeclared: see _drop
+def _release(
+    publishers: OrderedDict[str, Any],
+    lock: threading.Lock,
+    closing: threading.Event,
+    liveliness: Any,
+    session: Any,
+) -> None:
+    """What ``close`` releases, for a client never closed (run at exit or collection).
+
+    At exit other threads may still be using it: they now see it closed, and the
+    publishers leave the dict under its lock (each drop lets other threads run, and
+    one evicting meanwhile found the dict changing under it: KeyError)."""
+    closing.set()
+    with lock:
+        pubs = list(publishers.values())
+        publishers.clear()
+    _drop(pubs)
     try:
         liveliness.undeclare()
         if session is not None:

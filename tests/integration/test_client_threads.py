@@ -112,10 +112,10 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, 
     queryables = [a.declare_queryable(Keys().replica_check(n), hold) for n in names]
     request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
     client = Client(session=b, timeout=0.1, retries=0, hedge_after=0.005)
-    stop = time.monotonic() + 3.0
+    done = threading.Event()
 
     def checks() -> None:
-        while time.monotonic() < stop:
+        while not done.is_set():
             try:
                 client.check(request)  # each round hedges to all three, and times out
             except TubecastError:
@@ -126,19 +126,19 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, 
         wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
         for th in checkers:
             th.start()
-        worst, n = 0.0, 0
-        while time.monotonic() < stop:
+        worst, n, cap = 0.0, 0, time.monotonic() + 30.0
+        while n < 1000 and time.monotonic() < cap:  # the first stall came within ≈ 300
             t = time.monotonic()
             client.observe(window(f"o{n}", 1))
             worst, n = max(worst, time.monotonic() - t), n + 1
+        done.set()
         for th in checkers:
             th.join(15)
         assert worst < 5.0, f"an observation took {worst:.1f} s (after {n})"
-        assert n > 300, n
         # and close(), releasing 64 publishers, while hedges still time out
         monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 64)
         client.observe([o for i in range(64) for o in window(f"c{i}", 1)])
-        stop = time.monotonic() + 3.0
+        done.clear()
         checkers = [threading.Thread(target=checks) for _ in range(6)]
         for th in checkers:
             th.start()
@@ -147,6 +147,7 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, 
         client.close()
         assert time.monotonic() - t < 5.0
     finally:
+        done.set()
         client.close()
         for th in checkers:
             th.join(15)
@@ -230,6 +231,7 @@ def test_close_during_a_call_raises_instead_of_answering_no_replicas(endpoint, o
             out["error"] = e
 
     try:
+        wait_for(lambda: client.replicas == ["mute"], what="the fake replica")
         caller = threading.Thread(target=run)
         caller.start()
         wait_for(lambda: bool(held), what="the query")
@@ -242,3 +244,96 @@ def test_close_during_a_call_raises_instead_of_answering_no_replicas(endpoint, o
         for q in queryables:
             q.undeclare()
         token.undeclare()
+
+
+def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_errors(
+    endpoint, open_session, monkeypatch
+):
+    """What runs at exit for a client never closed (its finalizer), while other threads
+    still use it. It emptied the publishers without the client's lock, and each drop
+    lets other threads run: one evicting meanwhile got ``KeyError``. And the client did
+    not count as closed, so calls on the closed session raised raw ``zenoh.ZError``."""
+    import zenoh
+
+    from tubecast.client import trajectories as tr
+    from tubecast.schemas import CheckRequest, Keys, TubecastError
+
+    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
+    a = open_session(listen=[endpoint])
+    held: list[zenoh.Query] = []
+    names = ["mute0", "mute1", "mute2"]
+    tokens = [a.liveliness().declare_token(Keys().replica(n)) for n in names]
+    queryables = [a.declare_queryable(Keys().replica_check(n), held.append) for n in names]
+    client = Client(connect=[endpoint], timeout=0.1, retries=0, hedge_after=0.005)
+    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
+    stop = threading.Event()
+    foreign: list[BaseException] = []
+    closed = [0]
+
+    def keep(call) -> None:
+        i = 0
+        while not stop.is_set():
+            try:
+                call(i)
+            except TransportError as e:
+                closed[0] += "closed" in str(e)
+            except TubecastError:
+                pass  # the fakes' silence, before the release
+            except BaseException as e:  # anything else is the defect
+                foreign.append(e)
+                return
+            i += 1
+
+    def check(i: int) -> None:
+        client.check(request)
+
+    def observe(i: int) -> None:
+        client.observe(window(f"d{i % 300}", 1))
+
+    threads = [threading.Thread(target=keep, args=(f,)) for f in [check] * 4 + [observe] * 2]
+    try:
+        wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
+        for th in threads:
+            th.start()
+        time.sleep(1.0)
+        client._finalizer()  # what atexit runs for it
+        time.sleep(0.5)
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(15)
+        if client._finalizer.alive:  # failed before the release
+            client.close()
+        held.clear()
+        for q in queryables:
+            q.undeclare()
+        for tok in tokens:
+            tok.undeclare()
+    assert foreign == [], foreign
+    assert closed[0] > 0
+    assert client.session.is_closed()
+
+
+def test_a_session_closed_by_its_owner_is_a_transport_error(session_pair) -> None:
+    """With ``session=``, its owner may close it first: calls raised raw ``zenoh.ZError``,
+    which no ``except TubecastError`` catches."""
+    from tubecast.client import trajectories as tr
+    from tubecast.schemas import CheckRequest
+
+    _, b = session_pair
+    client = Client(session=b, timeout=1.0, retries=0)
+    b.close()
+    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
+    for call in (
+        lambda: client.check(request),
+        client.status,
+        lambda: client.observe(window("car", 1)),
+        lambda: client.tube("car"),
+    ):
+        try:
+            call()
+        except TransportError as e:
+            assert "session is closed" in str(e)
+        else:
+            raise AssertionError("expected TransportError")
+    client.close()
