@@ -709,7 +709,7 @@ class Client:
 
     def _put(self, pub: Any, data: bytes | None, stamped: bool = False) -> None:
         """``data`` on ``pub`` (None: a delete). One that another thread's new obstacles
-        evicted meanwhile still sends: it lives until this put ends (see ``_drop``).
+        evicted meanwhile still sends: it lives while this thread holds it (``_drop``).
 
         ``stamped``: with this session's timestamp, which the publisher's cache keeps, so
         a replica that gets it replayed later knows how old it is (intentions)."""
