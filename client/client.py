@@ -145,8 +145,8 @@ class Client:
         self._suspect: dict[str, tuple[float, float]] = {}
         """Replica id → (asked last until then, that period): silent replicas go last."""
         self._rr = itertools.count()
-        self._closed = False
         self._closing = threading.Event()
+        """Set by ``close()``, or by the release at exit of a client never closed."""
         self._hedge_lock = threading.Lock()
         self._hedge_cv = threading.Condition(self._hedge_lock)
         self._rounds: set[_Round] = set()
@@ -162,9 +162,9 @@ class Client:
         )
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
-        self._finalizer = weakref.finalize(
-            self, _release, self._publishers, self._lock, self._closing, self._liveliness, owned
-        )
+        self._held = (self._publishers, self._lock, self._closing, self._liveliness, owned)
+        """What ``_release`` lets go of (none of it refers back to the client)."""
+        self._finalizer = weakref.finalize(self, _release, *self._held, quiet=True)
 
     # --- lifecycle ----------------------------------------------------------------
 
@@ -177,23 +177,15 @@ class Client:
     def close(self) -> None:
         """Undeclare publishers and close the session (when this client opened it)."""
         with self._lock:
-            if self._closed or not self._finalizer.alive:  # closed, or released (_release)
+            if self._closing.is_set():  # closed, or released at exit
                 return
-            self._closed = True
-            self._closing.set()
-            pubs = list(self._publishers.values())
-            self._publishers.clear()
+            self._closing.set()  # from here no publisher is declared (see _publisher)
         with self._hedge_lock:
             hedger = self._hedger
         if hedger is not None:
             hedger.join(1.0)
-        try:
-            _drop(pubs)
-            self._finalizer.detach()
-            self._liveliness.undeclare()
-        finally:
-            if self._owns_session:  # it releases whatever is left declared on it
-                self.session.close()
+        if self._finalizer.detach() is not None:  # not released at exit meanwhile
+            _release(*self._held)
 
     def _ensure_open(self) -> None:
         if self._closing.is_set():  # close(), or the release at exit of one never closed
@@ -916,8 +908,10 @@ def _release(
     closing: threading.Event,
     liveliness: Any,
     session: Any,
+    quiet: bool = False,
 ) -> None:
-    """What ``close`` releases, for a client never closed (run at exit or collection).
+    """What a client lets go of: by ``close``, or at exit or collection for one never
+    closed (``quiet``: nobody to raise to). ``session`` is the client's own, or None.
 
     At exit other threads may still be using it: they now see it closed, and the
     publishers leave the dict under its lock (each drop lets other threads run, and
@@ -928,11 +922,14 @@ def _release(
         publishers.clear()
     _drop(pubs)
     try:
-        liveliness.undeclare()
-        if session is not None:
-            session.close()
+        try:
+            liveliness.undeclare()
+        finally:
+            if session is not None:  # it releases whatever is left declared on it
+                session.close()
     except Exception:
-        pass
+        if not quiet:
+            raise
 
 
 def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
