@@ -10,13 +10,46 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 import pytest
+import zenoh
 
 from tests.conftest import wait_for
 from tubecast.client import Client
 from tubecast.client import client as client_module
-from tubecast.schemas import Observation, TransportError
+from tubecast.client import trajectories as tr
+from tubecast.schemas import CheckRequest, Keys, Observation, TransportError, TubecastError
+
+REQUEST = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
+
+
+@contextmanager
+def silent_replicas(
+    session: zenoh.Session, names: Sequence[str], keys: Sequence[str] = ()
+) -> Iterator[list[zenoh.Query]]:
+    """Fake replicas on ``session``: a token each, and queryables on their check keys (and
+    on ``keys``) that keep every query unanswered, so zenoh times them out; yields the
+    queries kept (at most 5,000)."""
+    held: list[zenoh.Query] = []
+
+    def hold(query: zenoh.Query) -> None:
+        if len(held) < 5000:
+            held.append(query)
+
+    tokens = [session.liveliness().declare_token(Keys().replica(n)) for n in names]
+    queryables = [
+        session.declare_queryable(k, hold) for k in [*map(Keys().replica_check, names), *keys]
+    ]
+    try:
+        yield held
+    finally:
+        held.clear()
+        for q in queryables:
+            q.undeclare()
+        for tok in tokens:
+            tok.undeclare()
 
 
 def window(name: str, n: int, t0: float = 0.0) -> list[Observation]:
@@ -94,79 +127,55 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, 
     ``close()``, stalled every Python thread for zenoh's 10 s. Publishers are now
     dropped instead. Before, the first stall came within about 300 observations; now
     the worst is ≈ 50 ms."""
-    import zenoh
-
-    from tubecast.client import trajectories as tr
-    from tubecast.schemas import CheckRequest, Keys, TubecastError
-
     monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
     a, b = session_pair
-    held: list[zenoh.Query] = []  # queries never answered: zenoh times them out
-
-    def hold(query: zenoh.Query) -> None:
-        if len(held) < 5000:
-            held.append(query)
-
-    names = ["mute0", "mute1", "mute2"]
-    tokens = [a.liveliness().declare_token(Keys().replica(n)) for n in names]
-    queryables = [a.declare_queryable(Keys().replica_check(n), hold) for n in names]
-    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
     client = Client(session=b, timeout=0.1, retries=0, hedge_after=0.005)
     done = threading.Event()
 
     def checks() -> None:
         while not done.is_set():
             try:
-                client.check(request)  # each round hedges to all three, and times out
+                client.check(REQUEST)  # each round hedges to all three, and times out
             except TubecastError:
                 pass
 
     checkers = [threading.Thread(target=checks) for _ in range(6)]
-    try:
-        wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
-        for th in checkers:
-            th.start()
-        worst, n, cap = 0.0, 0, time.monotonic() + 30.0
-        while n < 1000 and time.monotonic() < cap:  # the first stall came within ≈ 300
+    with silent_replicas(a, ["mute0", "mute1", "mute2"]):
+        try:
+            wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
+            for th in checkers:
+                th.start()
+            worst, n, cap = 0.0, 0, time.monotonic() + 30.0
+            while n < 1000 and time.monotonic() < cap:  # the first stall came within ≈ 300
+                t = time.monotonic()
+                client.observe(window(f"o{n}", 1))
+                worst, n = max(worst, time.monotonic() - t), n + 1
+            done.set()
+            for th in checkers:
+                th.join(15)
+            assert worst < 5.0, f"an observation took {worst:.1f} s (after {n})"
+            # and close(), releasing 64 publishers, while hedges still time out
+            monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 64)
+            client.observe([o for i in range(64) for o in window(f"c{i}", 1)])
+            done.clear()
+            checkers = [threading.Thread(target=checks) for _ in range(6)]
+            for th in checkers:
+                th.start()
+            time.sleep(0.5)
             t = time.monotonic()
-            client.observe(window(f"o{n}", 1))
-            worst, n = max(worst, time.monotonic() - t), n + 1
-        done.set()
-        for th in checkers:
-            th.join(15)
-        assert worst < 5.0, f"an observation took {worst:.1f} s (after {n})"
-        # and close(), releasing 64 publishers, while hedges still time out
-        monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 64)
-        client.observe([o for i in range(64) for o in window(f"c{i}", 1)])
-        done.clear()
-        checkers = [threading.Thread(target=checks) for _ in range(6)]
-        for th in checkers:
-            th.start()
-        time.sleep(0.5)
-        t = time.monotonic()
-        client.close()
-        assert time.monotonic() - t < 5.0
-    finally:
-        done.set()
-        client.close()
-        for th in checkers:
-            th.join(15)
-        held.clear()
-        for q in queryables:
-            q.undeclare()
-        for tok in tokens:
-            tok.undeclare()
+            client.close()
+            assert time.monotonic() - t < 5.0
+        finally:
+            done.set()
+            client.close()
+            for th in checkers:
+                th.join(15)
 
 
 def test_close_ends_a_retrying_call_on_a_session_the_client_was_given(session_pair) -> None:
     """With ``session=``, ``close`` leaves the session open, and a call in flight checked
     for ``close`` only before its first try: it went on retrying for its whole budget and
     raised ``Timeout`` instead of ``TransportError``."""
-    import zenoh
-
-    from tubecast.client import trajectories as tr
-    from tubecast.schemas import CheckRequest, Keys
-
     a, b = session_pair
     token = a.liveliness().declare_token(Keys().replica("mute"))
 
@@ -174,14 +183,13 @@ def test_close_ends_a_retrying_call_on_a_session_the_client_was_given(session_pa
         query.drop()  # an empty answer: the client retries
 
     queryable = a.declare_queryable(Keys().replica_check("mute"), mute)
-    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
     out: dict[str, object] = {}
     client = Client(session=b, timeout=1.0, retries=40)
 
     def call() -> None:
         t = time.monotonic()
         try:
-            client.check(request)
+            client.check(REQUEST)
         except Exception as e:  # the type is the point
             out["error"] = e
         out["took"] = time.monotonic() - t
@@ -206,21 +214,9 @@ def test_close_during_a_call_raises_instead_of_answering_no_replicas(endpoint, o
     replies stop. ``status()`` returned ``[]`` ("no replica answered") and, without
     retries left, ``check`` and ``tube`` raised ``NoReplica``; they raise
     ``TransportError`` now."""
-    import zenoh
-
-    from tubecast.client import trajectories as tr
-    from tubecast.schemas import CheckRequest, Keys
-
     a = open_session(listen=[endpoint])
-    held: list[zenoh.Query] = []  # never answered
-    token = a.liveliness().declare_token(Keys().replica("mute"))
-    queryables = [
-        a.declare_queryable(key, held.append)
-        for key in (Keys().status, Keys().replica_check("mute"), Keys().tube("car"))
-    ]
     client = Client(connect=[endpoint], timeout=5.0, retries=0)
-    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
-    calls = {"status": client.status, "check": lambda: client.check(request)}
+    calls = {"status": client.status, "check": lambda: client.check(REQUEST)}
     calls["tube"] = lambda: client.tube("car")
     out: dict[str, object] = {}
 
@@ -230,20 +226,17 @@ def test_close_during_a_call_raises_instead_of_answering_no_replicas(endpoint, o
         except Exception as e:  # the type is the point
             out["error"] = e
 
-    try:
-        wait_for(lambda: client.replicas == ["mute"], what="the fake replica")
-        caller = threading.Thread(target=run)
-        caller.start()
-        wait_for(lambda: bool(held), what="the query")
-        client.close()
-        caller.join(10)
-        assert type(out.get("error")) is TransportError, out  # not its NoReplica or Timeout
-    finally:
-        client.close()
-        held.clear()
-        for q in queryables:
-            q.undeclare()
-        token.undeclare()
+    with silent_replicas(a, ["mute"], [Keys().status, Keys().tube("car")]) as held:
+        try:
+            wait_for(lambda: client.replicas == ["mute"], what="the fake replica")
+            caller = threading.Thread(target=run)
+            caller.start()
+            wait_for(lambda: bool(held), what="the query")
+            client.close()
+            caller.join(10)
+            assert type(out.get("error")) is TransportError, out  # not NoReplica or Timeout
+        finally:
+            client.close()
 
 
 def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_errors(
@@ -253,19 +246,9 @@ def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_error
     still use it. It emptied the publishers without the client's lock, and each drop
     lets other threads run: one evicting meanwhile got ``KeyError``. And the client did
     not count as closed, so calls on the closed session raised raw ``zenoh.ZError``."""
-    import zenoh
-
-    from tubecast.client import trajectories as tr
-    from tubecast.schemas import CheckRequest, Keys, TubecastError
-
     monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
     a = open_session(listen=[endpoint])
-    held: list[zenoh.Query] = []
-    names = ["mute0", "mute1", "mute2"]
-    tokens = [a.liveliness().declare_token(Keys().replica(n)) for n in names]
-    queryables = [a.declare_queryable(Keys().replica_check(n), held.append) for n in names]
     client = Client(connect=[endpoint], timeout=0.1, retries=0, hedge_after=0.005)
-    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
     stop = threading.Event()
     foreign: list[BaseException] = []
     closed = [0]
@@ -285,30 +268,26 @@ def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_error
             i += 1
 
     def check(i: int) -> None:
-        client.check(request)
+        client.check(REQUEST)
 
     def observe(i: int) -> None:
         client.observe(window(f"d{i % 300}", 1))
 
     threads = [threading.Thread(target=keep, args=(f,)) for f in [check] * 4 + [observe] * 2]
-    try:
-        wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
-        for th in threads:
-            th.start()
-        time.sleep(1.0)
-        client._finalizer()  # what atexit runs for it
-        time.sleep(0.5)
-    finally:
-        stop.set()
-        for th in threads:
-            th.join(15)
-        if client._finalizer.alive:  # failed before the release
-            client.close()
-        held.clear()
-        for q in queryables:
-            q.undeclare()
-        for tok in tokens:
-            tok.undeclare()
+    with silent_replicas(a, ["mute0", "mute1", "mute2"]):
+        try:
+            wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
+            for th in threads:
+                th.start()
+            time.sleep(1.0)
+            client._finalizer()  # what atexit runs for it
+            time.sleep(0.5)
+        finally:
+            stop.set()
+            for th in threads:
+                th.join(15)
+            if client._finalizer.alive:  # failed before the release
+                client.close()
     assert foreign == [], foreign
     assert closed[0] > 0
     assert client.session.is_closed()
@@ -317,15 +296,11 @@ def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_error
 def test_a_session_closed_by_its_owner_is_a_transport_error(session_pair) -> None:
     """With ``session=``, its owner may close it first: calls raised raw ``zenoh.ZError``,
     which no ``except TubecastError`` catches."""
-    from tubecast.client import trajectories as tr
-    from tubecast.schemas import CheckRequest
-
     _, b = session_pair
     client = Client(session=b, timeout=1.0, retries=0)
     b.close()
-    request = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
     for call in (
-        lambda: client.check(request),
+        lambda: client.check(REQUEST),
         client.status,
         lambda: client.observe(window("car", 1)),
         lambda: client.tube("car"),
