@@ -28,7 +28,8 @@ MAX_PIECES: Final = 1024
 MAX_DEGREE: Final = 7
 """Highest polynomial degree of a trajectory piece."""
 MAX_OBSTACLES_PER_CHECK: Final = 4096
-"""Obstacles named in one ``CheckRequest``."""
+"""Obstacles one ``CheckRequest`` checks: named, or every observed one (then ``too_large``
+past it)."""
 MAX_INGEST_ITEMS: Final = 10_000
 """Observations plus intentions in one ``IngestRequest`` or observation put."""
 
@@ -382,8 +383,9 @@ class CheckRequest(RequestModel):
     obstacles: list[ObstacleId] | None = Field(
         default=None, min_length=1, max_length=MAX_OBSTACLES_PER_CHECK
     )
-    """Obstacles to check against (1–4096); every observed one when omitted. Unknown ids
-    are errors, and so is an empty list: nothing would be checked."""
+    """Obstacles to check against (1–4096); every observed one when omitted (``too_large``
+    when they are more than 4096). Unknown ids are errors, and so is an empty list:
+    nothing would be checked."""
     horizon: Window | None = None
     """Only check ``[t0, t1]`` (absolute seconds)."""
     include_tubes: bool = False

@@ -25,6 +25,7 @@ from tubecast.schemas import (
     Internal,
     InvalidRequest,
     Observation,
+    Overloaded,
     Rejection,
     TooLarge,
     Tube,
@@ -34,7 +35,12 @@ from tubecast.schemas import (
     ignored_fields,
 )
 from tubecast.schemas.keys import check_obstacle_id
-from tubecast.schemas.models import MAX_COORDINATE, MAX_KAPPA, MAX_TIME
+from tubecast.schemas.models import (
+    MAX_COORDINATE,
+    MAX_KAPPA,
+    MAX_OBSTACLES_PER_CHECK,
+    MAX_TIME,
+)
 
 from . import result_bytes
 from .core.collision import Solution, search, solution
@@ -42,7 +48,15 @@ from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
 from .core.tube import TubeModel, prior_origin
-from .store import IntentionRow, ObstacleStore, Row, StaleObservation, StoreConfig, as_pair
+from .store import (
+    REFUSALS_REMEMBERED_S,
+    IntentionRow,
+    ObstacleStore,
+    Row,
+    StaleObservation,
+    StoreConfig,
+    as_pair,
+)
 
 DEFAULT_KAPPA = 2.0
 """The paper's 2σ tube."""
@@ -396,13 +410,28 @@ class Predictor:
         unobserved: list[str] = []
         self.store.sweep_if_due()
         if request.obstacles is None:
+            if self.store.refused_recently():
+                cap = self.config.store.max_obstacles
+                raise Overloaded(
+                    f"the service holds its cap of {cap:,} obstacles and refused a new one in "
+                    f"the last {REFUSALS_REMEMBERED_S:g} s: a check against every known "
+                    "obstacle would miss it; name the obstacles to check, or raise the cap",
+                    details={"cap": cap, "refused": self.store.refusals},
+                )
             names, unobserved = self.store.partition()
             if not names:
                 raise InsufficientData(
                     "no obstacle is tracked (none observed yet, or every one evicted by the "
-                    "TTL or the obstacle cap): a check against every observed "
+                    "TTL): a check against every observed "
                     "obstacle would check nothing, and that is never 'safe'",
                     details={"unobserved": unobserved[:32]} if unobserved else None,
+                )
+            if len(names) > MAX_OBSTACLES_PER_CHECK:  # the bound of a named list, and its why
+                raise TooLarge(
+                    f"a check against every observed obstacle would check {len(names):,}, "
+                    f"more than the {MAX_OBSTACLES_PER_CHECK:,} one check may name: name "
+                    "the obstacles to check (those near the candidates, say)",
+                    details={"obstacles": len(names), "cap": MAX_OBSTACLES_PER_CHECK},
                 )
         else:
             names = list(dict.fromkeys(request.obstacles))

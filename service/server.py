@@ -757,9 +757,12 @@ class Server:
 
     def status(self) -> Status:
         counters = self.metrics.counters()
-        # the store counts every eviction (TTL and cap); "evictions.ttl" is the TTL share
-        counters["evictions"] = self.predictor.store.evictions
-        counters["evictions.ttl"] = self.predictor.store.ttl_evictions
+        # the store counts evictions (the TTL's, as "evictions.ttl" did when the cap evicted
+        # too) and the writes of new obstacles its cap refused
+        store = self.predictor.store
+        counters["evictions"] = store.evictions
+        counters["evictions.ttl"] = store.ttl_evictions
+        counters["obstacles.refused"] = store.refusals
         # a copy made under the GIL: the first sync adds its keys while status is answered
         for key, value in list(self.sync_report.items()):
             counters[f"sync.{key}"] = value

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from tubecast.schemas.errors import Overloaded
 from tubecast.schemas.keys import is_obstacle_id
 from tubecast.schemas.models import Intention, Observation
 
@@ -40,6 +41,10 @@ def as_pair(v: Any) -> tuple[float, float]:
         raise ValueError("expected finite values")
     return (a, b)
 
+
+REFUSALS_REMEMBERED_S = 10.0
+"""How long after the cap refused a new obstacle a check of every known one is refused
+too: it would miss that obstacle, whose sender (10 Hz, say) is refused again meanwhile."""
 
 MIN_SPACING_S = 5e-7
 """Observations (and an intention) of one obstacle must be this far apart, s: closer ones
@@ -126,7 +131,8 @@ class StoreConfig:
     ttl: float | None = 300.0
     """Evict obstacles not updated for this many wall-clock seconds (None: never)."""
     max_obstacles: int = 10_000
-    """Track at most this many obstacles; the least recently updated goes first."""
+    """Track at most this many obstacles; a new one past them is refused (``Overloaded``),
+    since evicting a tracked one would lose accepted data. The TTL frees idle ones."""
     hyper: Hyper = field(default_factory=Hyper)
     """Service-wide kernel hyperparameters; per-obstacle overrides win."""
     prior_mean: PriorMean = "zero"
@@ -164,9 +170,12 @@ class ObstacleStore:
         self._lock = threading.Lock()
         self._tracks: OrderedDict[str, Track] = OrderedDict()
         self.evictions = 0
-        """Obstacles evicted so far, by the TTL or the cap."""
+        """Obstacles evicted so far (by the TTL)."""
         self.ttl_evictions = 0
-        """Those the TTL evicted."""
+        """Those the TTL evicted (all of them: the cap refuses, it does not evict)."""
+        self.refusals = 0
+        """New obstacles the cap refused so far (each write of one counts)."""
+        self._refused_at = -math.inf
         self._swept = clock()
         self._floor = 0
         """The highest version of any obstacle evicted so far: one seen again starts above it,
@@ -179,9 +188,21 @@ class ObstacleStore:
     def _track(self, obstacle: str) -> Track:
         track = self._tracks.get(obstacle)
         if track is None:
-            while len(self._tracks) >= self.config.max_obstacles:
-                self._floor = max(self._floor, self._tracks.popitem(last=False)[1].version)
-                self.evictions += 1
+            cap = self.config.max_obstacles
+            if len(self._tracks) >= cap:
+                self.refusals += 1
+                self._refused_at = self._clock()
+                ttl = self.config.ttl
+                raise Overloaded(
+                    f"obstacle {obstacle!r} is not tracked: the service holds its cap of "
+                    f"{cap:,} obstacles (max_obstacles) and evicts none to make room; "
+                    + (
+                        f"those idle for {ttl:g} s (the TTL) leave"
+                        if ttl is not None
+                        else "with no TTL, none leaves"
+                    ),
+                    details={"obstacle": obstacle, "cap": cap},
+                )
             track = Track(window=deque(maxlen=self.config.window), version=self._floor)
             self._tracks[obstacle] = track
         else:
@@ -192,7 +213,8 @@ class ObstacleStore:
     def add(self, obstacle: str, row: Row) -> bool:
         """Append an observation; False for an exact duplicate of the newest one.
 
-        Raises ``StaleObservation`` for a time not after the newest observation.
+        Raises ``StaleObservation`` for a time not after the newest observation, and
+        ``Overloaded`` for a new obstacle past ``max_obstacles``.
         """
         with self._lock:
             track = self._tracks.get(obstacle)
@@ -305,6 +327,10 @@ class ObstacleStore:
                 and track.added - track.fitted >= every
                 and len(track.window) >= min_window
             ]
+
+    def refused_recently(self) -> bool:
+        """Whether the cap refused a new obstacle within ``REFUSALS_REMEMBERED_S``."""
+        return self._clock() - self._refused_at < REFUSALS_REMEMBERED_S
 
     def evict_expired(self) -> int:
         """Drop obstacles not updated within the TTL; returns how many went."""
@@ -484,8 +510,11 @@ class ObstacleStore:
                 version = 0
             at = entry.get("intention_at")
             at = float(at) if isinstance(at, (int, float)) and math.isfinite(at) else -math.inf
-            with self._lock:
-                took = self._merge(name, peer, intention, at, version, idle)
+            try:
+                with self._lock:
+                    took = self._merge(name, peer, intention, at, version, idle)
+            except Overloaded:  # counted in ``refusals``; the obstacles already held merge on
+                continue
             rows += took[0]
             intents += took[1]
         return rows, intents
@@ -558,7 +587,7 @@ class ObstacleStore:
                 track.tube = None
             return 0, 0
         if track is None:
-            track = self._track(name)  # the cap may evict another; the clock says idle
+            track = self._track(name)  # the cap may refuse it; the clock says idle
             track.last_seen = self._clock() - idle
         else:  # renewed no more than the peer's idle time says (rows from a dead obstacle)
             self._tracks.move_to_end(name)

@@ -55,9 +55,11 @@ def test_million_ids_stay_under_the_cap(spawn, open_session) -> None:
     accepted = st.counters.get("observations.accepted", 0)
     print(
         f"\n[flood] {FLOOD} ids put in {sent:.1f} s; accepted {accepted}; tracked "
-        f"{st.obstacles} (cap {CAP}); evictions {st.counters['evictions']}; "
+        f"{st.obstacles} (cap {CAP}); refused {st.counters['obstacles.refused']}; "
         f"RSS {base:.0f} → peak {peak:.0f} MB"
     )
-    assert st.obstacles <= CAP
-    assert st.counters["evictions"] >= accepted - CAP
+    # the first CAP ids are tracked, every later one refused (the cap evicts nothing)
+    assert st.obstacles == CAP == accepted
+    assert st.counters["evictions"] == 0
+    assert st.counters["obstacles.refused"] == st.counters["observations.rejected"] > 0
     assert peak - base < 150, "memory must not grow with the number of ids seen"

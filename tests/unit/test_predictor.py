@@ -16,6 +16,8 @@ from tubecast.schemas import (
     Intention,
     InvalidRequest,
     Observation,
+    Overloaded,
+    TooLarge,
     UnknownObstacle,
     WaypointsTrajectory,
     codec,
@@ -317,15 +319,58 @@ def test_confidence_gives_a_finite_kappa_up_to_a_float_step_below_one(p: float) 
 
 
 def test_store_is_bounded_by_cap_and_ttl() -> None:
+    """At the cap a new obstacle is refused, never a tracked one evicted: the cap evicted the
+    least recently updated, so an acknowledged write was lost and a check of every known
+    obstacle said "safe" with the colliding one gone. The TTL frees idle ones."""
     now = [0.0]
     p = Predictor(PredictorConfig(store=StoreConfig(max_obstacles=3, ttl=10.0)))
     p.store._clock = lambda: now[0]
-    for i in range(5):
+    obs = lambda name, t=0.0: Observation(  # noqa: E731
+        obstacle=name, t=t, position=(t, 0), velocity=(1, 0)
+    )
+    for i in range(3):
         now[0] += 1.0
-        p.observe(Observation(obstacle=f"o{i}", t=0.0, position=(0, 0), velocity=(0, 0)))
-    assert p.obstacles == ["o2", "o3", "o4"] and p.store.evictions == 2
-    now[0] = 14.5
-    assert p.store.evict_expired() == 2 and p.obstacles == ["o4"]
+        p.observe(obs(f"o{i}"))
+    with pytest.raises(Overloaded, match="cap of 3 obstacles") as e:
+        p.observe(obs("o3"))
+    assert e.value.code == "overloaded" and e.value.details == {"obstacle": "o3", "cap": 3}
+    reply = p.ingest(IngestRequest(observations=[obs("o4"), obs("o0", 1.0)]))
+    assert reply.accepted == 1 and [(r.index, r.code) for r in reply.rejected] == [
+        (0, "overloaded")
+    ]
+    with pytest.raises(Overloaded, match="cap of 3"):
+        p.set_intention(intention().model_copy(update={"obstacle": "o5"}))
+    assert p.obstacles == ["o1", "o2", "o0"] and p.store.evictions == 0
+    assert p.store.refusals == 3
+    assert len(p.tube("o0").breakpoints) > 1  # both of its observations kept
+    # a check of every known obstacle would miss the refused ones: refused while they come
+    with pytest.raises(Overloaded, match="would miss it; name the obstacles"):
+        p.check(request())
+    assert p.check(request(obstacles=["o0"])).results[0].obstacles[0].obstacle == "o0"
+    now[0] += 10.0  # no refusal for 10 s: the refused ones stopped coming
+    assert [r.obstacle for r in p.check(request()).results[0].obstacles] == ["o1", "o2", "o0"]
+    assert p.store.evict_expired() == 1 and p.obstacles == ["o2", "o0"]  # o1 idle for 11 s
+    p.observe(obs("o3"))  # room again
+    assert p.obstacles == ["o2", "o0", "o3"]
+
+
+def test_a_check_of_every_observed_obstacle_has_the_named_lists_bound() -> None:
+    """Without ``obstacles`` a check had no bound on its width: 10,000 known obstacles and
+    64 candidates answered 127 MB, which took the client 25 s and 2.5 GB to decode."""
+    from tubecast.schemas.models import MAX_OBSTACLES_PER_CHECK as cap
+
+    p = Predictor()
+    rows = [
+        Observation(obstacle=f"o{i}", t=0.0, position=(i, 0), velocity=(0, 0))
+        for i in range(cap + 1)
+    ]
+    p.observe(rows[:cap])
+    assert len(p.check(request()).results[0].obstacles) == cap
+    p.observe(rows[cap])
+    with pytest.raises(TooLarge, match="would check 4,097, more than the 4,096") as e:
+        p.check(request())
+    assert e.value.details == {"obstacles": cap + 1, "cap": cap}
+    assert len(p.check(request(obstacles=["o0", f"o{cap}"])).results[0].obstacles) == 2
 
 
 def test_per_obstacle_hyperparameters_change_the_tube() -> None:
@@ -853,7 +898,7 @@ def test_an_obstacle_seen_again_after_its_eviction_never_reuses_a_version() -> N
     """Versions began at 1 again after an eviction (cap or TTL): the same (obstacle, version)
     then named two different tubes, and a consumer caching by it kept the old one."""
     now = [0.0]
-    p = Predictor(PredictorConfig(store=StoreConfig(max_obstacles=1, ttl=10.0)))
+    p = Predictor(PredictorConfig(store=StoreConfig(ttl=10.0)))
     p.store._clock = lambda: now[0]
     obs = lambda name, t, y=0.0: Observation(  # noqa: E731
         obstacle=name, t=t, position=(t, y), velocity=(1.0, 0.0)
@@ -861,8 +906,8 @@ def test_an_obstacle_seen_again_after_its_eviction_never_reuses_a_version() -> N
     for t in (0.0, 1.0, 2.0):
         p.observe(obs("car", t))
     seen = {p.tube("car").version}
-    p.observe(obs("other", 0.0))  # the cap evicts car
-    assert "car" not in p.store
+    now[0] += 20.0
+    assert p.store.evict_expired() == 1  # the TTL evicts car
     for t in (100.0, 101.0, 102.0):
         p.observe(obs("car", t, 50.0))  # another car under the same id
     v = p.tube("car").version
@@ -887,6 +932,22 @@ def test_the_ttl_evicts_a_synced_obstacle_behind_a_fresh_one() -> None:
     now[0] += 60.0  # dead idle 350 s, live 60 s
     assert store.evict_expired() == 1
     assert "dead" not in store and "live" in store
+
+
+def test_a_sync_past_the_cap_takes_what_fits_and_refuses_the_rest() -> None:
+    """The cap evicted a held obstacle for each one a sync brought in past it."""
+    from tubecast.service.store import ObstacleStore
+
+    row = (0.0, 5.0, 5.0, 0.0, 0.0, 0.01, 0.01, 0.01, 0.01)
+    store = ObstacleStore(StoreConfig(max_obstacles=2))
+    store.add("mine", row)
+    peer = ObstacleStore()
+    for name in ("a", "b", "mine"):
+        peer.add(name, (1.0, *row[1:]))
+    assert store.absorb(peer.export()) == (2, 0)  # a, and mine's newer row; b is refused
+    assert sorted(store.names()) == ["a", "mine"]
+    assert store.refusals == 1 and store.refused_recently()
+    assert len(store.snapshot("mine").rows) == 2
 
 
 def test_a_sync_keeps_the_newer_intention_and_the_newer_clearing() -> None:
@@ -986,9 +1047,13 @@ def test_fields_no_message_defines_are_listed_in_the_reply() -> None:
 def test_a_fit_of_an_obstacle_evicted_meanwhile_does_not_bring_it_back() -> None:
     """A refit ends after its snapshot: if the obstacle was evicted in between, storing the
     fit made it a track again, empty, holding a slot of ``max_obstacles`` until the TTL."""
-    p = Predictor(PredictorConfig(store=StoreConfig(max_obstacles=1)))
+    now = [0.0]
+    p = Predictor(PredictorConfig(store=StoreConfig(ttl=10.0)))
+    p.store._clock = lambda: now[0]
     feed(p, "car")
-    feed(p, "bus")  # the cap evicts car
+    now[0] += 20.0
+    feed(p, "bus")
+    p.store.evict_expired()  # the TTL evicts car
     hyper = Hyper.same(theta_f=5.0, theta_v=5.0, tau=3.0)
     p.store.set_hyper("car", hyper, fitted=10)
     assert "car" not in p.store and p.obstacles == ["bus"]
