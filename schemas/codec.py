@@ -69,17 +69,23 @@ def dumps(data: Any, encoding: str = MSGPACK) -> bytes:
     return msgpack.packb(data, use_bin_type=True)
 
 
+def check_size(size: int, cap: int = MAX_PAYLOAD_BYTES) -> None:
+    """``TooLarge`` for a payload of ``size`` bytes over ``cap``."""
+    if size > cap:
+        raise TooLarge(
+            f"payload of {size} bytes exceeds the cap of {cap} bytes",
+            details={"bytes": size, "cap": cap},
+        )
+
+
 def loads(payload: bytes, encoding: str = MSGPACK, cap: int | None = MAX_PAYLOAD_BYTES) -> Any:
     """Parse bytes into plain data; every failure is ``InvalidRequest`` or ``TooLarge``.
 
     ``cap`` bounds what the service decodes; a client reading a service's reply passes
     None (64 candidates against 4,096 obstacles answer in tens of MB).
     """
-    if cap is not None and len(payload) > cap:
-        raise TooLarge(
-            f"payload of {len(payload)} bytes exceeds the cap of {cap} bytes",
-            details={"bytes": len(payload), "cap": cap},
-        )
+    if cap is not None:
+        check_size(len(payload), cap)
     try:
         if encoding == JSON:
             return json.loads(payload)

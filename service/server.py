@@ -477,6 +477,13 @@ class Server:
                             encoding=enc,
                         )
                     return
+            try:  # now, not once it has waited: a lane of 256 would hold GBs (twenty of 50 MB
+                # held 1 GB, which stayed)
+                codec.check_size(0 if query.payload is None else len(query.payload))
+            except TubecastError as e:
+                with query:
+                    self._refuse(query, e, _reply_encoding(query))
+                return
             try:
                 lane.put_nowait((query, handler, time.perf_counter()))
             except queue.Full:
@@ -496,6 +503,14 @@ class Server:
         suffix = self._warned("overloaded")
         if suffix is not None:
             log.warning("overloaded: %s (%s)%s", message, query.key_expr, suffix)
+
+    def _refuse(self, query: zenoh.Query, e: TubecastError, enc: str) -> None:
+        """Answer a coded error, counted by its code."""
+        self.metrics.inc(f"errors.{e.code}")
+        query.reply_err(
+            codec.encode(Error(code=e.code, message=e.message, details=e.details), enc),
+            encoding=enc,
+        )
 
     def _work(self, lane: Lane) -> None:
         while True:
@@ -525,11 +540,7 @@ class Server:
         try:
             payload, extra = handler(query, enc)
         except TubecastError as e:
-            self.metrics.inc(f"errors.{e.code}")
-            query.reply_err(
-                codec.encode(Error(code=e.code, message=e.message, details=e.details), enc),
-                encoding=enc,
-            )
+            self._refuse(query, e, enc)
             return
         except Exception as e:  # a bug: answer it, log it, keep serving
             log.exception("internal error on %s", query.key_expr)

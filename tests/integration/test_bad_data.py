@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import time
 
 import pytest
 import zenoh
@@ -231,7 +232,9 @@ def test_a_check_past_the_work_cap_is_too_large_and_the_service_serves_on(spawn)
         assert e.value.details == {"work": 120, "cap": 100}
         one = c.check(CheckRequest(trajectories=[long], safety_distance=2.0, obstacles=["car"]))
         assert [o.obstacle for o in one.results[0].obstacles] == ["car"]
-        assert c.status()[0].counters["errors.too_large"] == 1
+        st = c.status()[0]
+        assert st.counters["errors.too_large"] == 1
+        print(f"\n[oversized] the long check took {st.latency_ms['max']:.0f} ms in the service")
 
 
 def test_a_reply_past_the_request_cap_still_decodes(open_session) -> None:
@@ -262,3 +265,42 @@ def test_a_reply_past_the_request_cap_still_decodes(open_session) -> None:
             wait_for(lambda: any(True for _ in c.session.info.peers_zid()), what="peers")
             got = c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
     assert len(got.results[0].obstacles) == 40_000
+
+
+def test_an_oversized_payload_is_refused_before_it_waits_in_a_lane(spawn, open_session) -> None:
+    """The size was checked only once a worker took the query: behind a long check, twenty
+    payloads of 50 MB waited in the lane and held 1 GB, which stayed after they were refused.
+    Now one is refused on arrival, while the check that holds the worker is still running."""
+    import threading
+
+    svc = spawn()
+    t = [1.0 + 3.0 * k / 1024 for k in range(1025)]
+    long = WaypointsTrajectory(t=t, position=[[0.03 * k, 0.0] for k in range(1025)])
+    names = [f"o{i}" for i in range(20)]
+    with client(svc) as c:
+        c.ingest(IngestRequest(observations=[o for n in names for o in window(n)]))
+        busy: list[object] = []
+        request = CheckRequest(trajectories=[long] * 64, safety_distance=2.0, obstacles=names)
+        worker = threading.Thread(target=lambda: busy.append(c.check(request)))
+        s = open_session(connect=[svc.endpoint])
+        worker.start()
+        try:
+            time.sleep(0.3)  # the long check has reached the worker (it takes about a second)
+            replies = list(
+                s.get(
+                    "tubecast/@v1/check",
+                    payload=b"\x00" * (codec.MAX_PAYLOAD_BYTES + 1),
+                    encoding=zenoh.Encoding("application/msgpack"),
+                    timeout=30.0,
+                )
+            )
+            done = c.status()[0].counters["checks"]  # 0: the long check is still running
+        finally:
+            worker.join(60.0)
+        error = codec.loads(replies[0].err.payload.to_bytes())
+        assert error["code"] == "too_large" and error["details"]["cap"] == codec.MAX_PAYLOAD_BYTES
+        assert done == 0, "the oversized query waited for the check ahead of it"
+        assert busy and len(busy[0].results) == 64  # the long check was answered too
+        st = c.status()[0]
+        assert st.counters["errors.too_large"] == 1
+        print(f"\n[oversized] the long check took {st.latency_ms['max']:.0f} ms in the service")
