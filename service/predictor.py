@@ -411,12 +411,12 @@ class Predictor:
         self.store.sweep_if_due()
         if request.obstacles is None:
             if self.store.refused_recently():
-                cap = self.config.store.max_obstacles
+                held = self.config.store.max_obstacles
                 raise Overloaded(
-                    f"the service holds its cap of {cap:,} obstacles and refused a new one in "
+                    f"the service holds its cap of {held:,} obstacles and refused a new one in "
                     f"the last {REFUSALS_REMEMBERED_S:g} s: a check against every known "
                     "obstacle would miss it; name the obstacles to check, or raise the cap",
-                    details={"cap": cap, "refused": self.store.refusals},
+                    details={"cap": held, "refused": self.store.refusals},
                 )
             names, unobserved = self.store.partition()
             if not names:
