@@ -137,7 +137,12 @@ class Client:
             self._owns_session = False
         self.session = session
         self._lock = threading.Lock()
-        self._publishers: OrderedDict[str, Any] = OrderedDict()
+        self._publishers: OrderedDict[str, tuple[Any, float]] = OrderedDict()
+        """Advanced publishers by key, with when each was last used (monotonic)."""
+        self._declared = 0
+        """Advanced publishers declared on the session so far (``MAX_DECLARATIONS``)."""
+        self._spent = False
+        """Whether the log said that they reached ``MAX_DECLARATIONS``."""
         self._replicas: dict[str, float] = {}
         self._discovered = False
         self._last_new = math.inf
@@ -655,30 +660,51 @@ class Client:
     # --- writes ------------------------------------------------------------------------
 
     def _publisher(self, key: str) -> Any:
+        """The advanced publisher of ``key``, or, when none may be declared for it now, a
+        ``_Plain`` one that puts through the session (``PUBLISHER_IDLE_S``,
+        ``MAX_DECLARATIONS``)."""
         old: list[Any] = []
         self._ensure_open()  # the first put waits for the replicas (not under the lock)
+        now = time.monotonic()
         with self._lock:
             if self._closing.is_set():  # closed by another thread meanwhile
                 raise TransportError("client is closed")
-            pub = self._publishers.get(key)
-            if pub is not None:
+            held = self._publishers.get(key)
+            if held is not None:
+                self._publishers[key] = (held[0], now)
                 self._publishers.move_to_end(key)
-            else:
-                # least recently used first: each publisher keeps a cache, a token and a
-                # heartbeat, so a tracker of ever new ids would grow without bound
-                while len(self._publishers) >= MAX_PUBLISHERS:
-                    old.append(self._publishers.popitem(last=False)[1])
-                pub = zext.declare_advanced_publisher(
-                    self.session,
-                    key,
-                    encoding=zenoh.Encoding(self.encoding),
-                    cache=zext.CacheConfig(self._cache),
-                    sample_miss_detection=zext.MissDetectionConfig(
-                        heartbeat=0.5, sporadic_heartbeat=None
-                    ),
-                    publisher_detection=True,
-                )
-                self._publishers[key] = pub
+                return held[0]
+            pubs = self._publishers
+            if self._declared >= MAX_DECLARATIONS or (
+                len(pubs) >= MAX_PUBLISHERS
+                and now - next(iter(pubs.values()))[1] < PUBLISHER_IDLE_S
+            ):
+                if self._declared >= MAX_DECLARATIONS and not self._spent:
+                    self._spent = True
+                    log.warning(
+                        "this client declared %d publishers, zenoh's limit for a session: "
+                        "samples of obstacles without one now go through the session (no "
+                        "cache for late-joining replicas, no recovery of lost samples); a "
+                        "new Client declares again",
+                        MAX_DECLARATIONS,
+                    )
+                return _Plain(self.session, key, self.encoding)
+            # least recently used first: each publisher keeps a cache, a token and a
+            # heartbeat, so a tracker of ever new ids would grow without bound
+            while len(pubs) >= MAX_PUBLISHERS:
+                old.append(pubs.popitem(last=False)[1])
+            self._declared += 1
+            pub = zext.declare_advanced_publisher(
+                self.session,
+                key,
+                encoding=zenoh.Encoding(self.encoding),
+                cache=zext.CacheConfig(self._cache),
+                sample_miss_detection=zext.MissDetectionConfig(
+                    heartbeat=0.5, sporadic_heartbeat=None
+                ),
+                publisher_detection=True,
+            )
+            pubs[key] = (pub, now)
         _drop(old)
         return pub
 
@@ -804,6 +830,16 @@ SUSPECT_MAX_S = 30.0
 MAX_PUBLISHERS = 256
 """Obstacle publishers a client keeps (least recently used go): each holds a cache of its
 recent samples for late-joining replicas, a liveliness token and a heartbeat."""
+PUBLISHER_IDLE_S = 10.0
+"""The least recently used publisher gives way to a new obstacle's only once idle this long;
+until then that obstacle's samples go through the session, with no publisher. An agent
+streaming 300 obstacles declared a publisher at every put, which cost it and the service
+≈ 2 KB each and the service 0.5 ms of CPU (against 0.08), and spent ``MAX_DECLARATIONS``."""
+MAX_DECLARATIONS = 30_000
+"""Advanced publishers one client declares. zenoh 1.10 gives each key expression declared
+on a link a 16-bit id that it keeps until the link closes (``FaceState.local_mappings``),
+so the 65,526th declaration spun for ever, holding the client's lock. Past this many,
+samples of obstacles without a publisher go through the session."""
 _NEVER = (-math.inf, 1.0)
 """The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
 
@@ -855,6 +891,22 @@ def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
     if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
         return False
     return not (answer.details or {}).get("retry_elsewhere")
+
+
+class _Plain:
+    """Puts of one key through the session, for an obstacle no publisher may be declared
+    for now: delivered alike, but not cached for late joiners nor recovered if lost."""
+
+    __slots__ = ("_encoding", "_key", "_session")
+
+    def __init__(self, session: zenoh.Session, key: str, encoding: str) -> None:
+        self._session, self._key, self._encoding = session, key, encoding
+
+    def put(self, data: bytes, **kw: Any) -> None:
+        self._session.put(self._key, data, encoding=self._encoding, **kw)
+
+    def delete(self, **kw: Any) -> None:
+        self._session.delete(self._key, **kw)
 
 
 def _drop(publishers: list[Any]) -> None:

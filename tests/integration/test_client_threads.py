@@ -88,6 +88,7 @@ def test_close_while_another_thread_publishes_closes_the_session(service) -> Non
 
 def test_a_publisher_evicted_while_in_use_fails_no_thread(service, monkeypatch) -> None:
     monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)
+    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
     with Client(connect=[service.endpoint], timeout=3.0) as c:
         wait_for(lambda: bool(c.replicas), what="the replica")
         stop = time.monotonic() + 2.0
@@ -128,6 +129,7 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, 
     dropped instead. Before, the first stall came within about 300 observations; now
     the worst is ≈ 50 ms."""
     monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
+    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
     a, b = session_pair
     client = Client(session=b, timeout=0.1, retries=0, hedge_after=0.005)
     done = threading.Event()
@@ -247,6 +249,7 @@ def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_error
     lets other threads run: one evicting meanwhile got ``KeyError``. And the client did
     not count as closed, so calls on the closed session raised raw ``zenoh.ZError``."""
     monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
+    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
     a = open_session(listen=[endpoint])
     client = Client(connect=[endpoint], timeout=0.1, retries=0, hedge_after=0.005)
     stop = threading.Event()

@@ -77,6 +77,7 @@ def test_a_client_keeps_a_bounded_set_of_publishers(monkeypatch) -> None:
     """One advanced publisher per obstacle id, forever, grew CPU and memory on the client
     and on every replica (their heartbeats and caches) for a tracker of ever new ids."""
     monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)
+    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)  # each new one evicts
     ep = f"tcp/127.0.0.1:{free_port()}"
     with Client(listen=[ep]) as c:
         for i in range(10):
@@ -86,6 +87,45 @@ def test_a_client_keeps_a_bounded_set_of_publishers(monkeypatch) -> None:
         ]
         c.observe(Observation(obstacle="o6", t=1.0, position=(0, 0), velocity=(1, 0)))
         assert list(c._publishers)[-1].endswith("/o6/observation")  # used last: kept longest
+
+
+def test_more_obstacles_than_publishers_declare_no_publisher_per_put(
+    service, monkeypatch, caplog
+) -> None:
+    """Past ``MAX_PUBLISHERS`` obstacles every put evicted a publisher and declared one:
+    ≈ 2 KB on each side and 0.5 ms of the service's CPU a put, and zenoh keeps a 16-bit id
+    per declaration until the link closes, so the 65,526th put hung for good (a review's
+    repro, 300 obstacles in turn). Publishers now give way only when idle; the other
+    obstacles' samples go through the session, and past ``MAX_DECLARATIONS`` all do."""
+    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)
+    obs = lambda i, t: Observation(  # noqa: E731
+        obstacle=f"o{i}", t=float(t), position=(t, 0.0), velocity=(1.0, 0.0)
+    )
+    with Client(connect=[service.endpoint], timeout=3.0) as c:
+        wait_for(lambda: bool(c.replicas), what="the replica")
+        for t in range(3):
+            for i in range(10):  # ten obstacles in turn, as a tracker streams them
+                c.observe(obs(i, t))
+        assert c._declared == 4  # the first four, kept: none idle for 10 s
+        assert [k.split("/")[3] for k in c._publishers] == ["o0", "o1", "o2", "o3"]
+        monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
+        monkeypatch.setattr(client_module, "MAX_DECLARATIONS", 6)
+        with caplog.at_level("WARNING", logger="tubecast.client"):
+            for i in range(10, 20):  # idle ones give way, until the declarations are spent
+                c.observe(obs(i, 0))
+        assert c._declared == 6 and [k.split("/")[3] for k in c._publishers] == [
+            "o2",
+            "o3",
+            "o10",
+            "o11",
+        ]
+        spent = [r for r in caplog.records if "declared 6 publishers" in r.getMessage()]
+        assert len(spent) == 1  # said once
+        wait_for(  # every sample arrived, with a publisher or without
+            lambda: c.status()[0].counters["observations.accepted"] == 40,
+            what="the 40 observations",
+        )
+        assert c.tube("o19").window == 1 and c.tube("o9").window == 3
 
 
 def test_a_closed_client_raises_transport_error(service) -> None:
