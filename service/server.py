@@ -40,6 +40,7 @@ from tubecast.schemas import (
     Observation,
     Rejection,
     Status,
+    TooLarge,
     TubecastError,
     UnknownObstacle,
     UnsupportedVersion,
@@ -47,7 +48,12 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.schemas import errors as codes
-from tubecast.schemas.models import MAX_IGNORED, MAX_INGEST_ITEMS, ignored_fields
+from tubecast.schemas.models import (
+    MAX_IGNORED,
+    MAX_INGEST_ITEMS,
+    MAX_OBSTACLES_PER_CHECK,
+    ignored_fields,
+)
 
 from .metrics import CHECK_STAGES, Metrics, Throttle
 from .predictor import Predictor, axis_kappa
@@ -711,18 +717,24 @@ class Server:
                 raise InvalidRequest(f"key: {e}") from None
         else:  # a wildcard query: one reply per tracked obstacle it matches
             kx = zenoh.KeyExpr(key)
+            matched = [n for n in self.predictor.obstacles if kx.intersects(self.keys.tube(n))]
+            if len(matched) > MAX_OBSTACLES_PER_CHECK:  # 10,000 took 2.3 s and 22 MB
+                raise TooLarge(
+                    f"{key} matches {len(matched):,} obstacles, more than the "
+                    f"{MAX_OBSTACLES_PER_CHECK:,} one query answers (as a check): narrow it, "
+                    "e.g. to obstacles/car-*/tube",
+                    details={"obstacles": len(matched), "cap": MAX_OBSTACLES_PER_CHECK},
+                )
             out = []
-            for name in self.predictor.obstacles:
-                tkey = self.keys.tube(name)
-                if kx.intersects(tkey):
-                    try:
-                        out.append(
-                            (tkey, codec.encode(self.predictor.tube(name, until, kappa), enc))
-                        )
-                    except TubecastError:
-                        continue
+            for name in matched:
+                try:
+                    tube = self.predictor.tube(name, until, kappa)
+                except TubecastError:
+                    continue
+                out.append((self.keys.tube(name), codec.encode(tube, enc)))
             if not out:
                 raise UnknownObstacle(f"{key}: no tracked obstacle with a tube matches")
+            self.metrics.inc("tubes", len(out))
             return None, out
         self.metrics.inc("tubes")
         return codec.encode(self.predictor.tube(obstacle, until, kappa), enc), []

@@ -687,6 +687,27 @@ def test_only_tubes_answer_wildcard_queries(service: Service, open_session) -> N
         assert c.status()[0].counters["queries.wildcard_ignored"] >= 5
 
 
+def test_a_wildcard_tube_query_has_the_bound_of_a_check(service: Service, open_session) -> None:
+    """A wildcard tube query had no bound: 10,000 obstacles took 2.3 s and 22 MB of the
+    ingest lane; and the ``tubes`` counter missed its replies."""
+    from tubecast.schemas.models import MAX_OBSTACLES_PER_CHECK as cap
+
+    s = open_session(connect=[service.endpoint])
+    rows = [
+        Observation(obstacle=f"o{i}", t=0.0, position=(float(i), 0.0), velocity=(1.0, 0.0))
+        for i in range(cap + 1)
+    ]
+    with client(service) as c:
+        assert c.ingest(IngestRequest(observations=rows)).accepted == cap + 1
+        replies = list(s.get("tubecast/@v1/obstacles/*/tube", timeout=10.0))
+        assert len(replies) == 1 and replies[0].err is not None
+        error = codec.decode(Error, replies[0].err.payload.to_bytes())
+        assert error.code == "too_large" and error.details == {"obstacles": cap + 1, "cap": cap}
+        replies = list(s.get("tubecast/@v1/obstacles/o1$*/tube", timeout=10.0))
+        assert len([r for r in replies if r.ok is not None]) == 1 + 10 + 100 + 1000  # o1, o1x…
+        assert c.status()[0].counters["tubes"] == 1111
+
+
 def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:
     """The image sets TUBECAST_LISTEN; a mounted config that listens elsewhere (tls/, say)
     must keep its endpoint, not be turned into the image's plain tcp one."""
