@@ -16,9 +16,16 @@ import contextlib
 import os
 
 import numpy as np
-from service_latency import feed, one, start_empty, throughput  # this folder is on sys.path
+from service_latency import (  # this folder is on sys.path
+    endpoints,
+    exit_on_sigterm,
+    feed,
+    one,
+    serve_in,
+    start_empty,
+    throughput,
+)
 
-from tubecast.service.loadtest import free_endpoint, start_service
 from tubecast.service.serve import CPU_LATENCY_DEVICE, hold_cpu_latency
 
 
@@ -31,16 +38,19 @@ def main() -> None:
     args = ap.parse_args()
     if not os.access(CPU_LATENCY_DEVICE, os.W_OK):
         raise SystemExit(f"cpu_latency.py: needs write access to {CPU_LATENCY_DEVICE}")
-    ep = free_endpoint()
-    serve = start_service(ep)
+    exit_on_sigterm()
     rows: dict[bool, list[tuple[float, float, float]]] = {False: [], True: []}
-    empty = start_empty(ep, feed(ep))
-    try:
+    with contextlib.ExitStack() as stack:  # every process started is stopped, however it ends
+        ep, empty_ep = endpoints()
+        serve = serve_in(stack, ep)
+        start_empty(stack, empty_ep, feed(ep))
         for r in range(args.rounds):
             for held in (False, True):
                 with hold_cpu_latency(0) if held else contextlib.nullcontext():
-                    a, b = one(ep, args.requests)
-                    rate, _, _ = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
+                    a, _, _, b = one(ep, args.requests, empty_ep)
+                    rate, _, _, _ = throughput(
+                        ep, empty_ep, "check", args.agents, args.per_agent, serve.pid
+                    )
                 check, nothing = float(np.median(a)) * 1e3, float(np.median(b)) * 1e3
                 rows[held].append((check, nothing, rate))
                 label = "held at 0 µs" if held else "default     "
@@ -50,10 +60,6 @@ def main() -> None:
                     f"{args.agents} agents {rate:,.0f} checks/s",
                     flush=True,
                 )
-    finally:
-        for p in (serve, empty):
-            p.terminate()
-            p.wait(10)
     off, on = np.array(rows[False]), np.array(rows[True])
     print(
         f"held / default (median over {args.rounds} rounds): one agent's check p50 × "

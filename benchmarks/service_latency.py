@@ -4,9 +4,11 @@
 
 Starts `tubecast serve` and an "empty" queryable (a subprocess that answers
 every query at once with a reply of the same size as a CheckResult) on
-loopback, feeds 10 obstacles, then interleaves: one sequential client doing a
-10-obstacle × 2-candidate check vs. the same payload to the empty queryable
-(p50, p99), and N agent processes hammering each in turn (throughput). A
+loopback (each listens on its own tcp/127.0.0.1 port; the benchmark's sessions
+listen nowhere and link only to those two), feeds 10 obstacles, then
+interleaves: one sequential client doing a 10-obstacle × 2-candidate check vs.
+the same payload to the empty queryable (p50, p99), and N agent processes
+hammering each in turn (throughput). A
 third client, a bare ``get`` of the check plus the decode of its reply into a
 ``CheckResult`` (SPEC §5's return type), shows what is left for any client.
 Ratios are what to read; absolute numbers depend on the machine.
@@ -15,24 +17,51 @@ Ratios are what to read; absolute numbers depend on the machine.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing as mp
 import os
+import select
+import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from tubecast.service.loadtest import free_endpoint, start_service
 
+WAIT_S = 30.0
+"""How long a session waits for a replica, or for a key to answer, s."""
+START_S = 120.0
+"""How long the empty queryable may take to say it is ready, s."""
+READY_S = 300.0
+"""How long the agents may take to import, connect and warm up, s."""
+STOP_S = 10.0
+"""How long a process has to exit after SIGTERM (then SIGKILL), s."""
+LINKS_ONLY = {"listen/endpoints": [], "scouting/gossip/enabled": False}
+"""A bare session links to the endpoints it names and nothing else: it listens nowhere
+(zenoh's peer default is every interface) and neither learns peers by gossip nor tells
+others of any (multicast scouting is off in ``zenoh_config``)."""
+
 EMPTY = r"""
-import sys, threading, zenoh
+import os, sys, threading, zenoh
 from tubecast.client import zenoh_config
 from tubecast.service import stopping
 size = int(sys.argv[2])
-conf = zenoh_config(mode="peer", connect=[sys.argv[1]])
+# listens on argv[1] (tcp/127.0.0.1) only, connects nowhere, no gossip
+conf = zenoh_config(mode="peer", listen=[sys.argv[1]], extra={"scouting/gossip/enabled": False})
 done = threading.Event()
 stopping.on_stop_signals(done.set)
+
+
+def orphaned():  # stdin is the benchmark's pipe: EOF when it ends, however it ends
+    while os.read(0, 4096):  # unbuffered: no lock held at interpreter shutdown
+        pass
+    done.set()
+
+
+threading.Thread(target=orphaned, daemon=True).start()
 reply = b"x" * size
 with zenoh.open(conf) as s:
     def answer(q):
@@ -42,6 +71,32 @@ with zenoh.open(conf) as s:
         print("ready", flush=True)
         stopping.wait(done)
 """
+
+
+def wait_for(what: str, ready: Callable[[], object], timeout: float = WAIT_S) -> None:
+    """Poll ``ready`` until it is true; past ``timeout``, end the run naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if time.monotonic() > deadline:
+            raise SystemExit(f"no {what} within {timeout:g} s")
+        time.sleep(0.05)
+
+
+def wait_replica(c, ep: str) -> None:
+    wait_for(f"tubecast replica on {ep} (its liveliness token)", lambda: c.replicas)
+
+
+def wait_answer(s, key: str, what: str, **get) -> None:
+    """Until a ``get`` on ``key`` has an answer (the session's link and the queryable's
+    declaration are in place)."""
+    wait_for(what, lambda: any(r.ok is not None for r in s.get(key, timeout=2.0, **get)))
+
+
+def bench_config(*endpoints: str):
+    """A bare session's config: connected to ``endpoints`` (on 127.0.0.1), nothing else."""
+    from tubecast.client import zenoh_config
+
+    return zenoh_config(mode="peer", connect=endpoints, extra=LINKS_ONLY)
 
 
 def request():
@@ -71,8 +126,7 @@ def feed(ep: str) -> int:
         for t in np.linspace(0, 1, 10)
     ]
     with Client(connect=[ep]) as c:
-        while not c.replicas:
-            time.sleep(0.05)
+        wait_replica(c, ep)
         c.ingest(IngestRequest(observations=obs))
         result = c.check(request())
         assert isinstance(
@@ -90,24 +144,25 @@ def bare_get(session, key: str, payload: bytes, encoding) -> bytes:
     raise RuntimeError(f"{key}: no reply")
 
 
-def one(ep: str, n: int) -> tuple[np.ndarray, ...]:
+def one(ep: str, n: int, empty_ep: str) -> tuple[np.ndarray, ...]:
     """Interleaved, per round: ``Client.check``; a bare ``get`` of the same check on the
     replica's key (the service and zenoh, nothing of the client); the decode of that
     reply into a ``CheckResult`` (what any client must do: SPEC §5 returns the models);
-    the empty queryable."""
+    the empty queryable (on ``empty_ep``)."""
     import zenoh
 
-    from tubecast.client import Client, zenoh_config
+    from tubecast.client import Client
     from tubecast.schemas import CheckResult, Keys, codec
 
     req = request()
     payload = codec.encode(req)
     enc = zenoh.Encoding(codec.MSGPACK)
     a, g, d, b = [], [], [], []
-    with Client(connect=[ep]) as c, zenoh.open(zenoh_config(mode="peer", connect=[ep])) as s:
-        while not c.replicas:
-            time.sleep(0.05)
+    with Client(connect=[ep]) as c, zenoh.open(bench_config(ep, empty_ep)) as s:
+        wait_replica(c, ep)
         key = Keys().replica_check(c.replicas[0])
+        wait_answer(s, key, f"answer of the replica's {key}", payload=payload, encoding=enc)
+        wait_answer(s, "bench/empty", f"answer of the empty queryable on {empty_ep}")
         for _ in range(20):
             c.check(req)
             list(s.get(key, payload=payload, encoding=enc))
@@ -134,8 +189,7 @@ def stages(ep: str) -> dict[str, dict[str, float]]:
     from tubecast.client import Client
 
     with Client(connect=[ep]) as c:
-        while not c.replicas:
-            time.sleep(0.05)
+        wait_replica(c, ep)
         return c.status()[0].stages_ms
 
 
@@ -200,22 +254,26 @@ def plot(
     print(f"  figure: {path}")
 
 
-def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
+def hammer(ep: str, empty_ep: str, target: str, n: int, ready, go, out) -> None:
     """``n`` sequential queries: ``check`` (``Client.check``), ``bare`` (a ``get`` of the
     check on the replica's key and the decode of its reply, all a client must do) or
-    ``empty``; reports (n, CPU seconds of the process, of its main thread)."""
+    ``empty`` (the queryable on ``empty_ep``); reports (n, CPU seconds of the process, of
+    its main thread)."""
     import zenoh
 
-    from tubecast.client import Client, zenoh_config
+    from tubecast.client import Client
     from tubecast.schemas import CheckResult, Keys, codec
 
     req = request()
     payload = codec.encode(req)
     enc = zenoh.Encoding(codec.MSGPACK)
-    with Client(connect=[ep]) as c, zenoh.open(zenoh_config(mode="peer", connect=[ep])) as s:
-        while not c.replicas:
-            time.sleep(0.05)
+    with Client(connect=[ep]) as c, zenoh.open(bench_config(ep, empty_ep)) as s:
+        wait_replica(c, ep)
         key = Keys().replica_check(c.replicas[0])
+        if target == "empty":
+            wait_answer(s, "bench/empty", f"answer of the empty queryable on {empty_ep}")
+        elif target == "bare":
+            wait_answer(s, key, f"answer of the replica's {key}", payload=payload, encoding=enc)
 
         def query() -> None:
             if target == "check":
@@ -228,14 +286,15 @@ def hammer(ep: str, target: str, n: int, ready, go, out) -> None:
         for _ in range(3):  # connected and warm before the clock starts
             query()
         ready.put(1)
-        go.wait()
+        if not go.wait(READY_S + 60):
+            raise SystemExit(f"no start signal within {READY_S + 60:g} s")
         cpu, main = time.process_time(), time.thread_time()
         for _ in range(n):
             query()
         out.put((n, time.process_time() - cpu, time.thread_time() - main))
 
 
-def collect(out, procs, timeout: float = 600.0):
+def collect(out, procs, timeout: float = 600.0, what: str = "agent report"):
     """The next agent's report; an agent that died (its traceback is on stderr) ends the
     run at once instead of after ``timeout``."""
     import queue
@@ -247,7 +306,7 @@ def collect(out, procs, timeout: float = 600.0):
         except queue.Empty:
             if any(p.exitcode not in (None, 0) for p in procs):
                 raise SystemExit("an agent process failed (see its traceback above)") from None
-    raise SystemExit(f"no agent report within {timeout:g} s")
+    raise SystemExit(f"no {what} within {timeout:g} s")
 
 
 def cpu_seconds(pid: int) -> float:
@@ -260,38 +319,105 @@ def cpu_seconds(pid: int) -> float:
         return float("nan")
 
 
-def throughput(ep: str, target: str, agents: int, n: int, server: int) -> tuple[float, ...]:
+def throughput(
+    ep: str, empty_ep: str, target: str, agents: int, n: int, server: int
+) -> tuple[float, ...]:
     """(queries/s, server CPU per query, agent CPU per query, of which its main thread),
-    seconds."""
+    seconds. The agents are stopped on the way out, whatever happens."""
     ctx = mp.get_context("spawn")
     ready, go, out = ctx.Queue(), ctx.Event(), ctx.Queue()
     procs = [
-        ctx.Process(target=hammer, args=(ep, target, n, ready, go, out)) for _ in range(agents)
+        ctx.Process(target=hammer, args=(ep, empty_ep, target, n, ready, go, out), daemon=True)
+        for _ in range(agents)
     ]
-    for p in procs:
-        p.start()
-    for _ in procs:  # every agent imported, connected and warm: start-up is not measured
-        ready.get(timeout=300)
-    start, cpu = time.perf_counter(), cpu_seconds(server)
-    go.set()
-    done = [collect(out, procs) for _ in procs]
-    elapsed, cpu = time.perf_counter() - start, cpu_seconds(server) - cpu
-    for p in procs:
-        p.join()
+    try:
+        for p in procs:
+            p.start()
+        for _ in procs:  # every agent imported, connected and warm: start-up is not measured
+            collect(ready, procs, READY_S, "agent ready (imported, connected, warm)")
+        start, cpu = time.perf_counter(), cpu_seconds(server)
+        go.set()
+        done = [collect(out, procs) for _ in procs]
+        elapsed, cpu = time.perf_counter() - start, cpu_seconds(server) - cpu
+        for p in procs:
+            p.join(STOP_S)
+            if p.exitcode is None:
+                raise SystemExit(f"agent process {p.pid} did not exit within {STOP_S:g} s")
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+                p.join(STOP_S)
+                if p.is_alive():
+                    p.kill()
+                    p.join(STOP_S)
     total = sum(k for k, _, _ in done)
     agent, main = (sum(x[i] for x in done) / total for i in (1, 2))
     return total / elapsed, cpu / total, agent, main
 
 
-def start_empty(ep: str, size: int) -> subprocess.Popen[str]:
-    """The empty queryable (replies of ``size`` bytes) connected to ``ep``, once it is ready."""
-    empty = subprocess.Popen(
-        [sys.executable, "-c", EMPTY, ep, str(size)], stdout=subprocess.PIPE, text=True
-    )
-    while "ready" not in (empty.stdout.readline() if empty.stdout else "ready"):
+def endpoints() -> tuple[str, str]:
+    """Two different free ``tcp/127.0.0.1`` endpoints: the service's, the empty queryable's."""
+    ep = free_endpoint()
+    while (other := free_endpoint()) == ep:
         pass
+    return ep, other
+
+
+def stop(p: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after ``STOP_S``; reaped either way."""
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(STOP_S)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(STOP_S)
+    for f in (p.stdin, p.stdout):
+        if f is not None:
+            with contextlib.suppress(OSError):
+                f.close()
+
+
+def serve_in(stack: contextlib.ExitStack, ep: str) -> subprocess.Popen[str]:
+    """``start_service(ep)`` (which stops the process it started if a signal comes while
+    it waits), stopped when ``stack`` closes."""
+    serve = start_service(ep)
+    stack.callback(stop, serve)
+    return serve
+
+
+def start_empty(stack: contextlib.ExitStack, ep: str, size: int) -> subprocess.Popen[bytes]:
+    """The empty queryable (replies of ``size`` bytes) listening on ``ep``, once it is
+    ready; stopped when ``stack`` closes (and it stops by itself when this process ends:
+    its stdin closes)."""
+    empty = subprocess.Popen(
+        [sys.executable, "-c", EMPTY, ep, str(size)], stdin=subprocess.PIPE, stdout=subprocess.PIPE
+    )
+    stack.callback(stop, empty)
+    assert empty.stdout is not None
+    seen, deadline = b"", time.monotonic() + START_S
+    while b"ready\n" not in seen:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise SystemExit(f"the empty queryable on {ep} was not ready within {START_S:g} s")
+        if select.select([empty.stdout], [], [], min(left, 1.0))[0]:
+            chunk = os.read(empty.stdout.fileno(), 4096)
+            if not chunk:  # EOF: it died (its traceback is on stderr)
+                code = empty.wait(STOP_S)
+                raise SystemExit(f"the empty queryable on {ep} exited ({code}) before ready")
+            seen += chunk
     time.sleep(0.5)
     return empty
+
+
+def exit_on_sigterm() -> None:
+    """SIGTERM ends the run as Ctrl-C does, through every ``finally``: what it started stops."""
+
+    def handler(signum: int, _frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 def main() -> None:
@@ -301,12 +427,13 @@ def main() -> None:
     ap.add_argument("--per-agent", type=int, default=200)
     ap.add_argument("--plot", default=None, metavar="PNG", help="figure of the one-agent split")
     args = ap.parse_args()
-    ep = free_endpoint()
-    serve = start_service(ep)
-    size = feed(ep)
-    empty = start_empty(ep, size)
-    try:
-        a, g, d, b = one(ep, args.requests)
+    exit_on_sigterm()
+    with contextlib.ExitStack() as stack:  # every process started is stopped, however it ends
+        ep, empty_ep = endpoints()
+        serve = serve_in(stack, ep)
+        size = feed(ep)
+        empty = start_empty(stack, empty_ep, size)
+        a, g, d, b = one(ep, args.requests, empty_ep)
         print(f"one agent, 10 obstacles × 2 candidates, reply {size} bytes, {args.requests} each:")
         for name, x in (
             ("tubecast check", a),
@@ -332,10 +459,12 @@ def main() -> None:
                 *(np.median(x) * 1e3 for x in (a, g, d, b)),
                 one_stages,
             )
-        tc, sc, ac, am = throughput(ep, "check", args.agents, args.per_agent, serve.pid)
+        tc, sc, ac, am = throughput(ep, empty_ep, "check", args.agents, args.per_agent, serve.pid)
         loaded = stages(ep)
-        tb, sb, ab, bm = throughput(ep, "bare", args.agents, args.per_agent, serve.pid)
-        te, se, ae, em = throughput(ep, "empty", args.agents, args.per_agent * 10, empty.pid)
+        tb, sb, ab, bm = throughput(ep, empty_ep, "bare", args.agents, args.per_agent, serve.pid)
+        te, se, ae, em = throughput(
+            ep, empty_ep, "empty", args.agents, args.per_agent * 10, empty.pid
+        )
         print(
             f"{args.agents} agent processes: check {tc:,.0f}/s, empty {te:,.0f}/s, "
             f"ratio {tc / te:.3f}  (target ≥ 0.5); bare get + decode {tb:,.0f}/s, "
@@ -356,10 +485,6 @@ def main() -> None:
         )
         parts = ", ".join(f"{k} {v['p50']:.3f}" for k, v in loaded.items())
         print(f"  in the service under load, p50 per stage (its last 4,096 checks), ms: {parts}")
-    finally:
-        for p in (serve, empty):
-            p.terminate()
-            p.wait(10)
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import time
 from collections import Counter
 
 from tubecast.service import loadtest
+from tubecast.service.loadtest import fleet
 
 
 def serve(listen: str, connect: str | None = None) -> subprocess.Popen[str]:
@@ -60,27 +61,48 @@ def main() -> None:
 
 def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -> None:
     ctx = mp.get_context("spawn")
-    ready, stop, go = ctx.Event(), ctx.Event(), ctx.Event()
-    sent, done, joined = ctx.Value("q", 0), ctx.Value("q", 0), ctx.Value("q", 0)
-    results = ctx.Queue()
-    feed = ctx.Process(
-        target=loadtest.feeder,
-        args=({"connect": eps}, args.obstacles, 10.0, duration, ready, stop, sent),
-    )
-    feed.start()
-    ready.wait(60)
-    time.sleep(2.0)
-    agents = [
-        ctx.Process(
-            target=loadtest.agent,
-            args=(i, {"connect": eps}, args.obstacles, 2, 5.0, duration, joined, go, done, results),
+    net = {"connect": eps}
+    ctl, sent = ctx.RawArray("d", 3), ctx.RawValue("q", 0)
+    joined, done = ctx.RawArray("b", args.agents), ctx.RawArray("q", args.agents)
+    children: list[fleet.Child] = []
+    try:
+        feed = fleet.start(
+            ctx, "the feeder", fleet.feeder, net, args.obstacles, 10.0, duration, ctl, sent
         )
-        for i in range(args.agents)
-    ]
-    for p in agents:
-        p.start()
-    loadtest.wait_joined(joined, agents)
-    go.set()
+        children.append(feed)
+        fleet.wait_ready(feed, ctl)
+        time.sleep(2.0)
+        job = (net, args.obstacles, 2, 5.0, duration, ctl, joined, done)
+        agents = [fleet.start(ctx, f"agent {i}", fleet.agent, i, *job) for i in range(args.agents)]
+        children += agents
+        fleet.wait_joined(joined, agents, feed)
+        ctl[fleet.GO] = time.time()
+        restarts = soak(args, duration, eps, reps, done)
+        deadline = time.monotonic() + fleet.AFTER_S
+        while time.monotonic() < deadline and any(
+            c.result is None and not c.lost() for c in agents
+        ):
+            for c in agents:
+                c.poll()
+            time.sleep(0.1)
+    finally:  # no child left behind, whatever ended the run
+        ctl[fleet.STOP] = 1.0
+        for c in children:
+            c.end()
+    errors: Counter[str] = Counter()
+    checks = 0
+    for c in agents:
+        if c.result is None:
+            errors[f"agent lost: {c.why()}"] += 1
+            continue
+        errors.update(c.result["errors"])
+        checks += len(c.result["latencies"])
+    print(f"done: {checks} checks, {restarts} restarts, errors {dict(errors) or 'none'}")
+
+
+def soak(args: argparse.Namespace, duration: float, eps: list[str], reps: list, done) -> int:
+    """The load's span: a line every ``--report-every`` s, a replica restarted (in turn)
+    every ``--restart-every`` s; returns the restarts."""
     start = time.monotonic()
     next_restart, next_report, which, restarts = args.restart_every, 0.0, 0, 0
     print(f"{'t (s)':>6} {'checks':>8} {'rss A MB':>9} {'rss B MB':>9} {'restarts':>8}", flush=True)
@@ -88,7 +110,7 @@ def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -
         if elapsed >= next_report:
             pids = [r.pid for r in reps if r is not None]
             print(
-                f"{elapsed:6.0f} {done.value:8d} {rss_mb(pids[0]):9.1f} {rss_mb(pids[1]):9.1f} "
+                f"{elapsed:6.0f} {sum(done):8d} {rss_mb(pids[0]):9.1f} {rss_mb(pids[1]):9.1f} "
                 f"{restarts:8d}",
                 flush=True,
             )
@@ -98,22 +120,12 @@ def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -
             assert old is not None
             old.terminate()
             old.wait(10)
-            other = eps[1 - which]
-            reps[which] = serve(eps[which], other)
+            reps[which] = serve(eps[which], eps[1 - which])
             restarts += 1
             which = 1 - which
             next_restart += args.restart_every
         time.sleep(0.5)
-    errors: Counter[str] = Counter()
-    checks = 0
-    for _ in agents:
-        r = results.get(timeout=120)
-        errors.update(r["errors"])
-        checks += len(r["latencies"])
-    stop.set()
-    for p in [*agents, feed]:
-        p.join(10)
-    print(f"done: {checks} checks, {restarts} restarts, errors {dict(errors) or 'none'}")
+    return restarts
 
 
 if __name__ == "__main__":

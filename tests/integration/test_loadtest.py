@@ -1,38 +1,144 @@
-"""A small load test in CI: 8 agents × 20 obstacles for 20 s, zero errors (no timing asserts)."""
+"""``tubecast loadtest`` end to end: the CI load (8 agents × 20 obstacles for 20 s, zero
+errors), and how it reports what goes wrong: dead children, no service, bad arguments,
+SIGTERM, several replicas, paced agents. Real services on loopback; no timing asserts
+(the timeouts are hang guards)."""
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import signal
 import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import pytest
 
-from tests.integration.conftest import tubecast_exe
+from tests.conftest import free_port, wait_for
+from tests.integration.conftest import Service, tubecast_exe
+from tubecast.client import Client
+from tubecast.schemas import (
+    CheckRequest,
+    IngestRequest,
+    Observation,
+    Status,
+    WaypointsTrajectory,
+)
 from tubecast.service.metrics import CHECK_STAGES
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+
+
+def strict_json(text: str) -> Any:
+    """``json.loads`` that refuses NaN and Infinity (Python's own parser takes them)."""
+
+    def refuse(name: str) -> None:
+        raise AssertionError(f"{name} in the report: not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def launch(
+    tmp_path: Path, *args: str, name: str = "loadtest", exe: list[str] | None = None
+) -> tuple[subprocess.Popen[str], Path]:
+    """``tubecast loadtest ARGS`` running in a session of its own (see ``end_group``), its
+    stderr going to a file read as it grows."""
+    err = tmp_path / f"{name}.err"
+    proc = subprocess.Popen(
+        [*(exe or tubecast_exe()), "loadtest", *args],
+        stdout=subprocess.PIPE,
+        stderr=err.open("w"),
+        text=True,
+        cwd=tmp_path,
+        start_new_session=True,
+    )
+    return proc, err
+
+
+def end_group(proc: subprocess.Popen[str]) -> None:
+    """A test's cleanup: the parent stopped (SIGTERM, then SIGKILL), and whatever is left
+    of its process group killed, so a failing test leaves no agent or service behind."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):  # nothing left
+        pass
+    proc.wait(10)
+
+
+def run_loadtest(tmp_path: Path, *args: str, timeout: float = 120) -> tuple[int, str, str]:
+    """``tubecast loadtest ARGS`` to its end: exit code, stdout, stderr."""
+    proc, err = launch(tmp_path, *args)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    finally:
+        end_group(proc)
+    return proc.returncode, out, err.read_text()
+
+
+def wait_started(proc: subprocess.Popen[str], err: Path) -> None:
+    """Until the parent has given the go signal (its "started" line)."""
+    wait_for(
+        lambda: "started for" in err.read_text() or proc.poll() is not None,
+        timeout=120,
+        what="the load to start",
+    )
+    assert proc.poll() is None, err.read_text()
+
+
+def children(pid: int) -> list[int]:
+    """Live child processes of ``pid``, oldest first (Linux ``/proc``)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # gone meanwhile
+            continue
+        if int(fields[1]) == pid and fields[0] not in "ZX":
+            found.append((int(fields[19]), int(entry)))  # start time, then pid
+    return [p for _, p in sorted(found)]
+
+
+def spawned(pid: int) -> list[int]:
+    """The loadtest's feeder and agents (``multiprocessing`` spawn children), oldest first."""
+    out = []
+    for child in children(pid):
+        try:
+            with open(f"/proc/{child}/cmdline") as f:
+                if "spawn_main" in f.read():
+                    out.append(child)
+        except OSError:
+            pass
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in "ZX"
+    except OSError:
+        return False
 
 
 def test_small_load_has_no_errors(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
-    done = subprocess.run(
-        [
-            *tubecast_exe(),
-            "loadtest",
-            "--agents",
-            "8",
-            "--obstacles",
-            "20",
-            "--candidates",
-            "2",
-            "--duration",
-            "20",
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=tmp_path,
-    )
-    assert done.returncode == 0, done.stdout + done.stderr
-    report = json.loads(done.stdout)
+    code, out, err = run_loadtest(
+        tmp_path, "--agents", "8", "--obstacles", "20", "--candidates", "2",
+        "--duration", "20", "--json", timeout=180,
+    )  # fmt: skip
+    assert code == 0, out + err
+    report = strict_json(out)
     with capsys.disabled():
         lm = report["latency_ms"]
         print(
@@ -45,8 +151,201 @@ def test_small_load_has_no_errors(tmp_path, capsys: pytest.CaptureFixture[str]) 
         print(f"[loadtest] in the service, p50 ms: {parts}")
     assert report["errors"] == {}
     assert report["agents_reported"] == 8
+    assert report["agents_lost"] == [] and report["feeder_died"] is None
     assert report["checks"] > 0
+    assert report["checks_attempted"] >= report["checks"]
+    assert report["requested"] == {
+        "duration_s": 20.0,
+        "rate_per_agent": 0.0,
+        "checks_per_s": None,
+        "feed_rate": 10.0,
+        "observations_per_s": 200.0,
+    }
+    assert report["latency_from"] == "sent" and report["pacing"] == "closed loop"
+    # the feeder ran until the parent's stop, not to a deadline of its own that the set-up
+    # (spawning 8 agents on 2 cores) used up before or during the load
+    assert report["feeder_stopped_by"] == "parent"
+    assert report["observations_sent_per_s"] > 0
     assert report["observations_accepted_per_s"] > 0
     (svc,) = report["service"]
+    assert list(report["observations_accepted_per_s_by_replica"]) == [svc["replica"]]
     assert list(svc["stages_ms"]) == list(CHECK_STAGES)
     assert 0 < svc["stages_ms"]["check"]["n"] <= 4096
+    # an embedded service served this run's checks only
+    assert svc["window_checks"] == svc["stages_ms"]["wait"]["n"] and svc["window_this_run"]
+
+
+def ingest_and_check(endpoints: list[str], replicas: int, n: int) -> None:
+    """``n`` checks against a fresh obstacle, spread round-robin over ``replicas`` replicas."""
+    t0 = time.time() - 1.0
+    window = [
+        Observation(obstacle="prior", t=t0 + 0.1 * k, position=(k, 0.0), velocity=(10.0, 0.0))
+        for k in range(10)
+    ]
+    path = WaypointsTrajectory(t=[t0 + 1.0, t0 + 3.0], position=[(50.0, 20.0), (60.0, 20.0)])
+    with Client(connect=endpoints, timeout=5.0) as c:
+        wait_for(lambda: len(c.replicas) == replicas, what="the replicas")
+        c.ingest(IngestRequest(observations=window))
+        for _ in range(n):
+            c.check(CheckRequest(trajectories=[path], safety_distance=1.0, obstacles=["prior"]))
+
+
+def test_two_replicas_paced_agents_and_earlier_checks(
+    spawn: Callable[..., Service], tmp_path
+) -> None:
+    a, b = spawn(), spawn()
+    endpoints = [a.endpoint, b.endpoint]
+    ingest_and_check(endpoints, 2, 40)  # before the load: in the service's stage window
+    code, out, err = run_loadtest(
+        tmp_path, "--connect", a.endpoint, "--connect", b.endpoint,
+        "--agents", "1", "--obstacles", "5", "--rate", "10", "--duration", "2", "--json",
+    )  # fmt: skip
+    assert code == 0, out + err
+    report = strict_json(out)
+    assert report["errors"] == {} and report["checks"] > 0
+    # each replica takes every observation: its own rate, not the sum over replicas (2×)
+    sent = report["observations_sent_per_s"]
+    assert 0 < report["observations_accepted_per_s"] <= 1.5 * sent
+    by_replica = report["observations_accepted_per_s_by_replica"]
+    assert set(by_replica) == {a.zid, b.zid}
+    assert all(0 < rate <= 1.5 * sent for rate in by_replica.values())
+    # paced: asked for next to what was done, on a fixed schedule (never more than it)
+    assert report["requested"]["checks_per_s"] == 10.0
+    assert report["requested"]["rate_per_agent"] == 10.0
+    assert report["pacing"] == "open loop" and report["latency_from"] == "scheduled"
+    assert report["checks_attempted"] <= math.ceil(10 * 2)
+    # latency from the scheduled time holds the time from sending, check by check
+    for q in ("p50", "p95", "p99", "max"):
+        assert report["latency_ms"][q] >= report["latency_sent_ms"][q]
+    assert report["latency_sent_ms"]["n"] == report["checks"]
+    # the stage figures cover the 40 earlier checks too, and say so
+    assert {s["replica"] for s in report["service"]} == {a.zid, b.zid}
+    for s in report["service"]:
+        assert s["window_this_run"] is False
+        assert s["window_checks"] == s["stages_ms"]["check"]["n"]
+
+
+def test_observations_accepted_per_replica() -> None:
+    from tubecast.service.loadtest.report import _accepted
+
+    def status(replica: str, accepted: int) -> Status:
+        return Status(
+            version="0",
+            replica=replica,
+            obstacles=0,
+            uptime_s=1.0,
+            counters={"observations.accepted": accepted},
+        )
+
+    before = [status("a", 100), status("b", 100)]
+    assert _accepted(before, [status("a", 300), status("b", 300)], 10.0) == {"a": 20, "b": 20}
+    # a replica gone by the end (or new since the start) has no figure: not a negative one
+    assert _accepted(before, [status("a", 300), status("c", 5)], 10.0) == {"a": 20}
+    assert _accepted(before, [], 10.0) == {}
+    assert _accepted([status("a", 300)], [status("a", 5)], 10.0) == {}  # counter went back
+
+
+@linux_only
+def test_dead_agent_and_feeder_are_reported(spawn: Callable[..., Service], tmp_path) -> None:
+    svc = spawn("--max-check-work", "1")  # every check fails (too_large): no latency at all
+    proc, err = launch(
+        tmp_path, "--connect", svc.endpoint, "--agents", "2", "--obstacles", "3",
+        "--duration", "4", "--json",
+    )  # fmt: skip
+    try:
+        wait_started(proc, err)
+        feeder, *agents = spawned(proc.pid)
+        assert len(agents) == 2, err.read_text()
+        os.kill(agents[-1], signal.SIGKILL)  # agent 1, the last started
+        os.kill(feeder, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=60)  # waited 60 s more per lost agent
+    finally:
+        end_group(proc)
+    assert proc.returncode == 1, err.read_text()
+    report = strict_json(out)
+    assert report["agents_reported"] == 1
+    assert report["agents_lost"] == [{"agent": 1, "why": "killed by SIGKILL", "exitcode": -9}]
+    assert report["feeder_died"] == "killed by SIGKILL"
+    text = err.read_text()
+    assert "agent 1 ended at" in text and "the feeder ended at" in text
+    # the surviving agent's failures are counted, with their latency, not as NaN
+    assert report["checks"] == 0 and report["errors"]["too_large"] > 0
+    assert report["checks_failed"] == report["errors"]["too_large"]
+    assert report["failed_latency_ms"]["n"] == report["checks_failed"]
+    assert report["failed_latency_ms"]["p50"] > 0
+    assert report["latency_ms"] == {"p50": None, "p95": None, "p99": None, "max": None}
+    assert report["checks_attempted"] >= report["checks_failed"]
+
+
+def test_bad_arguments_fail_before_the_load(tmp_path) -> None:
+    no_plot = (
+        "import sys; sys.modules['matplotlib'] = None; from tubecast.service.cli import main; "
+        "sys.exit(main(sys.argv[1:]))"
+    )
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
+    cases = {
+        "--connect foo": (["--connect", "foo"], "--connect foo: Endpoints must be"),
+        "--connect no port": (["--connect", "tcp/127.0.0.1"], "host and port"),
+        "--config": (["--config", str(tmp_path / "nope.json5")], "nope.json5: No such file"),
+        "--namespace": (["--namespace", "a//b"], "--namespace: expected a namespace"),
+        "--plot dir": (
+            ["--connect", nowhere, "--plot", str(tmp_path / "no" / "x.png")],
+            "--plot: cannot write",
+        ),
+        "--plot matplotlib": (
+            ["--connect", nowhere, "--plot", str(tmp_path / "x.png")],
+            "--plot needs matplotlib",
+        ),
+    }
+    running = {}
+    for i, (name, (args, _)) in enumerate(cases.items()):
+        exe = [sys.executable, "-c", no_plot] if "matplotlib" in name else None
+        running[name] = launch(tmp_path, "--duration", "1", *args, name=f"bad-{i}", exe=exe)
+    try:
+        for name, (_, message) in cases.items():
+            proc, err = running[name]
+            out, _ = proc.communicate(timeout=60)
+            text = err.read_text()
+            assert proc.returncode == 2, f"{name}: {out}{text}"
+            assert message in text, f"{name}: {text}"
+            assert "feeder" not in text and out == "", name
+    finally:
+        for proc, _ in running.values():
+            end_group(proc)
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_no_replica_fails_fast(service: Service, tmp_path) -> None:
+    runs = {
+        "no service": launch(tmp_path, "--connect", f"tcp/127.0.0.1:{free_port()}", name="nothing"),
+        "another namespace": launch(
+            tmp_path, "--connect", service.endpoint, "--namespace", "elsewhere", name="ns"
+        ),
+    }
+    try:
+        for name, (proc, err) in runs.items():
+            out, _ = proc.communicate(timeout=60)  # it waited ≈ 65 s, silently
+            text = err.read_text()
+            assert proc.returncode == 1, f"{name}: {out}{text}"
+            assert "no tubecast replica seen at" in text, f"{name}: {text}"
+            assert "waiting for a replica at" in text, f"{name}: {text}"
+            assert "started for" not in text, name
+    finally:
+        for proc, _ in runs.values():
+            end_group(proc)
+
+
+@linux_only
+def test_sigterm_stops_the_embedded_service_and_children(tmp_path) -> None:
+    proc, err = launch(tmp_path, "--agents", "1", "--obstacles", "2", "--duration", "60")
+    try:
+        wait_started(proc, err)
+        family = children(proc.pid)  # the embedded service, feeder, agent (and mp's tracker)
+        assert len(spawned(proc.pid)) == 2 and len(family) >= 3, family
+        proc.send_signal(signal.SIGTERM)  # the parent only, as `kill PID` does
+        proc.wait(30)
+        wait_for(lambda: not any(alive(p) for p in family), timeout=20, what="the children")
+        assert proc.returncode == 128 + signal.SIGTERM, err.read_text()
+    finally:
+        end_group(proc)  # the embedded service and the agents share the parent's group
+    assert "terminated" in err.read_text()
