@@ -49,7 +49,6 @@ from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
 from .core.tube import TubeModel, prior_origin
 from .store import (
-    REFUSALS_REMEMBERED_S,
     IntentionRow,
     ObstacleStore,
     Row,
@@ -72,6 +71,23 @@ def kappa_for(kappa: float | None, confidence: float | None) -> float:
         # (abs: the lower quantile is ≤ 0, and −0.0 would be echoed as such)
         return abs(NormalDist().inv_cdf((1.0 - confidence) / (2.0 * (1.0 + math.sqrt(confidence)))))
     return DEFAULT_KAPPA
+
+
+def _names(names: list[str]) -> str:
+    """The first ten of ``names``, quoted, and how many more."""
+    more = f" (+{len(names) - 10} more)" if len(names) > 10 else ""
+    return ", ".join(map(repr, names[:10])) + more
+
+
+def check_width(count: int, what: str, narrow: str) -> None:
+    """``TooLarge`` when ``what`` covers more obstacles than a check may name (4,096): the
+    reply grows with them (10,000 obstacles × 64 candidates answered 127 MB)."""
+    if count > MAX_OBSTACLES_PER_CHECK:
+        raise TooLarge(
+            f"{what} covers {count:,} obstacles, more than the {MAX_OBSTACLES_PER_CHECK:,} "
+            f"a check may name: {narrow}",
+            details={"obstacles": count, "cap": MAX_OBSTACLES_PER_CHECK},
+        )
 
 
 def axis_kappa(confidence: float) -> float:
@@ -410,13 +426,15 @@ class Predictor:
         unobserved: list[str] = []
         self.store.sweep_if_due()
         if request.obstacles is None:
-            if self.store.refused_recently():
+            refused = self.store.refused()
+            if refused:
                 held = self.config.store.max_obstacles
                 raise Overloaded(
-                    f"the service holds its cap of {held:,} obstacles and refused a new one in "
-                    f"the last {REFUSALS_REMEMBERED_S:g} s: a check against every known "
-                    "obstacle would miss it; name the obstacles to check, or raise the cap",
-                    details={"cap": held, "refused": self.store.refusals},
+                    f"the service holds its cap of {held:,} obstacles and refused "
+                    f"{len(refused):,} that may still be live ({_names(refused)}): a check "
+                    "against every known obstacle would miss them; name the obstacles to "
+                    "check, or raise the cap",
+                    details={"cap": held, "refused": refused[:32]},
                 )
             names, unobserved = self.store.partition()
             if not names:
@@ -426,23 +444,25 @@ class Predictor:
                     "obstacle would check nothing, and that is never 'safe'",
                     details={"unobserved": unobserved[:32]} if unobserved else None,
                 )
-            if len(names) > MAX_OBSTACLES_PER_CHECK:  # the bound of a named list, and its why
-                raise TooLarge(
-                    f"a check against every observed obstacle would check {len(names):,}, "
-                    f"more than the {MAX_OBSTACLES_PER_CHECK:,} one check may name: name "
-                    "the obstacles to check (those near the candidates, say)",
-                    details={"obstacles": len(names), "cap": MAX_OBSTACLES_PER_CHECK},
-                )
+            check_width(  # the bound of a named list, and its why
+                len(names),
+                "a check against every observed obstacle",
+                "name the obstacles to check (those near the candidates, say)",
+            )
         else:
             names = list(dict.fromkeys(request.obstacles))
             if not names:  # the schema refuses it too; a model built without validation may not
                 raise InvalidRequest("obstacles: an empty list would check nothing")
         unknown = [n for n in names if n not in self.store]
         if unknown:
+            capped = set(unknown) & set(self.store.refused())
             raise UnknownObstacle(
-                f"obstacles not tracked: {', '.join(map(repr, unknown[:10]))}"
-                + (f" (+{len(unknown) - 10} more)" if len(unknown) > 10 else ""),
-                details={"obstacles": unknown},
+                f"obstacles not tracked: {_names(unknown)}"
+                + (" (refused at the cap here: another replica may hold them)" if capped else ""),
+                # replicas near the cap may have taken different ones: the client asks on
+                details={"obstacles": unknown, "retry_elsewhere": True}
+                if capped
+                else {"obstacles": unknown},
             )
         paths: list[Path] = []
         for i, traj in enumerate(request.trajectories):

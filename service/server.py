@@ -40,7 +40,6 @@ from tubecast.schemas import (
     Observation,
     Rejection,
     Status,
-    TooLarge,
     TubecastError,
     UnknownObstacle,
     UnsupportedVersion,
@@ -48,15 +47,10 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.schemas import errors as codes
-from tubecast.schemas.models import (
-    MAX_IGNORED,
-    MAX_INGEST_ITEMS,
-    MAX_OBSTACLES_PER_CHECK,
-    ignored_fields,
-)
+from tubecast.schemas.models import MAX_IGNORED, MAX_INGEST_ITEMS, ignored_fields
 
 from .metrics import CHECK_STAGES, Metrics, Throttle
-from .predictor import Predictor, axis_kappa
+from .predictor import Predictor, axis_kappa, check_width
 
 log = logging.getLogger("tubecast.server")
 
@@ -389,8 +383,9 @@ class Server:
         """
         report = {
             "expected": 0, "peers": 0, "unsynced_peers": 0, "observations": 0,
-            "intentions": 0, "failed": 0,
+            "intentions": 0, "failed": 0, "refused": 0,
         }  # fmt: skip
+        refusals = self.predictor.store.refusals
         try:
             expected = self._live_peers()
             replies = list(
@@ -435,6 +430,13 @@ class Server:
                 continue
             report["observations"] += got[0]
             report["intentions"] += got[1]
+        report["refused"] = self.predictor.store.refusals - refusals
+        if report["refused"]:  # checks of every known obstacle say so too (store.refused)
+            log.warning(
+                "the obstacle cap (%d) refused %d obstacle(s) of the peers' state",
+                self.predictor.store.config.max_obstacles,
+                report["refused"],
+            )
         for replica, (count, seen) in parts.items():
             if _whole(count, seen):
                 report["peers"] += 1
@@ -718,13 +720,8 @@ class Server:
         else:  # a wildcard query: one reply per tracked obstacle it matches
             kx = zenoh.KeyExpr(key)
             matched = [n for n in self.predictor.obstacles if kx.intersects(self.keys.tube(n))]
-            if len(matched) > MAX_OBSTACLES_PER_CHECK:  # 10,000 took 2.3 s and 22 MB
-                raise TooLarge(
-                    f"{key} matches {len(matched):,} obstacles, more than the "
-                    f"{MAX_OBSTACLES_PER_CHECK:,} one query answers (as a check): narrow it, "
-                    "e.g. to obstacles/car-*/tube",
-                    details={"obstacles": len(matched), "cap": MAX_OBSTACLES_PER_CHECK},
-                )
+            # 10,000 took 2.3 s and 22 MB of the ingest lane
+            check_width(len(matched), key, "narrow it, e.g. to obstacles/car-$*/tube")
             out = []
             for name in matched:
                 try:
@@ -780,11 +777,10 @@ class Server:
 
     def status(self) -> Status:
         counters = self.metrics.counters()
-        # the store counts evictions (the TTL's, as "evictions.ttl" did when the cap evicted
-        # too) and the writes of new obstacles its cap refused
+        # the store counts the TTL's evictions ("evictions.ttl" too, from when the cap
+        # evicted as well) and the writes of new obstacles its cap refused
         store = self.predictor.store
-        counters["evictions"] = store.evictions
-        counters["evictions.ttl"] = store.ttl_evictions
+        counters["evictions"] = counters["evictions.ttl"] = store.evictions
         counters["obstacles.refused"] = store.refusals
         # a copy made under the GIL: the first sync adds its keys while status is answered
         for key, value in list(self.sync_report.items()):

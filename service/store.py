@@ -42,10 +42,6 @@ def as_pair(v: Any) -> tuple[float, float]:
     return (a, b)
 
 
-REFUSALS_REMEMBERED_S = 10.0
-"""How long after the cap refused a new obstacle a check of every known one is refused
-too: it would miss that obstacle, whose sender (10 Hz, say) is refused again meanwhile."""
-
 MIN_SPACING_S = 5e-7
 """Observations (and an intention) of one obstacle must be this far apart, s: closer ones
 are one measurement twice, and times a float step apart make the tube's divisions by
@@ -78,6 +74,13 @@ def _synced_intention(raw: Any) -> IntentionRow | None:
     except (TypeError, ValueError):
         return None
     return (i.t, i.position, i.velocity, i.position_variance, i.velocity_variance)
+
+
+def _idleness(item: tuple[Any, Any]) -> float:
+    """How long a peer's entry has been idle (its ``idle_s``; 0 when it says nothing)."""
+    entry = item[1]
+    idle = entry.get("idle_s", 0.0) if isinstance(entry, dict) else 0.0
+    return float(idle) if isinstance(idle, (int, float)) and math.isfinite(idle) else 0.0
 
 
 class StaleObservation(ValueError):
@@ -170,12 +173,11 @@ class ObstacleStore:
         self._lock = threading.Lock()
         self._tracks: OrderedDict[str, Track] = OrderedDict()
         self.evictions = 0
-        """Obstacles evicted so far (by the TTL)."""
-        self.ttl_evictions = 0
-        """Those the TTL evicted (all of them: the cap refuses, it does not evict)."""
+        """Obstacles evicted so far, by the TTL (the cap refuses, it does not evict)."""
         self.refusals = 0
         """New obstacles the cap refused so far (each write of one counts)."""
-        self._refused_at = -math.inf
+        self._refused: OrderedDict[str, float] = OrderedDict()
+        """Obstacles the cap refused, by when it last did (``refused``)."""
         self._swept = clock()
         self._floor = 0
         """The highest version of any obstacle evicted so far: one seen again starts above it,
@@ -191,7 +193,10 @@ class ObstacleStore:
             cap = self.config.max_obstacles
             if len(self._tracks) >= cap:
                 self.refusals += 1
-                self._refused_at = self._clock()
+                self._refused[obstacle] = self._clock()
+                self._refused.move_to_end(obstacle)
+                if len(self._refused) > cap:  # bounded like the tracks
+                    self._refused.popitem(last=False)
                 ttl = self.config.ttl
                 raise Overloaded(
                     f"obstacle {obstacle!r} is not tracked: the service holds its cap of "
@@ -205,6 +210,7 @@ class ObstacleStore:
                 )
             track = Track(window=deque(maxlen=self.config.window), version=self._floor)
             self._tracks[obstacle] = track
+            self._refused.pop(obstacle, None)
         else:
             self._tracks.move_to_end(obstacle)
         track.last_seen = self._clock()
@@ -328,9 +334,18 @@ class ObstacleStore:
                 and len(track.window) >= min_window
             ]
 
-    def refused_recently(self) -> bool:
-        """Whether the cap refused a new obstacle within ``REFUSALS_REMEMBERED_S``."""
-        return self._clock() - self._refused_at < REFUSALS_REMEMBERED_S
+    def refused(self) -> list[str]:
+        """Obstacles the cap refused that may still be live: refused within the TTL (as a
+        tracked one would be kept; for ever without a TTL) and not taken in since. A
+        check of every known obstacle would miss them: a slow writer's, or one a sync
+        brought, is not refused again every few seconds."""
+        with self._lock:
+            ttl = self.config.ttl
+            if ttl is not None:
+                cutoff = self._clock() - ttl
+                while self._refused and next(iter(self._refused.values())) < cutoff:
+                    self._refused.popitem(last=False)
+            return list(self._refused)
 
     def evict_expired(self) -> int:
         """Drop obstacles not updated within the TTL; returns how many went."""
@@ -346,7 +361,6 @@ class ObstacleStore:
                 self._floor = max(self._floor, self._tracks.pop(name).version)
                 gone += 1
             self.evictions += gone
-            self.ttl_evictions += gone
             self._swept = self._clock()
         return gone
 
@@ -492,7 +506,8 @@ class ObstacleStore:
         the same data agree on its number.
         """
         rows = intents = 0
-        for name, entry in state.items():
+        # the least idle first: near the cap, live obstacles rather than ones about to leave
+        for name, entry in sorted(state.items(), key=_idleness):
             if not isinstance(name, str) or not is_obstacle_id(name) or not isinstance(entry, dict):
                 continue
             idle = entry.get("idle_s", 0.0)

@@ -343,15 +343,24 @@ def test_store_is_bounded_by_cap_and_ttl() -> None:
     assert p.obstacles == ["o1", "o2", "o0"] and p.store.evictions == 0
     assert p.store.refusals == 3
     assert len(p.tube("o0").breakpoints) > 1  # both of its observations kept
-    # a check of every known obstacle would miss the refused ones: refused while they come
-    with pytest.raises(Overloaded, match="would miss it; name the obstacles"):
+    # a check of every known obstacle would miss the refused ones, until the TTL after
+    # their last refusal (a tracked one is kept that long) or until they are taken in
+    assert p.store.refused() == ["o3", "o4", "o5"]
+    with pytest.raises(Overloaded, match=r"refused 3 that may still be live \('o3', 'o4'"):
         p.check(request())
     assert p.check(request(obstacles=["o0"])).results[0].obstacles[0].obstacle == "o0"
-    now[0] += 10.0  # no refusal for 10 s: the refused ones stopped coming
-    assert [r.obstacle for r in p.check(request()).results[0].obstacles] == ["o1", "o2", "o0"]
-    assert p.store.evict_expired() == 1 and p.obstacles == ["o2", "o0"]  # o1 idle for 11 s
-    p.observe(obs("o3"))  # room again
-    assert p.obstacles == ["o2", "o0", "o3"]
+    with pytest.raises(UnknownObstacle, match="refused at the cap here") as e:
+        p.check(request(obstacles=["o3"]))  # another replica may hold it: the client asks on
+    assert e.value.details == {"obstacles": ["o3"], "retry_elsewhere": True}
+    now[0] = 12.5
+    assert p.store.evict_expired() == 1 and p.obstacles == ["o2", "o0"]  # o1 idle for 10.5 s
+    p.observe(obs("o3"))  # room again: taken in, no longer missed
+    assert p.obstacles == ["o2", "o0", "o3"] and p.store.refused() == ["o4", "o5"]
+    with pytest.raises(Overloaded, match="refused 2"):
+        p.check(request())
+    now[0] = 13.5  # the TTL since o4's and o5's refusal: presumed gone, as o2 and o0 are
+    assert p.store.refused() == []
+    assert [r.obstacle for r in p.check(request()).results[0].obstacles] == ["o3"]
 
 
 def test_a_check_of_every_observed_obstacle_has_the_named_lists_bound() -> None:
@@ -367,7 +376,7 @@ def test_a_check_of_every_observed_obstacle_has_the_named_lists_bound() -> None:
     p.observe(rows[:cap])
     assert len(p.check(request()).results[0].obstacles) == cap
     p.observe(rows[cap])
-    with pytest.raises(TooLarge, match="would check 4,097, more than the 4,096") as e:
+    with pytest.raises(TooLarge, match="covers 4,097 obstacles, more than the 4,096") as e:
         p.check(request())
     assert e.value.details == {"obstacles": cap + 1, "cap": cap}
     assert len(p.check(request(obstacles=["o0", f"o{cap}"])).results[0].obstacles) == 2
@@ -684,7 +693,7 @@ def test_the_ttl_holds_in_process_too() -> None:
     assert p.obstacles == [] and p.store.names() == []
     with pytest.raises(InsufficientData, match="no obstacle is tracked"):
         p.check(request())
-    assert p.store.ttl_evictions == 1
+    assert p.store.evictions == 1
 
 
 def test_an_id_that_is_none_is_invalid_as_over_the_wire() -> None:
@@ -935,7 +944,10 @@ def test_the_ttl_evicts_a_synced_obstacle_behind_a_fresh_one() -> None:
 
 
 def test_a_sync_past_the_cap_takes_what_fits_and_refuses_the_rest() -> None:
-    """The cap evicted a held obstacle for each one a sync brought in past it."""
+    """The cap evicted a held obstacle for each one a sync brought in past it. A refusal
+    is remembered (a sync is not repeated every few seconds, as a writer's puts are: a
+    replica that refused an obstacle of its peer answered "safe" for all 11 s later), and
+    the least idle obstacles are taken first."""
     from tubecast.service.store import ObstacleStore
 
     row = (0.0, 5.0, 5.0, 0.0, 0.0, 0.01, 0.01, 0.01, 0.01)
@@ -944,9 +956,11 @@ def test_a_sync_past_the_cap_takes_what_fits_and_refuses_the_rest() -> None:
     peer = ObstacleStore()
     for name in ("a", "b", "mine"):
         peer.add(name, (1.0, *row[1:]))
-    assert store.absorb(peer.export()) == (2, 0)  # a, and mine's newer row; b is refused
-    assert sorted(store.names()) == ["a", "mine"]
-    assert store.refusals == 1 and store.refused_recently()
+    state = peer.export()
+    state["a"]["idle_s"], state["b"]["idle_s"] = 250.0, 0.0  # a about to leave, b live
+    assert store.absorb(state) == (2, 0)  # b (least idle first), and mine's newer row
+    assert sorted(store.names()) == ["b", "mine"]
+    assert store.refusals == 1 and store.refused() == ["a"]  # a check of all says so
     assert len(store.snapshot("mine").rows) == 2
 
 
