@@ -139,10 +139,8 @@ class Client:
         self._lock = threading.Lock()
         self._publishers: OrderedDict[str, tuple[Any, float]] = OrderedDict()
         """Advanced publishers by key, with when each was last used (monotonic)."""
-        self._declared = 0
-        """Advanced publishers declared on the session so far (``MAX_DECLARATIONS``)."""
-        self._spent = False
-        """Whether the log said that they reached ``MAX_DECLARATIONS``."""
+        self._zid = str(session.info.zid())
+        """The session's id: clients that share a session share its ``_DECLARED`` count."""
         self._replicas: dict[str, float] = {}
         self._discovered = False
         self._last_new = math.inf
@@ -675,25 +673,15 @@ class Client:
                 self._publishers.move_to_end(key)
                 return held[0]
             pubs = self._publishers
-            if self._declared >= MAX_DECLARATIONS or (
-                len(pubs) >= MAX_PUBLISHERS
-                and now - next(iter(pubs.values()))[1] < PUBLISHER_IDLE_S
-            ):
-                if self._declared >= MAX_DECLARATIONS and not self._spent:
-                    self._spent = True
-                    log.warning(
-                        "this client declared %d publishers, zenoh's limit for a session: "
-                        "samples of obstacles without one now go through the session (no "
-                        "cache for late-joining replicas, no recovery of lost samples); a "
-                        "new Client declares again",
-                        MAX_DECLARATIONS,
-                    )
+            room = len(pubs) < MAX_PUBLISHERS
+            if not room:  # the least recently used gives way only when idle
+                room = now - next(iter(pubs.values()))[1] >= PUBLISHER_IDLE_S
+            if not (room and _declare(self._zid)):
                 return _Plain(self.session, key, self.encoding)
             # least recently used first: each publisher keeps a cache, a token and a
             # heartbeat, so a tracker of ever new ids would grow without bound
             while len(pubs) >= MAX_PUBLISHERS:
                 old.append(pubs.popitem(last=False)[1])
-            self._declared += 1
             pub = zext.declare_advanced_publisher(
                 self.session,
                 key,
@@ -836,10 +824,11 @@ until then that obstacle's samples go through the session, with no publisher. An
 streaming 300 obstacles declared a publisher at every put, which cost it and the service
 ≈ 2 KB each and the service 0.5 ms of CPU (against 0.08), and spent ``MAX_DECLARATIONS``."""
 MAX_DECLARATIONS = 30_000
-"""Advanced publishers one client declares. zenoh 1.10 gives each key expression declared
-on a link a 16-bit id that it keeps until the link closes (``FaceState.local_mappings``),
-so the 65,526th declaration spun for ever, holding the client's lock. Past this many,
-samples of obstacles without a publisher go through the session."""
+"""Advanced publishers one zenoh session declares, over the clients that share it.
+zenoh 1.10 gives each key expression declared on a link a 16-bit id that it keeps until
+the link closes (``FaceState.local_mappings``), so the 65,526th declaration spun for
+ever, holding the client's lock. Past this many, samples of obstacles without a
+publisher go through the session."""
 _NEVER = (-math.inf, 1.0)
 """The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
 
@@ -891,6 +880,29 @@ def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
     if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
         return False
     return not (answer.details or {}).get("retry_elsewhere")
+
+
+_DECLARED: dict[str, int] = {}
+"""Advanced publishers declared so far, by session id (``MAX_DECLARATIONS``)."""
+_DECLARED_LOCK = threading.Lock()
+
+
+def _declare(zid: str) -> bool:
+    """Count one more publisher declared on session ``zid``; False once it has declared
+    ``MAX_DECLARATIONS`` (the first time, the log says so)."""
+    with _DECLARED_LOCK:
+        n = _DECLARED.get(zid, 0)
+        _DECLARED[zid] = min(n + 1, MAX_DECLARATIONS + 1)  # past it: said
+    if n == MAX_DECLARATIONS:
+        log.warning(
+            "zenoh session %s has declared %d publishers, zenoh's limit for a session: "
+            "samples of obstacles without one now go through the session (no cache for "
+            "late-joining replicas, no recovery of lost samples); a new session declares "
+            "again",
+            zid,
+            MAX_DECLARATIONS,
+        )
+    return n < MAX_DECLARATIONS
 
 
 class _Plain:

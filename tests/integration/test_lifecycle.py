@@ -106,14 +106,16 @@ def test_more_obstacles_than_publishers_declare_no_publisher_per_put(
         for t in range(3):
             for i in range(10):  # ten obstacles in turn, as a tracker streams them
                 c.observe(obs(i, t))
-        assert c._declared == 4  # the first four, kept: none idle for 10 s
+        declared = client_module._DECLARED
+        assert declared[c._zid] == 4  # the first four, kept: none idle for 10 s
         assert [k.split("/")[3] for k in c._publishers] == ["o0", "o1", "o2", "o3"]
         monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
         monkeypatch.setattr(client_module, "MAX_DECLARATIONS", 6)
         with caplog.at_level("WARNING", logger="tubecast.client"):
             for i in range(10, 20):  # idle ones give way, until the declarations are spent
                 c.observe(obs(i, 0))
-        assert c._declared == 6 and [k.split("/")[3] for k in c._publishers] == [
+        # six declared, then counted past them (so said once)
+        assert declared[c._zid] == 7 and [k.split("/")[3] for k in c._publishers] == [
             "o2",
             "o3",
             "o10",
@@ -121,9 +123,13 @@ def test_more_obstacles_than_publishers_declare_no_publisher_per_put(
         ]
         spent = [r for r in caplog.records if "declared 6 publishers" in r.getMessage()]
         assert len(spent) == 1  # said once
+        # the limit is the session's: a second client on it declares none
+        with Client(session=c.session, timeout=3.0) as other:
+            other.observe(obs(20, 0))
+            assert other._publishers == {} and declared[c._zid] == 7
         wait_for(  # every sample arrived, with a publisher or without
-            lambda: c.status()[0].counters["observations.accepted"] == 40,
-            what="the 40 observations",
+            lambda: c.status()[0].counters["observations.accepted"] == 41,
+            what="the 41 observations",
         )
         assert c.tube("o19").window == 1 and c.tube("o9").window == 3
 
