@@ -227,19 +227,25 @@ def _run(args: argparse.Namespace, duration: float, net: dict[str, Any]) -> int:
         time.sleep(0.2)  # the last observations reach the replicas before they are counted
         after = _status(probe)
     finally:  # whatever ended the run (Ctrl-C, SIGTERM, a failure): no child left behind
+        # a second SIGTERM must not cut this cleanup short (``run`` puts the handler back;
+        # off the main thread none is delivered, and setting one raises)
+        with suppress(ValueError):
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         ctl[STOP] = 1.0
-        for c in children:
-            c.end()
-        if probe is not None:
-            with suppress(Exception):  # an error closing it must not hide the run's own
-                probe.close()
-        if service is not None:
-            service.terminate()
-            try:
-                service.wait(10.0)
-            except subprocess.TimeoutExpired:
-                service.kill()
-                service.wait(10.0)
+        try:
+            for c in children:
+                c.end()
+            if probe is not None:
+                with suppress(Exception):  # an error closing it must not hide the run's own
+                    probe.close()
+        finally:
+            if service is not None:
+                service.terminate()
+                try:
+                    service.wait(10.0)
+                except subprocess.TimeoutExpired:
+                    service.kill()
+                    service.wait(10.0)
     window = (go, ended)
     report = summary(args, duration, agents, feed, window, sum(done), feeding, before, after)
     if args.json:

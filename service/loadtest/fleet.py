@@ -160,14 +160,18 @@ def _checks(
     rate: float,
     end_at: float,
     count: Callable[[], None],
+    phase: float = 0.0,
 ) -> dict[str, Any]:
     """One agent's checks of ``candidates`` trajectories against all M obstacles until
     ``end_at`` (Unix s): back to back, or at ``rate`` per s on a fixed schedule.
 
-    Paced, the k-th check is due at the start + k / ``rate`` whatever the earlier ones
-    took (open loop), and its latency runs from that due time: a stalled service, or
+    Paced, the k-th check is due at the start + (k + ``phase``) / ``rate`` whatever the
+    earlier ones took, and its latency runs from that due time: a stalled service, or
     an agent slow to build requests, shows in it instead of only slowing the schedule
-    down. ``sent_latencies`` run from sending, ``failed`` are the failures' (from
+    down. One check is in flight at a time, so checks due while one waits are sent
+    late, back to back, and those still due at ``end_at`` are ``missed``, not sent
+    after it (a backlog ran 8 s past a 2 s load). ``phase`` spreads agents over a
+    period. ``sent_latencies`` run from sending, ``failed`` are the failures' (from
     sending), in s.
     """
     from tubecast.schemas import (
@@ -189,10 +193,13 @@ def _checks(
     p0 = time.perf_counter()
     end = p0 + (end_at - started)
     period = 1.0 / rate if rate > 0 else 0.0
-    n = 0
+    n = missed = 0
     while n < MAX_CHECKS_PER_AGENT:
-        due = p0 + n * period if period else time.perf_counter()
+        due = p0 + (n + phase) * period if period else time.perf_counter()
         if due >= end:
+            break
+        if time.perf_counter() >= end:  # behind schedule at the end: the rest never went
+            missed = math.ceil((end - due) / period)
             break
         while (pause := due - time.perf_counter()) > 0:
             time.sleep(pause)
@@ -227,6 +234,7 @@ def _checks(
         "failed_latencies": failed,
         "errors": dict(errors),
         "examples": examples,
+        "missed": missed,
         "started": started,
         "finished": time.time(),
     }
@@ -258,7 +266,8 @@ def agent(
             if time.monotonic() > bound:
                 raise RuntimeError(f"no go signal within {SETUP_S:g} s")
             time.sleep(0.005)
-        result = _checks(client, index, m, candidates, rate, ctl[GO] + duration, count)
+        phase = index / len(joined)  # the agents' checks spread over a period, not at once
+        result = _checks(client, index, m, candidates, rate, ctl[GO] + duration, count, phase)
     conn.send(("result", result))
 
 

@@ -110,7 +110,9 @@ def summary(
             "feed_rate": args.feed_rate,
             "observations_per_s": args.feed_rate * args.obstacles,
         },
-        "pacing": "open loop" if paced else "closed loop",
+        # paced: each check due on a fixed schedule, one in flight per agent, latency
+        # from the due time; closed loop: the next check when the last one came back
+        "pacing": "paced" if paced else "closed loop",
         "latency_from": "scheduled" if paced else "sent",
         "agents_reported": len(collected),
         "agents_lost": [
@@ -123,6 +125,7 @@ def summary(
         "checks": ok,
         "checks_failed": sum(errors.values()),
         "checks_attempted": attempted,
+        "checks_missed": sum(r.get("missed", 0) for r in collected),
         "checks_per_s": per_s(ok),
         "pairs_per_s": per_s(ok * args.obstacles * args.candidates),
         "latency_ms": latency,
@@ -159,7 +162,7 @@ def print_report(r: dict[str, Any]) -> None:
         " replica(s)"
     )
     asked = (
-        f"requested {req['checks_per_s']:g}/s, open loop"
+        f"requested {req['checks_per_s']:g}/s, paced; {r['checks_missed']} due but not sent"
         if req["checks_per_s"]
         else "as fast as replies come"
     )

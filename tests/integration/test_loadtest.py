@@ -212,7 +212,7 @@ def test_two_replicas_paced_agents_and_earlier_checks(
     # paced: asked for next to what was done, on a fixed schedule (never more than it)
     assert report["requested"]["checks_per_s"] == 10.0
     assert report["requested"]["rate_per_agent"] == 10.0
-    assert report["pacing"] == "open loop" and report["latency_from"] == "scheduled"
+    assert report["pacing"] == "paced" and report["latency_from"] == "scheduled"
     assert report["checks_attempted"] <= math.ceil(10 * 2)
     # latency from the scheduled time holds the time from sending, check by check
     for q in ("p50", "p95", "p99", "max"):
@@ -223,6 +223,21 @@ def test_two_replicas_paced_agents_and_earlier_checks(
     for s in report["service"]:
         assert s["window_this_run"] is False
         assert s["window_checks"] == s["stages_ms"]["check"]["n"]
+
+
+def test_a_paced_agent_behind_schedule_stops_at_the_end() -> None:
+    """A paced agent whose service is slower than its rate sent every check due, after
+    the load had ended: a 2 s load ran 10 s, and a longer one past the parent's grace
+    (its agents then counted as lost). Now the checks still due at the end are missed."""
+    from tubecast.service.loadtest.fleet import _checks
+
+    class Slow:  # a service answering 20 checks/s
+        def check(self, request: CheckRequest) -> None:
+            time.sleep(0.05)
+
+    r = _checks(Slow(), 0, 3, 1, rate=100.0, end_at=time.time() + 1.0, count=lambda: None)
+    sent = len(r["latencies"])
+    assert 0 < sent < 40 and sent + r["missed"] == 100  # 100 due in 1 s, one in flight
 
 
 def test_observations_accepted_per_replica() -> None:
