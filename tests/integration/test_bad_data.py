@@ -30,7 +30,18 @@ KEY = "tubecast/@v1/obstacles/glitch/observation"
 
 
 def _put_json(s: zenoh.Session, key: str, data: object) -> None:
-    s.put(key, json.dumps(data).encode(), encoding=zenoh.Encoding.APPLICATION_JSON)
+    _put(s, key, json.dumps(data).encode())
+
+
+def _put(s: zenoh.Session, key: str, payload: bytes) -> None:
+    """A JSON put the test counts on: blocking, not dropped when zenoh's queue is full
+    (puts default to DROP; a loaded CI machine lost one)."""
+    s.put(
+        key,
+        payload,
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    )
 
 
 def test_an_observation_a_float_step_after_the_newest_breaks_nothing(
@@ -131,7 +142,7 @@ def test_deep_json_is_an_invalid_request(service: Service, open_session) -> None
     err = json.loads(replies[0].err.payload.to_bytes())
     assert err["code"] == "invalid_request" and "nested" in err["message"]
     _put_json(s, KEY, None)  # the put path goes through the same parser
-    s.put(KEY, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+    _put(s, KEY, payload)
     with client(service) as c:
         wait_for(
             lambda: c.status()[0].counters["observations.rejected"] >= 2,
