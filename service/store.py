@@ -76,11 +76,10 @@ def _synced_intention(raw: Any) -> IntentionRow | None:
     return (i.t, i.position, i.velocity, i.position_variance, i.velocity_variance)
 
 
-def _idleness(item: tuple[Any, Any]) -> float:
-    """How long a peer's entry has been idle (its ``idle_s``; 0 when it says nothing)."""
-    entry = item[1]
+def _idleness(entry: Any) -> float:
+    """How long a peer's entry has been idle: its ``idle_s``, 0 when it says nothing valid."""
     idle = entry.get("idle_s", 0.0) if isinstance(entry, dict) else 0.0
-    return float(idle) if isinstance(idle, (int, float)) and math.isfinite(idle) else 0.0
+    return float(idle) if isinstance(idle, (int, float)) and idle >= 0 else 0.0
 
 
 class StaleObservation(ValueError):
@@ -507,11 +506,10 @@ class ObstacleStore:
         """
         rows = intents = 0
         # the least idle first: near the cap, live obstacles rather than ones about to leave
-        for name, entry in sorted(state.items(), key=_idleness):
+        for name, entry in sorted(state.items(), key=lambda item: _idleness(item[1])):
             if not isinstance(name, str) or not is_obstacle_id(name) or not isinstance(entry, dict):
                 continue
-            idle = entry.get("idle_s", 0.0)
-            idle = float(idle) if isinstance(idle, (int, float)) and idle >= 0 else 0.0
+            idle = _idleness(entry)
             if self.config.ttl is not None and idle >= self.config.ttl:
                 continue  # the peer would evict it at its next sweep
             window = entry.get("window", [])
