@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.integration.test_hostile import KEYS, junk, near_miss
 from tubecast.client import Client, zenoh_config
 from tubecast.schemas import ERROR_CODES, CheckRequest, Error, UnknownObstacle, codec
-from tubecast.service.loadtest import free_endpoint, start_service
+from tubecast.service.loadtest import free_endpoint, start_service, stop_service
 
 
 def main() -> int:
@@ -98,8 +98,7 @@ def main() -> int:
                 pass
     finally:
         if proc is not None:
-            proc.terminate()
-            proc.wait(10)
+            stop_service(proc)
     print(
         f"done: {n} fuzzed queries, {ok} ok replies, {silent} silent, by code {dict(codes)}; "
         f"service still answers checks"

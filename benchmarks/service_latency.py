@@ -29,7 +29,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from tubecast.service.loadtest import free_endpoint, start_service
+from tubecast.service.loadtest import free_endpoint, start_service, stop_service
 
 WAIT_S = 30.0
 """How long a session waits for a replica, or for a key to answer, s."""
@@ -364,26 +364,11 @@ def endpoints() -> tuple[str, str]:
     return ep, other
 
 
-def stop(p: subprocess.Popen) -> None:
-    """SIGTERM, then SIGKILL after ``STOP_S``; reaped either way."""
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(STOP_S)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(STOP_S)
-    for f in (p.stdin, p.stdout):
-        if f is not None:
-            with contextlib.suppress(OSError):
-                f.close()
-
-
 def serve_in(stack: contextlib.ExitStack, ep: str) -> subprocess.Popen[str]:
     """``start_service(ep)`` (which stops the process it started if a signal comes while
     it waits), stopped when ``stack`` closes."""
     serve = start_service(ep)
-    stack.callback(stop, serve)
+    stack.callback(stop_service, serve, STOP_S)
     return serve
 
 
@@ -394,7 +379,7 @@ def start_empty(stack: contextlib.ExitStack, ep: str, size: int) -> subprocess.P
     empty = subprocess.Popen(
         [sys.executable, "-c", EMPTY, ep, str(size)], stdin=subprocess.PIPE, stdout=subprocess.PIPE
     )
-    stack.callback(stop, empty)
+    stack.callback(stop_service, empty, STOP_S)
     assert empty.stdout is not None
     seen, deadline = b"", time.monotonic() + START_S
     while b"ready\n" not in seen:

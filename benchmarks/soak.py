@@ -54,9 +54,8 @@ def main() -> None:
         run(args, duration, eps, reps)
     finally:  # the replicas are processes of their own: never leave them behind
         for r in reps:
-            if r is not None and r.poll() is None:
-                r.terminate()
-                r.wait(10)
+            if r is not None:
+                loadtest.stop_service(r)
 
 
 def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -> None:
@@ -76,15 +75,9 @@ def run(args: argparse.Namespace, duration: float, eps: list[str], reps: list) -
         agents = [fleet.start(ctx, f"agent {i}", fleet.agent, i, *job) for i in range(args.agents)]
         children += agents
         fleet.wait_joined(joined, agents, feed)
-        ctl[fleet.GO] = time.time()
+        go = ctl[fleet.GO] = time.time()
         restarts = soak(args, duration, eps, reps, done)
-        deadline = time.monotonic() + fleet.AFTER_S
-        while time.monotonic() < deadline and any(
-            c.result is None and not c.lost() for c in agents
-        ):
-            for c in agents:
-                c.poll()
-            time.sleep(0.1)
+        fleet.watch(agents, feed, go, duration, done, quiet=True)  # results, or the lost
     finally:  # no child left behind, whatever ended the run
         ctl[fleet.STOP] = 1.0
         for c in children:
@@ -118,8 +111,7 @@ def soak(args: argparse.Namespace, duration: float, eps: list[str], reps: list, 
         if elapsed >= next_restart:
             old = reps[which]
             assert old is not None
-            old.terminate()
-            old.wait(10)
+            loadtest.stop_service(old)
             reps[which] = serve(eps[which], eps[1 - which])
             restarts += 1
             which = 1 - which

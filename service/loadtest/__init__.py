@@ -13,16 +13,13 @@ import multiprocessing as mp
 import os
 import re
 import signal
-import subprocess
 import sys
 import threading
 import time
 from contextlib import suppress
-from multiprocessing.connection import wait as wait_any
 from typing import Any
 
 from .fleet import (
-    AFTER_S,
     GO,
     MAX_DURATION,
     REPLICA_GRACE_S,
@@ -35,12 +32,14 @@ from .fleet import (
     free_endpoint,
     start,
     start_service,
+    stop_service,
     wait_joined,
     wait_ready,
+    watch,
 )
 from .report import plot, print_report, summary
 
-__all__ = ["MAX_DURATION", "free_endpoint", "run", "start_service"]
+__all__ = ["MAX_DURATION", "free_endpoint", "run", "start_service", "stop_service"]
 
 
 def _network(args: argparse.Namespace) -> dict[str, Any]:
@@ -218,7 +217,7 @@ def _run(args: argparse.Namespace, duration: float, net: dict[str, Any]) -> int:
             f"tubecast loadtest: {args.agents} agent(s) started for {duration:g} s",
             file=sys.stderr,
         )
-        _watch(agents, feed, go, duration, done, quiet=args.json)
+        watch(agents, feed, go, duration, done, quiet=args.json)
         ctl[STOP] = 1.0
         ended = time.time()
         feeding = (sent.value - sent0, ended - go)  # observations, over s
@@ -240,12 +239,7 @@ def _run(args: argparse.Namespace, duration: float, net: dict[str, Any]) -> int:
                     probe.close()
         finally:
             if service is not None:
-                service.terminate()
-                try:
-                    service.wait(10.0)
-                except subprocess.TimeoutExpired:
-                    service.kill()
-                    service.wait(10.0)
+                stop_service(service)
     window = (go, ended)
     report = summary(args, duration, agents, feed, window, sum(done), feeding, before, after)
     if args.json:
@@ -255,52 +249,3 @@ def _run(args: argparse.Namespace, duration: float, net: dict[str, Any]) -> int:
     plotted = plot(agents, args.plot) if args.plot else True
     ok = not report["errors"] and not report["agents_lost"] and not report["feeder_died"]
     return 0 if ok and plotted and report["agents_reported"] == args.agents else 1
-
-
-def _watch(
-    agents: list[Child], feed: Child, go: float, duration: float, done: Any, quiet: bool
-) -> None:
-    """Until every agent has sent its result or is lost (or ``AFTER_S`` past the end):
-    a progress bar on stderr, and each death said as it is seen."""
-    hard = go + duration + AFTER_S
-    bar_at = 0.0
-    bar = False
-    while True:
-        for c in [*agents, feed]:
-            c.poll()
-            if not c.said and c.lost():
-                c.said = True
-                what = "observations stopped" if c is feed else "its checks are not counted"
-                sys.stderr.write(
-                    f"{chr(10) if bar else ''}tubecast loadtest: {c.name} ended at "
-                    f"{time.time() - go:.1f} s: {c.why()} ({what})\n"
-                )
-                bar = False
-        pending = [c for c in agents if c.result is None and not c.lost()]
-        now = time.time()
-        if not pending:
-            break
-        if now > hard:
-            for c in pending:
-                c.overdue = True
-            break
-        if not quiet and now - bar_at >= 0.5:
-            bar_at, bar = now, True
-            _bar(now - go, duration, sum(done))
-        readable = [c.conn for c in pending if not c.eof]
-        if readable:
-            wait_any(readable, timeout=0.1)
-        else:
-            time.sleep(0.05)
-    if bar:
-        _bar(time.time() - go, duration, sum(done))
-        sys.stderr.write("\n")
-
-
-def _bar(elapsed: float, duration: float, n: int) -> None:
-    fill = "#" * int(30 * min(elapsed / duration, 1.0))
-    sys.stderr.write(
-        f"\r[{fill:<30}] {elapsed:5.1f}/{duration:.0f} s  "
-        f"{n:>8} checks  {n / max(elapsed, 1e-9):8.0f}/s"
-    )
-    sys.stderr.flush()

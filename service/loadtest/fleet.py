@@ -23,8 +23,9 @@ import time
 import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
+from multiprocessing.connection import wait as wait_any
 from typing import Any, NoReturn
 
 import numpy as np
@@ -437,3 +438,68 @@ def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess
     proc.kill()
     proc.wait(10.0)
     raise SystemExit(f"tubecast: the service on {listen} did not start")
+
+
+def stop_service(proc: subprocess.Popen[Any], timeout: float = 10.0) -> None:
+    """Stop a process ``start_service`` (or a benchmark) started: SIGTERM, then SIGKILL
+    after ``timeout``; reaped either way, its pipes closed."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+    for f in (proc.stdin, proc.stdout):
+        if f is not None:
+            with suppress(OSError):
+                f.close()
+
+
+def watch(
+    agents: list[Child], feed: Child, go: float, duration: float, done: Any, quiet: bool
+) -> None:
+    """Until every agent has sent its result or is lost (or ``AFTER_S`` past the end):
+    a progress bar on stderr, and each death said as it is seen."""
+    hard = go + duration + AFTER_S
+    bar_at = 0.0
+    bar = False
+    while True:
+        for c in [*agents, feed]:
+            c.poll()
+            if not c.said and c.lost():
+                c.said = True
+                what = "observations stopped" if c is feed else "its checks are not counted"
+                sys.stderr.write(
+                    f"{chr(10) if bar else ''}tubecast loadtest: {c.name} ended at "
+                    f"{time.time() - go:.1f} s: {c.why()} ({what})\n"
+                )
+                bar = False
+        pending = [c for c in agents if c.result is None and not c.lost()]
+        now = time.time()
+        if not pending:
+            break
+        if now > hard:
+            for c in pending:
+                c.overdue = True
+            break
+        if not quiet and now - bar_at >= 0.5:
+            bar_at, bar = now, True
+            _bar(now - go, duration, sum(done))
+        readable = [c.conn for c in pending if not c.eof]
+        if readable:
+            wait_any(readable, timeout=0.1)
+        else:
+            time.sleep(0.05)
+    if bar:
+        _bar(time.time() - go, duration, sum(done))
+        sys.stderr.write("\n")
+
+
+def _bar(elapsed: float, duration: float, n: int) -> None:
+    fill = "#" * int(30 * min(elapsed / duration, 1.0))
+    sys.stderr.write(
+        f"\r[{fill:<30}] {elapsed:5.1f}/{duration:.0f} s  "
+        f"{n:>8} checks  {n / max(elapsed, 1e-9):8.0f}/s"
+    )
+    sys.stderr.flush()
