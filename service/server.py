@@ -35,9 +35,11 @@ from tubecast.schemas import (
     IngestRequest,
     InsufficientData,
     Intention,
+    Internal,
     InvalidRequest,
     Keys,
     Observation,
+    Overloaded,
     Rejection,
     Status,
     TubecastError,
@@ -503,11 +505,7 @@ class Server:
     def _overloaded(self, query: zenoh.Query, message: str) -> None:
         """Answer ``overloaded`` (the query's context is the caller's), and say so in the log
         now and then."""
-        self.metrics.inc("errors.overloaded")
-        enc = codec.media_type(query.encoding)
-        query.reply_err(
-            codec.encode(Error(code=codes.OVERLOADED, message=message), enc), encoding=enc
-        )
+        self._refuse(query, Overloaded(message), codec.media_type(query.encoding))
         suffix = self._warned("overloaded")
         if suffix is not None:
             log.warning("overloaded: %s (%s)%s", message, query.key_expr, suffix)
@@ -552,11 +550,7 @@ class Server:
             return
         except Exception as e:  # a bug: answer it, log it, keep serving
             log.exception("internal error on %s", query.key_expr)
-            self.metrics.inc(f"errors.{codes.INTERNAL}")
-            query.reply_err(
-                codec.encode(Error(code=codes.INTERNAL, message=f"{type(e).__name__}: {e}"), enc),
-                encoding=enc,
-            )
+            self._refuse(query, Internal(f"{type(e).__name__}: {e}"), enc)
             return
         handled = time.perf_counter()
         if payload is not None:
