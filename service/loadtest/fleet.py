@@ -373,8 +373,7 @@ def fail(message: str, code: int = 1) -> NoReturn:
 def fail_if_dead(children: list[Child], when: str) -> None:
     """End the run, with the child's own error, when one of ``children`` has exited."""
     for c in children:
-        if c.process.exitcode is not None:
-            c.poll()
+        if c.lost():
             fail(f"{c.name} ended {when}: {c.why()}")
 
 
@@ -423,20 +422,17 @@ def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     assert proc.stdout is not None
+    ready = False
     try:
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if re.search(r"ready replica=", line or ""):
+        while time.monotonic() < deadline and proc.poll() is None:
+            if re.search(r"ready replica=", proc.stdout.readline()):
+                ready = True
                 return proc
-            if proc.poll() is not None:
-                break
-    except BaseException:  # Ctrl-C or SIGTERM while it starts: not left behind
-        proc.kill()
-        proc.wait(10.0)
-        raise
-    proc.kill()
-    proc.wait(10.0)
+    finally:  # not ready, or Ctrl-C or SIGTERM while it starts: not left behind
+        if not ready:
+            proc.kill()
+            proc.wait(10.0)
     raise SystemExit(f"tubecast: the service on {listen} did not start")
 
 
