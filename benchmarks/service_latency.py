@@ -20,7 +20,6 @@ import argparse
 import contextlib
 import multiprocessing as mp
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -30,6 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from tubecast.service.loadtest import free_endpoint, start_service, stop_service
+from tubecast.service.loadtest.fleet import await_line
 
 WAIT_S = 30.0
 """How long a session waits for a replica, or for a key to answer, s."""
@@ -380,18 +380,10 @@ def start_empty(stack: contextlib.ExitStack, ep: str, size: int) -> subprocess.P
         [sys.executable, "-c", EMPTY, ep, str(size)], stdin=subprocess.PIPE, stdout=subprocess.PIPE
     )
     stack.callback(stop_service, empty, STOP_S)
-    assert empty.stdout is not None
-    seen, deadline = b"", time.monotonic() + START_S
-    while b"ready\n" not in seen:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise SystemExit(f"the empty queryable on {ep} was not ready within {START_S:g} s")
-        if select.select([empty.stdout], [], [], min(left, 1.0))[0]:
-            chunk = os.read(empty.stdout.fileno(), 4096)
-            if not chunk:  # EOF: it died (its traceback is on stderr)
-                code = empty.wait(STOP_S)
-                raise SystemExit(f"the empty queryable on {ep} exited ({code}) before ready")
-            seen += chunk
+    if not await_line(empty, rb"^ready$", START_S):
+        code = empty.poll()
+        why = f"exited ({code})" if code is not None else f"was not ready within {START_S:g} s"
+        raise SystemExit(f"the empty queryable on {ep} {why}")
     time.sleep(0.5)
     return empty
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import select
 import signal
 import socket
 import subprocess
@@ -421,19 +422,39 @@ def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
-    assert proc.stdout is not None
     ready = False
     try:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and proc.poll() is None:
-            if re.search(r"ready replica=", proc.stdout.readline()):
-                ready = True
-                return proc
+        ready = await_line(proc, rb"ready replica=", timeout)
     finally:  # not ready, or Ctrl-C or SIGTERM while it starts: not left behind
         if not ready:
             proc.kill()
             proc.wait(10.0)
-    raise SystemExit(f"tubecast: the service on {listen} did not start")
+    if not ready:
+        raise SystemExit(
+            f"tubecast: the service on {listen} did not start"
+            + (f" (it exited with {proc.returncode})" if proc.returncode else f" in {timeout:g} s")
+        )
+    return proc
+
+
+def await_line(proc: subprocess.Popen[Any], pattern: bytes, timeout: float) -> bool:
+    """Whether ``proc`` writes a line matching ``pattern`` on its stdout within ``timeout``
+    (False at its end of file or the deadline). Reads the pipe's descriptor, never its
+    buffered reader, so a process that starts and then says nothing does not block here."""
+    assert proc.stdout is not None
+    fd, seen = proc.stdout.fileno(), b""
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        if not select.select([fd], [], [], min(left, 1.0))[0]:
+            continue
+        chunk = os.read(fd, 4096)
+        if not chunk:  # it exited (its reason is on stderr)
+            return False
+        seen += chunk
+        *lines, seen = seen.split(b"\n")
+        if any(re.search(pattern, line) for line in lines):
+            return True
+    return False
 
 
 def stop_service(proc: subprocess.Popen[Any], timeout: float = 10.0) -> None:

@@ -364,3 +364,38 @@ def test_sigterm_stops_the_embedded_service_and_children(tmp_path) -> None:
     finally:
         end_group(proc)  # the embedded service and the agents share the parent's group
     assert "terminated" in err.read_text()
+
+
+def test_await_line_is_bounded_by_its_timeout_not_by_a_silent_process() -> None:
+    """The wait for a started service's ready line: a process that then says nothing,
+    or ends a line only later, or exits, never blocks the caller past its timeout."""
+    from tubecast.service.loadtest.fleet import await_line
+
+    def child(code: str) -> subprocess.Popen[str]:
+        return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+
+    cases = {
+        "silent": ("import time; time.sleep(30)", False),
+        "no newline yet": (
+            "import sys, time; sys.stdout.write('ready replica=x'); sys.stdout.flush(); "
+            "time.sleep(30)",
+            False,
+        ),
+        "exits": ("print('starting'); raise SystemExit(3)", False),
+        "ready after noise": (
+            "import time; print('a', flush=True); time.sleep(0.3); "
+            "print('tubecast serve: ready replica=abc', flush=True); time.sleep(30)",
+            True,
+        ),
+    }
+    for name, (code, expected) in cases.items():
+        proc = child(code)
+        try:
+            t0 = time.monotonic()
+            assert await_line(proc, rb"ready replica=", 2.0) is expected, name
+            assert time.monotonic() - t0 < 10.0, name  # a hang guard, not a timing claim
+        finally:
+            proc.kill()
+            proc.wait(10)
+            assert proc.stdout is not None
+            proc.stdout.close()
