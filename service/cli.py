@@ -88,7 +88,7 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=None,
-        help="check worker threads (default 1; another answers the other queries)",
+        help="check worker threads (default 1; two more answer the other queries)",
     )
     p.add_argument("--window", type=int, default=None, help="observations per obstacle (10)")
     p.add_argument(

@@ -194,7 +194,7 @@ def _run(args: argparse.Namespace, duration: float, net: dict[str, Any]) -> int:
                 file=sys.stderr,
             )
             endpoint = free_endpoint()
-            service = start_service(endpoint)
+            service = start_service(endpoint, "--namespace", net["namespace"])
             net["connect"] = [endpoint]
             probe = _probe(net)
         _wait_replica(probe, net)

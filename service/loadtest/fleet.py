@@ -404,8 +404,24 @@ def wait_joined(joined: Any, agents: list[Child], feed: Child) -> None:
         time.sleep(0.05)
 
 
+NETWORK_ENV = (
+    "TUBECAST_CONFIG",
+    "TUBECAST_CONNECT",
+    "TUBECAST_LISTEN",
+    "TUBECAST_MODE",
+    "TUBECAST_NAMESPACE",
+    "TUBECAST_ZID_FILE",
+)
+"""``tubecast serve`` settings a started service does not inherit: it is reached on its
+``--listen`` endpoint, in the namespace its caller names (a ``TUBECAST_NAMESPACE`` of the
+shell put it where the loadtest's agents never looked)."""
+
+
 def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess.Popen[str]:
-    """``tubecast serve --listen LISTEN ARGS`` as a subprocess, returned once it is ready."""
+    """``tubecast serve --listen LISTEN ARGS`` as a subprocess, returned once it is ready.
+
+    It reads the ``TUBECAST_*`` tuning settings of the environment (window, TTL, caps…),
+    not ``NETWORK_ENV``."""
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -420,7 +436,10 @@ def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess
         ],
         stdout=subprocess.PIPE,
         text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        env={
+            **{k: v for k, v in os.environ.items() if k not in NETWORK_ENV},
+            "PYTHONUNBUFFERED": "1",
+        },
     )
     ready = False
     try:

@@ -399,3 +399,21 @@ def test_await_line_is_bounded_by_its_timeout_not_by_a_silent_process() -> None:
             proc.wait(10)
             assert proc.stdout is not None
             proc.stdout.close()
+
+
+def test_embedded_service_is_in_the_loadtests_namespace_whatever_the_shell_says(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--namespace`` reaches the embedded service, and the shell's ``TUBECAST_*``
+    network settings do not (before, either one left the agents waiting 10 s for a
+    replica in another namespace, and the run failed)."""
+    monkeypatch.setenv("TUBECAST_NAMESPACE", "not-the-loadtests")
+    monkeypatch.setenv("TUBECAST_CONNECT", f"tcp/127.0.0.1:{free_port()}")
+    monkeypatch.setenv("TUBECAST_WINDOW", "7")  # a tuning setting: still read
+    code, out, err = run_loadtest(
+        tmp_path, "--agents", "1", "--obstacles", "2", "--duration", "2", "--rate", "5",
+        "--namespace", "lt-ns", "--json",
+    )  # fmt: skip
+    assert code == 0, err
+    report = strict_json(out)
+    assert report["checks"] > 0 and report["errors"] == {}, report
