@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -544,6 +545,7 @@ class Server:
             return
         enc = _reply_encoding(query)
         try:
+            _parameters(query, handler.__name__)
             payload, extra = handler(query, enc)
         except TubecastError as e:
             self._refuse(query, e, enc)
@@ -677,24 +679,6 @@ class Server:
 
     def _tube(self, query: zenoh.Query, enc: str) -> tuple[bytes | None, list[tuple[str, bytes]]]:
         params = query.parameters
-        # a misspelt one (`kapa=3`) was ignored, and the tube came back at the default κ;
-        # names starting with "_" are zenoh's own (`_time`, `_anyke`)
-        names = [kv.split("=", 1)[0] for kv in str(params).split(";") if kv]  # typed, unlike iter
-        unknown = [k for k in names if k not in TUBE_PARAMETERS and not k.startswith("_")]
-        if unknown:
-            raise InvalidRequest(
-                f"tube parameters {', '.join(map(repr, unknown))} unknown: expected "
-                + ", ".join(TUBE_PARAMETERS)
-            )
-        twice = sorted({k for k in names if names.count(k) > 1})
-        if twice:  # `kappa=3;kappa=500` was a tube at the first, silently
-            raise InvalidRequest(f"tube parameters {', '.join(map(repr, twice))} given twice")
-        asked = params.get("encoding")
-        if asked is not None and asked not in REPLY_ENCODINGS:
-            raise InvalidRequest(
-                f"encoding: expected {' or '.join(REPLY_ENCODINGS)}, got {asked!r}",
-                details={"supported": list(REPLY_ENCODINGS)},
-            )
         until = _float_param(params, "until")
         kappa = _float_param(params, "kappa")
         confidence = _float_param(params, "confidence")
@@ -912,8 +896,14 @@ def _error_text(err: zenoh.ReplyError | None) -> str:
         return repr(err.payload.to_bytes()[:200])
 
 
-TUBE_PARAMETERS = ("until", "kappa", "confidence", "encoding")
-"""Selector parameters a ``tube`` query takes (README, Semantics)."""
+PARAMETERS: dict[str, tuple[str, ...]] = {
+    "_tube": ("until", "kappa", "confidence", "encoding"),
+    "_status": ("encoding",),
+    "_state": ("encoding",),
+}
+"""Selector parameters each query takes, by handler (README, Semantics); a check and an
+ingest take none: their options are fields of the payload, whose encoding the reply's
+follows."""
 REPLY_ENCODINGS = {
     "json": codec.JSON,
     codec.JSON: codec.JSON,
@@ -931,16 +921,51 @@ def _reply_encoding(query: zenoh.Query) -> str:
     return REPLY_ENCODINGS.get(asked or "", codec.MSGPACK)
 
 
+def _parameters(query: zenoh.Query, handler: str) -> None:
+    """Refuse the selector parameters a query does not take, or gives twice, and an
+    ``encoding`` it cannot name: ignored, ``kapa=3`` gave a tube at the default κ, and a
+    check's ``?kappa=3`` a verdict at κ = 2. Names starting with "_" are zenoh's own
+    (``_time``, ``_anyke``)."""
+    text = str(query.parameters)
+    if not text:  # the common case, a check's: nothing to parse
+        return
+    allowed = PARAMETERS.get(handler, ())
+    what = handler.lstrip("_")
+    names = [kv.split("=", 1)[0] for kv in text.split(";") if kv]
+    unknown = [k for k in names if k not in allowed and not k.startswith("_")]
+    if unknown:
+        listed = ", ".join(map(repr, unknown))
+        if not allowed:
+            raise InvalidRequest(
+                f"{what} parameters {listed} unknown: {what} takes none (its options are "
+                "fields of the request, and its reply is in the request's encoding)"
+            )
+        raise InvalidRequest(f"{what} parameters {listed} unknown: expected " + ", ".join(allowed))
+    twice = sorted({k for k in names if names.count(k) > 1})
+    if twice:  # `kappa=3;kappa=500` was a tube at the first, silently
+        raise InvalidRequest(f"{what} parameters {', '.join(map(repr, twice))} given twice")
+    asked = query.parameters.get("encoding")
+    if asked is not None and asked not in REPLY_ENCODINGS:
+        raise InvalidRequest(
+            f"encoding: expected {' or '.join(REPLY_ENCODINGS)}, got {asked!r}",
+            details={"supported": list(REPLY_ENCODINGS)},
+        )
+
+
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+"""A number in a selector parameter: JSON's, with an optional + and bare dot allowed."""
+
+
 def _float_param(params: zenoh.Parameters, name: str) -> float | None:
     raw = params.get(name)
     if raw is None:
         return None
     if raw == "":  # a bare `kappa` was a tube at the default κ
         raise InvalidRequest(f"{name}: expected a number, got nothing")
-    try:
-        value = float(raw)
-    except ValueError:
-        raise InvalidRequest(f"{name}: expected a number, got {raw!r}") from None
+    # float() alone also read "1_000", " 2" and "infinity"
+    value = float(raw) if _NUMBER.fullmatch(raw) else None
+    if value is None:
+        raise InvalidRequest(f"{name}: expected a number, got {raw!r}")
     if value != value or value in (float("inf"), float("-inf")):
         raise InvalidRequest(f"{name}: expected a finite number, got {raw!r}")
     return value

@@ -267,6 +267,39 @@ def test_every_error_code_is_reachable(service: Service, open_session) -> None:
         assert c.tube("car").obstacle == "car"
 
 
+def test_every_query_refuses_parameters_it_does_not_take(service: Service, open_session) -> None:
+    """A check's ``?kappa=3`` was ignored (a verdict at κ = 2), as was anything given to
+    ingest, status or state: each is ``invalid_request`` now, nothing stored, and the
+    parameters a query does take still work."""
+    s = open_session(connect=[service.endpoint])
+    with client(service) as c:
+        feed(c, ["car"])
+        req = CheckRequest(trajectories=candidates(), safety_distance=2.0, obstacles=["car"])
+        version = c.tube("car").version
+    check, ingest = codec.encode(req), codec.encode(IngestRequest(observations=[]))
+    for key, payload, params, says in [
+        ("check", check, "kappa=3", "'kappa' unknown: check takes none"),
+        ("check", check, "encoding=json", "'encoding' unknown"),
+        ("ingest", ingest, "replicas=1", "'replicas' unknown: ingest takes none"),
+        ("status", None, "encoding=xml", "encoding: expected"),
+        ("status", None, "verbose", "'verbose' unknown: expected encoding"),
+        ("state", None, "encoding=json;encoding=json", "'encoding' given twice"),
+        ("obstacles/car/tube", None, "until=1_000", "until: expected a number"),
+        ("obstacles/car/tube", None, "kappa= 2", "kappa: expected a number"),
+    ]:
+        (bad,) = s.get(f"tubecast/@v1/{key}?{params}", payload=payload, timeout=5.0)
+        assert bad.err is not None, (key, params)
+        err = codec.decode(Error, bad.err.payload.to_bytes(), codec.media_type(bad.err.encoding))
+        assert err.code == "invalid_request" and says in err.message, (key, params, err)
+    for key, params in [("check", "_time=[..]"), ("status", "encoding=json"), ("state", "")]:
+        payload = check if key == "check" else None
+        (good,) = s.get(f"tubecast/@v1/{key}?{params}", payload=payload, timeout=5.0)
+        assert good.ok is not None, (key, params, good.err and good.err.payload.to_bytes())
+    with client(service) as c:
+        assert c.tube("car").version == version  # the refused ingest stored nothing
+        assert c.check(req).results[0].obstacles[0].kappa == 2.0
+
+
 def _known(c: Client, name: str) -> bool:
     try:
         c.tube(name)
