@@ -111,7 +111,9 @@ class ServerConfig:
     every query is answered however long it waited."""
 
 
-Handler = Callable[[zenoh.Query, str], tuple[bytes | None, list[tuple[str, bytes]]]]
+Extra = list[tuple[str, bytes | TubecastError]]
+"""A handler's further replies: on a key, or an error (one obstacle of a wildcard tube)."""
+Handler = Callable[[zenoh.Query, str], tuple[bytes | None, Extra]]
 Lane = queue.Queue[tuple[zenoh.Query, Handler, float] | None]
 
 
@@ -558,7 +560,10 @@ class Server:
         if payload is not None:
             query.reply(str(query.key_expr), payload, encoding=enc)
         for key, data in extra:
-            query.reply(key, data, encoding=enc)
+            if isinstance(data, TubecastError):
+                self._refuse(query, data, enc)
+            else:
+                query.reply(key, data, encoding=enc)
         if handler == self._check:
             self.metrics.observe(reply=time.perf_counter() - handled)
 
@@ -663,7 +668,7 @@ class Server:
 
     # --- queryables -----------------------------------------------------------------
 
-    def _ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+    def _ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         payload, penc = _payload(query), _request_encoding(query)
         counts: dict[str, int] = {}
         try:
@@ -677,7 +682,7 @@ class Server:
             self.metrics.inc(key, n)
         return codec.encode(reply, enc), []
 
-    def _tube(self, query: zenoh.Query, enc: str) -> tuple[bytes | None, list[tuple[str, bytes]]]:
+    def _tube(self, query: zenoh.Query, enc: str) -> tuple[bytes | None, Extra]:
         params = query.parameters
         until = _float_param(params, "until")
         kappa = _float_param(params, "kappa")
@@ -697,24 +702,30 @@ class Server:
                 raise InvalidRequest(f"key: {e}") from None
         else:  # a wildcard query: one reply per tracked obstacle it matches
             kx = zenoh.KeyExpr(key)
-            matched = [n for n in self.predictor.obstacles if kx.intersects(self.keys.tube(n))]
+            # every tracked one: an intention alone is told it has no tube yet
+            self.predictor.store.sweep_if_due()
+            names = self.predictor.store.names()
+            matched = [n for n in names if kx.intersects(self.keys.tube(n))]
             # 10,000 took 2.3 s and 22 MB of the ingest lane
             check_width(len(matched), key, "narrow it, e.g. to obstacles/car-$*/tube")
-            out = []
+            if not matched:
+                raise UnknownObstacle(f"{key}: no tracked obstacle matches")
+            out: Extra = []
             for name in matched:
                 try:
                     tube = self.predictor.tube(name, until, kappa)
-                except TubecastError:
+                except TubecastError as e:  # said, not skipped: "no such obstacle" is not
+                    # "until too early" (an error reply carries no key: it names the obstacle)
+                    details = {**(e.details or {}), "obstacle": name}
+                    out.append(("", type(e)(f"{name}: {e.message}", details=details)))
                     continue
                 out.append((self.keys.tube(name), codec.encode(tube, enc)))
-            if not out:
-                raise UnknownObstacle(f"{key}: no tracked obstacle with a tube matches")
-            self.metrics.inc("tubes", len(out))
+            self.metrics.inc("tubes", sum(not isinstance(d, TubecastError) for _, d in out))
             return None, out
         self.metrics.inc("tubes")
         return codec.encode(self.predictor.tube(obstacle, until, kappa), enc), []
 
-    def _check(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+    def _check(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         start = time.perf_counter()
         req = codec.decode(CheckRequest, _payload(query), _request_encoding(query))
         decoded = time.perf_counter()
@@ -747,7 +758,7 @@ class Server:
         self.metrics.inc("checks.pairs", len(req.trajectories) * width)
         return data, []
 
-    def _unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+    def _unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         raise UnsupportedVersion(
             f"{query.key_expr}: this service speaks protocol @v1 only",
             details={"supported": ["@v1"]},
@@ -775,10 +786,10 @@ class Server:
             stages_ms={n: s for n in CHECK_STAGES if (s := self.metrics.summary_ms(n))},
         )
 
-    def _status(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+    def _status(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         return codec.encode(self.status(), enc), []
 
-    def _state(self, query: zenoh.Query, enc: str) -> tuple[bytes, list[tuple[str, bytes]]]:
+    def _state(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         """The store's windows and intentions, in parts of about ``STATE_ROWS`` rows (one
         reply held 870 B per obstacle: 10,000 of them were past every payload cap)."""
         items = list(self.predictor.store.export().items())

@@ -741,6 +741,42 @@ def test_a_wildcard_tube_query_has_the_bound_of_a_check(service: Service, open_s
         assert c.status()[0].counters["tubes"] == 1111
 
 
+def test_a_wildcard_tube_query_says_why_a_match_has_no_tube(service: Service, open_session) -> None:
+    """Each match gets its tube or its coded error, naming it: a match whose tube failed
+    got no reply at all ("no such obstacle" looked like "until too early"), and when
+    every match failed the one reply was ``unknown_obstacle`` for tracked obstacles."""
+    s = open_session(connect=[service.endpoint])
+    with client(service) as c:
+        c.ingest(
+            IngestRequest(
+                observations=[
+                    *window("w-early"),
+                    *(o.model_copy(update={"t": o.t + 10}) for o in window("w-late")),
+                ],
+                intentions=[intention("w-intent")],
+            )
+        )
+
+    def ask(selector: str) -> tuple[list[str], dict[str, Error]]:
+        replies = list(s.get(selector, timeout=5.0))
+        tubes = sorted(str(r.ok.key_expr).split("/")[-2] for r in replies if r.ok is not None)
+        errs = [codec.decode(Error, r.err.payload.to_bytes()) for r in replies if r.err]
+        return tubes, {e.details["obstacle"]: e for e in errs}
+
+    tubes, errs = ask("tubecast/@v1/obstacles/w-$*/tube")
+    assert tubes == ["w-early", "w-late"]
+    assert set(errs) == {"w-intent"} and errs["w-intent"].code == "insufficient_data"
+    assert errs["w-intent"].message.startswith("w-intent: ")
+    tubes, errs = ask("tubecast/@v1/obstacles/w-$*/tube?until=2")  # before w-late's t_b
+    assert tubes == ["w-early"] and set(errs) == {"w-intent", "w-late"}
+    assert errs["w-late"].code == "invalid_request" and "until" in errs["w-late"].message
+    tubes, errs = ask("tubecast/@v1/obstacles/w-l$*/tube?until=2")  # its one match fails
+    assert tubes == [] and set(errs) == {"w-late"} and errs["w-late"].code == "invalid_request"
+    (none,) = s.get("tubecast/@v1/obstacles/nobody-$*/tube", timeout=5.0)  # no match
+    assert none.err is not None
+    assert codec.decode(Error, none.err.payload.to_bytes()).code == "unknown_obstacle"
+
+
 def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:
     """The image sets TUBECAST_LISTEN; a mounted config that listens elsewhere (tls/, say)
     must keep its endpoint, not be turned into the image's plain tcp one."""
