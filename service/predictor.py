@@ -216,7 +216,7 @@ class Predictor:
         tally = counts if counts is not None else {}
         lists: tuple[tuple[Literal["observations", "intentions"], Sequence[Any], Any], ...] = (
             ("observations", request.observations, self._observe_one),
-            ("intentions", request.intentions, self.set_intention),
+            ("intentions", request.intentions, self._intend_one),
         )
         for item, items, apply in lists:
             for i, entry in enumerate(items):
@@ -238,12 +238,12 @@ class Predictor:
 
     def set_intention(
         self, intention: Intention, *, obstacle: str | None = None, at: float | None = None
-    ) -> None:
+    ) -> bool:
         """Set (or replace) an obstacle's intention; the tube version increases.
 
-        ``at``: when it was sent (a put's source timestamp, wall-clock seconds); one older
-        than the intention or clearing held is ignored (history replayed after a sync).
-        None: now."""
+        ``at``: when it was sent (a put's source timestamp, wall-clock seconds; one ahead
+        of this clock counts as now); None: now. One older than the intention or
+        clearing held is ignored (history replayed after a sync): then False."""
         name = obstacle or intention.obstacle
         if name is None:
             raise InvalidRequest("intention.obstacle: an intention must name its obstacle")
@@ -261,9 +261,18 @@ class Predictor:
             as_pair(intention.velocity_variance),
         )
         try:
-            self.store.set_intention(name, row, at)
+            return self.store.set_intention(name, row, at)
         except StaleObservation as e:
             raise InvalidRequest(f"intention.t: {e}") from None
+
+    def _intend_one(self, intention: Intention) -> None:
+        """An ingest's intention: acknowledged only if it is the one now held."""
+        if not self.set_intention(intention):
+            raise InvalidRequest(
+                f"intention of {intention.obstacle!r} not applied: the one held here (or its "
+                "clearing) was sent later, by this replica's clock (did its clock step back?)",
+                details={"superseded": True},
+            )
 
     def clear_intention(self, obstacle: str, *, at: float | None = None) -> bool:
         """Drop an obstacle's intention; False when it had none (or ``at``, as for

@@ -71,7 +71,11 @@ COUNTERS = (
     "observations.duplicate",
     "observations.rejected",
     "intentions.accepted",
+    "intentions.superseded",
     "intentions.rejected",
+    "intentions.clock_ahead",
+    "observations.ignored_fields",
+    "intentions.ignored_fields",
     "evictions.ttl",
     "fits",
     "replies.failed",
@@ -631,17 +635,34 @@ class Server:
             # cannot pass a newer intention this replica synced meanwhile
             ts = sample.timestamp
             at = ts.get_time().timestamp() if ts is not None else None
+            if at is not None and at - time.time() > CLOCK_AHEAD_S:
+                self._clock_ahead(sample, at - time.time())
+            applied = True
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.predictor.clear_intention(obstacle, at=at)
             else:
                 data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
                 intention = codec.validate(Intention, data)
-                self.predictor.set_intention(intention, obstacle=obstacle, at=at)
+                applied = self.predictor.set_intention(intention, obstacle=obstacle, at=at)
                 self._ignored("intention", sample, intention)
-            self.metrics.inc("intentions.accepted")
+            self.metrics.inc("intentions.accepted" if applied else "intentions.superseded")
         except (TubecastError, ValueError) as e:
             self.metrics.inc("intentions.rejected")
             self._drop_warning("intention", "dropped intention on %s: %s", sample.key_expr, e)
+
+    def _clock_ahead(self, sample: zenoh.Sample, lead: float) -> None:
+        """A put stamped ahead of this replica's clock: taken as sent now (the store's rule),
+        counted, and said now and then, since the writers' clocks and this one disagree."""
+        self.metrics.inc("intentions.clock_ahead")
+        suffix = self._warned("clock ahead")
+        if suffix is not None:
+            log.warning(
+                "intention put on %s is stamped %.1f s ahead of this replica's clock: taken as "
+                "sent now (synchronise the clocks of writers and replicas)%s",
+                sample.key_expr,
+                lead,
+                suffix,
+            )
 
     def _drop_warning(self, kind: str, message: str, *args: object) -> None:
         """A rejected put, logged at most every 10 s per kind (the counters have every one)."""
@@ -892,6 +913,8 @@ def _complete(report: dict[str, int]) -> bool:
 RETRY_S = (2.0, 30.0)
 """First and longest pause between the syncs of a replica serving unsynced (doubling)."""
 
+CLOCK_AHEAD_S = 1.0
+"""A put stamped further than this ahead of the replica's clock is counted and logged."""
 STATE_ROWS = 4000
 """Window rows per ``state`` reply (about 350 kB in msgpack)."""
 

@@ -257,32 +257,47 @@ class ObstacleStore:
 
     def set_intention(
         self, obstacle: str, intention: IntentionRow, at: float | None = None
-    ) -> None:
-        """Set an intention sent at ``at`` (wall-clock seconds; None: now). One sent before
-        the intention or clearing held is ignored: a publisher's cache replays its last
-        intention to a starting replica, which may have synced a newer one already."""
+    ) -> bool:
+        """Set an intention sent at ``at`` (wall-clock seconds; None: now); False when it
+        was ignored: one sent before the intention or clearing held loses (a publisher's
+        cache replays its last intention to a starting replica, which may have synced a
+        newer one already). A stamp ahead of this replica's clock counts as now."""
         with self._lock:
             track = self._tracks.get(obstacle)
-            stamp = self._wall() if at is None else at
+            stamp = self._stamp(at)
             if track is not None and stamp < track.intention_at:
-                return
+                return False
             if (
                 track is not None
                 and track.window
                 and (intention[0] - track.window[-1][0] < MIN_SPACING_S)
             ):
+                newest = track.window[-1][0]
                 raise StaleObservation(
-                    f"intention at t={intention[0]!r} is less than {MIN_SPACING_S * 1e6:g} µs "
-                    f"after the newest observation of {obstacle!r} (t={track.window[-1][0]!r})"
+                    f"intention at t={intention[0]!r} is "
+                    + (
+                        "not after"
+                        if intention[0] <= newest
+                        else f"less than {MIN_SPACING_S * 1e6:g} µs after"
+                    )
+                    + f" the newest observation of {obstacle!r} (t={newest!r})"
                 )
             if track is not None and track.intention == intention:
                 self._track(obstacle)  # a resend is a sign of life (the TTL), not new data
-                return
+                return True
             track = self._track(obstacle)
             track.intention = intention
             track.intention_at = stamp
             track.version += 1
             track.tube = None
+            return True
+
+    def _stamp(self, at: float | None) -> float:
+        """When an intention (or its clearing) was sent: ``at``, but never after now. A
+        publisher whose clock ran 10 minutes ahead pinned its intention that long: every
+        newer one, every clear, and acknowledged writes (stamped now) lost to it."""
+        now = self._wall()
+        return now if at is None else min(at, now)
 
     def clear_intention(self, obstacle: str, at: float | None = None) -> bool:
         """Drop the obstacle's intention (cleared at ``at``, as ``set_intention``); False when
@@ -291,7 +306,7 @@ class ObstacleStore:
             track = self._tracks.get(obstacle)
             if track is None or track.intention is None:
                 return False
-            stamp = self._wall() if at is None else at
+            stamp = self._stamp(at)
             if stamp < track.intention_at:
                 return False
             track.intention = None
@@ -523,6 +538,7 @@ class ObstacleStore:
                 version = 0
             at = entry.get("intention_at")
             at = float(at) if isinstance(at, (int, float)) and math.isfinite(at) else -math.inf
+            at = self._stamp(at)  # a peer's clock ahead of this one, as a put's
             try:
                 with self._lock:
                     took = self._merge(name, peer, intention, at, version, idle)

@@ -777,6 +777,34 @@ def test_a_wildcard_tube_query_says_why_a_match_has_no_tube(service: Service, op
     assert codec.decode(Error, none.err.payload.to_bytes()).code == "unknown_obstacle"
 
 
+def test_an_intention_put_stamped_ahead_counts_as_sent_now(service: Service, open_session) -> None:
+    """A publisher's clock 10 minutes ahead: its intention put pinned the obstacle's
+    intention, and an acknowledged ingest after it said "accepted" and changed nothing.
+    Now the put counts as sent on arrival, and says so in Status and the log."""
+    import datetime
+
+    s = open_session(connect=[service.endpoint])
+    with client(service) as c:
+        c.ingest(IngestRequest(observations=window("skew")))
+        (before,) = c.status()
+        now = s.new_timestamp()
+        ahead = zenoh.Timestamp(now.get_time() + datetime.timedelta(minutes=10), now.get_id())
+        s.put(
+            "tubecast/@v1/obstacles/skew/intention",
+            codec.encode(intention("skew", t=3.0)),
+            encoding=codec.MSGPACK,
+            timestamp=ahead,
+        )
+        wait_for(lambda: c.tube("skew").intention_time == 3.0, what="the skewed put")
+        reply = c.ingest(IngestRequest(intentions=[intention("skew", t=4.0)]))
+        assert (reply.accepted, reply.rejected) == (1, [])
+        assert c.tube("skew").intention_time == 4.0
+        (after,) = c.status()
+    for name, more in [("intentions.clock_ahead", 1), ("intentions.superseded", 0)]:
+        assert after.counters[name] - before.counters[name] == more, name
+    assert "ahead of this replica's clock" in service.log.read_text()
+
+
 def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:
     """The image sets TUBECAST_LISTEN; a mounted config that listens elsewhere (tls/, say)
     must keep its endpoint, not be turned into the image's plain tcp one."""

@@ -1010,6 +1010,41 @@ def test_a_sync_keeps_the_newer_intention_and_the_newer_clearing() -> None:
     assert fresh.store.absorb(legacy)[1] == 1  # taken, as before, by one with no stamp either
 
 
+def test_a_stamp_ahead_of_the_clock_does_not_pin_an_intention() -> None:
+    """A put stamped 10 minutes ahead (its publisher's clock) held its intention that long:
+    newer puts, clears and acknowledged ingests (stamped now) lost to it, the ingest
+    saying "accepted". Such a stamp now counts as now; and an ingest that still loses
+    (this clock stepped back) is rejected, not acknowledged."""
+    now = [100.0]
+    p = Predictor()
+    p.store._wall = lambda: now[0]
+    for t in (0.0, 0.5, 1.0):
+        p.observe(Observation(obstacle="car", t=t, position=(10 * t, 0), velocity=(10, 0)))
+
+    def goal() -> object:
+        held = p.store.snapshot("car").intention
+        return None if held is None else held[1]
+
+    first = intention("car", t=3.0)
+    turned = first.model_copy(update={"position": (10.0, 20.0)})
+    p.set_intention(first, at=now[0] + 600.0)
+    assert goal() == (30.0, 0.0)
+    now[0] += 1.0
+    reply = p.ingest(IngestRequest(intentions=[turned]))
+    assert (reply.accepted, reply.rejected) == (1, []) and goal() == (10.0, 20.0)
+    now[0] += 1.0
+    assert p.clear_intention("car", at=now[0] - 0.5) is True and goal() is None
+    assert p.set_intention(first, at=now[0] - 1.0) is False  # a replay from before: ignored
+    assert goal() is None
+    p.set_intention(first)
+    now[0] -= 5.0  # the wall clock steps back
+    reply = p.ingest(IngestRequest(intentions=[turned]))
+    assert reply.accepted == 0 and goal() == (30.0, 0.0)
+    (why,) = reply.rejected
+    assert (why.item, why.index, why.code) == ("intentions", 0, "invalid_request")
+    assert "not applied" in why.message, why.message
+
+
 @pytest.mark.parametrize("y", [200.0, 5.2e6])
 def test_window_prior_mean_checks_far_obstacles_where_they_were_seen(y, caplog) -> None:
     """One observation of a car at a UTM northing, an agent standing on that point: under
