@@ -19,8 +19,20 @@ SCHEMA_DIR = Path(__file__).parent / "json"
 def schemas() -> dict[str, dict[str, Any]]:
     """``{message name: JSON Schema}`` for every message of SPEC §4."""
     return {
-        m.__name__: {"$schema": DIALECT, **m.model_json_schema(mode="validation")} for m in MESSAGES
+        m.__name__: {"$schema": DIALECT, **_standard(m.model_json_schema(mode="validation"))}
+        for m in MESSAGES
     }
+
+
+def _standard(node: Any) -> Any:
+    """``node`` without OpenAPI's ``discriminator``, which pydantic writes beside a tagged
+    union's ``oneOf``: not a JSON Schema keyword, so a strict validator (Ajv's default)
+    refused to compile the schema. The members' ``kind`` constants already discriminate."""
+    if isinstance(node, dict):
+        return {k: _standard(v) for k, v in node.items() if k != "discriminator"}
+    if isinstance(node, list):
+        return [_standard(v) for v in node]
+    return node
 
 
 def render(schema: dict[str, Any]) -> str:

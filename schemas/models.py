@@ -19,6 +19,7 @@ from pydantic import (
     model_validator,
 )
 
+from .errors import ERROR_CODES
 from .keys import OBSTACLE_ID_PATTERN
 
 MAX_TRAJECTORIES: Final = 64
@@ -167,7 +168,9 @@ def _items_named(schema: dict[str, Any]) -> None:
     obstacle's own key need not: required here, in the schema, not in the shared item."""
     for field_name in ("observations", "intentions"):
         prop = schema["properties"][field_name]
-        prop["items"] = {"allOf": [prop["items"], {"required": ["obstacle"]}]}
+        obstacle = {"type": "string", "pattern": OBSTACLE_ID_PATTERN}  # not null, here
+        named = {"type": "object", "required": ["obstacle"], "properties": {"obstacle": obstacle}}
+        prop["items"] = {"allOf": [prop["items"], named]}
 
 
 class IngestRequest(RequestModel):
@@ -487,7 +490,8 @@ class Status(WireModel):
     """Seconds since start."""
     synced: bool = True
     """Whether a sync has taken the whole state of a synced peer replica, or found no peer
-    to take it from. While False the replica refuses checks that name no obstacles. The
+    to take it from. While False the replica refuses every check (``insufficient_data``,
+    ``retry_elsewhere``: what its peers hold may be missing here, for any obstacle). The
     ``sync.*`` counters add up every round: ``peers`` whose state arrived whole,
     ``expected`` live peers seen, ``failed`` replies."""
     prior_mean: Literal["zero", "window"] = "zero"
@@ -508,9 +512,10 @@ class Status(WireModel):
 class Error(WireModel):
     """Payload of every ``reply_err``."""
 
-    code: str
+    code: str = Field(json_schema_extra={"enum": list(ERROR_CODES)})
     """One of ``invalid_request``, ``unknown_obstacle``, ``insufficient_data``, ``too_large``,
-    ``unsupported_version``, ``overloaded``, ``internal``."""
+    ``unsupported_version``, ``overloaded``, ``internal`` (a str, not a Literal, in Python:
+    a client does not refuse a reply because its service is newer)."""
     message: str
     """Human-readable reason."""
     details: dict[str, Any] | None = None

@@ -103,8 +103,8 @@ class ServerConfig:
     """How long one sync round waits for the peers' ``state``, s."""
     sync_wait: float = 15.0
     """How long a starting replica retries a sync that no live peer completed before it
-    serves checks anyway (refusing, until a later sync succeeds, those that name no
-    obstacles: they could miss one), s. A stopped peer's token goes with its lease (10 s);
+    serves anyway, refusing every check until a later sync succeeds (its data may lack
+    what the peers hold, for any obstacle), s. A stopped peer's token goes with its lease (10 s);
     one whose process runs but cannot answer keeps it, so syncs go on while unsynced."""
     catch_up: tuple[float, ...] = (2.0, 6.0)
     """Seconds after start of extra syncs: writes the peers acknowledged while this

@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tubecast.schemas import (
+    ERROR_CODES,
     MESSAGES,
     BernsteinTrajectory,
     CheckRequest,
@@ -269,9 +270,12 @@ def test_json_schemas_validate_example_messages() -> None:
     unnamed = {k: v for k, v in OBS.items() if k != "obstacle"}
     jsonschema.validate(unnamed, obs)
     jsonschema.validate({"observations": [OBS]}, load("IngestRequest"))
-    for field in ("observations", "intentions"):
+    intent = {**OBS, "position_variance": [1.0, 1.0], "velocity_variance": [1.0, 1.0]}
+    for field, item in (("observations", OBS), ("intentions", intent)):
+        jsonschema.validate({field: [item]}, load("IngestRequest"))
+        without = {k: v for k, v in item.items() if k != "obstacle"}
         with pytest.raises(jsonschema.ValidationError, match="'obstacle' is a required"):
-            jsonschema.validate({field: [unnamed]}, load("IngestRequest"))
+            jsonschema.validate({field: [without]}, load("IngestRequest"))
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(check(trajectories=[]), load("CheckRequest"))
     # without kind the service cannot pick the union's member
@@ -305,6 +309,50 @@ def test_json_schemas_validate_example_messages() -> None:
         }
     )
     jsonschema.validate(json.loads(codec.encode(result, codec.JSON)), load("CheckResult"))
+
+
+KEYWORDS_2020_12 = {
+    # core, applicator, unevaluated, validation, meta-data, format, content vocabularies
+    *"$schema $id $ref $anchor $dynamicRef $dynamicAnchor $vocabulary $comment $defs".split(),
+    *"allOf anyOf oneOf not if then else dependentSchemas prefixItems items contains".split(),
+    *"properties patternProperties additionalProperties propertyNames".split(),
+    *"unevaluatedItems unevaluatedProperties type enum const multipleOf maximum".split(),
+    *"exclusiveMaximum minimum exclusiveMinimum maxLength minLength pattern maxItems".split(),
+    *"minItems uniqueItems maxContains minContains maxProperties minProperties required".split(),
+    *"dependentRequired title description default deprecated readOnly writeOnly".split(),
+    *"examples format contentEncoding contentMediaType contentSchema".split(),
+}
+
+
+def _keywords(node: object, found: set[str]) -> set[str]:
+    """Every keyword used in a schema (names under ``properties`` and ``$defs`` are not)."""
+    if isinstance(node, list):
+        for v in node:
+            _keywords(v, found)
+    elif isinstance(node, dict):
+        for k, v in node.items():
+            found.add(k)
+            if k in ("properties", "patternProperties", "$defs"):
+                for sub in v.values():
+                    _keywords(sub, found)
+            elif k not in ("enum", "const", "default", "examples", "required"):
+                _keywords(v, found)
+    return found
+
+
+def test_json_schemas_use_only_standard_keywords() -> None:
+    """A strict validator (Ajv's default) refused CheckRequest: pydantic writes OpenAPI's
+    ``discriminator`` beside the union. Every keyword is 2020-12's now; an ingest item's
+    ``obstacle`` may not be null (the service refuses it), and error codes are the SPEC's."""
+    for name, schema in schemas().items():
+        assert _keywords(schema, set()) <= KEYWORDS_2020_12, name
+    ingest, error = schemas()["IngestRequest"], schemas()["Error"]
+    validator = jsonschema.validators.validator_for(ingest)
+    with pytest.raises(jsonschema.ValidationError):
+        validator(ingest).validate({"observations": [{**OBS, "obstacle": None}]})
+    assert error["properties"]["code"]["enum"] == list(ERROR_CODES)
+    with pytest.raises(jsonschema.ValidationError):
+        validator(error).validate({"code": "oops", "message": "m"})
 
 
 def test_schema_command_writes_the_same_files(tmp_path: Path) -> None:
