@@ -15,6 +15,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    StrictBool,
     StringConstraints,
     model_validator,
 )
@@ -391,8 +392,9 @@ class CheckRequest(RequestModel):
     nothing would be checked."""
     horizon: Window | None = None
     """Only check ``[t0, t1]`` (absolute seconds)."""
-    include_tubes: bool = False
-    """Also return the tubes used."""
+    include_tubes: StrictBool = False
+    """Also return the tubes used (``true`` or ``false`` only: ``"no"`` read as lax pydantic
+    reads a bool was False, ``"yes"`` True)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> CheckRequest:

@@ -418,3 +418,11 @@ def test_a_request_that_cannot_be_encoded_is_the_callers_invalid_request() -> No
     for encoding in (codec.MSGPACK, codec.JSON):
         with pytest.raises(InvalidRequest, match="CheckRequest cannot be encoded"):
             codec.encode(request, encoding)
+
+
+@pytest.mark.parametrize("value", ["yes", "no", 1, 0, "true"])
+def test_include_tubes_is_a_strict_boolean(value: object) -> None:
+    """Lax pydantic read ``"no"`` as False and ``1`` as True; the schema says boolean."""
+    with pytest.raises(InvalidRequest, match="include_tubes"):
+        codec.decode(CheckRequest, json.dumps(check(include_tubes=value)).encode(), codec.JSON)
+    assert codec.decode(CheckRequest, json.dumps(check(include_tubes=True)).encode(), codec.JSON)
