@@ -198,9 +198,8 @@ def status(args: argparse.Namespace) -> int:
     print(json.dumps([s.model_dump(mode="json") for s in found], indent=2))
     if not found:
         print("tubecast status: no service answered", file=sys.stderr)
-        return 1
     # a hung replica keeps its token (until its lease ends) and answers nothing: it was
-    # left out of the list without a word
+    # left out of the list without a word (also when it was the only one)
     silent = sorted(set(live) - {s.replica for s in found})
     for zid in silent:
         print(
@@ -215,4 +214,4 @@ def status(args: argparse.Namespace) -> int:
                 "(synced: false): it refuses every check",
                 file=sys.stderr,
             )
-    return 1 if silent else 0
+    return 1 if silent or not found else 0

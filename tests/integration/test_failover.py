@@ -74,3 +74,39 @@ def test_status_names_a_replica_that_holds_its_token_but_stays_silent(spawn) -> 
     assert done.returncode == 1, done.stderr
     assert [s["replica"] for s in json.loads(done.stdout)] == [a.zid]
     assert f"replica {b.zid} is alive (its token) but did not answer" in done.stderr
+
+
+def test_status_names_the_only_replica_when_it_stays_silent(spawn, tmp_path) -> None:
+    """Behind a router, the one replica hung: ``tubecast status`` said "no service
+    answered" without naming the replica whose token it saw."""
+    import subprocess
+
+    from tests.conftest import free_port
+    from tests.integration.conftest import tubecast_exe
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(
+        [*tubecast_exe(), "router", "--listen", ep], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert router.stdout is not None and "ready" in router.stdout.readline()
+        b = spawn("--connect", ep, "--mode", "client")
+        cmd = [*tubecast_exe(), "status", "--wait", "--connect", ep, "--mode", "client"]
+        cmd += ["--timeout", "2"]
+        wait_for(
+            lambda: subprocess.run(cmd, capture_output=True, timeout=60).returncode == 0,
+            what="the replica to answer",
+        )
+        b.process.send_signal(signal.SIGSTOP)
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        finally:
+            b.process.send_signal(signal.SIGCONT)
+        assert done.returncode == 1 and json.loads(done.stdout) == []
+        assert "no service answered" in done.stderr
+        assert f"replica {b.zid} is alive (its token) but did not answer" in done.stderr
+    finally:
+        router.terminate()
+        router.wait(10)
+        if router.stdout is not None:
+            router.stdout.close()
