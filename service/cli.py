@@ -162,7 +162,9 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_network(p: argparse.ArgumentParser) -> None:
+def _add_network(p: argparse.ArgumentParser, *, listens: bool = True) -> None:
+    """The zenoh options; ``listens=False``: ``--listen`` is kept off the help (a command
+    that only connects out refuses it, saying why)."""
     p.add_argument(
         "--connect",
         action="append",
@@ -175,7 +177,7 @@ def _add_network(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (repeatable)",
+        help="zenoh endpoint to listen on (repeatable)" if listens else argparse.SUPPRESS,
     )
     p.add_argument(
         "--mode", choices=("peer", "client", "router"), default=None, help="zenoh session mode"
@@ -243,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_command("status"), needs_service=False)
 
     p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
-    _add_network(p)
+    _add_network(p, listens=False)
     p.add_argument("--agents", type=_at_least(int, 1), default=8, help="agent processes (8)")
     p.add_argument(
         "--obstacles", type=_at_least(int, 1, 4096), default=20, help="obstacles fed (20, ≤ 4096)"
