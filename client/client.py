@@ -10,6 +10,7 @@ liveliness tokens, failing over to the others.
 from __future__ import annotations
 
 import itertools
+import json
 import logging
 import math
 import queue
@@ -765,6 +766,9 @@ class _Round:
     """Hedges the hedger thread is sending right now (outside its lock)."""
 
 
+ZENOH_OPEN_TIMEOUT_MS = 10_000
+"""zenoh's default ``transport/unicast/open_timeout``: a config that leaves it gets ours."""
+
 _UNATTRIBUTED = "unattributed-"
 """Stands in for the zenoh id of a reply that does not carry its replier's."""
 
@@ -846,9 +850,12 @@ def _open(
         extra: dict[str, Any] = {}
         if not listen and file_endpoints(config)["listen"] is None:
             extra["listen/endpoints"] = []  # zenoh's peer default is every interface
-        if config is None:  # it held open() and close() for 10 s, whatever the timeout
-            extra["transport/unicast/open_timeout"] = int(min(10.0, max(1.0, timeout)) * 1e3)
         conf = zenoh_config(mode=mode, connect=connect, listen=listen, config=config, extra=extra)
+        # zenoh's 10 s held open() and close() that long, whatever the timeout; a config
+        # that sets another keeps it
+        key = "transport/unicast/open_timeout"
+        if json.loads(conf.get_json(key)) == ZENOH_OPEN_TIMEOUT_MS:
+            conf.insert_json5(key, str(int(min(10.0, max(1.0, timeout)) * 1e3)))
         return zenoh.open(conf)
     except zenoh.ZError as e:  # a malformed endpoint, an unreadable config file
         where = f" with {config}" if isinstance(config, (str, Path)) else ""

@@ -221,19 +221,26 @@ def test_a_fresh_clients_ingest_reaches_every_replica(spawn) -> None:
     assert counts == {a.zid: n, b.zid: n}
 
 
-def test_a_service_hung_before_the_client_connects_costs_the_timeout_not_10_s(spawn) -> None:
+@pytest.mark.parametrize("with_config", [False, True])
+def test_a_service_hung_before_the_client_connects_costs_the_timeout_not_10_s(
+    spawn, tmp_path, with_config: bool
+) -> None:
     """zenoh's handshake waited 10 s for a peer that accepted the connection but never
-    answered: `tubecast check --timeout 1` took 10.6 s, and Client.close() 8 s."""
+    answered: `tubecast check --timeout 1` took 10.6 s, and Client.close() 8 s; and still
+    did with a config file (one that sets no handshake timeout of its own)."""
     import signal
     import time
 
     from tubecast.schemas import NoReplica
 
+    conf = tmp_path / "client.json5"
+    conf.write_text('{mode: "peer"}')
     svc = spawn()
     svc.process.send_signal(signal.SIGSTOP)
     try:
         start = time.monotonic()
-        c = Client(connect=[svc.endpoint], timeout=1.0, retries=0)
+        kw = {"config": conf} if with_config else {}
+        c = Client(connect=[svc.endpoint], timeout=1.0, retries=0, **kw)
         with pytest.raises(NoReplica):
             c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
         c.close()

@@ -573,7 +573,7 @@ def test_a_query_zenoh_dispatches_after_stop_began_is_still_answered(
         inner = original(self, handler, lane, key)
 
         def on_query(query: zenoh.Query) -> None:
-            if "lag" in str(query.parameters):
+            if "_lag" in str(query.parameters):  # "_": a name no query refuses
                 time.sleep(0.3)  # a dispatch thread waiting for the GIL, say
             inner(query)
 
@@ -587,7 +587,7 @@ def test_a_query_zenoh_dispatches_after_stop_began_is_still_answered(
 
     def asking() -> None:
         t = time.monotonic()
-        out["codes"] = codes(list(b.get("tubecast/@v1/status?lag=1", timeout=4.0)))
+        out["codes"] = codes(list(b.get("tubecast/@v1/status?_lag=1", timeout=4.0)))
         out["took"] = time.monotonic() - t
 
     caller = threading.Thread(target=asking)
