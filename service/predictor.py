@@ -43,7 +43,7 @@ from tubecast.schemas.models import (
 )
 
 from . import result_bytes
-from .core.collision import Solution, search, solution
+from .core.collision import SearchBudget, Solution, search, solution
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
@@ -420,9 +420,12 @@ class Predictor:
     def _search(self, request: CheckRequest) -> tuple[Inputs, tuple[Any, ...]]:
         """A check's ``_inputs`` and the compiled pass over them."""
         inputs = self._inputs(request)
-        raw = search(
-            inputs.tubes, inputs.paths, request.safety_distance, inputs.kappa, request.horizon
-        )
+        try:
+            raw = search(
+                inputs.tubes, inputs.paths, request.safety_distance, inputs.kappa, request.horizon
+            )
+        except SearchBudget as e:
+            raise TooLarge(str(e), details={"budget": "search"}) from None
         if not raw[5] and not np.isfinite(raw[0][2:]).all():  # spans fine, a distance is not
             # the schema's bounds keep every distance finite; never send one that is not
             raise Internal("a check overflowed: a distance or its time is not finite")

@@ -37,6 +37,16 @@ W = 8
 CAP = 160
 """Depth-first stack size; deeper nodes are settled on the safe side."""
 
+NODES = 4096
+"""Splits a piece's set search makes at full resolution; past them an undecided node
+narrower than ``COARSE_Z`` of the piece is settled inside, as a leaf is. A candidate
+riding the boundary (d = Δ to rounding along an arc) split down to ``EPS_T`` leaves all
+along it: 3 ms per 1 ms piece at κ = 2, 25 ms at κ = 1000, so one legal request held a
+worker for minutes. Such an arc is contact; a near graze decided only at full
+resolution (10⁻⁵ m above Δ at κ = 1000 takes ≈ 2,000 splits) still is."""
+COARSE_Z = 1.0 / 1024.0
+"""Leaf width, as a fraction of the piece, once ``NODES`` splits are spent."""
+
 SEEDS = 8
 """Grid intervals per piece that seed the minimum search (so pruning starts early)."""
 
@@ -51,6 +61,15 @@ TOUCH = 1e-12
 STATUS_OK = 0
 STATUS_OVERFLOW = 1
 """A pair produced more intervals than the buffers hold (the caller retries bigger)."""
+STATUS_BUDGET = 2
+"""The check spent more splits than ``SPLITS_FIXED`` + ``SPLITS_PER_CUT`` per piece searched
+so far (the caller refuses it rather than compute for minutes)."""
+SPLITS_FIXED = 2**20
+SPLITS_PER_CUT = 16
+"""A check's split budget: a random world needs fewer than 16 per piece, a near graze at
+κ = 1000 about 2,000 once, a 1 ms piece riding the boundary ≈ 6,000 (``NODES``, then
+leaves of ``COARSE_Z``). At 0.2–0.3 µs a split, a check pays at most ≈ 0.3 s beyond its
+size before it is refused, and one at the work cap stays within seconds."""
 
 
 def _bernstein_tables() -> np.ndarray:
@@ -440,13 +459,16 @@ def _monotone(
 def _axis_set(
     pw: Any, b0: Any, ne: int, ns: int, axis: int, kappa: float, lim: float,
     eps_z: float, tol_z: float, zbuf: Any, zcount: Any, st: Any, sl: Any, sr: Any,
-) -> bool:  # fmt: skip
-    """{z : d_axis ≤ lim} on the piece into list ``axis`` of ``zbuf``."""
+    splits: int,
+) -> tuple[bool, int]:  # fmt: skip
+    """{z : d_axis ≤ lim} on the piece into list ``axis`` of ``zbuf``; (False when full,
+    the piece's splits so far: ``splits`` on entry, see ``NODES``)."""
     for i in range(W):
         st[0, i], st[1, i] = b0[axis, i], b0[2 + axis, i]
     sl[0], sr[0] = 0.0, 1.0
     top = 1
     ok = True
+    eps = eps_z if splits < NODES else max(eps_z, COARSE_Z)
     while top > 0:
         top -= 1
         zl, zr = sl[top], sr[top]
@@ -470,27 +492,32 @@ def _axis_set(
             if dm + half <= lim:
                 ok &= _append(zbuf, zcount, axis, zl, zr)
                 continue
-        if zr - zl < eps_z or top + 2 > CAP:
+        if zr - zl < eps or top + 2 > CAP:
             ok &= _append(zbuf, zcount, axis, zl, zr)
             continue
+        splits += 1
+        if splits == NODES:
+            eps = max(eps_z, COARSE_Z)
         top = _push(st, sl, sr, top, 2, ne, ns)
-    return ok
+    return ok, splits
 
 
 def _euclid_set(
     pw: Any, b0: Any, ne: int, ns: int, kappa: float, lim: float, za: float, zb: float,
     eps_z: float, tol_z: float, zbuf: Any, zcount: Any, st: Any, sl: Any, sr: Any, work: Any,
-) -> bool:  # fmt: skip
-    """{z ∈ [za, zb] : d ≤ lim} into list 3 of ``zbuf``."""
+    splits: int,
+) -> tuple[bool, int]:  # fmt: skip
+    """{z ∈ [za, zb] : d ≤ lim} into list 3 of ``zbuf``; as ``_axis_set``."""
     if zb <= za:
         if _value(pw, ne, ns, 2, za, kappa) <= lim:
-            return _append(zbuf, zcount, 3, za, za)
-        return True
+            return _append(zbuf, zcount, 3, za, za), splits
+        return True, splits
     for r in range(4):
         _restrict(b0, r, ne if r < 2 else ns, za, zb, st, r, work)
     sl[0], sr[0] = za, zb
     top = 1
     ok = True
+    eps = eps_z if splits < NODES else max(eps_z, COARSE_Z)
     while top > 0:
         top -= 1
         zl, zr = sl[top], sr[top]
@@ -503,11 +530,14 @@ def _euclid_set(
         if num_lo > 0 or num_hi < 0:
             ok &= _monotone(pw, ne, ns, 2, 3, kappa, lim, zl, zr, tol_z, zbuf, zcount)
             continue
-        if zr - zl < eps_z or top + 2 > CAP:
+        if zr - zl < eps or top + 2 > CAP:
             ok &= _append(zbuf, zcount, 3, zl, zr)
             continue
+        splits += 1
+        if splits == NODES:
+            eps = max(eps_z, COARSE_Z)
         top = _push(st, sl, sr, top, 4, ne, ns)
-    return ok
+    return ok, splits
 
 
 def _golden(
@@ -774,6 +804,7 @@ def _check(
             i += 1
             ints[ot + i] = r + 1
     out = n_touched = n_empty = 0
+    spent, allowed = 0, SPLITS_FIXED
     ints[0] = 0
     j0 = j1 = 0
     for k in range(n_pairs):
@@ -839,26 +870,33 @@ def _check(
             for kind in range(4):
                 counts[kind] = 0
             ok = True
+            splits = 0  # the piece's: its axis and Euclidean searches share ``NODES``
             for ax in range(2):
-                ok &= _axis_set(
-                    pw, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, lists, counts, st, sl, sr
-                )
+                done, splits = _axis_set(
+                    pw, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, lists, counts, st, sl, sr,
+                    splits,
+                )  # fmt: skip
+                ok &= done
             ix = iy = 0
             while ix < counts[0] and iy < counts[1]:
                 za = max(lists[0, ix, 0], lists[1, iy, 0])
                 zb = min(lists[0, ix, 1], lists[1, iy, 1])
                 if za <= zb:
                     ok &= _append(lists, counts, 2, za, zb)
-                    ok &= _euclid_set(
+                    done, splits = _euclid_set(
                         pw, b0, ne, ns, kappa, lim, za, zb, eps_z, tol_z, lists, counts,
-                        st, sl, sr, work,
+                        st, sl, sr, work, splits,
                     )  # fmt: skip
+                    ok &= done
                 if lists[0, ix, 1] < lists[1, iy, 1]:
                     ix += 1
                 else:
                     iy += 1
             if not ok:
                 return STATUS_OVERFLOW, out, n_touched, n_empty
+            spent, allowed = spent + splits, allowed + SPLITS_PER_CUT
+            if spent > allowed:
+                return STATUS_BUDGET, out, n_touched, n_empty
             d, z = _minimum(
                 pw, b0, ne, ns, kappa, eps_z, tol, least, -1.0, st, sl, sr, tol_z,
             )  # fmt: skip

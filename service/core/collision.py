@@ -196,6 +196,11 @@ the set search found nothing, usually none); how many spans are empty. A plain
 tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 check."""
 
 
+class SearchBudget(ValueError):
+    """A check whose exact search needed far more work than its size allows (``bnb``'s
+    split budget): refused, never answered "safe"."""
+
+
 def search(
     tubes: list[TubeModel],
     paths: list[Path],
@@ -228,6 +233,12 @@ def search(
         if status == bnb.STATUS_OK:
             pairs = tuple(touched[:n_touched].tolist()) if n_touched else ()
             return res, ends, count, cuts, pairs, n_empty
+        if status == bnb.STATUS_BUDGET:
+            raise SearchBudget(
+                "the exact search ran out of its budget: a candidate rides a tube's boundary "
+                "(d = Δ to rounding) over many pieces; check fewer pieces at a time, or keep "
+                "the candidates a nanometre off Δ"
+            )
         # a pair with more intervals than the buffers hold (rare): retry, allocating
         room *= 8
         ints, floats, res, ends, cuts, touched = bnb.buffers(n, 8 * len(ends), room)

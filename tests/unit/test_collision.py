@@ -553,3 +553,73 @@ def test_the_packing_cache_stays_bounded() -> None:
     assert dict(collision._PACKED).keys() == before.keys(), "a huge packing is not kept"
     held = sum(entry[0] for entry in collision._PACKED.values())
     assert held == collision._packed_bytes <= collision._PACKED_BYTES
+
+
+def _riding(kappa: float, pieces: int, offset: float):
+    """A predictor and a candidate whose x is μ_x + κσ_x + Δ + ``offset`` (Δ = 1) over
+    ``pieces`` pieces of 1 ms from t = 1.4: degree-7 Taylor expansions in 40 digits, so
+    exact to double rounding; y on the mean. Found by review."""
+    import mpmath as mp
+
+    from tubecast.schemas import Observation, PPolyTrajectory
+    from tubecast.service import Predictor
+
+    p = Predictor()
+    for i in range(10):
+        t = 0.1 * i
+        p.observe(
+            Observation(
+                obstacle="o", t=t, position=(2 * t, 1.0), velocity=(2.0, 0.3),
+                position_variance=(0.04, 0.04), velocity_variance=(0.09, 0.09),
+            )
+        )  # fmt: skip
+    tube = p.tube("o", until=20.0)
+    with mp.workdps(40):
+        var = [mp.mpf(c) for c in np.array(tube.var_x)[:, -1]]
+        mx = [mp.mpf(c) for c in np.array(tube.mean_x)[:, -1]]
+
+        def poly(c, x):
+            return sum(a * x ** (len(c) - 1 - i) for i, a in enumerate(c))
+
+        def edge(x):
+            return poly(mx, x) + kappa * mp.sqrt(poly(var, x)) + 1 + offset
+
+        ts = np.linspace(1.4, 1.4 + pieces / 1000.0, pieces + 1)
+        cx = np.zeros((8, pieces))
+        for i in range(pieces):
+            cx[:, i] = [float(c) for c in mp.taylor(edge, mp.mpf(ts[i]) - tube.as_of, 7)[::-1]]
+    cy = np.array(tube.mean_y)[:, -1]
+    y = np.zeros((4, pieces))
+    for i in range(pieces):
+        h = ts[i] - tube.as_of  # re-base the last piece's cubic at this piece's start
+        y[:, i] = [
+            cy[0],
+            3 * cy[0] * h + cy[1],
+            3 * cy[0] * h**2 + 2 * cy[1] * h + cy[2],
+            np.polyval(cy, h),
+        ]
+    return p, PPolyTrajectory(breakpoints=ts.tolist(), x=cx.tolist(), y=y.tolist())
+
+
+@pytest.mark.parametrize("kappa", [2.0, 1000.0])
+def test_a_candidate_riding_the_boundary_is_contact_and_its_search_is_bounded(kappa) -> None:
+    """On Δ along an arc (to rounding), the set search split down to 2·10⁻⁸ s leaves all
+    along it: 3 ms per 1 ms piece at κ = 2, 25 ms at κ = 1000, so 64 × 1,024 such pieces
+    held a worker for minutes, and at κ = 1000 a 1 s arc came back as 116,140 intervals.
+    Now a piece spends at most ``NODES`` splits at full resolution, the arc is one
+    contact, a check past its split budget is ``too_large`` (never "safe"), and the same
+    arc 10⁻⁷ m off Δ is exact and unaffected."""
+    from tubecast.schemas import CheckRequest, TooLarge
+
+    p, on = _riding(kappa, 50, 0.0)
+    x = p.check(CheckRequest(trajectories=[on], safety_distance=1.0, kappa=kappa))
+    o = x.results[0].obstacles[0]
+    assert o.collision and o.axis_intervals.x == [(1.4, 1.45)], o.axis_intervals.x
+    assert len(o.intervals) <= 2 and o.intervals[0][0] == 1.4, o.intervals
+    p, long = _riding(kappa, 400, 0.0)
+    with pytest.raises(TooLarge, match="budget"):
+        p.check(CheckRequest(trajectories=[long], safety_distance=1.0, kappa=kappa))
+    p, off = _riding(kappa, 400, 1e-7)
+    o = p.check(CheckRequest(trajectories=[off], safety_distance=1.0, kappa=kappa))
+    o = o.results[0].obstacles[0]
+    assert not o.collision and o.axis_intervals.x == [] and o.min_distance > 1.0
