@@ -37,16 +37,6 @@ W = 8
 CAP = 160
 """Depth-first stack size; deeper nodes are settled on the safe side."""
 
-NODES = 4096
-"""Splits a piece's set search makes at full resolution; past them an undecided node
-narrower than ``COARSE_Z`` of the piece is settled inside, as a leaf is. A candidate
-riding the boundary (d = Δ to rounding along an arc) split down to ``EPS_T`` leaves all
-along it: 3 ms per 1 ms piece at κ = 2, 25 ms at κ = 1000, so one legal request held a
-worker for minutes. Such an arc is contact; a near graze decided only at full
-resolution (10⁻⁵ m above Δ at κ = 1000 takes ≈ 2,000 splits) still is."""
-COARSE_Z = 1.0 / 1024.0
-"""Leaf width, as a fraction of the piece, once ``NODES`` splits are spent."""
-
 SEEDS = 8
 """Grid intervals per piece that seed the minimum search (so pruning starts early)."""
 
@@ -67,9 +57,11 @@ so far (the caller refuses it rather than compute for minutes)."""
 SPLITS_FIXED = 2**20
 SPLITS_PER_CUT = 16
 """A check's split budget: a random world needs fewer than 16 per piece, a near graze at
-κ = 1000 about 2,000 once, a 1 ms piece riding the boundary ≈ 6,000 (``NODES``, then
-leaves of ``COARSE_Z``). At 0.2–0.3 µs a split, a check pays at most ≈ 0.3 s beyond its
-size before it is refused, and one at the work cap stays within seconds."""
+κ = 1000 about 2,000 once; a candidate riding the boundary (d = Δ to rounding along an
+arc) ≈ 100,000 per 1 ms piece, all the way down to ``EPS_T`` leaves (3 ms at κ = 2, 25
+at κ = 1000: 64 × 1,024 such pieces held a worker for minutes). At ≈ 0.3 µs a split a
+check pays at most ≈ 0.3 s beyond its size before it is refused; every answer given is
+the full search's."""
 
 
 def _bernstein_tables() -> np.ndarray:
@@ -462,13 +454,12 @@ def _axis_set(
     splits: int,
 ) -> tuple[bool, int]:  # fmt: skip
     """{z : d_axis ≤ lim} on the piece into list ``axis`` of ``zbuf``; (False when full,
-    the piece's splits so far: ``splits`` on entry, see ``NODES``)."""
+    the piece's splits so far: ``splits`` on entry, for the check's budget)."""
     for i in range(W):
         st[0, i], st[1, i] = b0[axis, i], b0[2 + axis, i]
     sl[0], sr[0] = 0.0, 1.0
     top = 1
     ok = True
-    eps = eps_z if splits < NODES else max(eps_z, COARSE_Z)
     while top > 0:
         top -= 1
         zl, zr = sl[top], sr[top]
@@ -492,12 +483,10 @@ def _axis_set(
             if dm + half <= lim:
                 ok &= _append(zbuf, zcount, axis, zl, zr)
                 continue
-        if zr - zl < eps or top + 2 > CAP:
+        if zr - zl < eps_z or top + 2 > CAP:
             ok &= _append(zbuf, zcount, axis, zl, zr)
             continue
         splits += 1
-        if splits == NODES:
-            eps = max(eps_z, COARSE_Z)
         top = _push(st, sl, sr, top, 2, ne, ns)
     return ok, splits
 
@@ -517,7 +506,6 @@ def _euclid_set(
     sl[0], sr[0] = za, zb
     top = 1
     ok = True
-    eps = eps_z if splits < NODES else max(eps_z, COARSE_Z)
     while top > 0:
         top -= 1
         zl, zr = sl[top], sr[top]
@@ -530,12 +518,10 @@ def _euclid_set(
         if num_lo > 0 or num_hi < 0:
             ok &= _monotone(pw, ne, ns, 2, 3, kappa, lim, zl, zr, tol_z, zbuf, zcount)
             continue
-        if zr - zl < eps or top + 2 > CAP:
+        if zr - zl < eps_z or top + 2 > CAP:
             ok &= _append(zbuf, zcount, 3, zl, zr)
             continue
         splits += 1
-        if splits == NODES:
-            eps = max(eps_z, COARSE_Z)
         top = _push(st, sl, sr, top, 4, ne, ns)
     return ok, splits
 
@@ -870,7 +856,7 @@ def _check(
             for kind in range(4):
                 counts[kind] = 0
             ok = True
-            splits = 0  # the piece's: its axis and Euclidean searches share ``NODES``
+            splits = 0  # the piece's (axis and Euclidean searches), for the budget
             for ax in range(2):
                 done, splits = _axis_set(
                     pw, b0, ne, ns, ax, kappa, lim, eps_z, tol_z, lists, counts, st, sl, sr,

@@ -606,16 +606,16 @@ def test_a_candidate_riding_the_boundary_is_contact_and_its_search_is_bounded(ka
     """On Δ along an arc (to rounding), the set search split down to 2·10⁻⁸ s leaves all
     along it: 3 ms per 1 ms piece at κ = 2, 25 ms at κ = 1000, so 64 × 1,024 such pieces
     held a worker for minutes, and at κ = 1000 a 1 s arc came back as 116,140 intervals.
-    Now a piece spends at most ``NODES`` splits at full resolution, the arc is one
-    contact, a check past its split budget is ``too_large`` (never "safe"), and the same
-    arc 10⁻⁷ m off Δ is exact and unaffected."""
+    Now a short arc is still searched in full (contact along it), a check past its split
+    budget is ``too_large`` (never "safe"), and the same arc 10⁻⁷ m off Δ is exact and
+    unaffected."""
     from tubecast.schemas import CheckRequest, TooLarge
 
-    p, on = _riding(kappa, 50, 0.0)
+    p, on = _riding(kappa, 4, 0.0)
     x = p.check(CheckRequest(trajectories=[on], safety_distance=1.0, kappa=kappa))
     o = x.results[0].obstacles[0]
-    assert o.collision and o.axis_intervals.x == [(1.4, 1.45)], o.axis_intervals.x
-    assert len(o.intervals) <= 2 and o.intervals[0][0] == 1.4, o.intervals
+    assert o.collision and o.axis_intervals.x[0][0] == 1.4, o.axis_intervals.x
+    assert o.intervals and o.intervals[0][0] == 1.4 and o.intervals[-1][1] == 1.404
     p, long = _riding(kappa, 400, 0.0)
     with pytest.raises(TooLarge, match="budget"):
         p.check(CheckRequest(trajectories=[long], safety_distance=1.0, kappa=kappa))
@@ -623,3 +623,45 @@ def test_a_candidate_riding_the_boundary_is_contact_and_its_search_is_bounded(ka
     o = p.check(CheckRequest(trajectories=[off], safety_distance=1.0, kappa=kappa))
     o = o.results[0].obstacles[0]
     assert not o.collision and o.axis_intervals.x == [] and o.min_distance > 1.0
+
+
+@pytest.mark.parametrize(
+    ("kappa", "eps", "curv"), [(1000.0, 1e-6, 1e-2), (1000.0, 1e-7, 1e-4), (2.0, 1e-7, 1e-4)]
+)
+def test_a_flat_near_graze_at_high_kappa_stays_exact(kappa, eps, curv) -> None:
+    """x = μ_x + κσ_x + Δ + ε + c (t − 2)², so d_min = Δ + ε: never a collision. A
+    per-piece split cap with coarse leaves (tried, then dropped) reported these as
+    contact with min_distance Δ; the check's budget alone leaves the search exact.
+    Found by review."""
+    import mpmath as mp
+
+    from tubecast.schemas import CheckRequest, PPolyTrajectory
+
+    p, _ = _riding(kappa, 1, 0.0)
+    tube = p.tube("o", until=20.0)
+    with mp.workdps(40):
+        var = [mp.mpf(c) for c in np.array(tube.var_x)[:, -1]]
+        mx = [mp.mpf(c) for c in np.array(tube.mean_x)[:, -1]]
+
+        def poly(c, x):
+            return sum(a * x ** (len(c) - 1 - i) for i, a in enumerate(c))
+
+        def edge(x):
+            return poly(mx, x) + kappa * mp.sqrt(poly(var, x)) + 1
+
+        c = [mp.mpf(v) for v in mp.taylor(edge, mp.mpf(2.0) - tube.as_of, 7)]
+        c[0] += eps
+        c[2] += curv
+        co = [mp.mpf(0)] * 8  # re-based at t0 = 1.95
+        for i, ci in enumerate(c):
+            for j in range(i + 1):
+                co[j] += ci * mp.binomial(i, j) * mp.mpf(-0.05) ** (i - j)
+        cx = [float(v) for v in co[::-1]]
+    cy = np.array(tube.mean_y)[:, -1]
+    h = 1.95 - tube.as_of
+    y = [cy[0], 3 * cy[0] * h + cy[1], 3 * cy[0] * h**2 + 2 * cy[1] * h + cy[2], np.polyval(cy, h)]
+    path = PPolyTrajectory(breakpoints=[1.95, 2.05], x=[[v] for v in cx], y=[[v] for v in y])
+    o = p.check(CheckRequest(trajectories=[path], safety_distance=1.0, kappa=kappa))
+    o = o.results[0].obstacles[0]
+    assert not o.collision and o.intervals == [] and o.axis_intervals.x == []
+    assert o.min_distance - 1.0 == pytest.approx(eps, rel=1e-3), o.min_distance
