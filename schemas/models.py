@@ -13,9 +13,9 @@ from typing import Annotated, Any, Final, Literal
 
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
-    StrictBool,
     StringConstraints,
     model_validator,
 )
@@ -162,6 +162,20 @@ class Intention(RequestModel):
     """Variance of the intended position per axis, m²."""
     velocity_variance: PositiveVariance
     """Variance of the intended velocity per axis, (m/s)²."""
+
+
+def _flag(value: object) -> object:
+    """``true`` or ``false`` only (lax pydantic read ``"no"`` as False and ``1`` as True);
+    a numpy bool, as ``mask.any()`` gives, is one."""
+    if isinstance(value, bool):
+        return value
+    if type(value).__module__ == "numpy" and type(value).__name__ in ("bool", "bool_"):
+        return bool(value)
+    raise ValueError(f"expected true or false, got {value!r}")
+
+
+Flag = Annotated[bool, BeforeValidator(_flag)]
+"""A boolean of the wire: JSON's ``true`` / ``false`` (or Python's, or numpy's)."""
 
 
 def _items_named(schema: dict[str, Any]) -> None:
@@ -392,7 +406,7 @@ class CheckRequest(RequestModel):
     nothing would be checked."""
     horizon: Window | None = None
     """Only check ``[t0, t1]`` (absolute seconds)."""
-    include_tubes: StrictBool = False
+    include_tubes: Flag = False
     """Also return the tubes used (``true`` or ``false`` only: ``"no"`` read as lax pydantic
     reads a bool was False, ``"yes"`` True)."""
 
@@ -516,8 +530,9 @@ class Error(WireModel):
 
     code: str = Field(json_schema_extra={"enum": list(ERROR_CODES)})
     """One of ``invalid_request``, ``unknown_obstacle``, ``insufficient_data``, ``too_large``,
-    ``unsupported_version``, ``overloaded``, ``internal`` (a str, not a Literal, in Python:
-    a client does not refuse a reply because its service is newer)."""
+    ``unsupported_version``, ``overloaded``, ``internal``: an enum in the JSON Schema (SPEC
+    §4's closed list, for @v1), a str in Python, so this client takes an error of a newer
+    service as ``TubecastError`` rather than refuse it."""
     message: str
     """Human-readable reason."""
     details: dict[str, Any] | None = None

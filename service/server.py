@@ -636,7 +636,10 @@ class Server:
             ts = sample.timestamp
             at = ts.get_time().timestamp() if ts is not None else None
             if at is not None and at - time.time() > CLOCK_AHEAD_S:
+                # dropped, not taken as sent now: its cache's replay to a replica starting
+                # later would be "now" there too, and pass what was acknowledged since
                 self._clock_ahead(sample, at - time.time())
+                return
             applied = True
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.predictor.clear_intention(obstacle, at=at)
@@ -651,14 +654,15 @@ class Server:
             self._drop_warning("intention", "dropped intention on %s: %s", sample.key_expr, e)
 
     def _clock_ahead(self, sample: zenoh.Sample, lead: float) -> None:
-        """A put stamped ahead of this replica's clock: taken as sent now (the store's rule),
+        """A put stamped more than ``CLOCK_AHEAD_S`` ahead of this replica's clock: dropped,
         counted, and said now and then, since the writers' clocks and this one disagree."""
         self.metrics.inc("intentions.clock_ahead")
+        self.metrics.inc("intentions.rejected")
         suffix = self._warned("clock ahead")
         if suffix is not None:
             log.warning(
-                "intention put on %s is stamped %.1f s ahead of this replica's clock: taken as "
-                "sent now (synchronise the clocks of writers and replicas)%s",
+                "dropped intention put on %s: stamped %.1f s ahead of this replica's clock "
+                "(synchronise the clocks of writers and replicas)%s",
                 sample.key_expr,
                 lead,
                 suffix,
@@ -914,7 +918,8 @@ RETRY_S = (2.0, 30.0)
 """First and longest pause between the syncs of a replica serving unsynced (doubling)."""
 
 CLOCK_AHEAD_S = 1.0
-"""A put stamped further than this ahead of the replica's clock is counted and logged."""
+"""An intention put stamped further than this ahead of the replica's clock is dropped
+(counted and logged); a smaller lead counts as now."""
 STATE_ROWS = 4000
 """Window rows per ``state`` reply (about 350 kB in msgpack)."""
 
@@ -934,10 +939,13 @@ PARAMETERS: dict[str, tuple[str, ...]] = {
     "_tube": ("until", "kappa", "confidence", "encoding"),
     "_status": ("encoding",),
     "_state": ("encoding",),
+    "_check": (),
+    "_ingest": (),
 }
 """Selector parameters each query takes, by handler (README, Semantics); a check and an
 ingest take none: their options are fields of the payload, whose encoding the reply's
-follows."""
+follows. Other handlers are not asked (a neighbouring version's query is told
+``unsupported_version`` whatever its parameters)."""
 REPLY_ENCODINGS = {
     "json": codec.JSON,
     codec.JSON: codec.JSON,
@@ -961,9 +969,9 @@ def _parameters(query: zenoh.Query, handler: str) -> None:
     check's ``?kappa=3`` a verdict at κ = 2. Names starting with "_" are zenoh's own
     (``_time``, ``_anyke``)."""
     text = str(query.parameters)
-    if not text:  # the common case, a check's: nothing to parse
+    if not text or handler not in PARAMETERS:  # the common case, a check's: nothing to parse
         return
-    allowed = PARAMETERS.get(handler, ())
+    allowed = PARAMETERS[handler]
     what = handler.lstrip("_")
     names = [kv.split("=", 1)[0] for kv in text.split(";") if kv]
     unknown = [k for k in names if k not in allowed and not k.startswith("_")]

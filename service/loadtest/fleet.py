@@ -441,18 +441,17 @@ def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess
             "PYTHONUNBUFFERED": "1",
         },
     )
-    ready = False
+    ready, code = False, None
     try:
         ready = await_line(proc, rb"ready replica=", timeout)
     finally:  # not ready, or Ctrl-C or SIGTERM while it starts: not left behind
         if not ready:
+            code = proc.poll()  # its own exit, before the kill's
             proc.kill()
             proc.wait(10.0)
     if not ready:
-        raise SystemExit(
-            f"tubecast: the service on {listen} did not start"
-            + (f" (it exited with {proc.returncode})" if proc.returncode else f" in {timeout:g} s")
-        )
+        why = f"it exited with {code}" if code is not None else f"not ready in {timeout:g} s"
+        raise SystemExit(f"tubecast: the service on {listen} did not start ({why})")
     return proc
 
 

@@ -409,7 +409,7 @@ def test_embedded_service_is_in_the_loadtests_namespace_whatever_the_shell_says(
     replica in another namespace, and the run failed)."""
     monkeypatch.setenv("TUBECAST_NAMESPACE", "not-the-loadtests")
     monkeypatch.setenv("TUBECAST_CONNECT", f"tcp/127.0.0.1:{free_port()}")
-    monkeypatch.setenv("TUBECAST_WINDOW", "7")  # a tuning setting: still read
+    monkeypatch.setenv("TUBECAST_WINDOW", "7")  # a tuning setting: still read (below)
     code, out, err = run_loadtest(
         tmp_path, "--agents", "1", "--obstacles", "2", "--duration", "2", "--rate", "5",
         "--namespace", "lt-ns", "--json",
@@ -417,3 +417,6 @@ def test_embedded_service_is_in_the_loadtests_namespace_whatever_the_shell_says(
     assert code == 0, err
     report = strict_json(out)
     assert report["checks"] > 0 and report["errors"] == {}, report
+    monkeypatch.setenv("TUBECAST_WINDOW", "0")  # read, refused: the service does not start
+    code, out, err = run_loadtest(tmp_path, "--agents", "1", "--obstacles", "1", "--duration", "1")
+    assert code != 0 and "did not start (it exited with" in err, err

@@ -291,6 +291,13 @@ def test_every_query_refuses_parameters_it_does_not_take(service: Service, open_
         assert bad.err is not None, (key, params)
         err = codec.decode(Error, bad.err.payload.to_bytes(), codec.media_type(bad.err.encoding))
         assert err.code == "invalid_request" and says in err.message, (key, params, err)
+    for key in ("tubecast/@v2/obstacles/car/tube?kappa=3", "tubecast/@v0/status?encoding=json"):
+        (other,) = s.get(key, timeout=5.0)  # the version is what a newer client must learn
+        assert other.err is not None
+        err = codec.decode(
+            Error, other.err.payload.to_bytes(), codec.media_type(other.err.encoding)
+        )
+        assert err.code == "unsupported_version", (key, err)
     for key, params in [("check", "_time=[..]"), ("status", "encoding=json"), ("state", "")]:
         payload = check if key == "check" else None
         (good,) = s.get(f"tubecast/@v1/{key}?{params}", payload=payload, timeout=5.0)
@@ -777,32 +784,44 @@ def test_a_wildcard_tube_query_says_why_a_match_has_no_tube(service: Service, op
     assert codec.decode(Error, none.err.payload.to_bytes()).code == "unknown_obstacle"
 
 
-def test_an_intention_put_stamped_ahead_counts_as_sent_now(service: Service, open_session) -> None:
+def test_an_intention_put_stamped_far_ahead_is_dropped_and_said(
+    service: Service, open_session
+) -> None:
     """A publisher's clock 10 minutes ahead: its intention put pinned the obstacle's
     intention, and an acknowledged ingest after it said "accepted" and changed nothing.
-    Now the put counts as sent on arrival, and says so in Status and the log."""
+    Taken as sent on arrival (a first fix), its cache's replay to a replica starting later
+    passed what had been acknowledged since. Such a put is dropped now, and said in Status
+    and the log; a put a little ahead (under 1 s) still counts, as sent now. (From another
+    session: zenoh's advanced subscriber delivers none of a source's samples stamped before
+    one it delivered, so the skewed session is not heard again for its 10 minutes.)"""
     import datetime
 
-    s = open_session(connect=[service.endpoint])
+    skewed, other = (open_session(connect=[service.endpoint]) for _ in range(2))
+    key = "tubecast/@v1/obstacles/skew/intention"
+
+    def put(t: float, lead: datetime.timedelta) -> None:
+        s = skewed if lead > datetime.timedelta(seconds=1) else other
+        now = s.new_timestamp()
+        stamp = zenoh.Timestamp(now.get_time() + lead, now.get_id())
+        s.put(key, codec.encode(intention("skew", t=t)), encoding=codec.MSGPACK, timestamp=stamp)
+
     with client(service) as c:
         c.ingest(IngestRequest(observations=window("skew")))
         (before,) = c.status()
-        now = s.new_timestamp()
-        ahead = zenoh.Timestamp(now.get_time() + datetime.timedelta(minutes=10), now.get_id())
-        s.put(
-            "tubecast/@v1/obstacles/skew/intention",
-            codec.encode(intention("skew", t=3.0)),
-            encoding=codec.MSGPACK,
-            timestamp=ahead,
-        )
-        wait_for(lambda: c.tube("skew").intention_time == 3.0, what="the skewed put")
+        put(3.0, datetime.timedelta(minutes=10))
+        put(3.5, datetime.timedelta(milliseconds=300))
+        wait_for(lambda: c.tube("skew").intention_time == 3.5, what="the put 0.3 s ahead")
         reply = c.ingest(IngestRequest(intentions=[intention("skew", t=4.0)]))
         assert (reply.accepted, reply.rejected) == (1, [])
         assert c.tube("skew").intention_time == 4.0
         (after,) = c.status()
-    for name, more in [("intentions.clock_ahead", 1), ("intentions.superseded", 0)]:
+    for name, more in [
+        ("intentions.clock_ahead", 1),
+        ("intentions.rejected", 1),
+        ("intentions.superseded", 0),
+    ]:
         assert after.counters[name] - before.counters[name] == more, name
-    assert "ahead of this replica's clock" in service.log.read_text()
+    assert "stamped 600.0 s ahead of this replica's clock" in service.log.read_text()
 
 
 def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:

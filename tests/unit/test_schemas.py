@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import jsonschema
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -426,3 +427,5 @@ def test_include_tubes_is_a_strict_boolean(value: object) -> None:
     with pytest.raises(InvalidRequest, match="include_tubes"):
         codec.decode(CheckRequest, json.dumps(check(include_tubes=value)).encode(), codec.JSON)
     assert codec.decode(CheckRequest, json.dumps(check(include_tubes=True)).encode(), codec.JSON)
+    mask = np.array([False, True])
+    assert CheckRequest.model_validate(check(include_tubes=mask.any())).include_tubes is True
