@@ -555,13 +555,9 @@ def test_the_packing_cache_stays_bounded() -> None:
     assert held == collision._packed_bytes <= collision._PACKED_BYTES
 
 
-def _riding(kappa: float, pieces: int, offset: float):
-    """A predictor and a candidate whose x is μ_x + κσ_x + Δ + ``offset`` (Δ = 1) over
-    ``pieces`` pieces of 1 ms from t = 1.4: degree-7 Taylor expansions in 40 digits, so
-    exact to double rounding; y on the mean. Found by review."""
-    import mpmath as mp
-
-    from tubecast.schemas import Observation, PPolyTrajectory
+def _rider_world():
+    """A predictor tracking obstacle "o" (10 observations on [0, 0.9]) and its tube."""
+    from tubecast.schemas import Observation
     from tubecast.service import Predictor
 
     p = Predictor()
@@ -573,7 +569,14 @@ def _riding(kappa: float, pieces: int, offset: float):
                 position_variance=(0.04, 0.04), velocity_variance=(0.09, 0.09),
             )
         )  # fmt: skip
-    tube = p.tube("o", until=20.0)
+    return p, p.tube("o", until=20.0)
+
+
+def _edge(tube, kappa: float, t: float, offset: float = 0.0) -> list:
+    """Taylor coefficients at ``t`` (lowest power first, degree 7, 40 digits, as mpmath
+    numbers) of μ_x + κσ_x + Δ + ``offset`` with Δ = 1, on the tube's last piece."""
+    import mpmath as mp
+
     with mp.workdps(40):
         var = [mp.mpf(c) for c in np.array(tube.var_x)[:, -1]]
         mx = [mp.mpf(c) for c in np.array(tube.mean_x)[:, -1]]
@@ -584,21 +587,29 @@ def _riding(kappa: float, pieces: int, offset: float):
         def edge(x):
             return poly(mx, x) + kappa * mp.sqrt(poly(var, x)) + 1 + offset
 
-        ts = np.linspace(1.4, 1.4 + pieces / 1000.0, pieces + 1)
-        cx = np.zeros((8, pieces))
-        for i in range(pieces):
-            cx[:, i] = [float(c) for c in mp.taylor(edge, mp.mpf(ts[i]) - tube.as_of, 7)[::-1]]
-    cy = np.array(tube.mean_y)[:, -1]
-    y = np.zeros((4, pieces))
-    for i in range(pieces):
-        h = ts[i] - tube.as_of  # re-base the last piece's cubic at this piece's start
-        y[:, i] = [
-            cy[0],
-            3 * cy[0] * h + cy[1],
-            3 * cy[0] * h**2 + 2 * cy[1] * h + cy[2],
-            np.polyval(cy, h),
-        ]
-    return p, PPolyTrajectory(breakpoints=ts.tolist(), x=cx.tolist(), y=y.tolist())
+        return list(mp.taylor(edge, mp.mpf(t) - tube.as_of, 7))
+
+
+def _mean_y(tube, t0: float) -> list[float]:
+    """The mean's y on its last piece as a cubic in t − ``t0`` (highest power first)."""
+    c = np.array(tube.mean_y)[:, -1]
+    h = t0 - tube.as_of
+    return [c[0], 3 * c[0] * h + c[1], 3 * c[0] * h**2 + 2 * c[1] * h + c[2], np.polyval(c, h)]
+
+
+def _riding(kappa: float, pieces: int, offset: float):
+    """A predictor and a candidate whose x is μ_x + κσ_x + Δ + ``offset`` (Δ = 1) over
+    ``pieces`` pieces of 1 ms from t = 1.4, exact to double rounding; y on the mean.
+    Found by review."""
+    from tubecast.schemas import PPolyTrajectory
+
+    p, tube = _rider_world()
+    ts = np.linspace(1.4, 1.4 + pieces / 1000.0, pieces + 1)
+    x = [[float(c) for c in _edge(tube, kappa, t, offset)[::-1]] for t in ts[:-1]]
+    y = [_mean_y(tube, t) for t in ts[:-1]]
+    return p, PPolyTrajectory(
+        breakpoints=ts.tolist(), x=np.transpose(x).tolist(), y=np.transpose(y).tolist()
+    )
 
 
 @pytest.mark.parametrize("kappa", [2.0, 1000.0])
@@ -637,19 +648,9 @@ def test_a_flat_near_graze_at_high_kappa_stays_exact(kappa, eps, curv) -> None:
 
     from tubecast.schemas import CheckRequest, PPolyTrajectory
 
-    p, _ = _riding(kappa, 1, 0.0)
-    tube = p.tube("o", until=20.0)
+    p, tube = _rider_world()
     with mp.workdps(40):
-        var = [mp.mpf(c) for c in np.array(tube.var_x)[:, -1]]
-        mx = [mp.mpf(c) for c in np.array(tube.mean_x)[:, -1]]
-
-        def poly(c, x):
-            return sum(a * x ** (len(c) - 1 - i) for i, a in enumerate(c))
-
-        def edge(x):
-            return poly(mx, x) + kappa * mp.sqrt(poly(var, x)) + 1
-
-        c = [mp.mpf(v) for v in mp.taylor(edge, mp.mpf(2.0) - tube.as_of, 7)]
+        c = _edge(tube, kappa, 2.0)
         c[0] += eps
         c[2] += curv
         co = [mp.mpf(0)] * 8  # re-based at t0 = 1.95
@@ -657,9 +658,7 @@ def test_a_flat_near_graze_at_high_kappa_stays_exact(kappa, eps, curv) -> None:
             for j in range(i + 1):
                 co[j] += ci * mp.binomial(i, j) * mp.mpf(-0.05) ** (i - j)
         cx = [float(v) for v in co[::-1]]
-    cy = np.array(tube.mean_y)[:, -1]
-    h = 1.95 - tube.as_of
-    y = [cy[0], 3 * cy[0] * h + cy[1], 3 * cy[0] * h**2 + 2 * cy[1] * h + cy[2], np.polyval(cy, h)]
+    y = _mean_y(tube, 1.95)
     path = PPolyTrajectory(breakpoints=[1.95, 2.05], x=[[v] for v in cx], y=[[v] for v in y])
     o = p.check(CheckRequest(trajectories=[path], safety_distance=1.0, kappa=kappa))
     o = o.results[0].obstacles[0]
