@@ -229,7 +229,11 @@ class Client:
     @property
     def replicas(self) -> list[str]:
         """Zenoh ids of the replicas currently alive (from their liveliness tokens); none
-        once the client is closed (it no longer hears of them)."""
+        once the client is closed (it no longer hears of them). The first call waits, as a
+        first query does, for the tokens to arrive (up to ``DISCOVERY_S``): read right
+        after the client opened, it listed one replica of two, or none."""
+        if not self._discovered and not self._closing.is_set():
+            self._discover()
         with self._lock:
             return [] if self._closing.is_set() else sorted(self._replicas)
 

@@ -219,6 +219,9 @@ def test_a_fresh_clients_ingest_reaches_every_replica(spawn) -> None:
 
         wait_for(both, timeout=10)
     assert counts == {a.zid: n, b.zid: n}
+    for _ in range(5):  # read at once, Client.replicas listed one of the two, or none
+        with Client(connect=[a.endpoint]) as c:
+            assert sorted(c.replicas) == sorted([a.zid, b.zid])
 
 
 @pytest.mark.parametrize("with_config", [False, True])
