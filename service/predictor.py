@@ -357,6 +357,12 @@ class Predictor:
         self.store.sweep_if_due()
         return self.store.observed()
 
+    @property
+    def tracked(self) -> list[str]:
+        """Every tracked obstacle: the observed ones and those with an intention only."""
+        self.store.sweep_if_due()
+        return self.store.names()
+
     def model(self, obstacle: str) -> TubeModel:
         """The exact tube of ``obstacle`` (cached by version)."""
         try:

@@ -635,11 +635,15 @@ class Server:
             # cannot pass a newer intention this replica synced meanwhile
             ts = sample.timestamp
             at = ts.get_time().timestamp() if ts is not None else None
-            if at is not None and at - time.time() > CLOCK_AHEAD_S:
+            lead = 0.0 if at is None else at - time.time()
+            if lead > CLOCK_AHEAD_S:
                 # dropped, not taken as sent now: its cache's replay to a replica starting
                 # later would be "now" there too, and pass what was acknowledged since
-                self._clock_ahead(sample, at - time.time())
-                return
+                self.metrics.inc("intentions.clock_ahead")
+                raise ValueError(
+                    f"stamped {lead:.1f} s ahead of this replica's clock (synchronise the "
+                    "clocks of writers and replicas)"
+                )
             applied = True
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.predictor.clear_intention(obstacle, at=at)
@@ -652,21 +656,6 @@ class Server:
         except (TubecastError, ValueError) as e:
             self.metrics.inc("intentions.rejected")
             self._drop_warning("intention", "dropped intention on %s: %s", sample.key_expr, e)
-
-    def _clock_ahead(self, sample: zenoh.Sample, lead: float) -> None:
-        """A put stamped more than ``CLOCK_AHEAD_S`` ahead of this replica's clock: dropped,
-        counted, and said now and then, since the writers' clocks and this one disagree."""
-        self.metrics.inc("intentions.clock_ahead")
-        self.metrics.inc("intentions.rejected")
-        suffix = self._warned("clock ahead")
-        if suffix is not None:
-            log.warning(
-                "dropped intention put on %s: stamped %.1f s ahead of this replica's clock "
-                "(synchronise the clocks of writers and replicas)%s",
-                sample.key_expr,
-                lead,
-                suffix,
-            )
 
     def _drop_warning(self, kind: str, message: str, *args: object) -> None:
         """A rejected put, logged at most every 10 s per kind (the counters have every one)."""
@@ -728,8 +717,7 @@ class Server:
         else:  # a wildcard query: one reply per tracked obstacle it matches
             kx = zenoh.KeyExpr(key)
             # every tracked one: an intention alone is told it has no tube yet
-            self.predictor.store.sweep_if_due()
-            names = self.predictor.store.names()
+            names = self.predictor.tracked
             matched = [n for n in names if kx.intersects(self.keys.tube(n))]
             # 10,000 took 2.3 s and 22 MB of the ingest lane
             check_width(len(matched), key, "narrow it, e.g. to obstacles/car-$*/tube")
@@ -1004,10 +992,9 @@ def _float_param(params: zenoh.Parameters, name: str) -> float | None:
         return None
     if raw == "":  # a bare `kappa` was a tube at the default κ
         raise InvalidRequest(f"{name}: expected a number, got nothing")
-    # float() alone also read "1_000", " 2" and "infinity"
-    value = float(raw) if _NUMBER.fullmatch(raw) else None
-    if value is None:
+    if not _NUMBER.fullmatch(raw):  # float() alone also read "1_000", " 2" and "infinity"
         raise InvalidRequest(f"{name}: expected a number, got {raw!r}")
+    value = float(raw)
     if value != value or value in (float("inf"), float("-inf")):
         raise InvalidRequest(f"{name}: expected a finite number, got {raw!r}")
     return value
