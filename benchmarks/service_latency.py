@@ -29,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from tubecast.service.loadtest import free_endpoint, start_service, stop_service
-from tubecast.service.loadtest.fleet import await_line
+from tubecast.service.loadtest.fleet import await_line, end_process
 
 WAIT_S = 30.0
 """How long a session waits for a replica, or for a key to answer, s."""
@@ -345,12 +345,7 @@ def throughput(
                 raise SystemExit(f"agent process {p.pid} did not exit within {STOP_S:g} s")
     finally:
         for p in procs:
-            if p.is_alive():
-                p.terminate()
-                p.join(STOP_S)
-                if p.is_alive():
-                    p.kill()
-                    p.join(STOP_S)
+            end_process(p, STOP_S)
     total = sum(k for k, _, _ in done)
     agent, main = (sum(x[i] for x in done) / total for i in (1, 2))
     return total / elapsed, cpu / total, agent, main

@@ -348,14 +348,19 @@ class Child:
 
     def end(self) -> None:
         """Stop it if it still runs (SIGTERM, then SIGKILL): by now it has no more to say."""
-        p = self.process
-        if p.exitcode is None:
-            p.terminate()
-            p.join(3.0)
-        if p.exitcode is None:
-            p.kill()
-            p.join(3.0)
+        end_process(self.process)
         self.conn.close()
+
+
+def end_process(p: Any, timeout: float = 3.0) -> None:
+    """Stop a ``multiprocessing`` process if it still runs (one never started does not):
+    SIGTERM, then SIGKILL after ``timeout``."""
+    if p.is_alive():
+        p.terminate()
+        p.join(timeout)
+    if p.is_alive():
+        p.kill()
+        p.join(timeout)
 
 
 def start(ctx: Any, name: str, target: Callable[..., None], *args: Any) -> Child:
