@@ -3,7 +3,7 @@
     python benchmarks/codec.py
 
 Compares the paths in one run: msgpack (packb/unpackb + pydantic validation
-from Python objects), JSON through the json module (the same), and JSON
+from Python objects; a client parses replies with msgspec instead), JSON through the json module (the same), and JSON
 through pydantic's own parser (``model_validate_json`` / ``model_dump_json``),
 which is the fast path ``tubecast.schemas.codec`` uses for JSON.
 """
@@ -84,6 +84,9 @@ def main() -> None:
         cls = type(model)
         paths = {
             "msgpack": lambda m=model, c=cls: codec.decode(c, codec.encode(m)),
+            "msgpack, reply (msgspec)": lambda m=model, c=cls: codec.decode_reply(
+                c, codec.encode(m)
+            ),
             "json module": lambda m=model, c=cls: c.model_validate(
                 json.loads(json.dumps(m.model_dump(mode="json", exclude_none=True)))
             ),
@@ -96,6 +99,7 @@ def main() -> None:
         }
         sizes = {
             "msgpack": len(codec.encode(model)),
+            "msgpack, reply (msgspec)": len(codec.encode(model)),
             "json module": len(codec.encode(model, codec.JSON)),
             "pydantic JSON (codec)": len(codec.encode(model, codec.JSON)),
             "validation only": 0,

@@ -1012,7 +1012,7 @@ def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
     (``Internal``), never the caller's ``InvalidRequest``."""
     try:
         payload, enc = sample.payload.to_bytes(), codec.media_type(sample.encoding)
-        return codec.decode(model, payload, enc, cap=None)  # the request cap is the service's
+        return codec.decode_reply(model, payload, enc)
     except TubecastError as e:
         raise errors.Internal(
             f"the reply on {sample.key_expr} is not a valid {model.__name__}: {e.message}"
@@ -1021,7 +1021,7 @@ def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
 
 def _error_from(err: zenoh.ReplyError) -> TubecastError:
     try:
-        e = codec.decode(Error, err.payload.to_bytes(), codec.media_type(err.encoding))
+        e = codec.decode_reply(Error, err.payload.to_bytes(), codec.media_type(err.encoding))
     except TubecastError:
         return errors.Internal(f"undecodable error reply: {err.payload.to_bytes()[:200]!r}")
     return errors.exception_for(e.code, e.message, e.details)

@@ -6,6 +6,7 @@ import json
 from typing import Any, Final, TypeVar
 
 import msgpack
+import msgspec
 import pydantic_core
 from pydantic import BaseModel, ValidationError
 
@@ -140,6 +141,26 @@ def decode(
         if e.errors()[0]["type"] == "json_invalid":
             raise InvalidRequest(f"payload is not valid JSON: {e.errors()[0]['msg']}") from None
         raise InvalidRequest(describe(e, model.__name__), details={"errors": _errors(e)}) from None
+
+
+_REPLY_DECODER: Final = msgspec.msgpack.Decoder()
+"""msgspec's msgpack parser, for replies: a 5.4 kB CheckResult in 26 µs against msgpack's
+41 µs (p50s right after a get), and it refuses trailing bytes as msgpack does."""
+
+
+def decode_reply(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
+    """``decode`` of a service's reply: no size cap (64 candidates against 4,096 obstacles
+    answer in tens of MB), parsed by msgspec. Requests stay on ``loads``: a reply's map keys
+    are the service's own, but a request's must be refused when they are not strings."""
+    if encoding == JSON:
+        return decode(model, payload, encoding, cap=None)
+    try:
+        data = _REPLY_DECODER.decode(payload)
+    except msgspec.DecodeError as e:
+        raise InvalidRequest(f"payload is not valid msgpack: {e}") from None
+    except RecursionError:
+        raise InvalidRequest("payload is nested too deeply") from None
+    return validate(model, data)
 
 
 def describe(error: ValidationError, title: str) -> str:

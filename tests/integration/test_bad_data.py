@@ -212,14 +212,25 @@ def test_an_intention_naming_another_obstacle_is_refused(service: Service, open_
         assert c.status()[0].obstacles == 0
 
 
-def test_a_reply_that_does_not_decode_is_internal_not_invalid_request(open_session) -> None:
+@pytest.mark.parametrize(
+    "payload",
+    [
+        codec.dumps({"results": [{"trajectory": 0, "safe": "maybe"}]}),
+        codec.dumps({"results": []}) + b"\x00",  # trailing bytes
+        b"\xc1",  # msgpack's one unused byte
+    ],
+    ids=["wrong-model", "trailing-bytes", "not-msgpack"],
+)
+def test_a_reply_that_does_not_decode_is_internal_not_invalid_request(
+    open_session, payload: bytes
+) -> None:
     """A broken (or impostor) service is not the caller's ``invalid_request``."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     s = open_session(listen=[ep])
 
     def answer(q: zenoh.Query) -> None:
         with q:
-            q.reply(q.key_expr, codec.dumps({"results": [{"trajectory": 0, "safe": "maybe"}]}))
+            q.reply(q.key_expr, payload)
 
     with s.declare_queryable("tubecast/@v1/check", answer):
         with Client(connect=[ep], timeout=2.0, retries=0) as c:

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from tubecast.schemas import (
     ERROR_CODES,
     MESSAGES,
+    AxisIntervals,
     BernsteinTrajectory,
     CheckRequest,
     CheckResult,
@@ -25,8 +26,10 @@ from tubecast.schemas import (
     InvalidRequest,
     Keys,
     Observation,
+    ObstacleResult,
     PPolyTrajectory,
     TooLarge,
+    TrajectoryResult,
     Tube,
     WaypointsTrajectory,
     codec,
@@ -180,6 +183,52 @@ def test_bad_bytes_and_big_payloads_are_coded() -> None:
     with pytest.raises(TooLarge) as info:
         codec.loads(b"0" * (codec.MAX_PAYLOAD_BYTES + 1))
     assert info.value.code == "too_large"
+
+
+def test_a_reply_decodes_as_the_request_path_does_and_refuses_the_same_bytes() -> None:
+    """``decode_reply`` (msgspec's parser, no cap) gives the models ``decode`` gives, and
+    refuses what msgpack refuses: a bad byte, trailing bytes, a truncated payload."""
+    result = CheckResult(
+        results=[
+            TrajectoryResult(
+                trajectory="a",
+                safe=False,
+                first_collision=1.5,
+                min_distance=0.25,
+                min_distance_time=1.75,
+                obstacles=[
+                    ObstacleResult(
+                        obstacle="o1",
+                        version=3,
+                        as_of=1.0,
+                        kappa=2.0,
+                        collision=True,
+                        intervals=[(1.5, 2.0)],
+                        box_intervals=[(1.4, 2.1)],
+                        axis_intervals=AxisIntervals(x=[(1.0, 2.5)], y=[(1.4, 2.1)]),
+                        min_distance=0.25,
+                        min_distance_time=1.75,
+                        span=(1.0, 4.0),
+                    )
+                ],
+            )
+        ],
+        ignored=["kapa"],
+    )
+    for enc in (codec.MSGPACK, codec.JSON):
+        data = codec.encode(result, enc)
+        assert codec.decode_reply(CheckResult, data, enc) == result
+        assert codec.decode_reply(CheckResult, data, enc) == codec.decode(CheckResult, data, enc)
+    data = codec.encode(result)
+    for bad in (b"\xc1", data + b"\x00", data[:-3]):
+        with pytest.raises(InvalidRequest, match="not valid msgpack"):
+            codec.decode_reply(CheckResult, bad)
+        with pytest.raises(InvalidRequest, match="not valid msgpack"):
+            codec.decode(CheckResult, bad)
+    with pytest.raises(InvalidRequest, match="nested too deeply"):
+        codec.decode_reply(CheckResult, b"\x91" * 100_000 + b"\x90")
+    with pytest.raises(InvalidRequest, match=r"results\.0\.safe"):
+        codec.decode_reply(CheckResult, codec.dumps({"results": [{"trajectory": 0, "safe": 2}]}))
 
 
 def test_encoding_is_chosen_by_zenoh_encoding_string() -> None:
