@@ -3,9 +3,10 @@
     python benchmarks/codec.py
 
 Compares the paths in one run: msgpack (packb/unpackb + pydantic validation
-from Python objects; a client parses replies with msgspec instead), JSON through the json module (the same), and JSON
-through pydantic's own parser (``model_validate_json`` / ``model_dump_json``),
-which is the fast path ``tubecast.schemas.codec`` uses for JSON.
+from Python objects; a client parses replies with msgspec instead), JSON
+through the json module (the same), and JSON through pydantic's own parser
+(``model_validate_json`` / ``model_dump_json``), which is the fast path
+``tubecast.schemas.codec`` uses for JSON.
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from tubecast.service.loadtest import free_endpoint, start_service, stop_service
-from tubecast.service.loadtest.fleet import await_line, end_process
+from tubecast.service.loadtest.fleet import await_line, end_process, exit_code
 
 WAIT_S = 30.0
 """How long a session waits for a replica, or for a key to answer, s."""
@@ -376,7 +376,7 @@ def start_empty(stack: contextlib.ExitStack, ep: str, size: int) -> subprocess.P
     )
     stack.callback(stop_service, empty, STOP_S)
     if not await_line(empty, rb"^ready$", START_S):
-        code = empty.poll()
+        code = exit_code(empty)
         why = f"exited ({code})" if code is not None else f"was not ready within {START_S:g} s"
         raise SystemExit(f"the empty queryable on {ep} {why}")
     time.sleep(0.5)

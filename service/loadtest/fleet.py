@@ -451,7 +451,7 @@ def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess
         ready = await_line(proc, rb"ready replica=", timeout)
     finally:  # not ready, or Ctrl-C or SIGTERM while it starts: not left behind
         if not ready:
-            code = proc.poll()  # its own exit, before the kill's
+            code = exit_code(proc)  # its own exit, before the kill's
             proc.kill()
             proc.wait(10.0)
     if not ready:
@@ -478,6 +478,16 @@ def await_line(proc: subprocess.Popen[Any], pattern: bytes, timeout: float) -> b
         if any(re.search(pattern, line) for line in lines):
             return True
     return False
+
+
+def exit_code(proc: subprocess.Popen[Any], grace: float = 2.0) -> int | None:
+    """``proc``'s exit code, or None while it runs: waits up to ``grace`` s, because its
+    stdout ends (``await_line`` returns) just before it has exited, so ``poll()`` right
+    then said "still running" for a service that had refused its settings."""
+    try:
+        return proc.wait(grace)
+    except subprocess.TimeoutExpired:
+        return None
 
 
 def stop_service(proc: subprocess.Popen[Any], timeout: float = 10.0) -> None:

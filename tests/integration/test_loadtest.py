@@ -401,6 +401,30 @@ def test_await_line_is_bounded_by_its_timeout_not_by_a_silent_process() -> None:
             proc.stdout.close()
 
 
+def test_a_process_that_ends_its_output_before_it_exits_reports_its_exit_code() -> None:
+    """A service refusing its settings closes stdout a moment before it exits: its code
+    was read with ``poll()`` at that moment, so the loadtest said "not ready in 120 s"
+    for a service that had exited with 2 (seen in a full test run)."""
+    from tubecast.service.loadtest.fleet import await_line, exit_code
+
+    code = "import os, sys, time; os.close(1); time.sleep(0.3); sys.exit(3)"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
+    try:
+        assert await_line(proc, rb"ready replica=", 10.0) is False
+        assert exit_code(proc) == 3
+    finally:
+        proc.kill()
+        proc.wait(10)
+        assert proc.stdout is not None
+        proc.stdout.close()
+    running = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert exit_code(running, grace=0.2) is None
+    finally:
+        running.kill()
+        running.wait(10)
+
+
 def test_embedded_service_is_in_the_loadtests_namespace_whatever_the_shell_says(
     tmp_path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
