@@ -23,14 +23,17 @@ ENV PATH=/opt/tubecast/bin:$PATH \
     TUBECAST_LISTEN=tcp/0.0.0.0:7447 \
     TUBECAST_ZID_FILE=/tmp/tubecast.zid \
     NUMBA_CACHE_DIR=/opt/numba-cache
-# Compile the numba kernels once here (≈ 25 s), not at every start; the cache
-# stays writable for a host whose CPU needs its own build.
+# Compile the numba kernels once here (≈ 25 s), not at every start. The cache is
+# this CPU's: on another model a replica compiles at each start (≈ 40 s, hence the
+# start period). Another user, or a read-only root, gets a private copy of it.
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin tubecast \
     && python3 -c "from tubecast.service.predictor import warm_up; warm_up()" \
     && chown -R 10001 /opt/numba-cache
 USER 10001
+# Mount configs here: their relative paths (users.txt, certificates) start here.
+WORKDIR /etc/tubecast
 EXPOSE 7447
 # Ask the service itself: succeed only when this replica answers Status.
-HEALTHCHECK --interval=10s --timeout=8s --start-period=30s --retries=3 \
+HEALTHCHECK --interval=10s --timeout=8s --start-period=90s --retries=3 \
     CMD ["tubecast", "status", "--self", "--timeout", "3"]
 ENTRYPOINT ["tubecast", "serve"]

@@ -226,17 +226,32 @@ def run(args: argparse.Namespace) -> int:
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
     from .predictor import warm_up
 
-    warm_up()  # compile (or load) the numba kernels before taking queries
-    conf = zenoh_config(mode=mode, listen=listen, connect=connect, config=config_file)
-    done = threading.Event()
-    with _cpu_latency(latency_us), zenoh.open(conf) as session:
-        server = Server(Predictor(predictor_config), session, server_config)
+    done, opening = threading.Event(), threading.Event()
+    servers: list[Server] = []
 
-        def on_signal() -> None:  # also while start() still syncs (up to --sync-wait)
-            done.set()
+    def on_signal() -> None:
+        done.set()
+        if not opening.is_set():
+            # compiling (up to a minute on a first start): no session, nothing accepted.
+            # As PID 1 in a container the default action is ignored, so `docker stop`
+            # waited out its grace and killed; numba writes its cache files atomically
+            log.info("stopped before serving")
+            logging.shutdown()
+            os._exit(0)
+        for server in servers:  # also while start() still syncs (up to --sync-wait)
             server.request_stop()
 
-        stopping.on_stop_signals(on_signal)
+    stopping.on_stop_signals(on_signal)
+    log.info("loading the compiled kernels (a first start compiles them, ≈ 25–60 s)")
+    warm_up()  # compile (or load) the numba kernels before taking queries
+    conf = zenoh_config(mode=mode, listen=listen, connect=connect, config=config_file)
+    opening.set()
+    with _cpu_latency(latency_us), zenoh.open(conf) as session:
+        server = Server(Predictor(predictor_config), session, server_config)
+        servers.append(server)
+        if done.is_set():  # a signal while the session opened
+            log.info("shutting down before serving")
+            return 0
         with server:
             if done.is_set():
                 log.info("shutting down before serving")

@@ -21,9 +21,16 @@ from typing import Any
 
 import numpy as np
 
+from .numba_cache import ensure_writable
+
 njit: Any
+_cache = ensure_writable()  # before numba reads NUMBA_CACHE_DIR
 try:  # pragma: no cover - exercised when numba is installed
     from numba import njit
+    from numba.core import config as _numba_config
+
+    if _cache is not None:  # numba may have been imported, and read it, before us
+        _numba_config.CACHE_DIR = _cache
 except ImportError:  # pragma: no cover
     njit = None
 

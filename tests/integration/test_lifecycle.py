@@ -349,6 +349,33 @@ def test_sigterm_while_the_first_sync_retries_ends_serve_at_once(tmp_path, open_
         token.undeclare()
 
 
+def test_sigterm_while_the_kernels_compile_ends_serve_at_once(tmp_path) -> None:
+    """Signals were handled only once the kernels were compiled and the session open: as
+    PID 1 in a container, where the default action is ignored, a ``docker stop`` during a
+    first start's compile waited out its grace and ended in SIGKILL (exit 137)."""
+    import signal
+    import time
+
+    log = tmp_path / "serve.log"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "NUMBA_CACHE_DIR": str(tmp_path / "nc")}
+    proc = subprocess.Popen(
+        [*tubecast_exe(), "serve", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+        stdout=subprocess.PIPE, stderr=log.open("w"), text=True, env=env,
+    )  # fmt: skip
+    try:
+        wait_for(lambda: "loading the compiled" in log.read_text(), timeout=60.0, what="warm-up")
+        began = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0, log.read_text()[-2000:]  # not -15: it was handled
+        assert time.monotonic() - began < 5.0  # a hang guard: the compile takes 25-60 s
+        assert "stopped before serving" in log.read_text()
+        assert "ready" not in (proc.stdout.read() if proc.stdout else "")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
 def test_serve_stops_when_sigterm_lands_on_a_zenoh_thread(spawn) -> None:
     """``docker stop`` signals the process, and the kernel may hand that to one of zenoh's
     threads: serve then slept on until SIGKILL, 10 s later, dropping its clean exit."""

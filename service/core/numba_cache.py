@@ -1,0 +1,51 @@
+"""Where numba keeps its compiled kernels: a copy in a temporary folder when
+``NUMBA_CACHE_DIR`` cannot be written.
+
+numba refuses to decorate a ``cache=True`` function whose cache folder it cannot
+write ("no locator available"), so the service died at import when the image ran
+as another user (Kubernetes' ``runAsUser``, OpenShift's random ids) or with a
+read-only root file system. A copy keeps the kernels the image compiled.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+
+log = logging.getLogger("tubecast.service")
+
+
+def writable(path: str) -> bool:
+    """Whether a file can be made in ``path`` (made if missing); ``os.access`` is True for
+    root on a read-only file system."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            return True
+    except OSError:
+        return False
+
+
+def ensure_writable() -> str | None:
+    """Point ``NUMBA_CACHE_DIR`` at a writable copy of itself when it cannot be written;
+    the copy's path, or None when nothing changed. Call before numba is imported (it
+    reads the variable then)."""
+    path = os.environ.get("NUMBA_CACHE_DIR")
+    if not path or writable(path):
+        return None
+    try:
+        copy = tempfile.mkdtemp(prefix="tubecast-numba-")
+    except OSError:
+        log.warning(
+            "NUMBA_CACHE_DIR %s cannot be written and neither can the temporary folder: "
+            "numba will refuse to load the kernels; mount a writable folder there",
+            path,
+        )
+        return None
+    if os.path.isdir(path):
+        shutil.copytree(path, copy, dirs_exist_ok=True)
+    os.environ["NUMBA_CACHE_DIR"] = copy
+    log.info("NUMBA_CACHE_DIR %s cannot be written: using a copy in %s", path, copy)
+    return copy
