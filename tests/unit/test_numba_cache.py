@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -30,6 +31,7 @@ def test_the_service_imports_with_an_unwritable_cache_folder() -> None:
     assert done.returncode == 0, done.stderr[-2000:]
     used, seen = done.stdout.split()
     assert used == seen and used != UNWRITABLE and Path(used).is_dir()
+    shutil.rmtree(used)
 
 
 def test_an_unwritable_cache_is_copied_and_a_writable_one_is_kept(
