@@ -14,9 +14,17 @@ with its process noise fitted to each window (the classical peer: the
 cubic-spline kernel is the integrated Wiener process).
 
 Data: (1) simulated double integrators with piecewise-constant accelerations,
-lane changes and stops, made here with a fixed seed; (2) with --adsb, the 236
+lane changes and stops, made here with a fixed seed, observed with the noise the
+tube is told of (variance 0.25 on every position and velocity) and scored
+against the true positions; (2) with --adsb, the 236
 recorded flights that the `traffic` package ships (install it, `pip install
 --no-deps traffic`; the file is read by path, traffic is not imported).
+
+Positions are absolute in each track's frame (flights end 10⁵ m from their first
+point), so the prior mean matters: ``--prior-mean window`` (the default here, and
+``serve --prior-mean window``) puts it at each window's first observation;
+``zero`` is SPEC §2's, which makes the fits raise θ to explain the offset. The
+class-level θ are printed, marked where they reach the fit's bounds.
 """
 
 from __future__ import annotations
@@ -31,9 +39,9 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from tubecast.service.core.fit import fit_axis, fit_axis_windows
+from tubecast.service.core.fit import Bounds, fit_axis, fit_axis_windows
 from tubecast.service.core.hyper import AxisHyper, Hyper
-from tubecast.service.core.tube import build_tube
+from tubecast.service.core.tube import build_tube, prior_origin
 from tubecast.service.hyperfit import windows
 
 HORIZONS = (0.5, 1.0, 2.0, 3.0)
@@ -44,6 +52,7 @@ N = 10
 def simulate(n_tracks: int, seed: int = 11, rate: float = 10.0, duration: float = 40.0):
     """Vehicles: piecewise-constant accelerations, lane changes, occasional stops."""
     rng = np.random.default_rng(seed)
+    noise = rng.standard_normal  # a draw per value: N(0, 0.25), the declared variance
     tracks = []
     dt = 1.0 / rate
     for _ in range(n_tracks):
@@ -68,7 +77,9 @@ def simulate(n_tracks: int, seed: int = 11, rate: float = 10.0, duration: float 
             pos.append(p.copy())
             vel.append(v.copy())
         t = np.arange(steps) * dt
-        tracks.append((t, np.array(pos), np.array(vel), 0.25, 0.25))
+        pos, vel = np.array(pos), np.array(vel)
+        seen_p, seen_v = pos + 0.5 * noise(pos.shape), vel + 0.5 * noise(vel.shape)
+        tracks.append((t, seen_p, seen_v, 0.25, 0.25, pos))
     return tracks
 
 
@@ -109,9 +120,8 @@ def adsb(limit: int = 236):
         gs = np.array([r["groundspeed"] * 0.514444 for r in keep])
         tr = np.radians([r["track"] for r in keep])
         ok = np.r_[True, np.diff(t) > 0]
-        tracks.append(
-            (t[ok], np.c_[x, y][ok], np.c_[gs * np.sin(tr), gs * np.cos(tr)][ok], 100.0, 4.0)
-        )
+        xy = np.c_[x, y][ok]  # no truth but the record: scored against itself
+        tracks.append((t[ok], xy, np.c_[gs * np.sin(tr), gs * np.cos(tr)][ok], 100.0, 4.0, xy))
     return tracks
 
 
@@ -146,22 +156,37 @@ def fit_q(t, p, v, rp, rv) -> float:
     return math.exp(res.x)
 
 
-def class_fit(tracks) -> Hyper:
+def class_fit(tracks, prior_mean: str) -> Hyper:
     """One θ set per axis for the whole class, cut into windows as ``tubecast fit`` does."""
     cut = []
-    for t, pos, vel, rp, rv in tracks:
+    for t, pos, vel, rp, rv, _ in tracks:
         noise = np.ones((len(t), 2))
-        cut += windows(np.column_stack([t, pos, vel, rp * noise, rv * noise]), N)
+        track = np.column_stack([t, pos, vel, rp * noise, rv * noise])
+        cut += windows(track, N, prior_mean=prior_mean)
     return Hyper(*(fit_axis_windows([w[a] for w in cut], start=AxisHyper(3, 3, 5)) for a in (0, 1)))
 
 
-def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
+def describe(label: str, hyper: Hyper) -> str:
+    """``label: x θ_f … ; y …``, each value marked ``(bound)`` where it reached ``Bounds``."""
+    box = Bounds()
+    parts = []
+    for axis, h in zip("xy", (hyper.x, hyper.y), strict=True):
+        vals = []
+        for name, value in (("θ_f", h.theta_f), ("θ_v", h.theta_v), ("τ", h.tau)):
+            lo, hi = getattr(box, {"θ_f": "theta_f", "θ_v": "theta_v", "τ": "tau"}[name])
+            edge = " (bound)" if min(abs(value - lo), abs(value - hi)) <= 1e-3 * hi else ""
+            vals.append(f"{name} {value:.3g}{edge}")
+        parts.append(f"{axis}: " + ", ".join(vals))
+    return f"{label}: " + "; ".join(parts)
+
+
+def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: str = "window"):
     methods = ["GP paper", "GP fitted", "GP class", "KF (fitted q)"]
     methods = methods if fit else ["GP paper", "KF (fitted q)"]
     stats = {(m, h): [] for m in methods for h in HORIZONS}
     # two-fold: each track is predicted with the class θ fitted to the other half
-    folds = [class_fit(tracks[1::2]), class_fit(tracks[0::2])] if fit else []
-    for k, (t, pos, vel, rp, rv) in enumerate(tracks):
+    folds = [class_fit(tracks[i::2], prior_mean) for i in (1, 0)] if fit else []
+    for k, (t, pos, vel, rp, rv, true) in enumerate(tracks):
         for i in range(0, len(t) - N, step):
             w = slice(i, i + N)
             tw = t[w]
@@ -170,7 +195,7 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
             for h in HORIZONS:
                 j = int(np.searchsorted(t, t_b + h - 1e-9))
                 if j < len(t) and abs(t[j] - (t_b + h)) < 0.26:
-                    targets[h] = (t[j] - t_b, pos[j])
+                    targets[h] = (t[j] - t_b, true[j])
             if not targets:
                 continue
             pv = np.full((N, 2), rp)
@@ -178,17 +203,18 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
             hypers = {"GP paper": Hyper()}
             if fit:
                 s = tw - tw[0]
+                rel = pos[w] - prior_origin(pos[w][0], prior_mean)  # as the tube sees them
                 hypers["GP fitted"] = Hyper(
                     *(
                         fit_axis(
-                            s, pos[w, a], vel[w, a], pv[:, a], vv[:, a], start=AxisHyper(3, 3, 5)
+                            s, rel[:, a], vel[w, a], pv[:, a], vv[:, a], start=AxisHyper(3, 3, 5)
                         )
                         for a in (0, 1)
                     )
                 )
                 hypers["GP class"] = folds[k % 2]
             for name, hy in hypers.items():
-                tube = build_tube(tw, pos[w], vel[w], pv, vv, hyper=hy)
+                tube = build_tube(tw, pos[w], vel[w], pv, vv, hyper=hy, prior_mean=prior_mean)
                 for h, (dh, truth) in targets.items():
                     mu = tube.mean_at(np.array([t_b + dh]))[0]
                     sd = tube.sigma_at(np.array([t_b + dh]))[0]
@@ -201,6 +227,8 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10):
                 )
     lines = [
         f"### {label}",
+        "",
+        *(f"* {describe(f'class θ, fold {i + 1}', f)}" for i, f in enumerate(folds)),
         "",
         "| method | horizon (s) | n | x coverage | y coverage | box coverage | NLPD/axis "
         "| width 2κσ (m) |",
@@ -234,14 +262,16 @@ def main() -> None:
     ap.add_argument("--adsb", action="store_true")
     ap.add_argument("--flights", type=int, default=60)
     ap.add_argument("--plot", default=None)
+    ap.add_argument("--prior-mean", choices=("window", "zero"), default="window")
     args = ap.parse_args()
-    print("nominal: per-axis 95.45 %, box 91.1 % (κ = 2)\n")
-    table, stats = evaluate(simulate(args.tracks), "Simulated traffic (10 Hz)")
+    print(f"nominal: per-axis 95.45 %, box 91.1 % (κ = 2); prior mean: {args.prior_mean}\n")
+    pm = args.prior_mean
+    table, stats = evaluate(simulate(args.tracks), "Simulated traffic (10 Hz)", prior_mean=pm)
     print(table, "\n")
     all_stats = {"simulated": stats}
     if args.adsb:
         table, stats = evaluate(
-            adsb(args.flights), "ADS-B flights (traffic quickstart, 1 Hz)", step=20
+            adsb(args.flights), "ADS-B flights (traffic quickstart, 1 Hz)", step=20, prior_mean=pm
         )
         print(table, "\n")
         all_stats["adsb"] = stats

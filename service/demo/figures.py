@@ -90,6 +90,7 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     tt = np.linspace(0.0, T_I, 601)
     mt, st = tube.mu(tt), tube.sd(tt)
+    true_t, _ = scenario.truth(tt)
     for a, ax in enumerate(axes):
         ax.fill_between(
             tt,
@@ -100,6 +101,7 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
             label="μ ± κσ",
         )
         ax.plot(tt, mt[:, a], color="tab:blue", label="μ")
+        ax.plot(tt, true_t[:, a], ":", color="k", lw=1, label="obstacle (true)")
         ax.plot([o.t for o in obs], op[:, a], "o", ms=3, color="tab:blue", label="observations")
         for path, r, c, ls in zip(paths, result.results, COLORS, STYLES, strict=True):
             tag = "collides: shaded" if not r.safe else "safe"
@@ -113,13 +115,14 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
     axes[1].set_xlabel("t (s)")
     fig.text(
         0.01,
-        0.005,
+        0.004,
         "paper's θ_f = 10, θ_v = 30: the kernel reads a velocity v as a slope "
-        "v·θ_f/θ_v, so the mean lags the positions it fits",
+        "v·θ_f/θ_v, so the mean lags the true obstacle (dotted),\nand a verdict may rest "
+        "on that lag (README: a note on the paper's hyperparameters)",
         fontsize=7,
         color="gray",
     )
-    written.append(_save(fig, out / f"{scenario.name}-xt-yt.png"))
+    written.append(_save(fig, out / f"{scenario.name}-xt-yt.png", bottom=0.04))
 
     # 3. d(t) against Δ, exact collision intervals shaded
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -145,6 +148,7 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
         m, s = tube.mu(np.array([ts]))[0], tube.sd(np.array([ts]))[0]
         ax.add_patch(Rectangle(m - k * s, *(2 * k * s), color="tab:blue", alpha=0.3))
         ax.plot(*m, "+", color="tab:blue")
+        ax.plot(*scenario.truth(np.array([ts]))[0][0], "x", color="k", label="obstacle (true)")
         for path, c in zip(paths, COLORS, strict=True):
             p = path.at(np.array([ts]))[0]
             ax.plot(*p, "o", color=c)
@@ -159,13 +163,15 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
         )
         ax.set_aspect("equal")
     axes[0].set_ylabel("y (m)")
-    fig.suptitle(f"{scenario.title}: tube box and agents (circles: Δ)")
+    axes[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(f"{scenario.title}: tube box, the true obstacle (×) and agents (circles: Δ)")
     written.append(_save(fig, out / f"{scenario.name}-snapshots.png"))
     return written
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig: plt.Figure, path: Path, bottom: float = 0.0) -> Path:
+    """Write ``fig``; ``bottom`` is the figure's share kept free for a caption."""
+    fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
