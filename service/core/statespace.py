@@ -30,7 +30,7 @@ try:  # pragma: no cover - exercised when numba is installed
     from numba.core import config as _numba_config
 
     if _cache is not None:  # numba may have been imported, and read it, before us
-        _numba_config.CACHE_DIR = _cache
+        _numba_config.CACHE_DIR = _cache  # type: ignore[attr-defined]
 except ImportError:  # pragma: no cover
     njit = None
 
