@@ -21,9 +21,9 @@ recorded flights that the `traffic` package ships (install it, `pip install
 --no-deps traffic`; the file is read by path, traffic is not imported).
 
 Positions are absolute in each track's frame (flights end 10⁵ m from their first
-point), so the prior mean matters: ``--prior-mean window`` (the default here, and
-``serve --prior-mean window``) puts it at each window's first observation;
-``zero`` is SPEC §2's, which makes the fits raise θ to explain the offset. The
+point), so the prior mean matters: ``--prior-mean window`` (``serve --prior-mean
+window``) puts it at each window's first observation; ``zero`` (the default, SPEC
+§2's and the service's) makes the fits raise θ to explain the offset. The
 class-level θ are printed, marked where they reach the fit's bounds.
 """
 
@@ -123,6 +123,28 @@ def adsb(limit: int = 236):
         xy = np.c_[x, y][ok]  # no truth but the record: scored against itself
         tracks.append((t[ok], xy, np.c_[gs * np.sin(tr), gs * np.cos(tr)][ok], 100.0, 4.0, xy))
     return tracks
+
+
+def consistency(tracks) -> str:
+    """How well positions agree with the reported velocities, step by step: the residual
+    ``p[k+1] − p[k] − ½(v[k] + v[k+1])·Δt``, which position noise of variance rp alone
+    keeps near √(2 rp) rms; turning and straight steps apart."""
+    res, turn = [], []
+    for t, p, v, *_ in tracks:
+        d = np.diff(t)
+        res.append(np.diff(p, axis=0) - 0.5 * (v[1:] + v[:-1]) * d[:, None])
+        heading = np.unwrap(np.arctan2(v[:, 0], v[:, 1]))
+        turn.append(np.degrees(np.abs(np.diff(heading)) / d))
+    r, rate = np.concatenate(res), np.concatenate(turn)
+    straight = rate < 0.5
+    rms = np.sqrt(np.mean(r**2, axis=0))
+    q = np.percentile(np.abs(r[straight, 0]), [50, 90])
+    return (
+        f"step consistency ({len(r)} steps): residual rms x {rms[0]:.1f} m, y {rms[1]:.1f} m "
+        f"(declared position noise alone: {math.sqrt(2 * tracks[0][3]):.1f} m); "
+        f"{straight.mean():.0%} of steps turn under 0.5°/s, and their |x residual| has "
+        f"median {q[0]:.1f} m, 90th percentile {q[1]:.1f} m"
+    )
 
 
 def kalman_cv(t, p, v, rp, rv, q, horizon):
@@ -262,7 +284,7 @@ def main() -> None:
     ap.add_argument("--adsb", action="store_true")
     ap.add_argument("--flights", type=int, default=60)
     ap.add_argument("--plot", default=None)
-    ap.add_argument("--prior-mean", choices=("window", "zero"), default="window")
+    ap.add_argument("--prior-mean", choices=("zero", "window"), default="zero")
     args = ap.parse_args()
     print(f"nominal: per-axis 95.45 %, box 91.1 % (κ = 2); prior mean: {args.prior_mean}\n")
     pm = args.prior_mean
@@ -270,16 +292,18 @@ def main() -> None:
     print(table, "\n")
     all_stats = {"simulated": stats}
     if args.adsb:
+        flights = adsb(args.flights)
         table, stats = evaluate(
-            adsb(args.flights), "ADS-B flights (traffic quickstart, 1 Hz)", step=20, prior_mean=pm
+            flights, "ADS-B flights (traffic quickstart, 1 Hz)", step=20, prior_mean=pm
         )
         print(table, "\n")
+        print(consistency(flights), "\n")
         all_stats["adsb"] = stats
     if args.plot:
-        reliability(all_stats, args.plot)
+        reliability(all_stats, args.plot, pm)
 
 
-def reliability(all_stats, path: str) -> None:
+def reliability(all_stats, path: str, prior_mean: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -302,7 +326,7 @@ def reliability(all_stats, path: str) -> None:
         ax.set(
             xlabel="nominal per-axis coverage (%)",
             ylabel="observed (%)",
-            title=f"{label}: reliability at 2 s ahead",
+            title=f"{label}: reliability at 2 s ahead (prior mean: {prior_mean})",
         )
         ax.legend(fontsize=8)
     fig.tight_layout()
