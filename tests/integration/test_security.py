@@ -220,3 +220,75 @@ def _version(c: Client, name: str) -> int:
         return c.tube(name).version
     except TubecastError:
         return -1
+
+
+def test_a_router_applies_the_roles_to_the_replicas_behind_it(
+    spawn, tmp_path: Path, monkeypatch
+) -> None:
+    """The compose layout (replicas in client mode behind a router) with
+    ``router-acl.json5``: the router logs every session in and applies the roles, so the
+    replicas' own ACL is not needed (behind a plain router it could not work)."""
+    import os
+
+    (tmp_path / "users.txt").write_text("sensor:s3nsor\nagent:ag3nt\nreplica:change-me\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    conf = json5(CONFIG / "router-acl.json5")
+    conf["listen"]["endpoints"] = [ep]
+    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "users.txt")
+    router = subprocess.Popen(
+        [*tubecast_exe(), "router", "--config", str(write(tmp_path, "router.json5", conf))],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert router.stdout is not None and "ready" in router.stdout.readline()
+        login = write(tmp_path, "login.json5", json5(CONFIG / "replica-login.json5"))
+        svc = spawn("--config", str(login), "--connect", ep, "--mode", "client")
+        env = {  # the container's health check: the replica's login, where serve connects
+            **os.environ,
+            "TUBECAST_CONFIG": str(login),
+            "TUBECAST_CONNECT": ep,
+            "TUBECAST_MODE": "client",
+            "TUBECAST_ZID_FILE": str(tmp_path / "zid"),
+        }
+        (tmp_path / "zid").write_text(svc.zid)
+        done = subprocess.run(
+            [*tubecast_exe(), "status", "--self", "--timeout", "5"],
+            capture_output=True, text=True, timeout=60, env=env,
+        )  # fmt: skip
+        assert done.returncode == 0 and svc.zid in done.stdout, done.stderr
+
+        def who(user: str | None, password: str = "") -> Path:
+            c = json5(CONFIG / "acl-sensor.json5")
+            c["mode"], c["connect"]["endpoints"] = "client", [ep]
+            if user is None:
+                del c["transport"]
+            else:
+                c["transport"]["auth"]["usrpwd"] = {"user": user, "password": password}
+            return write(tmp_path, f"who-{user}-{password}.json5", c)
+
+        req = CheckRequest(trajectories=candidates(), safety_distance=2.0, obstacles=["car"])
+        with (
+            Client(config=who("sensor", "s3nsor"), timeout=1.5, retries=0) as sensor,
+            Client(config=who("agent", "ag3nt"), timeout=3.0) as agent,
+        ):
+            wait_for(lambda: agent.replicas == [svc.zid], what="the replica behind the router")
+            sensor.observe(window("car"))  # sensors may write
+            wait_for(lambda: _version(agent, "car") == 10, what="the sensor's observations")
+            assert not agent.check(req).results[0].safe  # agents may query
+            agent.observe(Observation(obstacle="car", t=2.0, position=(0, 0), velocity=(0, 0)))
+            with pytest.raises(NoReplica):  # sensors may not query
+                sensor.check(req)
+            with Client(config=who("agent", "ag3nt"), timeout=1.0, retries=0) as writer:
+                with pytest.raises(NoReplica):  # nor agents write, by ingest either
+                    writer.ingest(IngestRequest(observations=window("car-3")))
+            assert _version(agent, "car") == 10, "the agent's write was denied"
+        for creds in ((None, ""), ("agent", "wrong")):
+            with Client(config=who(*creds), timeout=1.0, retries=0) as stranger:
+                with pytest.raises(NoReplica):
+                    stranger.check(req)
+    finally:
+        router.terminate()
+        router.wait(10)
+        if router.stdout is not None:
+            router.stdout.close()
