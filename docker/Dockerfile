@@ -11,8 +11,9 @@ COPY pyproject.toml README.md ./
 COPY schemas ./schemas
 COPY client ./client
 COPY service ./service
+# zenoh pinned to the router's release (compose.yaml): the README's 1.10.2 notes hold
 RUN python3 -m venv /opt/tubecast \
-    && /opt/tubecast/bin/pip install --no-cache-dir ".[service]"
+    && /opt/tubecast/bin/pip install --no-cache-dir ".[service]" "eclipse-zenoh==1.10.2"
 
 FROM ${BASE}
 LABEL org.opencontainers.image.title="tubecast" \
