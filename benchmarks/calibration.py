@@ -139,11 +139,13 @@ def consistency(tracks) -> str:
     straight = rate < 0.5
     rms = np.sqrt(np.mean(r**2, axis=0))
     q = np.percentile(np.abs(r[straight, 0]), [50, 90])
+    qt = np.percentile(np.abs(r[~straight, 0]), [50, 90])
     return (
         f"step consistency ({len(r)} steps): residual rms x {rms[0]:.1f} m, y {rms[1]:.1f} m "
         f"(declared position noise alone: {math.sqrt(2 * tracks[0][3]):.1f} m); "
-        f"{straight.mean():.0%} of steps turn under 0.5°/s, and their |x residual| has "
-        f"median {q[0]:.1f} m, 90th percentile {q[1]:.1f} m"
+        f"{straight.mean():.0%} of steps turn under 0.5°/s: their |x residual| has "
+        f"median {q[0]:.1f} m, 90th percentile {q[1]:.1f} m; the turning steps' "
+        f"{qt[0]:.1f} m and {qt[1]:.1f} m"
     )
 
 

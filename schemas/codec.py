@@ -145,13 +145,18 @@ def decode(
 
 _REPLY_DECODER: Final = msgspec.msgpack.Decoder()
 """msgspec's msgpack parser, for replies: a 5.4 kB CheckResult in 26 µs against msgpack's
-41 µs (p50s right after a get), and it refuses trailing bytes as msgpack does."""
+41 µs (p50s right after a get); it refuses bad bytes, trailing and truncated ones as
+msgpack does."""
 
 
 def decode_reply(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
     """``decode`` of a service's reply: no size cap (64 candidates against 4,096 obstacles
-    answer in tens of MB), parsed by msgspec. Requests stay on ``loads``: a reply's map keys
-    are the service's own, but a request's must be refused when they are not strings."""
+    answer in tens of MB), parsed by msgspec.
+
+    One difference from ``decode``: msgspec reads map keys that are not strings, which
+    msgpack refused, and leaves them to pydantic, which refuses one where it types the
+    keys (``Error.details``) and ignores one where it would ignore an unknown field.
+    Requests stay on ``loads``: their keys are the caller's, refused when not strings."""
     if encoding == JSON:
         return decode(model, payload, encoding, cap=None)
     try:

@@ -17,6 +17,7 @@ import zenoh
 from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
 from . import stopping
+from .core import numba_cache
 from .core.tube import PRIOR_MEANS
 from .predictor import Predictor, PredictorConfig
 from .server import Server, ServerConfig
@@ -153,6 +154,28 @@ def _env_list(name: str) -> list[str]:
     return [s.strip() for s in raw.split(",") if s.strip()]
 
 
+def _open(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` on a helper thread while the main thread waits in Python: a client
+    waiting for its router sits in zenoh's open, and a signal's handler, which runs only
+    on the main thread between bytecodes, waited until the open returned."""
+    out: list[zenoh.Session | BaseException] = []
+    opened = threading.Event()
+
+    def work() -> None:
+        try:
+            out.append(zenoh.open(conf))
+        except BaseException as e:  # raised on the main thread, below
+            out.append(e)
+        finally:
+            opened.set()
+
+    threading.Thread(target=work, name="tubecast-open", daemon=True).start()
+    stopping.wait(opened)
+    if isinstance(out[0], BaseException):
+        raise out[0]
+    return out[0]
+
+
 def run(args: argparse.Namespace) -> int:
     level = args.log_level or os.environ.get(ENV["log_level"], "INFO")
     logging.basicConfig(
@@ -226,15 +249,16 @@ def run(args: argparse.Namespace) -> int:
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
     from .predictor import warm_up
 
-    done, opening = threading.Event(), threading.Event()
+    done, opened = threading.Event(), threading.Event()
     servers: list[Server] = []
 
     def on_signal() -> None:
         done.set()
-        if not opening.is_set():
-            # compiling (up to a minute on a first start): no session, nothing accepted.
-            # As PID 1 in a container the default action is ignored, so `docker stop`
-            # waited out its grace and killed; numba writes its cache files atomically
+        if not opened.is_set():
+            # compiling (up to a minute on a first start), or opening the session (a client
+            # waiting for its router): nothing accepted yet. As PID 1 in a container the
+            # default action is ignored, so `docker stop` waited out its grace and killed;
+            # numba writes its cache files atomically
             log.info("stopped before serving")
             logging.shutdown()
             os._exit(0)
@@ -242,11 +266,17 @@ def run(args: argparse.Namespace) -> int:
             server.request_stop()
 
     stopping.on_stop_signals(on_signal)
+    if numba_cache.COPY:  # made at import, before logging was set up
+        log.info(
+            "NUMBA_CACHE_DIR cannot be written: the kernels load from a copy in %s",
+            numba_cache.COPY,
+        )
     log.info("loading the compiled kernels (a first start compiles them, ≈ 25–60 s)")
     warm_up()  # compile (or load) the numba kernels before taking queries
     conf = zenoh_config(mode=mode, listen=listen, connect=connect, config=config_file)
-    opening.set()
-    with _cpu_latency(latency_us), zenoh.open(conf) as session:
+    log.info("opening the zenoh session")
+    with _cpu_latency(latency_us), _open(conf) as session:
+        opened.set()
         server = Server(Predictor(predictor_config), session, server_config)
         servers.append(server)
         if done.is_set():  # a signal while the session opened

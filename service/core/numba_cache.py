@@ -9,12 +9,16 @@ read-only root file system. A copy keeps the kernels the image compiled.
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import shutil
 import tempfile
 
 log = logging.getLogger("tubecast.service")
+
+COPY: str | None = None
+"""The copy ``ensure_writable`` made in this process, if any (removed at exit)."""
 
 
 def writable(path: str) -> bool:
@@ -44,8 +48,14 @@ def ensure_writable() -> str | None:
             path,
         )
         return None
-    if os.path.isdir(path):
-        shutil.copytree(path, copy, dirs_exist_ok=True)
+    try:
+        if os.path.isdir(path):
+            shutil.copytree(path, copy, dirs_exist_ok=True)
+    except OSError as e:  # unreadable too (another user's 0700 folder): compile afresh
+        log.warning("NUMBA_CACHE_DIR %s cannot be copied (%s): the kernels compile", path, e)
+    global COPY
+    COPY = copy
+    atexit.register(shutil.rmtree, copy, ignore_errors=True)  # each start made its own
     os.environ["NUMBA_CACHE_DIR"] = copy
     log.info("NUMBA_CACHE_DIR %s cannot be written: using a copy in %s", path, copy)
     return copy

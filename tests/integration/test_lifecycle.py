@@ -376,6 +376,34 @@ def test_sigterm_while_the_kernels_compile_ends_serve_at_once(tmp_path) -> None:
             proc.wait(10)
 
 
+def test_sigterm_while_the_session_opens_ends_serve_at_once(tmp_path) -> None:
+    """A client-mode replica waiting for its router (``connect/timeout_ms: -1``) sat in
+    zenoh's open: a SIGTERM then only set a flag, and the process ran on until SIGKILL."""
+    import signal
+    import time
+
+    log = tmp_path / "serve.log"
+    conf = tmp_path / "wait.json5"
+    conf.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:1"], timeout_ms: -1}}')
+    proc = subprocess.Popen(
+        [*tubecast_exe(), "serve", "--mode", "client", "--config", str(conf)],
+        stdout=subprocess.PIPE, stderr=log.open("w"), text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    try:
+        wait_for(lambda: "opening the zenoh" in log.read_text(), timeout=60.0, what="the open")
+        time.sleep(0.5)  # inside zenoh's open, retrying the router
+        began = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0, log.read_text()[-2000:]
+        assert time.monotonic() - began < 5.0
+        assert "stopped before serving" in log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
 def test_serve_stops_when_sigterm_lands_on_a_zenoh_thread(spawn) -> None:
     """``docker stop`` signals the process, and the kernel may hand that to one of zenoh's
     threads: serve then slept on until SIGKILL, 10 s later, dropping its clean exit."""

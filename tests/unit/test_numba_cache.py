@@ -15,9 +15,14 @@ from tubecast.service.core import numba_cache
 UNWRITABLE = "/proc/tubecast-numba-cache"  # even root cannot make a file there
 
 
-def test_the_service_imports_with_an_unwritable_cache_folder() -> None:
+@pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("setpriv") is None, reason="needs root and setpriv"
+)
+def test_the_service_imports_as_another_user_with_an_unwritable_cache_folder() -> None:
     """numba refused to decorate the kernels ("no locator available") when the image ran
-    as another user or read-only, so ``serve`` died at import."""
+    as another user or read-only, so ``serve`` died at import. Run as ``nobody``, who can
+    write neither the cache folder nor the installed sources' ``__pycache__`` (root could:
+    numba falls back there)."""
     pytest.importorskip("numba")
     code = (
         "import os, tubecast.service.predictor, tubecast.service.result_bytes; "
@@ -25,13 +30,15 @@ def test_the_service_imports_with_an_unwritable_cache_folder() -> None:
         "print(os.environ['NUMBA_CACHE_DIR'], config.CACHE_DIR)"
     )
     env = {**os.environ, "NUMBA_CACHE_DIR": UNWRITABLE}
+    nobody = ["setpriv", "--reuid", "65534", "--regid", "65534", "--clear-groups"]
     done = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
-    )
+        [*nobody, sys.executable, "-c", code],
+        env=env, capture_output=True, text=True, timeout=120, cwd="/",
+    )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
     used, seen = done.stdout.split()
-    assert used == seen and used != UNWRITABLE and Path(used).is_dir()
-    shutil.rmtree(used)
+    assert used == seen and used != UNWRITABLE
+    assert not Path(used).exists(), "the copy outlived the process"
 
 
 def test_an_unwritable_cache_is_copied_and_a_writable_one_is_kept(
@@ -47,5 +54,11 @@ def test_an_unwritable_cache_is_copied_and_a_writable_one_is_kept(
     real = numba_cache.writable
     monkeypatch.setattr(numba_cache, "writable", lambda p: p != str(built) and real(p))
     copy = numba_cache.ensure_writable()
-    assert copy is not None and os.environ["NUMBA_CACHE_DIR"] == copy
-    assert (Path(copy) / "sub" / "kernel.nbi").read_bytes() == b"index"
+    try:
+        assert copy is not None and os.environ["NUMBA_CACHE_DIR"] == copy
+        assert numba_cache.COPY == copy
+        assert (Path(copy) / "sub" / "kernel.nbi").read_bytes() == b"index"
+    finally:
+        if copy:
+            shutil.rmtree(copy)
+    monkeypatch.setattr(numba_cache, "COPY", None)

@@ -229,6 +229,16 @@ def test_a_reply_decodes_as_the_request_path_does_and_refuses_the_same_bytes() -
         codec.decode_reply(CheckResult, b"\x91" * 100_000 + b"\x90")
     with pytest.raises(InvalidRequest, match=r"results\.0\.safe"):
         codec.decode_reply(CheckResult, codec.dumps({"results": [{"trajectory": 0, "safe": 2}]}))
+    # the one difference: a key that is not a string is pydantic's to judge
+    import msgpack
+
+    odd = msgpack.packb({"results": [], 1: 2})
+    with pytest.raises(InvalidRequest, match="map key"):
+        codec.decode(CheckResult, odd)
+    assert codec.decode_reply(CheckResult, odd) == CheckResult(results=[])  # as if unknown
+    typed = msgpack.packb({"code": "internal", "message": "m", "details": {1: 2}})
+    with pytest.raises(InvalidRequest, match=r"details\.1"):
+        codec.decode_reply(Error, typed)
 
 
 def test_encoding_is_chosen_by_zenoh_encoding_string() -> None:
