@@ -156,13 +156,7 @@ def test_passwords_and_acl_roles(spawn, tmp_path: Path, monkeypatch) -> None:
     monkeypatch.delenv("TUBECAST_ZID_FILE")
 
     def peer(user: str | None, password: str = "", at: str = ep) -> Path:
-        c = json5(CONFIG / "acl-sensor.json5")
-        c["connect"]["endpoints"] = [at]
-        if user is None:
-            del c["transport"]
-        else:
-            c["transport"]["auth"]["usrpwd"] = {"user": user, "password": password}
-        return write(tmp_path, f"peer-{user}-{password}.json5", c)
+        return login(tmp_path, user, password, at)
 
     req = CheckRequest(trajectories=candidates(), safety_distance=2.0, obstacles=["car"])
     with (
@@ -170,12 +164,7 @@ def test_passwords_and_acl_roles(spawn, tmp_path: Path, monkeypatch) -> None:
         Client(config=peer("agent", "ag3nt"), timeout=3.0) as agent,
     ):
         wait_for(lambda: bool(agent.replicas), what="the service")
-        sensor.observe(window("car"))  # sensors may write
-        wait_for(lambda: _version(agent, "car") == 10, what="the sensor's observations")
-        assert not agent.check(req).results[0].safe  # agents may query
-        agent.observe(Observation(obstacle="car", t=2.0, position=(0, 0), velocity=(0, 0)))
-        with pytest.raises(NoReplica):  # sensors may not query
-            sensor.check(req)
+        _roles(sensor, agent, req)
         with pytest.raises(NoReplica):  # not even with a wildcard
             sensor.tube("car")
         wild = [r for r in sensor.session.get("tubecast/@v1/**", payload=b"", timeout=1.0)]
@@ -215,6 +204,28 @@ def test_passwords_and_acl_roles(spawn, tmp_path: Path, monkeypatch) -> None:
             assert stranger.status() == []
 
 
+def login(tmp: Path, user: str | None, password: str, at: str, mode: str = "peer") -> Path:
+    """A config like ``acl-sensor.json5`` connecting to ``at`` as ``user`` (None: no login)."""
+    c = json5(CONFIG / "acl-sensor.json5")
+    c["mode"], c["connect"]["endpoints"] = mode, [at]
+    if user is None:
+        del c["transport"]
+    else:
+        c["transport"]["auth"]["usrpwd"] = {"user": user, "password": password}
+    return write(tmp, f"{mode}-{user}-{password}-{at.rsplit(':', 1)[-1]}.json5", c)
+
+
+def _roles(sensor: Client, agent: Client, req: CheckRequest) -> None:
+    """Sensors write and may not query; agents query, and their write of "car" is dropped
+    (the callers check it after their own steps: a dropped put has no reply)."""
+    sensor.observe(window("car"))
+    wait_for(lambda: _version(agent, "car") == 10, what="the sensor's observations")
+    assert not agent.check(req).results[0].safe
+    agent.observe(Observation(obstacle="car", t=2.0, position=(0, 0), velocity=(0, 0)))
+    with pytest.raises(NoReplica):
+        sensor.check(req)
+
+
 def _version(c: Client, name: str) -> int:
     try:
         return c.tube(name).version
@@ -242,11 +253,11 @@ def test_a_router_applies_the_roles_to_the_replicas_behind_it(
     )
     try:
         assert router.stdout is not None and "ready" in router.stdout.readline()
-        login = write(tmp_path, "login.json5", json5(CONFIG / "replica-login.json5"))
-        svc = spawn("--config", str(login), "--connect", ep, "--mode", "client")
+        own = write(tmp_path, "login.json5", json5(CONFIG / "replica-login.json5"))
+        svc = spawn("--config", str(own), "--connect", ep, "--mode", "client")
         env = {  # the container's health check: the replica's login, where serve connects
             **os.environ,
-            "TUBECAST_CONFIG": str(login),
+            "TUBECAST_CONFIG": str(own),
             "TUBECAST_CONNECT": ep,
             "TUBECAST_MODE": "client",
             "TUBECAST_ZID_FILE": str(tmp_path / "zid"),
@@ -259,13 +270,7 @@ def test_a_router_applies_the_roles_to_the_replicas_behind_it(
         assert done.returncode == 0 and svc.zid in done.stdout, done.stderr
 
         def who(user: str | None, password: str = "") -> Path:
-            c = json5(CONFIG / "acl-sensor.json5")
-            c["mode"], c["connect"]["endpoints"] = "client", [ep]
-            if user is None:
-                del c["transport"]
-            else:
-                c["transport"]["auth"]["usrpwd"] = {"user": user, "password": password}
-            return write(tmp_path, f"who-{user}-{password}.json5", c)
+            return login(tmp_path, user, password, ep, mode="client")
 
         req = CheckRequest(trajectories=candidates(), safety_distance=2.0, obstacles=["car"])
         with (
@@ -273,12 +278,7 @@ def test_a_router_applies_the_roles_to_the_replicas_behind_it(
             Client(config=who("agent", "ag3nt"), timeout=3.0) as agent,
         ):
             wait_for(lambda: agent.replicas == [svc.zid], what="the replica behind the router")
-            sensor.observe(window("car"))  # sensors may write
-            wait_for(lambda: _version(agent, "car") == 10, what="the sensor's observations")
-            assert not agent.check(req).results[0].safe  # agents may query
-            agent.observe(Observation(obstacle="car", t=2.0, position=(0, 0), velocity=(0, 0)))
-            with pytest.raises(NoReplica):  # sensors may not query
-                sensor.check(req)
+            _roles(sensor, agent, req)
             with Client(config=who("agent", "ag3nt"), timeout=1.0, retries=0) as writer:
                 with pytest.raises(NoReplica):  # nor agents write, by ingest either
                     writer.ingest(IngestRequest(observations=window("car-3")))
