@@ -1021,9 +1021,9 @@ def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
 
 def _error_from(err: zenoh.ReplyError) -> TubecastError:
     try:
-        payload = err.payload.to_bytes()
-        codec.check_size(len(payload))  # an error is a line or two: a huge one is not ours
-        e = codec.decode_reply(Error, payload, codec.media_type(err.encoding))
+        # the request cap still holds: an error is a line or two, a huge one is not ours
+        enc = codec.media_type(err.encoding)
+        e = codec.decode(Error, err.payload.to_bytes(), enc, strict_keys=False)
     except TubecastError:
         return errors.Internal(f"undecodable error reply: {err.payload.to_bytes()[:200]!r}")
     return errors.exception_for(e.code, e.message, e.details)

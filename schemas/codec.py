@@ -79,17 +79,33 @@ def check_size(size: int, cap: int = MAX_PAYLOAD_BYTES) -> None:
         )
 
 
-def loads(payload: bytes, encoding: str = MSGPACK, cap: int | None = MAX_PAYLOAD_BYTES) -> Any:
+_REPLY_DECODER: Final = msgspec.msgpack.Decoder()
+"""msgspec's msgpack parser, for replies: a 5.4 kB CheckResult in 26 µs against msgpack's
+41 µs (p50s right after a get); it refuses bad bytes, trailing and truncated ones as
+msgpack does (its ``DecodeError`` is a ``ValueError``)."""
+
+
+def loads(
+    payload: bytes,
+    encoding: str = MSGPACK,
+    cap: int | None = MAX_PAYLOAD_BYTES,
+    *,
+    strict_keys: bool = True,
+) -> Any:
     """Parse bytes into plain data; every failure is ``InvalidRequest`` or ``TooLarge``.
 
     ``cap`` bounds what the service decodes; a client reading a service's reply passes
-    None (64 candidates against 4,096 obstacles answer in tens of MB).
+    None (64 candidates against 4,096 obstacles answer in tens of MB). ``strict_keys``
+    False parses msgpack with msgspec, which reads map keys that are not strings (msgpack
+    refuses them), leaving them to pydantic: for replies, whose keys are the service's.
     """
     if cap is not None:
         check_size(len(payload), cap)
     try:
         if encoding == JSON:
             return json.loads(payload)
+        if not strict_keys:
+            return _REPLY_DECODER.decode(payload)
         return msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as e:
         kind = "JSON" if encoding == JSON else "msgpack"
@@ -125,14 +141,20 @@ def validate(model: type[M], data: Any) -> M:
 
 
 def decode(
-    model: type[M], payload: bytes, encoding: str = MSGPACK, cap: int | None = MAX_PAYLOAD_BYTES
+    model: type[M],
+    payload: bytes,
+    encoding: str = MSGPACK,
+    cap: int | None = MAX_PAYLOAD_BYTES,
+    *,
+    strict_keys: bool = True,
 ) -> M:
-    """Parse and validate ``payload`` as ``model`` (``cap`` as in ``loads``).
+    """Parse and validate ``payload`` as ``model`` (``cap`` and ``strict_keys`` as in
+    ``loads``).
 
     JSON is parsed by pydantic itself (one pass, no intermediate objects).
     """
     if encoding != JSON:
-        return validate(model, loads(payload, encoding, cap))
+        return validate(model, loads(payload, encoding, cap, strict_keys=strict_keys))
     if cap is not None and len(payload) > cap:
         loads(payload, encoding, cap)  # raises TooLarge
     try:
@@ -143,12 +165,6 @@ def decode(
         raise InvalidRequest(describe(e, model.__name__), details={"errors": _errors(e)}) from None
 
 
-_REPLY_DECODER: Final = msgspec.msgpack.Decoder()
-"""msgspec's msgpack parser, for replies: a 5.4 kB CheckResult in 26 µs against msgpack's
-41 µs (p50s right after a get); it refuses bad bytes, trailing and truncated ones as
-msgpack does."""
-
-
 def decode_reply(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
     """``decode`` of a service's reply: no size cap (64 candidates against 4,096 obstacles
     answer in tens of MB), parsed by msgspec.
@@ -156,16 +172,8 @@ def decode_reply(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
     One difference from ``decode``: msgspec reads map keys that are not strings, which
     msgpack refused, and leaves them to pydantic, which refuses one where it types the
     keys (``Error.details``) and ignores one where it would ignore an unknown field.
-    Requests stay on ``loads``: their keys are the caller's, refused when not strings."""
-    if encoding == JSON:
-        return decode(model, payload, encoding, cap=None)
-    try:
-        data = _REPLY_DECODER.decode(payload)
-    except msgspec.DecodeError as e:
-        raise InvalidRequest(f"payload is not valid msgpack: {e}") from None
-    except RecursionError:
-        raise InvalidRequest("payload is nested too deeply") from None
-    return validate(model, data)
+    Requests keep ``strict_keys``: their keys are the caller's, refused when not strings."""
+    return decode(model, payload, encoding, cap=None, strict_keys=False)
 
 
 def describe(error: ValidationError, title: str) -> str:
