@@ -349,25 +349,25 @@ def test_sigterm_while_the_first_sync_retries_ends_serve_at_once(tmp_path, open_
         token.undeclare()
 
 
-def test_sigterm_while_the_kernels_compile_ends_serve_at_once(tmp_path) -> None:
-    """Signals were handled only once the kernels were compiled and the session open: as
-    PID 1 in a container, where the default action is ignored, a ``docker stop`` during a
-    first start's compile waited out its grace and ended in SIGKILL (exit 137)."""
+def _sigterm_before_serving(tmp_path: Path, args: list[str], marker: str, **env: str) -> None:
+    """Start ``serve ARGS``, SIGTERM it once its log says ``marker``; it must exit 0 within
+    5 s, saying it stopped before serving and without its ready line."""
     import signal
     import time
 
     log = tmp_path / "serve.log"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "NUMBA_CACHE_DIR": str(tmp_path / "nc")}
     proc = subprocess.Popen(
-        [*tubecast_exe(), "serve", "--listen", f"tcp/127.0.0.1:{free_port()}"],
-        stdout=subprocess.PIPE, stderr=log.open("w"), text=True, env=env,
+        [*tubecast_exe(), "serve", *args],
+        stdout=subprocess.PIPE, stderr=log.open("w"), text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1", **env},
     )  # fmt: skip
     try:
-        wait_for(lambda: "loading the compiled" in log.read_text(), timeout=60.0, what="warm-up")
+        wait_for(lambda: marker in log.read_text(), timeout=60.0, what=marker)
+        time.sleep(0.5)  # inside the step the marker announces
         began = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(15) == 0, log.read_text()[-2000:]  # not -15: it was handled
-        assert time.monotonic() - began < 5.0  # a hang guard: the compile takes 25-60 s
+        assert time.monotonic() - began < 5.0  # a hang guard
         assert "stopped before serving" in log.read_text()
         assert "ready" not in (proc.stdout.read() if proc.stdout else "")
     finally:
@@ -376,32 +376,23 @@ def test_sigterm_while_the_kernels_compile_ends_serve_at_once(tmp_path) -> None:
             proc.wait(10)
 
 
+def test_sigterm_while_the_kernels_compile_ends_serve_at_once(tmp_path) -> None:
+    """Signals were handled only once the kernels were compiled and the session open: as
+    PID 1 in a container, where the default action is ignored, a ``docker stop`` during a
+    first start's compile (25-60 s: a fresh cache folder) waited out its grace and ended
+    in SIGKILL (exit 137)."""
+    listen = ["--listen", f"tcp/127.0.0.1:{free_port()}"]
+    fresh = str(tmp_path / "nc")
+    _sigterm_before_serving(tmp_path, listen, "loading the compiled", NUMBA_CACHE_DIR=fresh)
+
+
 def test_sigterm_while_the_session_opens_ends_serve_at_once(tmp_path) -> None:
     """A client-mode replica waiting for its router (``connect/timeout_ms: -1``) sat in
     zenoh's open: a SIGTERM then only set a flag, and the process ran on until SIGKILL."""
-    import signal
-    import time
-
-    log = tmp_path / "serve.log"
     conf = tmp_path / "wait.json5"
     conf.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:1"], timeout_ms: -1}}')
-    proc = subprocess.Popen(
-        [*tubecast_exe(), "serve", "--mode", "client", "--config", str(conf)],
-        stdout=subprocess.PIPE, stderr=log.open("w"), text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-    try:
-        wait_for(lambda: "opening the zenoh" in log.read_text(), timeout=60.0, what="the open")
-        time.sleep(0.5)  # inside zenoh's open, retrying the router
-        began = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(15) == 0, log.read_text()[-2000:]
-        assert time.monotonic() - began < 5.0
-        assert "stopped before serving" in log.read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
+    args = ["--mode", "client", "--config", str(conf)]
+    _sigterm_before_serving(tmp_path, args, "opening the zenoh")
 
 
 def test_serve_stops_when_sigterm_lands_on_a_zenoh_thread(spawn) -> None:
