@@ -196,15 +196,15 @@ def describe(label: str, hyper: Hyper) -> str:
     parts = []
     for axis, h in zip("xy", (hyper.x, hyper.y), strict=True):
         vals = []
-        for name, value in (("θ_f", h.theta_f), ("θ_v", h.theta_v), ("τ", h.tau)):
-            lo, hi = getattr(box, {"θ_f": "theta_f", "θ_v": "theta_v", "τ": "tau"}[name])
+        for name, field in (("θ_f", "theta_f"), ("θ_v", "theta_v"), ("τ", "tau")):
+            value, (lo, hi) = getattr(h, field), getattr(box, field)
             edge = " (bound)" if min(abs(value - lo), abs(value - hi)) <= 1e-3 * hi else ""
             vals.append(f"{name} {value:.3g}{edge}")
         parts.append(f"{axis}: " + ", ".join(vals))
     return f"{label}: " + "; ".join(parts)
 
 
-def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: str = "window"):
+def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: str = "zero"):
     methods = ["GP paper", "GP fitted", "GP class", "KF (fitted q)"]
     methods = methods if fit else ["GP paper", "KF (fitted q)"]
     stats = {(m, h): [] for m in methods for h in HORIZONS}
