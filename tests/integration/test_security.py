@@ -233,6 +233,13 @@ def _version(c: Client, name: str) -> int:
         return -1
 
 
+def test_the_router_and_the_replica_configs_carry_the_same_roles() -> None:
+    """JSON5 has no includes: ``router-acl.json5`` repeats ``acl-service.json5``'s ACL, and
+    a rule changed in one must change in the other."""
+    router, replica = json5(CONFIG / "router-acl.json5"), json5(CONFIG / "acl-service.json5")
+    assert router["access_control"] == replica["access_control"]
+
+
 def test_a_router_applies_the_roles_to_the_replicas_behind_it(
     spawn, tmp_path: Path, monkeypatch
 ) -> None:
