@@ -185,6 +185,12 @@ def status(args: argparse.Namespace) -> int:
                 import time
 
                 deadline = time.monotonic() + args.timeout
+                if not client.replicas:  # a line to say why nothing shows yet
+                    print(
+                        f"tubecast status: waiting up to {args.timeout:g} s for a replica",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 while not client.replicas and time.monotonic() < deadline:
                     time.sleep(0.05)
             found = client.status()

@@ -27,6 +27,18 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def with_default_sigint(argv: list[str]) -> list[str]:
+    """``argv`` run with SIGINT at its default action. A shell starts a background job with
+    SIGINT ignored, its children inherit that (rightly keeping it), and a test's Ctrl-C then
+    does nothing. An exec keeps a disposition set to the default, so a tiny launcher sets it
+    and execs (``preexec_fn`` is unsafe once zenoh's threads run in this process)."""
+    launcher = (
+        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+        "os.execv(sys.argv[1], sys.argv[1:])"
+    )
+    return [sys.executable, "-c", launcher, *argv]
+
+
 def signal_a_zenoh_thread(pid: int, sig: int) -> str:
     """Send ``sig`` to one of process ``pid``'s zenoh threads, not its main thread (Linux
     ``tgkill``), as the kernel may pick any thread for a signal sent to the process.

@@ -158,19 +158,24 @@ def test_a_config_file_that_empties_its_endpoints_sets_them(tmp_path) -> None:
 
 def test_ctrl_c_and_a_closed_pipe_end_without_a_traceback() -> None:
     import signal
-    import time
 
-    from tests.conftest import free_port
+    from tests.conftest import free_port, with_default_sigint
 
     nobody = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tubecast.service.cli", "status", "--connect", nobody,
-         "--wait", "--timeout", "60"],
+        with_default_sigint([sys.executable, "-m", "tubecast.service.cli", "status",
+                             "--connect", nobody, "--wait", "--timeout", "60"]),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(3.0)  # imported and waiting
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
+    try:
+        assert proc.stderr is not None
+        line = proc.stderr.readline()  # imported, session open, and waiting
+        assert "waiting up to 60 s for a replica" in line, line
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        proc.wait()
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert "interrupted" in err
     # `tubecast schema | head -1`: the reader leaves after one line
