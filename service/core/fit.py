@@ -10,9 +10,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from . import statespace
 from .hyper import AxisHyper
 
 _LOG2PI = math.log(2.0 * math.pi)
@@ -144,3 +146,120 @@ def fit_axis_windows(
     )
     tf, tv, tau = np.exp(res.x)
     return AxisHyper(float(tf), float(tv), float(tau))
+
+
+def _summed_log_likelihood(
+    s: Any, p: Any, v: Any, rp: Any, rv: Any, starts: Any, tf: float, tv: float, tau: float,
+    noise: float,
+) -> float:  # fmt: skip
+    """``log_likelihood`` summed over windows laid end to end (window ``w`` is
+    ``starts[w]:starts[w + 1]``), with every noise variance times ``noise``."""
+    tf2, tv2 = tf * tf, tv * tv
+    total = 0.0
+    for w in range(len(starts) - 1):
+        m0 = m1 = 0.0
+        a = b = d = 0.0
+        prev = 0.0
+        for k in range(starts[w], starts[w + 1]):
+            u = s[k] + tau
+            h = u - prev
+            prev = u
+            m0 += h * m1
+            a, b, d = (a + 2.0 * h * b + h * h * d + h**3 / 3.0, b + h * d + h * h / 2.0, d + h)
+            sa, sb, sd = a + noise * rp[k] / tf2, b, d + noise * rv[k] / tv2
+            det = sa * sd - sb * sb
+            if not det > 0.0:
+                return -math.inf
+            y0, y1 = p[k] / tf - m0, v[k] / tv - m1
+            ia, ib, id_ = sd / det, -sb / det, sa / det
+            total -= 0.5 * (
+                y0 * (ia * y0 + ib * y1) + y1 * (ib * y0 + id_ * y1) + math.log(det) + 2.0 * _LOG2PI
+            )
+            k00, k01 = a * ia + b * ib, a * ib + b * id_
+            k10, k11 = b * ia + d * ib, b * ib + d * id_
+            m0, m1 = m0 + k00 * y0 + k01 * y1, m1 + k10 * y0 + k11 * y1
+            a, b, d = a - (k00 * a + k01 * b), b - (k00 * b + k01 * d), d - (k10 * b + k11 * d)
+        total -= (starts[w + 1] - starts[w]) * math.log(tf * tv)
+    return total
+
+
+_summed: Any = (
+    statespace.njit(cache=True, nogil=True)(_summed_log_likelihood)
+    if statespace.njit is not None
+    else _summed_log_likelihood
+)
+
+FD_STEP = 1e-2
+"""Step of the central differences of the log-parameters' gradient. Wide on purpose: its
+truncation error is a function of the data's shape, the same in every frame, while the
+rounding noise of the data (shifted by 1e5 m, say) is divided by it."""
+
+NOISE_BOUNDS = (1e-3, 1e4)
+"""Search range of the factor on declared measurement variances."""
+
+
+def fit_axis_noise(
+    windows: Sequence[Window],
+    *,
+    start: AxisHyper | None = None,
+    start_noise: float = 1.0,
+    bounds: Bounds | None = None,
+) -> tuple[AxisHyper, float]:
+    """θ and a factor on the declared noise variances of one axis, for a class of windows,
+    by maximum summed marginal likelihood (L-BFGS-B in log space, compiled likelihood).
+
+    Declared variances are often wrong by a factor (a sensor's datasheet against its
+    mounting); the factor is fitted with θ so that θ does not absorb it. ``θ_v = θ_f``:
+    the measured velocity is the derivative of the measured position (the kernel's own
+    reading of it), and a free ratio leaves a ridge of near-equal likelihood along which
+    the search ends anywhere.
+    """
+    from scipy.optimize import minimize
+
+    if not windows:
+        raise ValueError("expected at least one window to fit, got none")
+    bounds = bounds or Bounds()
+    start = start or AxisHyper()
+    cols = [np.concatenate([np.asarray(w[j], dtype=float) for w in windows]) for j in range(5)]
+    starts = np.zeros(len(windows) + 1, dtype=np.int64)
+    starts[1:] = np.cumsum([len(w[0]) for w in windows])
+    box = [
+        tuple(math.log(x) for x in b)
+        for b in (
+            (max(bounds.theta_f[0], bounds.theta_v[0]), min(bounds.theta_f[1], bounds.theta_v[1])),
+            bounds.tau,
+            NOISE_BOUNDS,
+        )
+    ]
+    x0 = np.clip(
+        np.log([math.sqrt(start.theta_f * start.theta_v), start.tau, start_noise]),
+        [b[0] for b in box],
+        [b[1] for b in box],
+    )
+    scale = float(starts[-1])
+
+    def cost(x: np.ndarray) -> float:
+        theta, tau, c = np.exp(x)
+        ll = _summed(*cols, starts, float(theta), float(theta), float(tau), float(c))
+        return 1e300 if not math.isfinite(ll) else -ll / scale
+
+    lo, hi = np.array([b[0] for b in box]), np.array([b[1] for b in box])
+
+    def gradient(x: np.ndarray) -> np.ndarray:
+        # central differences of a wide step: scipy's default (forward, 1e-8) multiplies a
+        # rounding-level change of the data (a shifted frame) by 1e8 into the path taken,
+        # and a flat ridge of the likelihood then ends the search visibly elsewhere
+        g = np.empty(len(x))
+        for i in range(len(x)):
+            up, down = x.copy(), x.copy()
+            up[i] = min(x[i] + FD_STEP, hi[i])
+            down[i] = max(x[i] - FD_STEP, lo[i])
+            g[i] = (cost(up) - cost(down)) / (up[i] - down[i])
+        return g
+
+    res = minimize(
+        cost, x0, jac=gradient, method="L-BFGS-B", bounds=box,
+        options={"maxiter": 500, "ftol": 1e-15, "gtol": 1e-10},
+    )  # fmt: skip
+    theta, tau, c = np.exp(res.x)
+    return AxisHyper(float(theta), float(theta), float(tau)), float(c)

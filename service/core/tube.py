@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from . import bnb, poly, statespace
+from .correction import correct_forecast
 from .hyper import AxisHyper, Hyper
 
 USE_COMPILED = True
@@ -102,6 +103,8 @@ class TubeModel:
     intention_time: float | None = None
     obstacle: str = ""
     version: int = 0
+    calibration: tuple[str, int, bool] | None = None
+    """``(pool, version, calibrated)`` of the calibration state that made it, or None."""
 
     @property
     def t_a(self) -> float:
@@ -165,7 +168,7 @@ class TubeModel:
 
     def to_wire(self, until: float, kappa: float = 2.0) -> Tube:
         """The ``Tube`` message on ``[t_a, until]``."""
-        from tubecast.schemas import Tube
+        from tubecast.schemas import Tube, TubeCalibration
 
         bp, m = self.pieces_until(until)
         return Tube.model_construct(
@@ -180,6 +183,13 @@ class TubeModel:
             mean_y=self.mean[1][:, :m].tolist(),
             var_x=self.var[0][:, :m].tolist(),
             var_y=self.var[1][:, :m].tolist(),
+            calibration=None
+            if self.calibration is None
+            else TubeCalibration.model_construct(
+                pool=self.calibration[0],
+                version=self.calibration[1],
+                calibrated=self.calibration[2],
+            ),
         )
 
 
@@ -195,6 +205,9 @@ def build_tube(
     obstacle: str = "",
     version: int = 0,
     prior_mean: PriorMean = "zero",
+    noise_scale: tuple[float, float] | None = None,
+    correction: np.ndarray | None = None,
+    calibration: tuple[str, int, bool] | None = None,
 ) -> TubeModel:
     """Condition the GP on a window (and optional intention) and return its exact tube.
 
@@ -208,6 +221,12 @@ def build_tube(
         prior_mean: ``"zero"`` (SPEC §2, the paper's) or ``"window"``: the prior mean is
             the oldest observation's position, so the tube moves with the data
             (``PRIOR_MEANS``).
+        noise_scale: per-axis factors on the observations' measurement variances (not on
+            the intention's, a belief).
+        correction: (2, len(correction.NODES)) variance factors on the forecast after
+            ``t[-1]`` (``correct_forecast``); ignored with an intention, whose bridge
+            already shapes the forecast.
+        calibration: what ``TubeModel.calibration`` says made the tube.
     """
     hyper = hyper or Hyper()
     t = np.asarray(t, dtype=float)
@@ -225,6 +244,9 @@ def build_tube(
         raise ValueError("expected strictly increasing observation times")
     if (block[:, 5:] < 0).any():
         raise ValueError("expected non-negative measurement variances")
+    if noise_scale is not None:
+        block[:, 5:7] *= noise_scale  # position variances x, y
+        block[:, 7:9] *= noise_scale  # velocity variances x, y
     t_i = None
     if intention is not None:
         t_i = float(intention[0])
@@ -249,6 +271,8 @@ def build_tube(
         data = AxisData(s, cols[1 + axis], cols[3 + axis], cols[5 + axis], cols[7 + axis])
         mean[axis], var[axis] = axis_pieces(data, h)
         mean[axis, 3] += origin[axis]  # the constant term (PPoly rows: highest power first)
+    if correction is not None and t_i is None:
+        knots, mean, var = correct_forecast(knots, mean, var, correction)
     return TubeModel(
         knots=knots,
         mean=mean,
@@ -258,6 +282,7 @@ def build_tube(
         intention_time=t_i,
         obstacle=obstacle,
         version=version,
+        calibration=calibration,
     )
 
 
