@@ -80,6 +80,15 @@ per id). It is also a safe key chunk: no ``*``, ``$``, ``/`` or ``?``."""
 EchoedId = ObstacleId
 """An id the service echoes back in a result (the same rule)."""
 
+Category = Annotated[
+    str,
+    StringConstraints(pattern=OBSTACLE_ID_PATTERN),
+    Field(description="Calibration pool: letters, digits, '_', '.', '-'; at most 64 characters."),
+]
+"""An obstacle category ("car", "pedestrian", "aircraft"): the calibration pool whose θ,
+noise scale and per-horizon correction its tubes use (docs/calibration.md). Obstacles
+without one share one pool."""
+
 
 class WireModel(BaseModel):
     """Base of every message: one config for the whole protocol."""
@@ -145,6 +154,9 @@ class Observation(RequestModel):
     """Measurement noise variance of the position per axis, m²; service default when omitted."""
     velocity_variance: Variance | None = None
     """Measurement noise variance of the velocity per axis, (m/s)²; service default when omitted."""
+    category: Category | None = None
+    """The obstacle's calibration pool (``car``, ``pedestrian``, ...); the last one given
+    holds. Obstacles without one share the default pool."""
 
 
 class Intention(RequestModel):
@@ -162,6 +174,8 @@ class Intention(RequestModel):
     """Variance of the intended position per axis, m²."""
     velocity_variance: PositiveVariance
     """Variance of the intended velocity per axis, (m/s)²."""
+    category: Category | None = None
+    """The obstacle's calibration pool, as on ``Observation``."""
 
 
 def _flag(value: object) -> object:
@@ -231,6 +245,18 @@ class IngestReply(WireModel):
 # --- tubes --------------------------------------------------------------------
 
 
+class TubeCalibration(WireModel):
+    """Which calibration state made a tube (docs/calibration.md)."""
+
+    pool: str
+    """The calibration pool: the obstacle's category, or ``default``."""
+    version: int
+    """Increases with every recalibration of the pool; 0 is the configured θ (cold start)."""
+    calibrated: bool
+    """Whether the pool had enough scored predictions: False means the configured θ, no
+    noise scale and no per-horizon correction."""
+
+
 class Tube(WireModel):
     """The predicted tube of one obstacle as exact piecewise polynomials.
 
@@ -261,6 +287,9 @@ class Tube(WireModel):
     """Variance of x, 7 × m coefficients, m²."""
     var_y: list[list[float]]
     """Variance of y, 7 × m coefficients, m²."""
+    calibration: TubeCalibration | None = None
+    """The calibration state this tube was made under; null when none applies (calibration
+    off, or an obstacle with its own θ)."""
 
     @model_validator(mode="after")
     def _shapes(self) -> Tube:
@@ -491,6 +520,33 @@ class CheckResult(WireModel):
 # --- service ------------------------------------------------------------------
 
 
+class PoolStatus(WireModel):
+    """One calibration pool as a replica holds it (docs/calibration.md)."""
+
+    pool: str
+    """The category, or ``default`` for obstacles without one."""
+    calibrated: bool
+    """Whether the pool's own θ, noise scale and correction are in use (else the configured
+    θ: a cold start)."""
+    version: int
+    """Recalibrations so far (0: never)."""
+    samples: int
+    """Scored prediction windows held (each scores several horizons)."""
+    scored: int
+    """Predictions scored so far, every horizon counted."""
+    coverage: dict[str, tuple[float, float]] = Field(default_factory=dict)
+    """Per-axis coverage of ``μ ± 2σ`` (nominal 95.45 %) at 0.5, 1, 2 and 3 s ahead, as a
+    fraction, on windows scored after the parameters they were predicted under were set;
+    a horizon without scored predictions is left out."""
+    theta: dict[str, dict[str, float]] = Field(default_factory=dict)
+    """θ per axis: ``{"x": {"theta_f", "theta_v", "tau"}, "y": {...}}``."""
+    noise_scale: tuple[float, float] = (1.0, 1.0)
+    """Factor on the declared measurement variances per axis."""
+    horizon_factor: dict[str, tuple[float, float]] = Field(default_factory=dict)
+    """Variance factor per axis at 0.5, 1, 2 and 3 s after the newest observation (linear
+    between, constant outside)."""
+
+
 class Status(WireModel):
     """Health and counters of one service replica."""
 
@@ -510,9 +566,13 @@ class Status(WireModel):
     ``retry_elsewhere``: what its peers hold may be missing here, for any obstacle). The
     ``sync.*`` counters add up every round: ``peers`` whose state arrived whole,
     ``expected`` live peers seen, ``failed`` replies."""
-    prior_mean: Literal["zero", "window"] = "zero"
-    """The GP's prior mean of position: ``zero`` (SPEC §2), or ``window`` (the oldest
-    observation's position in each window, so tubes do not depend on the frame's origin)."""
+    prior_mean: Literal["zero", "window"] = "window"
+    """The GP's prior mean of position: ``window`` (the oldest observation's position in
+    each window, so tubes do not depend on the frame's origin), or ``zero`` (the paper's)."""
+    calibration: Literal["online", "off"] = "off"
+    """Whether the replica calibrates its tubes online (docs/calibration.md)."""
+    pools: list[PoolStatus] = Field(default_factory=list)
+    """The calibration pools, by name."""
     counters: dict[str, int] = Field(default_factory=dict)
     """Monotonic counters (observations accepted/rejected, checks, errors by code, evictions)."""
     latency_ms: dict[str, float] = Field(default_factory=dict)

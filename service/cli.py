@@ -143,8 +143,15 @@ def _serve_arguments(p: argparse.ArgumentParser) -> None:
         "--prior-mean",
         choices=("zero", "window"),
         default=None,
-        help="the GP's prior mean of position: zero (SPEC §2) or the oldest observation's "
-        "position in each window, for world coordinates such as UTM (zero)",
+        help="the GP's prior mean of position: the oldest observation's position in each "
+        "window, so tubes do not depend on the frame's origin, or zero, the paper's (window)",
+    )
+    p.add_argument(
+        "--calibration",
+        choices=("online", "off"),
+        default=None,
+        help="learn θ, a noise scale and a per-horizon correction per category from the "
+        "service's own scored predictions, or use the configured θ as they are (online)",
     )
     p.add_argument(
         "--cpu-latency",
@@ -285,8 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--prior-mean",
         choices=("zero", "window"),
-        default="zero",
-        help="fit under this prior mean of position: the one the service will use (zero)",
+        default="window",
+        help="fit under this prior mean of position: the one the service will use (window)",
     )
     p.set_defaults(run=_command("fit"), needs_service=True)
 

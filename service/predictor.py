@@ -43,11 +43,12 @@ from tubecast.schemas.models import (
 )
 
 from . import result_bytes
+from .calibration import CalibrationConfig, Calibrator
 from .core.collision import SearchBudget, Solution, search, solution
 from .core.fit import Bounds, fit_axis
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
-from .core.tube import TubeModel, prior_origin
+from .core.tube import PriorMean, TubeModel, prior_origin
 from .store import (
     IntentionRow,
     ObstacleStore,
@@ -114,6 +115,12 @@ class PredictorConfig:
     """In ``fitted`` mode, refit after this many new observations of an obstacle."""
     fit_bounds: Bounds | None = None
     """Search box of fits (e.g. ``Bounds.physical(max_speed, max_accel)``); None: loose."""
+    calibration: Literal["online", "off"] = "online"
+    """``online``: tubes use their category's learnt θ, noise scale and per-horizon
+    correction once it has enough scored predictions (docs/calibration.md); ``off``: the
+    configured θ as they are."""
+    calibration_settings: CalibrationConfig = field(default_factory=CalibrationConfig)
+    """Pool sizes and the pass interval of online calibration."""
     max_check_work: int | None = 2**22
     """Largest check, in candidate pieces × obstacles (1–3 µs each, so 5–13 s at the cap):
     past it a check is ``too_large`` instead of holding a worker for minutes (64 × 1,024
@@ -131,6 +138,8 @@ class Predictor:
         *,
         hyper: Hyper | None = None,
         window: int | None = None,
+        calibration: Literal["online", "off"] | None = None,
+        prior_mean: PriorMean | None = None,
     ) -> None:
         # a copy: the keywords (and later changes) must not reach other predictors built from
         # the caller's config
@@ -139,7 +148,27 @@ class Predictor:
             self.config.store.hyper = hyper
         if window is not None:
             self.config.store.window = window
-        self.store = ObstacleStore(self.config.store)
+        if calibration is not None:
+            self.config.calibration = calibration
+        if prior_mean is not None:
+            self.config.store.prior_mean = prior_mean
+        if self.config.calibration not in ("online", "off"):
+            raise ValueError(
+                f"expected calibration 'online' or 'off', got {self.config.calibration!r}"
+            )
+        self.calibrator: Calibrator | None = None
+        if self.config.calibration == "online":
+            self.calibrator = Calibrator(
+                self.config.store.hyper,
+                self.config.store.prior_mean,
+                self.config.calibration_settings,
+            )
+        self.calibrate_inline = True
+        """Whether writes run a due calibration pass themselves (in process); the service
+        turns it off and runs ``calibrate`` on its background thread."""
+        self.store = ObstacleStore(
+            self.config.store, pools=self.calibrator.params if self.calibrator else None
+        )
 
     # --- writes ---------------------------------------------------------------
 
@@ -165,10 +194,16 @@ class Predictor:
                 f"observation.obstacle: {obs.obstacle!r} does not match {obstacle!r}, the "
                 "obstacle it is observed as (a put's key)"
             )
+        row = self.row(obs)
         try:
-            return self.store.add(name, self.row(obs))
+            new = self.store.add(name, row, obs.category)
         except StaleObservation as e:
             raise InvalidRequest(f"observation.t: {e}") from None
+        if new and self.calibrator is not None:
+            self.calibrator.observed(
+                name, obs.category, row[0], row[1], row[2], lambda: self.store.rows(name)
+            )
+        return new
 
     def observe(
         self, observation: Observation | Sequence[Observation], *, obstacle: str | None = None
@@ -195,9 +230,23 @@ class Predictor:
                             details={**(e.details or {}), "index": i, "stored": accepted},
                         )
                     )
+        self._calibrate_if_due()
         if failure is not None:
             raise failure
         return accepted
+
+    def _calibrate_if_due(self) -> None:
+        if self.calibrate_inline and self.calibrator is not None and self.calibrator.due():
+            self.calibrator.calibrate()
+
+    def calibrate(self) -> int:
+        """Run a calibration pass now: score the pools' closed samples and refit those with
+        enough new ones; returns how many pools got new parameters (0 when off)."""
+        return 0 if self.calibrator is None else self.calibrator.calibrate()
+
+    def pools(self) -> list[dict[str, Any]]:
+        """The calibration pools as ``PoolStatus`` fields ([] when calibration is off)."""
+        return [] if self.calibrator is None else self.calibrator.status()
 
     def ingest(
         self, request: IngestRequest, *, counts: dict[str, int] | None = None
@@ -229,6 +278,7 @@ class Predictor:
                 tally[key] = tally.get(key, 0) + 1
                 duplicates += new is False
         accepted = len(request.observations) + len(request.intentions) - len(rejected)
+        self._calibrate_if_due()
         return IngestReply(
             accepted=accepted,
             duplicates=duplicates,
@@ -261,7 +311,7 @@ class Predictor:
             as_pair(intention.velocity_variance),
         )
         try:
-            return self.store.set_intention(name, row, at)
+            return self.store.set_intention(name, row, at, intention.category)
         except StaleObservation as e:
             raise InvalidRequest(f"intention.t: {e}") from None
 

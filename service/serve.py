@@ -45,6 +45,7 @@ ENV = {
     "hyper": "TUBECAST_HYPER",
     "hyper_mode": "TUBECAST_HYPER_MODE",
     "prior_mean": "TUBECAST_PRIOR_MEAN",
+    "calibration": "TUBECAST_CALIBRATION",
     "log_level": "TUBECAST_LOG",
     "cpu_latency": "TUBECAST_CPU_LATENCY",
 }
@@ -226,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
     if choice not in ("fixed", "fitted"):
         raise SystemExit(f"tubecast serve: hyper mode must be fixed or fitted, got {choice!r}")
     hyper_mode: Literal["fixed", "fitted"] = "fitted" if choice == "fitted" else "fixed"
-    prior = args.prior_mean or os.environ.get(ENV["prior_mean"]) or "zero"
+    prior = args.prior_mean or os.environ.get(ENV["prior_mean"]) or "window"
     if prior not in PRIOR_MEANS:
         raise SystemExit(f"tubecast serve: prior mean must be zero or window, got {prior!r}")
     store.prior_mean = "window" if prior == "window" else "zero"
@@ -243,7 +244,14 @@ def run(args: argparse.Namespace) -> int:
         # idle obstacles leave within ttl + ttl/10 (the sweep's period), not ttl + 5 s
         evict_every=min(5.0, max(0.05, store.ttl / 10)) if store.ttl else 5.0,
     )
-    predictor_config = PredictorConfig(store=store, hyper_mode=hyper_mode)
+    calibration = args.calibration or os.environ.get(ENV["calibration"]) or "online"
+    if calibration not in ("online", "off"):
+        raise SystemExit(f"tubecast serve: calibration must be online or off, got {calibration!r}")
+    predictor_config = PredictorConfig(
+        store=store,
+        hyper_mode=hyper_mode,
+        calibration="online" if calibration == "online" else "off",
+    )
     if check_work is not None:
         predictor_config.max_check_work = check_work or None
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once

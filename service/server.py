@@ -41,6 +41,7 @@ from tubecast.schemas import (
     Keys,
     Observation,
     Overloaded,
+    PoolStatus,
     Rejection,
     Status,
     TubecastError,
@@ -238,6 +239,11 @@ class Server:
         threading.Thread(target=self._evict_loop, name="tubecast-evict", daemon=True).start()
         # cheap when nothing is in fitted mode (see Predictor.refit)
         threading.Thread(target=self._fit_loop, name="tubecast-fit", daemon=True).start()
+        if self.predictor.calibrator is not None:
+            self.predictor.calibrate_inline = False  # here, on its own thread
+            threading.Thread(
+                target=self._calibrate_loop, name="tubecast-calibrate", daemon=True
+            ).start()
         log.info("serving namespace %r as replica %s", self.config.namespace, self.zid)
 
     def request_stop(self) -> None:
@@ -426,6 +432,8 @@ class Server:
                 if not (_index(part) and _index(count)):  # a list part killed the sync
                     raise ValueError(f"expected integer part and parts, got {part!r}, {count!r}")
                 got = self.predictor.store.absorb(data.get("obstacles", {}))
+                if self.predictor.calibrator is not None and "pools" in data:
+                    self.predictor.calibrator.absorb(data["pools"])
             except Exception as e:
                 log.warning("ignored a malformed state reply: %s", e)
                 report["failed"] += 1
@@ -587,6 +595,19 @@ class Server:
                 self.metrics.inc("fits", done)
             else:
                 self._stop.wait(0.2)
+
+    def _calibrate_loop(self) -> None:
+        """Online calibration's passes, off the query path (docs/calibration.md)."""
+        calibrator = self.predictor.calibrator
+        assert calibrator is not None
+        while not self._stop.wait(calibrator.config.interval):
+            try:
+                done = self.predictor.calibrate()
+            except Exception:  # a bad pass must not end the loop
+                log.exception("calibration pass failed")
+                done = 0
+            if done:
+                self.metrics.inc("calibrations", done)
 
     # --- subscriptions --------------------------------------------------------------
 
@@ -794,6 +815,8 @@ class Server:
             uptime_s=time.monotonic() - self._started,
             synced=self.synced,
             prior_mean=self.predictor.store.config.prior_mean,
+            calibration=self.predictor.config.calibration,
+            pools=[PoolStatus.model_validate(p) for p in self.predictor.pools()],
             counters=counters,
             latency_ms=self.metrics.summary_ms("service"),
             stages_ms={n: s for n in CHECK_STAGES if (s := self.metrics.summary_ms(n))},
@@ -808,6 +831,8 @@ class Server:
         items = list(self.predictor.store.export().items())
         size = max(1, STATE_ROWS // max(1, self.predictor.store.config.window))
         chunks = [items[i : i + size] for i in range(0, len(items), size)] or [[]]
+        calibrator = self.predictor.calibrator
+        pools = calibrator.export() if calibrator is not None else []
         replies = [
             codec.dumps(
                 {
@@ -816,6 +841,7 @@ class Server:
                     "part": i,
                     "parts": len(chunks),
                     "obstacles": dict(c),
+                    **({"pools": pools} if i == 0 and pools else {}),
                 },
                 enc,
             )

@@ -10,7 +10,7 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,6 +20,9 @@ from tubecast.schemas.models import Intention, Observation
 
 from .core.hyper import Hyper
 from .core.tube import PRIOR_MEANS, PriorMean, TubeModel, build_tube
+
+if TYPE_CHECKING:
+    from .calibration import PoolParams
 
 log = logging.getLogger("tubecast.store")
 
@@ -107,6 +110,8 @@ class Track:
     """``added`` when the hyperparameters were last fitted to the window."""
     mode: str | None = None
     """``fixed`` or ``fitted`` for this obstacle; None: the service's mode."""
+    category: str | None = None
+    """The calibration pool its observations last named (None: the default pool)."""
 
 
 @dataclass
@@ -120,6 +125,7 @@ class Snapshot:
     hyper: Hyper | None
     tube: TubeModel | None
     added: int = 0
+    category: str | None = None
 
 
 @dataclass
@@ -137,10 +143,10 @@ class StoreConfig:
     since evicting a tracked one would lose accepted data. The TTL frees idle ones."""
     hyper: Hyper = field(default_factory=Hyper)
     """Service-wide kernel hyperparameters; per-obstacle overrides win."""
-    prior_mean: PriorMean = "zero"
-    """The GP's prior mean of position (``tube.PRIOR_MEANS``): ``zero`` as SPEC §2, or
-    ``window``, the oldest observation's position, so tubes do not depend on the frame's
-    origin (use it for world coordinates such as UTM)."""
+    prior_mean: PriorMean = "window"
+    """The GP's prior mean of position (``tube.PRIOR_MEANS``): ``window``, the oldest
+    observation's position, so tubes do not depend on the frame's origin; or ``zero``, the
+    paper's (docs/numerics.md#prior-mean)."""
 
 
 class ObstacleStore:
@@ -155,8 +161,11 @@ class ObstacleStore:
         config: StoreConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
+        pools: Callable[[str | None], PoolParams] | None = None,
     ) -> None:
         self.config = config or StoreConfig()
+        self._pools = pools
+        """The calibration state of a category (``Calibrator.params``), or None: off."""
         if self.config.window < 1:
             raise ValueError(
                 f"expected a window of at least 1 observation, got {self.config.window}"
@@ -215,7 +224,7 @@ class ObstacleStore:
         track.last_seen = self._clock()
         return track
 
-    def add(self, obstacle: str, row: Row) -> bool:
+    def add(self, obstacle: str, row: Row, category: str | None = None) -> bool:
         """Append an observation; False for an exact duplicate of the newest one.
 
         Raises ``StaleObservation`` for a time not after the newest observation, and
@@ -249,6 +258,8 @@ class ObstacleStore:
             track = self._track(obstacle)
             track.window.append(row)
             track.added += 1
+            if category is not None:
+                track.category = category
             if track.intention is not None and track.intention[0] - row[0] < MIN_SPACING_S:
                 track.intention = None  # its time has passed: the data speaks for itself now
             track.version += 1
@@ -256,7 +267,11 @@ class ObstacleStore:
             return True
 
     def set_intention(
-        self, obstacle: str, intention: IntentionRow, at: float | None = None
+        self,
+        obstacle: str,
+        intention: IntentionRow,
+        at: float | None = None,
+        category: str | None = None,
     ) -> bool:
         """Set an intention sent at ``at`` (wall-clock seconds; None: now); False when it
         was ignored: one sent before the intention or clearing held loses (a publisher's
@@ -286,6 +301,8 @@ class ObstacleStore:
                 self._track(obstacle)  # a resend is a sign of life (the TTL), not new data
                 return True
             track = self._track(obstacle)
+            if category is not None:
+                track.category = category
             track.intention = intention
             track.intention_at = stamp
             track.version += 1
@@ -437,7 +454,13 @@ class ObstacleStore:
                 track.hyper,
                 track.tube,
                 track.added,
+                track.category,
             )
+
+    def rows(self, obstacle: str) -> list[Row]:
+        """The obstacle's window rows now (those its tube uses), or [] when untracked."""
+        snap = self.snapshot(obstacle)
+        return [] if snap is None else self.window_rows(snap)
 
     def tube(self, obstacle: str) -> TubeModel | None:
         """The obstacle's tube at its current version (built on demand, cached).
@@ -484,6 +507,16 @@ class ObstacleStore:
                     snap.obstacle,
                     far,
                 )
+        hyper = snap.hyper or self.config.hyper
+        calibrated: dict[str, Any] = {}
+        if self._pools is not None and snap.hyper is None:  # an obstacle's own θ wins
+            params = self._pools(snap.category)
+            hyper = params.hyper or hyper
+            calibrated = {
+                "noise_scale": params.noise,
+                "correction": params.factors,
+                "calibration": params.stamp,
+            }
         try:
             tube = build_tube(
                 a[:, 0],
@@ -491,11 +524,12 @@ class ObstacleStore:
                 a[:, 3:5],
                 a[:, 5:7],
                 a[:, 7:9],
-                snap.hyper or self.config.hyper,
+                hyper,
                 intent,
                 obstacle=snap.obstacle,
                 version=snap.version,
                 prior_mean=self.config.prior_mean,
+                **calibrated,
             )
         except (ArithmeticError, np.linalg.LinAlgError) as e:
             # ingestion keeps such data out (spacing, magnitudes); should any get past it,

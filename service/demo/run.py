@@ -86,7 +86,7 @@ def main(args: argparse.Namespace) -> int:
     results: dict[str, CheckResult] = {}
     with (
         zenoh.open(zenoh_config(mode="peer", listen=[endpoint])) as session,
-        Server(Predictor(), session),
+        Server(Predictor(calibration="off", prior_mean="zero"), session),  # the paper's model
     ):
         for name in names:
             if not args.json:

@@ -625,6 +625,37 @@ def test_serve_prior_mean_window_tracks_far_obstacles(spawn, tmp_path) -> None:
     assert done.returncode != 0 and "prior mean" in done.stderr
 
 
+def test_serve_calibrates_online_by_default_and_says_so(spawn, tmp_path) -> None:
+    """A default replica reports online calibration, the window prior mean and, once a
+    category has been observed, its pool (cold until it has scored enough); a tube says
+    which pool made it. ``--calibration off`` reports no pools; a bad value stops serve."""
+    svc, off = spawn(), spawn("--calibration", "off", "--prior-mean", "zero")
+    track = [
+        Observation(
+            obstacle="ped", t=0.1 * k, position=(k * 0.1, 0.0), velocity=(1.0, 0.0),
+            category="pedestrian",
+        )
+        for k in range(50)
+    ]  # fmt: skip
+    with client(svc) as c, client(off) as d:
+        c.ingest(IngestRequest(observations=track))
+        d.ingest(IngestRequest(observations=track))
+        (st,) = c.status()
+        assert (st.calibration, st.prior_mean) == ("online", "window")
+        wait_for(lambda: bool(c.status()[0].pools), what="the pedestrian pool")
+        (pool,) = c.status()[0].pools
+        assert pool.pool == "pedestrian" and not pool.calibrated and pool.version == 0
+        assert pool.theta["x"]["theta_f"] == 10.0  # the configured θ: a cold start
+        tube = c.tube("ped")
+        assert tube.calibration is not None
+        assert (tube.calibration.pool, tube.calibration.calibrated) == ("pedestrian", False)
+        (st,) = d.status()
+        assert (st.calibration, st.prior_mean, st.pools) == ("off", "zero", [])
+        assert d.tube("ped").calibration is None
+    done = _serve_with(tmp_path, TUBECAST_CALIBRATION="sometimes")
+    assert done.returncode != 0 and "calibration must be online or off" in done.stderr
+
+
 def _serve_with(tmp_path: Path, **env: str) -> subprocess.CompletedProcess[str]:
     """``tubecast serve`` with these environment settings (for ones that stop it at once)."""
     return subprocess.run(

@@ -44,5 +44,7 @@ def test_the_harness_prints_every_method_and_the_class_fits(prior: str) -> None:
     out = done.stdout
     assert f"prior mean: {prior}" in out
     assert out.count("class θ, fold") == 2
-    for method in ("GP paper", "GP fitted", "GP class", "KF (fitted q)"):
+    for method in ("GP paper", "GP fitted", "GP class", "GP online", "KF (fitted q)"):
         assert sum(line.startswith(f"| {method} |") for line in out.splitlines()) == 4, method
+    assert out.count("* online pool, fold") == 2
+    assert "| ratio x / y |" in out

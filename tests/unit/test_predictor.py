@@ -1059,7 +1059,7 @@ def test_window_prior_mean_checks_far_obstacles_where_they_were_seen(y, caplog) 
     window.observe(seen)
     result = window.check(stand).results[0]
     assert not result.safe and result.min_distance == 0.0
-    zero = Predictor()
+    zero = Predictor(prior_mean="zero")
     with caplog.at_level("WARNING", logger="tubecast.store"):
         zero.observe(seen)
         zero.check(stand)

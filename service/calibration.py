@@ -1,0 +1,454 @@
+"""Online calibration: the service scores its own predictions against the observations
+that follow them, and learns per category θ, a noise scale and a per-horizon variance
+correction (docs/calibration.md#online-calibration).
+
+The hot path (``Calibrator.observed``, once per accepted observation) only copies a
+window now and then and appends later positions to it; every fit and every score runs
+in ``Calibrator.calibrate``, which the service calls from its background thread, so no
+check waits for calibration work.
+
+A sample is the window at an anchor observation and the positions observed in the
+``REACH`` seconds after it. An obstacle holds up to ``OPEN_PER_OBSTACLE`` open samples,
+anchored at least ``REACH / OPEN_PER_OBSTACLE`` apart; when a later observation falls past
+``REACH`` a sample closes and joins its pool.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from .core.correction import NODES
+from .core.fit import Bounds, fit_axis_noise
+from .core.hyper import AxisHyper, Hyper
+from .core.tube import PriorMean, build_tube, prior_origin
+
+DEFAULT_POOL = "default"
+"""The pool of obstacles that name no category."""
+
+BINS: tuple[tuple[float, float], ...] = ((0.4, 0.6), (0.8, 1.2), (1.7, 2.3), (2.6, 3.4))
+"""Horizons (s after the window's newest observation) scored for each of ``NODES``."""
+REACH = BINS[-1][1]
+"""How long after its anchor a sample collects positions, s. Offsets are rounded to the
+microsecond before they meet these bounds: at 10 Hz an offset lands on 3.4 s exactly, and
+the rounding of a shifted clock must not decide which side it falls."""
+NOMINAL = math.erf(2.0 / math.sqrt(2.0))
+"""Per-axis coverage of μ ± 2σ, 0.9545."""
+OPEN_PER_OBSTACLE = 4
+"""Overlapping samples an obstacle holds open: four times the scored windows of back to
+back ones, for the same observations."""
+OUTLIER_Z = 8.0
+"""A scored point this many robust standard deviations out marks its sample an outlier
+(a Gaussian gets there once in 10¹⁵): jumps, stuck sensors and garbage tracks."""
+OUTLIER_TRACK_SHARE = 0.5
+"""An obstacle with at least this share of outlier samples is left out whole."""
+
+
+@dataclass(frozen=True)
+class PoolParams:
+    """What a pool's tubes are made with."""
+
+    pool: str
+    version: int = 0
+    calibrated: bool = False
+    hyper: Hyper | None = None
+    """None: the configured θ (cold start)."""
+    noise: tuple[float, float] = (1.0, 1.0)
+    factors: np.ndarray | None = None
+    """(2, len(NODES)) variance factors at ``NODES``, or None."""
+
+    @property
+    def stamp(self) -> tuple[str, int, bool]:
+        return (self.pool, self.version, self.calibrated)
+
+
+@dataclass(slots=True)
+class Sample:
+    """A window and the positions observed after it."""
+
+    obstacle: str
+    rows: np.ndarray
+    """(n, 9) window rows (t, p, v, declared variances)."""
+    opened: float
+    """Monotonic clock when it opened."""
+    future: list[tuple[float, float, float]] = field(default_factory=list)
+    """(t, x, y) observed after the window's newest row, within ``REACH``."""
+    judged: bool = False
+    """Whether its points have entered the pool's coverage record."""
+
+
+@dataclass
+class Pool:
+    name: str
+    params: PoolParams
+    samples: deque[Sample]
+    scored: int = 0
+    fresh: int = 0
+    """Samples closed since the last calibration."""
+    hits: list[list[deque[bool]]] = field(default_factory=list)
+    """Per node and axis: whether μ ± 2σ held each point scored under the parameters then
+    in force (the last ``HIT_MEMORY``)."""
+
+
+HIT_MEMORY = 4000
+
+
+@dataclass
+class CalibrationConfig:
+    """Settings of online calibration (docs/configuration.md)."""
+
+    min_samples: int = 60
+    """Closed samples a pool needs before its own parameters replace the configured θ."""
+    max_samples: int = 1500
+    """Samples a pool keeps (the newest)."""
+    fit_windows: int = 300
+    """Newest clean samples whose windows θ and the noise scale are fitted to."""
+    max_open: int = 4096
+    """Samples open at once (obstacles being followed), across pools."""
+    min_fresh: int = 20
+    """New samples a pool needs before it is calibrated again."""
+    interval: float = 5.0
+    """Seconds between calibration passes (the service's background loop)."""
+    bounds: Bounds = field(default_factory=Bounds)
+    """Search box of θ."""
+
+
+class Calibrator:
+    """Pools of scored predictions, and the parameters learnt from them. Thread-safe."""
+
+    def __init__(
+        self,
+        hyper: Hyper,
+        prior_mean: PriorMean,
+        config: CalibrationConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.hyper = hyper
+        self.prior_mean = prior_mean
+        self.config = config or CalibrationConfig()
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._work = threading.Lock()  # one calibration pass at a time
+        self._open: dict[str, tuple[str, list[Sample]]] = {}
+        self._n_open = 0
+        self._pools: dict[str, Pool] = {}
+        self._params: dict[str, PoolParams] = {}
+        """Read without the lock (a dict read is atomic): what tubes are made with."""
+        self.last_pass = clock()
+
+    # --- the hot path -----------------------------------------------------------
+
+    def params(self, category: str | None) -> PoolParams:
+        name = category or DEFAULT_POOL
+        found = self._params.get(name)
+        return found if found is not None else PoolParams(name)
+
+    def observed(
+        self,
+        obstacle: str,
+        category: str | None,
+        t: float,
+        x: float,
+        y: float,
+        window: Callable[[], Sequence[Sequence[float]]],
+    ) -> None:
+        """An observation was accepted; ``window()`` gives the obstacle's window rows now
+        (called only when a sample opens)."""
+        with self._lock:
+            held = self._open.get(obstacle)
+            if held is not None:
+                pool, samples = held
+                while samples and round(t - samples[0].rows[-1, 0], 6) > REACH:
+                    self._close(pool, samples.pop(0))
+                    self._n_open -= 1
+                for sample in samples:
+                    sample.future.append((t, x, y))
+                if samples and (
+                    len(samples) >= OPEN_PER_OBSTACLE
+                    or round(t - samples[-1].rows[-1, 0], 6) < REACH / OPEN_PER_OBSTACLE
+                ):
+                    return
+            if self._n_open >= self.config.max_open:
+                return
+        rows = np.array(window(), dtype=float)
+        if len(rows) < 2 or rows[-1, 0] != t:
+            return
+        with self._lock:
+            if self._n_open < self.config.max_open:
+                pool, samples = self._open.setdefault(obstacle, (category or DEFAULT_POOL, []))
+                samples.append(Sample(obstacle, rows, self._clock()))
+                self._n_open += 1
+
+    def _close(self, pool: str, sample: Sample) -> None:
+        """Under the lock: a finished sample joins its pool."""
+        if not sample.future:
+            return
+        found = self._pools.get(pool)
+        if found is None:
+            found = Pool(
+                pool,
+                self._params.get(pool) or PoolParams(pool),
+                deque(maxlen=self.config.max_samples),
+                hits=[[deque(maxlen=HIT_MEMORY) for _ in range(2)] for _ in NODES],
+            )
+            self._pools[pool] = found
+        found.samples.append(sample)
+        found.fresh += 1
+
+    # --- the background pass ------------------------------------------------------
+
+    def due(self) -> bool:
+        return self._clock() - self.last_pass >= self.config.interval
+
+    def calibrate(self) -> int:
+        """Score every pool's samples and refit those with enough new ones; returns how
+        many pools got new parameters."""
+        with self._work:
+            self.last_pass = self._clock()
+            with self._lock:
+                stale = [
+                    k
+                    for k, (_, held) in self._open.items()
+                    if not held or self.last_pass - held[-1].opened > 10 * REACH
+                ]
+                for k in stale:  # an obstacle that went quiet: close what it has
+                    name, held = self._open.pop(k)
+                    for sample in held:
+                        self._close(name, sample)
+                    self._n_open -= len(held)
+                pools = [
+                    (p, list(p.samples))
+                    for p in self._pools.values()
+                    if p.fresh >= min(self.config.min_fresh, self.config.min_samples)
+                ]
+                for p, _ in pools:
+                    p.fresh = 0
+            updated = 0
+            for pool, samples in pools:
+                self._judge(pool, samples)
+                if len(samples) >= self.config.min_samples:
+                    params = self._fit(pool, samples)
+                    with self._lock:
+                        pool.params = params
+                        self._params[pool.name] = params
+                    updated += 1
+            return updated
+
+    def _judge(self, pool: Pool, samples: list[Sample]) -> None:
+        """Coverage of the samples not judged yet, under the parameters in force."""
+        new = [s for s in samples if not s.judged]
+        if not new:
+            return
+        h, z = self._scores(new, pool.params, corrected=True)
+        for s in new:
+            s.judged = True
+        pool.scored += len(h)
+        for j, (lo, hi) in enumerate(BINS):
+            inside = (h >= lo) & (h <= hi)
+            for a in (0, 1):
+                pool.hits[j][a].extend((np.abs(z[inside, a]) <= 2.0).tolist())
+
+    def _scores(
+        self, samples: list[Sample], params: PoolParams, *, corrected: bool
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Horizons (k,) and standardised errors (k, 2) of every future point, and the
+        sample index of each (as ``self._owner``)."""
+        hs, zs, owner = [], [], []
+        hyper = params.hyper or self.hyper
+        for i, s in enumerate(samples):
+            fut = np.array(s.future)
+            try:
+                tube = build_tube(
+                    s.rows[:, 0], s.rows[:, 1:3], s.rows[:, 3:5], s.rows[:, 5:7], s.rows[:, 7:9],
+                    hyper, prior_mean=self.prior_mean, noise_scale=params.noise,
+                    correction=params.factors if corrected else None,
+                )  # fmt: skip
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                continue
+            mu, var = tube.mean_at(fut[:, 0]), tube.var_at(fut[:, 0])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = (fut[:, 1:3] - mu) / np.sqrt(var)
+            hs.append(np.round(fut[:, 0] - s.rows[-1, 0], 6))
+            zs.append(z)
+            owner.append(np.full(len(fut), i))
+        if not hs:
+            self._owner = np.zeros(0, dtype=int)
+            return np.zeros(0), np.zeros((0, 2))
+        self._owner = np.concatenate(owner)
+        z = np.concatenate(zs)
+        return np.concatenate(hs), np.where(np.isfinite(z), z, np.inf)
+
+    def _outliers(self, samples: list[Sample], h: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """(len(samples),) True for the samples left out: a point past ``OUTLIER_Z`` robust
+        standard deviations of its horizon, or an obstacle mostly made of such samples."""
+        owner = self._owner
+        bad = np.zeros(len(samples), dtype=bool)
+        for lo, hi in BINS:
+            inside = (h >= lo) & (h <= hi)
+            if inside.sum() < 10:
+                continue
+            for a in (0, 1):
+                za = np.abs(z[inside, a])
+                scale = np.median(za[np.isfinite(za)]) / 0.6745 if np.isfinite(za).any() else 0
+                if scale > 0:
+                    bad[owner[inside][za > OUTLIER_Z * scale]] = True
+        if bad.any():
+            by: dict[str, list[bool]] = {}
+            for s, b in zip(samples, bad, strict=True):
+                by.setdefault(s.obstacle, []).append(bool(b))
+            worst = {k for k, v in by.items() if sum(v) >= OUTLIER_TRACK_SHARE * len(v)}
+            bad |= np.array([s.obstacle in worst for s in samples])
+        return bad
+
+    def _fit(self, pool: Pool, samples: list[Sample]) -> PoolParams:
+        """New parameters: θ and noise by likelihood on clean windows, then per-node factors
+        from the quantile of the standardised errors (so μ ± 2σ holds 95.45 %)."""
+        old = pool.params
+        h, z = self._scores(samples, old, corrected=False)
+        clean = [s for s, b in zip(samples, self._outliers(samples, h, z), strict=True) if not b]
+        if len(clean) < self.config.min_samples // 2:
+            clean = samples  # more outliers than data: nothing better to learn from
+        chosen = clean[-self.config.fit_windows :]
+        axes: list[AxisHyper] = []
+        noise: list[float] = []
+        start = old.hyper or self.hyper
+        for a in (0, 1):
+            windows = []
+            for s in chosen:
+                r = s.rows
+                p = r[:, 1 + a] - prior_origin(r[0, 1:3], self.prior_mean)[a]
+                windows.append((r[:, 0] - r[0, 0], p, r[:, 3 + a], r[:, 5 + a], r[:, 7 + a]))
+            axis, c = fit_axis_noise(
+                windows,
+                start=(start.x, start.y)[a],
+                start_noise=old.noise[a],
+                bounds=self.config.bounds,
+            )
+            axes.append(axis)
+            noise.append(c)
+        fitted = PoolParams(
+            pool.name, old.version + 1, True, Hyper(axes[0], axes[1]), (noise[0], noise[1])
+        )
+        h, z = self._scores(clean, fitted, corrected=False)
+        keep = ~self._outliers(clean, h, z)[self._owner]
+        factors = np.ones((2, len(NODES)))
+        have = np.zeros(len(NODES), dtype=bool)
+        owner = self._owner
+        for j, (lo, hi) in enumerate(BINS):
+            inside = keep & (h >= lo) & (h <= hi)
+            if inside.sum() < 30:
+                continue
+            have[j] = True
+            # split-conformal's finite-sample level, counted in samples (a sample's points
+            # are one draw of its window's error): the plain quantile of n draws covers a
+            # new one less often than its level
+            n = len(np.unique(owner[inside]))
+            level = min(1.0, NOMINAL * (n + 1) / n)
+            for a in (0, 1):
+                q = float(np.quantile(np.abs(z[inside, a]), level))
+                factors[a, j] = min(max((q / 2.0) ** 2, 1e-4), 1e4)
+        if have.any():  # a node without data takes its nearest neighbour's factor
+            idx = np.flatnonzero(have)
+            for gap in np.flatnonzero(~have):
+                factors[:, gap] = factors[:, idx[np.argmin(np.abs(idx - gap))]]
+        return replace(fitted, factors=factors if have.any() else None)
+
+    # --- reading and moving the state ----------------------------------------------
+
+    def status(self) -> list[dict[str, Any]]:
+        """Each pool as ``PoolStatus`` fields, by name."""
+        with self._lock:
+            pools = sorted(self._pools.values(), key=lambda p: p.name)
+            out = []
+            for p in pools:
+                q = p.params
+                hyper = q.hyper or self.hyper
+                coverage = {}
+                for j, node in enumerate(NODES):
+                    x, y = p.hits[j]
+                    if x:
+                        coverage[f"{node:g}"] = (sum(x) / len(x), sum(y) / len(y))
+                out.append(
+                    {
+                        "pool": p.name,
+                        "calibrated": q.calibrated,
+                        "version": q.version,
+                        "samples": len(p.samples),
+                        "scored": p.scored,
+                        "coverage": coverage,
+                        "theta": {k: vars(getattr(hyper, k)) for k in ("x", "y")},
+                        "noise_scale": q.noise,
+                        "horizon_factor": {}
+                        if q.factors is None
+                        else {
+                            f"{node:g}": (float(q.factors[0, j]), float(q.factors[1, j]))
+                            for j, node in enumerate(NODES)
+                        },
+                    }
+                )
+            return out
+
+    def export(self) -> list[dict[str, Any]]:
+        """The pools' parameters, for a replica starting later (``absorb``)."""
+        return [
+            {
+                "pool": q.pool,
+                "version": q.version,
+                "hyper": None if q.hyper is None else [vars(q.hyper.x), vars(q.hyper.y)],
+                "noise": list(q.noise),
+                "factors": None if q.factors is None else q.factors.tolist(),
+            }
+            for q in list(self._params.values())
+            if q.calibrated
+        ]
+
+    def absorb(self, pools: Any) -> int:
+        """Take a peer's calibrated parameters where they are newer than ours; returns how
+        many pools were taken. Malformed entries are skipped."""
+        taken = 0
+        for entry in pools if isinstance(pools, list) else ():
+            try:
+                params = _params_of(entry)
+            except (TypeError, ValueError, KeyError):
+                continue
+            with self._lock:
+                held = self._params.get(params.pool)
+                if held is not None and held.version >= params.version:
+                    continue
+                self._params[params.pool] = params
+                pool = self._pools.get(params.pool)
+                if pool is not None:
+                    pool.params = params
+                taken += 1
+        return taken
+
+
+def _params_of(entry: Any) -> PoolParams:
+    """A peer's exported pool, held to the same bounds as our own fits."""
+    from tubecast.schemas.keys import check_obstacle_id
+
+    pool = str(entry["pool"])
+    if pool != DEFAULT_POOL:
+        check_obstacle_id(pool)
+    version = int(entry["version"])
+    axes = [
+        AxisHyper(**{k: float(a[k]) for k in ("theta_f", "theta_v", "tau")}) for a in entry["hyper"]
+    ]
+    noise = tuple(float(c) for c in entry["noise"])
+    if len(axes) != 2 or len(noise) != 2 or not all(0 < c < math.inf for c in noise):
+        raise ValueError("expected two axes and two positive noise factors")
+    factors = None
+    if entry.get("factors") is not None:
+        factors = np.array(entry["factors"], dtype=float)
+        if factors.shape != (2, len(NODES)) or not (
+            np.isfinite(factors).all() and (factors > 0).all()
+        ):
+            raise ValueError("expected (2, 4) positive factors")
+    return PoolParams(pool, version, True, Hyper(axes[0], axes[1]), (noise[0], noise[1]), factors)
