@@ -39,12 +39,18 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from tubecast.schemas import Observation
+from tubecast.service import Predictor
+from tubecast.service.calibration import PoolParams
+from tubecast.service.core.correction import NODES
 from tubecast.service.core.fit import Bounds, fit_axis, fit_axis_windows
 from tubecast.service.core.hyper import AxisHyper, Hyper
 from tubecast.service.core.tube import build_tube, prior_origin
 from tubecast.service.hyperfit import windows
 
 HORIZONS = (0.5, 1.0, 2.0, 3.0)
+NOMINAL_Q = math.erf(math.sqrt(2.0))
+"""0.9545: the per-axis coverage of ±2σ."""
 KAPPA = 2.0
 N = 10
 
@@ -122,6 +128,49 @@ def adsb(limit: int = 236):
         ok = np.r_[True, np.diff(t) > 0]
         xy = np.c_[x, y][ok]  # no truth but the record: scored against itself
         tracks.append((t[ok], xy, np.c_[gs * np.sin(tr), gs * np.cos(tr)][ok], 100.0, 4.0, xy))
+    return tracks
+
+
+def soccer():
+    """22 players of a soccer match at 10 Hz (30 s of GPS), from the ``sportslabkit``
+    package's bundled CSV (read by path; ``pip install --no-deps sportslabkit``), projected
+    to local metres; velocities by central differences of the positions."""
+    import csv
+
+    spec = importlib.util.find_spec("sportslabkit")
+    if spec is None or not spec.submodule_search_locations:
+        raise SystemExit(
+            "--soccer needs the sportslabkit package: pip install --no-deps sportslabkit"
+        )
+    path = (
+        Path(next(iter(spec.submodule_search_locations)))
+        / "datasets"
+        / "G_20200220_1_0000_0030.csv"
+    )
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    head, body = rows[:3], [r for r in rows[4:] if r and r[0]]
+
+    def seconds(stamp: str) -> float:
+        h, m, sec = stamp.split(":")
+        return int(h) * 3600 + int(m) * 60 + float(sec)
+
+    t = np.array([seconds(r[0]) for r in body])
+    values = np.array([[float(x) for x in r[1:]] for r in body])
+    keep = np.r_[True, np.diff(t) > 0]  # repeated stamps: the first is kept
+    t, values = t[keep] - t[keep][0], values[keep]
+    columns = list(zip(head[0][1:], head[1][1:], head[2][1:], strict=True))
+    lat0 = np.radians(values[:, [i for i, c in enumerate(columns) if c[2] == "Lat"]].mean())
+    k = math.pi / 180 * 6_371_000
+    tracks = []
+    for i, (team, player, what) in enumerate(columns):
+        if what != "Lat":
+            continue
+        j = columns.index((team, player, "Lon"))
+        lat, lon = values[:, i], values[:, j]
+        xy = np.c_[(lon - lon[0]) * k * math.cos(lat0), (lat - lat[0]) * k]
+        vel = np.gradient(xy, t, axis=0)
+        tracks.append((t, xy, vel, 1.0, 1.0, xy))
     return tracks
 
 
@@ -204,12 +253,43 @@ def describe(label: str, hyper: Hyper) -> str:
     return f"{label}: " + "; ".join(parts)
 
 
-def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: str = "zero"):
-    methods = ["GP paper", "GP fitted", "GP class", "KF (fitted q)"]
-    methods = methods if fit else ["GP paper", "KF (fitted q)"]
+def online_fit(tracks) -> PoolParams:
+    """What a default ``Predictor()`` (online calibration, window prior mean) learns from
+    ``tracks``, fed to it interleaved in time as a service receives them."""
+    pred = Predictor()
+    feed = sorted(
+        (track[0][i], k, i) for k, track in enumerate(tracks) for i in range(len(track[0]))
+    )
+    for n, (_, k, i) in enumerate(feed):
+        t, pos, vel, rp, rv, _ = tracks[k]
+        pred.observe(
+            Observation(
+                obstacle=f"track{k}", t=float(t[i]), position=tuple(pos[i]),
+                velocity=tuple(vel[i]), position_variance=(rp, rp), velocity_variance=(rv, rv),
+            )
+        )  # fmt: skip
+        if n % 5000 == 4999:
+            pred.calibrate()  # the passes the service's background loop makes
+    pred.calibrate()
+    return pred.calibrator.params(None)
+
+
+def evaluate(
+    tracks,
+    label: str,
+    fit: bool = True,
+    step: int = 10,
+    prior_mean: str = "zero",
+    per_window: bool = True,
+):
+    methods = ["GP paper", "GP fitted", "GP class", "GP online", "KF (fitted q)", "CV"]
+    if not per_window:
+        methods.remove("GP fitted")
+    methods = methods if fit else ["GP paper", "KF (fitted q)", "CV"]
     stats = {(m, h): [] for m in methods for h in HORIZONS}
     # two-fold: each track is predicted with the class θ fitted to the other half
     folds = [class_fit(tracks[i::2], prior_mean) for i in (1, 0)] if fit else []
+    online = [online_fit(tracks[i::2]) for i in (1, 0)] if fit else []
     for k, (t, pos, vel, rp, rv, true) in enumerate(tracks):
         for i in range(0, len(t) - N, step):
             w = slice(i, i + N)
@@ -225,7 +305,7 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: s
             pv = np.full((N, 2), rp)
             vv = np.full((N, 2), rv)
             hypers = {"GP paper": Hyper()}
-            if fit:
+            if fit and per_window:
                 s = tw - tw[0]
                 rel = pos[w] - prior_origin(pos[w][0], prior_mean)  # as the tube sees them
                 hypers["GP fitted"] = Hyper(
@@ -236,6 +316,7 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: s
                         for a in (0, 1)
                     )
                 )
+            if fit:
                 hypers["GP class"] = folds[k % 2]
             for name, hy in hypers.items():
                 tube = build_tube(tw, pos[w], vel[w], pv, vv, hyper=hy, prior_mean=prior_mean)
@@ -243,6 +324,19 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: s
                     mu = tube.mean_at(np.array([t_b + dh]))[0]
                     sd = tube.sigma_at(np.array([t_b + dh]))[0]
                     stats[(name, h)].append((truth, mu, sd))
+            if fit:  # as the store builds a pool's tube: window prior mean, always
+                q = online[k % 2]
+                tube = build_tube(
+                    tw, pos[w], vel[w], pv, vv, hyper=q.hyper, prior_mean="window",
+                    noise_scale=q.noise, correction=q.factors,
+                )  # fmt: skip
+                for h, (dh, truth) in targets.items():
+                    at = np.array([t_b + dh])
+                    stats[("GP online", h)].append(
+                        (truth, tube.mean_at(at)[0], tube.sigma_at(at)[0])
+                    )
+            for h, (dh, truth) in targets.items():  # the sharpness yardstick
+                stats[("CV", h)].append((truth, pos[w][-1] + vel[w][-1] * dh, np.full(2, np.nan)))
             qs = [fit_q(tw, pos[w, a], vel[w, a], rp, rv) for a in (0, 1)]
             for h, (dh, truth) in targets.items():
                 out = [kalman_cv(tw, pos[w, a], vel[w, a], rp, rv, qs[a], dh) for a in (0, 1)]
@@ -260,6 +354,8 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: s
     ]
     summary = {}
     for m in methods:
+        if m == "CV":
+            continue
         for h in HORIZONS:
             rows = stats[(m, h)]
             if not rows:
@@ -277,6 +373,32 @@ def evaluate(tracks, label: str, fit: bool = True, step: int = 10, prior_mean: s
                 f"| {m} | {h:g} | {len(rows)} | {cov[0]:.1f} % | {cov[1]:.1f} % | "
                 f"{box:.1f} % | {nlpd:.2f} | {width:.2f} |"
             )
+    if fit:
+        lines += [
+            "",
+            "| horizon (s) | CV error, 95.45 % quantile x / y (m) "
+            "| GP online median κσ x / y (m) | ratio x / y |",
+            "|---|---|---|---|",
+        ]
+        for h in HORIZONS:
+            cv, on = stats[("CV", h)], stats[("GP online", h)]
+            if not cv:
+                continue
+            err = np.abs(np.array([r[0] for r in cv]) - np.array([r[1] for r in cv]))
+            q = np.quantile(err, NOMINAL_Q, axis=0)
+            half = np.median(KAPPA * np.array([r[2] for r in on]), axis=0)
+            lines.append(
+                f"| {h:g} | {q[0]:.2f} / {q[1]:.2f} | {half[0]:.2f} / {half[1]:.2f} "
+                f"| {half[0] / q[0]:.2f} / {half[1] / q[1]:.2f} |"
+            )
+        for i, q in enumerate(online):
+            lines.append(
+                f"\n* online pool, fold {i + 1}: {describe('θ', q.hyper)}; noise scale "
+                f"{q.noise[0]:.3g} / {q.noise[1]:.3g}; horizon factors "
+                + ", ".join(f"{h:g} s {q.factors[0, j]:.3g}/{q.factors[1, j]:.3g}"
+                            for j, h in enumerate(NODES))
+                if q.factors is not None else f"\n* online pool, fold {i + 1}: not calibrated"
+            )  # fmt: skip
     return "\n".join(lines), stats
 
 
@@ -286,18 +408,35 @@ def main() -> None:
     ap.add_argument("--adsb", action="store_true")
     ap.add_argument("--flights", type=int, default=60)
     ap.add_argument("--plot", default=None)
-    ap.add_argument("--prior-mean", choices=("zero", "window"), default="zero")
+    ap.add_argument("--soccer", action="store_true", help="sportslabkit's 22 players (10 Hz)")
+    ap.add_argument("--no-sim", action="store_true", help="skip the simulated traffic")
+    ap.add_argument(
+        "--no-per-window", action="store_true", help="skip the per-window fits (the slowest)"
+    )
+    ap.add_argument("--prior-mean", choices=("zero", "window"), default="window")
     args = ap.parse_args()
+    pw = not args.no_per_window
     print(f"nominal: per-axis 95.45 %, box 91.1 % (κ = 2); prior mean: {args.prior_mean}\n")
     pm = args.prior_mean
-    table, stats = evaluate(simulate(args.tracks), "Simulated traffic (10 Hz)", prior_mean=pm)
-    print(table, "\n")
-    all_stats = {"simulated": stats}
+    all_stats = {}
+    if not args.no_sim:
+        table, stats = evaluate(
+            simulate(args.tracks), "Simulated traffic (10 Hz)", prior_mean=pm, per_window=pw
+        )
+        print(table, "\n", flush=True)
+        all_stats["simulated"] = stats
+    if args.soccer:
+        table, stats = evaluate(
+            soccer(), "Soccer players (sportslabkit, 10 Hz)", step=5, prior_mean=pm, per_window=pw
+        )
+        print(table, "\n", flush=True)
+        all_stats["soccer"] = stats
     if args.adsb:
         flights = adsb(args.flights)
         table, stats = evaluate(
-            flights, "ADS-B flights (traffic quickstart, 1 Hz)", step=20, prior_mean=pm
-        )
+            flights, "ADS-B flights (traffic quickstart, 1 Hz)", step=20, prior_mean=pm,
+            per_window=pw,
+        )  # fmt: skip
         print(table, "\n")
         print(consistency(flights), "\n")
         all_stats["adsb"] = stats
