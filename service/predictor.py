@@ -46,6 +46,7 @@ from . import result_bytes
 from .calibration import CalibrationConfig, Calibrator
 from .core.collision import SearchBudget, Solution, search, solution
 from .core.fit import Bounds, fit_axis
+from .core.fit import warm_up as fit_warm_up
 from .core.hyper import Hyper
 from .core.trajectory import Path, from_model
 from .core.tube import PriorMean, TubeModel, prior_origin
@@ -675,7 +676,8 @@ def _why_empty(path: Path, tube: TubeModel, horizon: tuple[float, float] | None)
 
 def warm_up() -> None:
     """Compile (or load from the on-disk cache) every numba kernel a check runs: the tube,
-    the search and the msgpack writer, with the argument types of a live query."""
+    the search and the msgpack writer, with the argument types of a live query; and the
+    likelihood of online calibration's passes."""
     from tubecast.schemas import WaypointsTrajectory
 
     p = Predictor()
@@ -683,6 +685,7 @@ def warm_up() -> None:
         p.observe(Observation(obstacle="warm", t=t, position=(t, 0.0), velocity=(1.0, 0.0)))
     line = WaypointsTrajectory(t=[1.0, 2.0], position=[(0.0, 0.0), (2.0, 0.0)])
     p.check_bytes(CheckRequest(trajectories=[line], safety_distance=1.0))
+    fit_warm_up()  # online calibration's likelihood
 
 
 __all__ = ["Predictor", "PredictorConfig", "axis_kappa", "kappa_for", "warm_up"]

@@ -263,3 +263,98 @@ def fit_axis_noise(
     )  # fmt: skip
     theta, tau, c = np.exp(res.x)
     return AxisHyper(float(theta), float(theta), float(tau)), float(c)
+
+
+def fit_noise(windows: Sequence[Window], hyper: AxisHyper) -> float:
+    """The factor on the declared noise variances of one axis that maximises the summed
+    likelihood of ``windows`` under ``hyper`` (θ held): what ``tubecast fit`` writes
+    beside its θ, to seed online calibration."""
+    from scipy.optimize import minimize_scalar
+
+    if not windows:
+        raise ValueError("expected at least one window to fit, got none")
+    cols = [np.concatenate([np.asarray(w[j], dtype=float) for w in windows]) for j in range(5)]
+    starts = np.zeros(len(windows) + 1, dtype=np.int64)
+    starts[1:] = np.cumsum([len(w[0]) for w in windows])
+    tf, tv, tau = hyper.theta_f, hyper.theta_v, hyper.tau
+
+    def cost(x: float) -> float:
+        ll = _summed(*cols, starts, tf, tv, tau, math.exp(x))
+        return 1e300 if not math.isfinite(ll) else -ll
+
+    lo, hi = (math.log(b) for b in NOISE_BOUNDS)
+    res = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+    return float(math.exp(res.x))
+
+
+def warm_up() -> None:
+    """Compile (or load from the on-disk cache) the summed likelihood now, so a first
+    calibration pass does not pay for it."""
+    one = np.zeros(1)
+    starts = np.array([0, 1], dtype=np.int64)
+    _summed(one, one, one, one, one, starts, 1.0, 1.0, 1.0, 1.0)
+    _ends(one, one, one, one, one, starts, 1.0, 1.0, 1.0, 1.0, np.empty((1, 5)))
+    from scipy.optimize import minimize  # noqa: F401  (its first import takes 0.4 s)
+
+
+def _window_ends(
+    s: Any, p: Any, v: Any, rp: Any, rv: Any, starts: Any, tf: float, tv: float, tau: float,
+    noise: float, out: Any,
+) -> None:  # fmt: skip
+    """The filtered state at the newest observation of each window laid end to end (as
+    ``_summed_log_likelihood``): ``out[w] = (m0, m1, a, b, d)``, mean and covariance of
+    ``(∫W, W)`` in the kernel's units."""
+    tf2, tv2 = tf * tf, tv * tv
+    for w in range(len(starts) - 1):
+        m0 = m1 = 0.0
+        a = b = d = 0.0
+        prev = 0.0
+        for k in range(starts[w], starts[w + 1]):
+            u = s[k] + tau
+            h = u - prev
+            prev = u
+            m0 += h * m1
+            a, b, d = (a + 2.0 * h * b + h * h * d + h**3 / 3.0, b + h * d + h * h / 2.0, d + h)
+            sa, sb, sd = a + noise * rp[k] / tf2, b, d + noise * rv[k] / tv2
+            det = sa * sd - sb * sb
+            if not det > 0.0:
+                m0 = m1 = a = b = d = math.nan
+                break
+            y0, y1 = p[k] / tf - m0, v[k] / tv - m1
+            ia, ib, id_ = sd / det, -sb / det, sa / det
+            k00, k01 = a * ia + b * ib, a * ib + b * id_
+            k10, k11 = b * ia + d * ib, b * ib + d * id_
+            m0, m1 = m0 + k00 * y0 + k01 * y1, m1 + k10 * y0 + k11 * y1
+            a, b, d = a - (k00 * a + k01 * b), b - (k00 * b + k01 * d), d - (k10 * b + k11 * d)
+        out[w, 0], out[w, 1], out[w, 2], out[w, 3], out[w, 4] = m0, m1, a, b, d
+
+
+_ends: Any = (
+    statespace.njit(cache=True, nogil=True)(_window_ends)
+    if statespace.njit is not None
+    else _window_ends
+)
+
+
+def forecasts(windows: Sequence[Window], hyper: AxisHyper, noise: float = 1.0) -> np.ndarray:
+    """(len(windows), 6): for each window of one axis, its tube's forecast after the
+    newest observation as ascending coefficients in ``x = t − t_b``: columns 0–1 the mean
+    ``μ₀ + μ₁ x`` and columns 2–5 the variance ``c₀ + c₁ x + c₂ x² + c₃ x³`` (the last
+    piece of ``tube.build_tube``, from the filter alone: the smoother does not change it),
+    with the declared noise variances times ``noise``. A window whose data give no state
+    has NaN coefficients.
+    """
+    cols = [np.concatenate([np.asarray(w[j], dtype=float) for w in windows]) for j in range(5)]
+    starts = np.zeros(len(windows) + 1, dtype=np.int64)
+    starts[1:] = np.cumsum([len(w[0]) for w in windows])
+    state = np.empty((len(windows), 5))
+    tf, tv = hyper.theta_f, hyper.theta_v
+    _ends(*cols, starts, tf, tv, hyper.tau, noise, state)
+    out = np.empty((len(windows), 6))
+    out[:, 0] = tf * state[:, 0]
+    out[:, 1] = tf * state[:, 1]
+    out[:, 2] = tf * tf * state[:, 2]
+    out[:, 3] = tf * tf * 2.0 * state[:, 3]
+    out[:, 4] = tf * tf * state[:, 4]
+    out[:, 5] = tf * tf / 3.0
+    return out

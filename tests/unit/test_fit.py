@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from tests.reference import _blocks
-from tubecast.service.core.fit import Bounds, fit_axis, fit_axis_windows, log_likelihood
+from tests.reference import _blocks, dense_posterior
+from tubecast.service.core.fit import (
+    Bounds,
+    fit_axis,
+    fit_axis_noise,
+    fit_axis_windows,
+    fit_noise,
+    forecasts,
+    log_likelihood,
+)
 from tubecast.service.core.hyper import AxisHyper
 
 
@@ -90,3 +98,47 @@ def test_class_fit_of_many_windows_recovers_what_one_window_cannot() -> None:
     assert one == fit_axis_windows(many[:1], bounds=Bounds())
     with pytest.raises(ValueError, match="at least one window"):
         fit_axis_windows([])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_forecasts_are_the_dense_posterior_after_the_newest_observation(seed: int) -> None:
+    """Each window's forecast coefficients, evaluated at times after its newest
+    observation, equal the dense GP posterior with the declared noise times ``noise``."""
+    rng = np.random.default_rng(seed)
+    h = AxisHyper(float(rng.uniform(1, 20)), float(rng.uniform(1, 40)), float(rng.uniform(1, 15)))
+    noise = float(rng.uniform(0.5, 8.0))
+    windows = []
+    for _ in range(3):
+        n = int(rng.integers(2, 12))
+        s = np.cumsum(rng.uniform(0.05, 0.3, n))
+        s -= s[0]
+        windows.append(
+            (s, rng.normal(0, 5, n), rng.normal(0, 2, n), rng.uniform(0.01, 1, n),
+             rng.uniform(0.01, 1, n))
+        )  # fmt: skip
+    coef = forecasts(windows, h, noise)
+    assert coef.shape == (3, 6)
+    x = np.linspace(0.0, 3.0, 13)
+    for (s, p, v, rp, rv), c in zip(windows, coef, strict=True):
+        mean, var = dense_posterior(
+            s, p, v, rp * noise, rv * noise, s[-1] + x, h.theta_f, h.theta_v, h.tau
+        )
+        np.testing.assert_allclose(c[0] + c[1] * x, mean, rtol=1e-9, atol=1e-8)
+        np.testing.assert_allclose(np.polyval(c[:1:-1], x), var, rtol=1e-7, atol=1e-8)
+
+
+def test_the_noise_fit_finds_the_factor_the_declared_variances_are_off_by() -> None:
+    rng = np.random.default_rng(4)
+    truth = AxisHyper(4.0, 4.0, 3.0)
+    declared = np.full(10, 0.01)
+    s = np.linspace(0.0, 0.9, 10)
+    cov = dense_cov(s, 6.0 * declared, 6.0 * declared, truth)  # the sensor is 6× worse
+    windows = [
+        (s, *np.split(rng.multivariate_normal(np.zeros(20), cov), 2), declared, declared)
+        for _ in range(150)
+    ]
+    assert fit_noise(windows, truth) == pytest.approx(6.0, rel=0.25)
+    axis, c = fit_axis_noise(windows, bounds=Bounds())
+    assert c == pytest.approx(6.0, rel=0.4) and axis.theta_f == pytest.approx(4.0, rel=0.3)
+    with pytest.raises(ValueError, match="at least one window"):
+        fit_noise([], truth)
