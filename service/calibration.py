@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 
 from .core.correction import NODES
-from .core.fit import Bounds, fit_axis_noise
+from .core.fit import Bounds, Window, fit_axis_noise, forecasts
 from .core.hyper import AxisHyper, Hyper
-from .core.tube import PriorMean, build_tube, prior_origin
+from .core.tube import PriorMean, prior_origin
 
 DEFAULT_POOL = "default"
 """The pool of obstacles that name no category."""
@@ -36,9 +36,11 @@ DEFAULT_POOL = "default"
 BINS: tuple[tuple[float, float], ...] = ((0.4, 0.6), (0.8, 1.2), (1.7, 2.3), (2.6, 3.4))
 """Horizons (s after the window's newest observation) scored for each of ``NODES``."""
 REACH = BINS[-1][1]
-"""How long after its anchor a sample collects positions, s. Offsets are rounded to the
-microsecond before they meet these bounds: at 10 Hz an offset lands on 3.4 s exactly, and
-the rounding of a shifted clock must not decide which side it falls."""
+"""How long after its anchor a sample collects positions, s."""
+SLACK = 5e-7
+"""Offsets meet ``REACH`` with this slack, and the bins after rounding to the
+microsecond: at 10 Hz an offset lands on 3.4 s exactly, and the rounding of a shifted
+clock must not decide which side it falls."""
 NOMINAL = math.erf(2.0 / math.sqrt(2.0))
 """Per-axis coverage of μ ± 2σ, 0.9545."""
 OPEN_PER_OBSTACLE = 4
@@ -76,10 +78,14 @@ class Sample:
     obstacle: str
     rows: np.ndarray
     """(n, 9) window rows (t, p, v, declared variances)."""
+    t_b: float
+    """Its newest row's time."""
     opened: float
     """Monotonic clock when it opened."""
     future: list[tuple[float, float, float]] = field(default_factory=list)
     """(t, x, y) observed after the window's newest row, within ``REACH``."""
+    points: np.ndarray | None = None
+    """``future`` as an (k, 3) array, once the sample is closed."""
     judged: bool = False
     """Whether its points have entered the pool's coverage record."""
 
@@ -98,6 +104,8 @@ class Pool:
 
 
 HIT_MEMORY = 4000
+BUDGET_CAP = 5.0
+"""CPU seconds of budget that may pile up while no pass is due."""
 
 
 @dataclass
@@ -108,16 +116,30 @@ class CalibrationConfig:
     """Closed samples a pool needs before its own parameters replace the configured θ."""
     max_samples: int = 1500
     """Samples a pool keeps (the newest)."""
+    score_samples: int = 800
+    """Newest samples a pass scores to set the factors (and to find outliers)."""
     fit_windows: int = 300
     """Newest clean samples whose windows θ and the noise scale are fitted to."""
     max_open: int = 4096
     """Samples open at once (obstacles being followed), across pools."""
+    pool_open: int = 256
+    """Samples a pool holds open at most: a pool of thousands of obstacles needs no more to
+    stay current (about 75 close a second at 10 Hz), and for most of its observations the
+    write path is then a dictionary look-up."""
     min_fresh: int = 20
     """New samples a pool needs before it is calibrated again."""
     interval: float = 5.0
-    """Seconds between calibration passes (the service's background loop)."""
+    """Least seconds between calibration passes (the service's background loop)."""
+    cpu_per_observation: float = 1.5e-6
+    """CPU seconds the passes may spend per accepted observation, on average: each
+    observation adds this to a budget, and a pass waits until the budget holds what the
+    last one cost. It keeps calibration a small share of ingest (benchmarks/
+    calibration_cost.py) however fast observations come."""
     bounds: Bounds = field(default_factory=Bounds)
     """Search box of θ."""
+    seed_noise: tuple[float, float] = (1.0, 1.0)
+    """A pool's noise scale before its first fit: ``tubecast fit``'s, loaded with ``serve
+    --hyper`` (the configured θ is the other half of that starting state)."""
 
 
 class Calibrator:
@@ -133,22 +155,34 @@ class Calibrator:
         self.hyper = hyper
         self.prior_mean = prior_mean
         self.config = config or CalibrationConfig()
-        self._clock = clock
+        self.clock = clock
+        """Monotonic seconds: when samples opened and passes ran (a replay of recorded
+        data at its own pace sets its stream time here)."""
         self._lock = threading.Lock()
         self._work = threading.Lock()  # one calibration pass at a time
         self._open: dict[str, tuple[str, list[Sample]]] = {}
+        self._pool_open: dict[str, int] = {}
+        """Open samples per pool (``pool_open``)."""
         self._n_open = 0
         self._pools: dict[str, Pool] = {}
         self._params: dict[str, PoolParams] = {}
         """Read without the lock (a dict read is atomic): what tubes are made with."""
-        self.last_pass = clock()
+        self.last_pass = -math.inf
+        self.budget = 0.0
+        """CPU seconds the next passes may spend (``cpu_per_observation``); below zero
+        after a pass that spent more than had piled up."""
+        self.last_cost = 0.0
+        """CPU seconds the last pass took."""
 
     # --- the hot path -----------------------------------------------------------
 
     def params(self, category: str | None) -> PoolParams:
         name = category or DEFAULT_POOL
         found = self._params.get(name)
-        return found if found is not None else PoolParams(name)
+        return found if found is not None else self._cold(name)
+
+    def _cold(self, name: str) -> PoolParams:
+        return PoolParams(name, noise=self.config.seed_noise)
 
     def observed(
         self,
@@ -162,39 +196,52 @@ class Calibrator:
         """An observation was accepted; ``window()`` gives the obstacle's window rows now
         (called only when a sample opens)."""
         with self._lock:
+            self.budget = min(self.budget + self.config.cpu_per_observation, BUDGET_CAP)
             held = self._open.get(obstacle)
             if held is not None:
                 pool, samples = held
-                while samples and round(t - samples[0].rows[-1, 0], 6) > REACH:
+                while samples and t - samples[0].t_b > REACH + SLACK:
                     self._close(pool, samples.pop(0))
-                    self._n_open -= 1
+                point = (t, x, y)
                 for sample in samples:
-                    sample.future.append((t, x, y))
+                    sample.future.append(point)
                 if samples and (
                     len(samples) >= OPEN_PER_OBSTACLE
-                    or round(t - samples[-1].rows[-1, 0], 6) < REACH / OPEN_PER_OBSTACLE
+                    or t - samples[-1].t_b < REACH / OPEN_PER_OBSTACLE - SLACK
                 ):
                     return
-            if self._n_open >= self.config.max_open:
+            pool = category or DEFAULT_POOL
+            if (
+                self._n_open >= self.config.max_open
+                or self._pool_open.get(pool, 0) >= self.config.pool_open
+            ):
                 return
         rows = np.array(window(), dtype=float)
         if len(rows) < 2 or rows[-1, 0] != t:
             return
         with self._lock:
-            if self._n_open < self.config.max_open:
-                pool, samples = self._open.setdefault(obstacle, (category or DEFAULT_POOL, []))
-                samples.append(Sample(obstacle, rows, self._clock()))
+            if (
+                self._n_open < self.config.max_open
+                and self._pool_open.get(pool, 0) < self.config.pool_open
+            ):
+                pool, samples = self._open.setdefault(obstacle, (pool, []))
+                samples.append(Sample(obstacle, rows, t, self.clock()))
                 self._n_open += 1
+                self._pool_open[pool] = self._pool_open.get(pool, 0) + 1
 
     def _close(self, pool: str, sample: Sample) -> None:
         """Under the lock: a finished sample joins its pool."""
+        self._n_open -= 1
+        self._pool_open[pool] -= 1
         if not sample.future:
             return
+        sample.points = np.array(sample.future)
+        sample.future = []
         found = self._pools.get(pool)
         if found is None:
             found = Pool(
                 pool,
-                self._params.get(pool) or PoolParams(pool),
+                self._params.get(pool) or self._cold(pool),
                 deque(maxlen=self.config.max_samples),
                 hits=[[deque(maxlen=HIT_MEMORY) for _ in range(2)] for _ in NODES],
             )
@@ -205,48 +252,62 @@ class Calibrator:
     # --- the background pass ------------------------------------------------------
 
     def due(self) -> bool:
-        return self._clock() - self.last_pass >= self.config.interval
+        """Whether a pass may run: ``interval`` since the last, and the budget holds what
+        that one cost."""
+        return (
+            self.clock() - self.last_pass >= self.config.interval and self.budget >= self.last_cost
+        )
 
     def calibrate(self) -> int:
         """Score every pool's samples and refit those with enough new ones; returns how
         many pools got new parameters."""
         with self._work:
-            self.last_pass = self._clock()
-            with self._lock:
-                stale = [
-                    k
-                    for k, (_, held) in self._open.items()
-                    if not held or self.last_pass - held[-1].opened > 10 * REACH
-                ]
-                for k in stale:  # an obstacle that went quiet: close what it has
-                    name, held = self._open.pop(k)
-                    for sample in held:
-                        self._close(name, sample)
-                    self._n_open -= len(held)
-                pools = [
-                    (p, list(p.samples))
-                    for p in self._pools.values()
-                    if p.fresh >= min(self.config.min_fresh, self.config.min_samples)
-                ]
-                for p, _ in pools:
-                    p.fresh = 0
-            updated = 0
-            for pool, samples in pools:
-                self._judge(pool, samples)
-                if len(samples) >= self.config.min_samples:
-                    params = self._fit(pool, samples)
-                    with self._lock:
-                        pool.params = params
-                        self._params[pool.name] = params
-                    updated += 1
-            return updated
+            began = time.thread_time()
+            try:
+                return self._pass()
+            finally:
+                cost = time.thread_time() - began
+                with self._lock:
+                    self.last_cost = cost
+                    self.budget -= cost
+
+    def _pass(self) -> int:
+        """One pass: close stale samples, judge the new ones, refit the pools due."""
+        self.last_pass = self.clock()
+        with self._lock:
+            stale = [
+                k
+                for k, (_, held) in self._open.items()
+                if not held or self.last_pass - held[-1].opened > 10 * REACH
+            ]
+            for k in stale:  # an obstacle that went quiet: close what it has
+                name, held = self._open.pop(k)
+                for sample in held:
+                    self._close(name, sample)
+            pools = [
+                (p, list(p.samples))
+                for p in self._pools.values()
+                if p.fresh >= min(self.config.min_fresh, self.config.min_samples)
+            ]
+            for p, _ in pools:
+                p.fresh = 0
+        updated = 0
+        for pool, samples in pools:
+            self._judge(pool, samples)
+            if len(samples) >= self.config.min_samples:
+                params = self._fit(pool, samples)
+                with self._lock:
+                    pool.params = params
+                    self._params[pool.name] = params
+                updated += 1
+        return updated
 
     def _judge(self, pool: Pool, samples: list[Sample]) -> None:
         """Coverage of the samples not judged yet, under the parameters in force."""
         new = [s for s in samples if not s.judged]
         if not new:
             return
-        h, z = self._scores(new, pool.params, corrected=True)
+        h, z, _ = self._scores(new, pool.params, corrected=True)
         for s in new:
             s.judged = True
         pool.scored += len(h)
@@ -257,38 +318,46 @@ class Calibrator:
 
     def _scores(
         self, samples: list[Sample], params: PoolParams, *, corrected: bool
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Horizons (k,) and standardised errors (k, 2) of every future point, and the
-        sample index of each (as ``self._owner``)."""
-        hs, zs, owner = [], [], []
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Horizons (k,), standardised errors (k, 2) and the index of the sample (k,) of
+        every future point, from each window's forecast (``fit.forecasts``: the tube's last
+        piece, every point being after its window's newest observation)."""
+        if not samples:
+            return np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
         hyper = params.hyper or self.hyper
-        for i, s in enumerate(samples):
-            fut = np.array(s.future)
-            try:
-                tube = build_tube(
-                    s.rows[:, 0], s.rows[:, 1:3], s.rows[:, 3:5], s.rows[:, 5:7], s.rows[:, 7:9],
-                    hyper, prior_mean=self.prior_mean, noise_scale=params.noise,
-                    correction=params.factors if corrected else None,
-                )  # fmt: skip
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
-                continue
-            mu, var = tube.mean_at(fut[:, 0]), tube.var_at(fut[:, 0])
+        points = [s.points for s in samples if s.points is not None]
+        idx = np.repeat(np.arange(len(samples)), [len(p) for p in points])
+        fut = np.concatenate(points)
+        x = fut[:, 0] - np.array([s.t_b for s in samples])[idx]
+        h = np.round(x, 6)
+        z = np.empty((len(fut), 2))
+        for a in (0, 1):
+            c = forecasts(self._windows(samples, a), (hyper.x, hyper.y)[a], params.noise[a])
+            origin = np.array([s.rows[0, 1 + a] for s in samples]) * (self.prior_mean == "window")
+            c = c[idx]
+            mu = origin[idx] + c[:, 0] + c[:, 1] * x
+            var = c[:, 2] + x * (c[:, 3] + x * (c[:, 4] + x * c[:, 5]))
+            if corrected and params.factors is not None:
+                var = var * np.interp(h, (0.0, *NODES), (1.0, *params.factors[a]))
             with np.errstate(divide="ignore", invalid="ignore"):
-                z = (fut[:, 1:3] - mu) / np.sqrt(var)
-            hs.append(np.round(fut[:, 0] - s.rows[-1, 0], 6))
-            zs.append(z)
-            owner.append(np.full(len(fut), i))
-        if not hs:
-            self._owner = np.zeros(0, dtype=int)
-            return np.zeros(0), np.zeros((0, 2))
-        self._owner = np.concatenate(owner)
-        z = np.concatenate(zs)
-        return np.concatenate(hs), np.where(np.isfinite(z), z, np.inf)
+                z[:, a] = (fut[:, 1 + a] - mu) / np.sqrt(np.maximum(var, 0.0))
+        return h, np.where(np.isfinite(z), z, np.inf), idx
 
-    def _outliers(self, samples: list[Sample], h: np.ndarray, z: np.ndarray) -> np.ndarray:
+    def _windows(self, samples: list[Sample], axis: int) -> list[Window]:
+        """One axis's (s, p, v, rp, rv) of each sample's window, positions relative to the
+        prior mean (as the tube and the fits see them)."""
+        out = []
+        for s in samples:
+            r = s.rows
+            p = r[:, 1 + axis] - prior_origin(r[0, 1:3], self.prior_mean)[axis]
+            out.append((r[:, 0] - r[0, 0], p, r[:, 3 + axis], r[:, 5 + axis], r[:, 7 + axis]))
+        return out
+
+    def _outliers(
+        self, samples: list[Sample], h: np.ndarray, z: np.ndarray, owner: np.ndarray
+    ) -> np.ndarray:
         """(len(samples),) True for the samples left out: a point past ``OUTLIER_Z`` robust
         standard deviations of its horizon, or an obstacle mostly made of such samples."""
-        owner = self._owner
         bad = np.zeros(len(samples), dtype=bool)
         for lo, hi in BINS:
             inside = (h >= lo) & (h <= hi)
@@ -311,8 +380,10 @@ class Calibrator:
         """New parameters: θ and noise by likelihood on clean windows, then per-node factors
         from the quantile of the standardised errors (so μ ± 2σ holds 95.45 %)."""
         old = pool.params
-        h, z = self._scores(samples, old, corrected=False)
-        clean = [s for s, b in zip(samples, self._outliers(samples, h, z), strict=True) if not b]
+        samples = samples[-self.config.score_samples :]
+        h, z, owner = self._scores(samples, old, corrected=False)
+        out = self._outliers(samples, h, z, owner)
+        clean = [s for s, b in zip(samples, out, strict=True) if not b]
         if len(clean) < self.config.min_samples // 2:
             clean = samples  # more outliers than data: nothing better to learn from
         chosen = clean[-self.config.fit_windows :]
@@ -320,11 +391,7 @@ class Calibrator:
         noise: list[float] = []
         start = old.hyper or self.hyper
         for a in (0, 1):
-            windows = []
-            for s in chosen:
-                r = s.rows
-                p = r[:, 1 + a] - prior_origin(r[0, 1:3], self.prior_mean)[a]
-                windows.append((r[:, 0] - r[0, 0], p, r[:, 3 + a], r[:, 5 + a], r[:, 7 + a]))
+            windows = self._windows(chosen, a)
             axis, c = fit_axis_noise(
                 windows,
                 start=(start.x, start.y)[a],
@@ -336,11 +403,10 @@ class Calibrator:
         fitted = PoolParams(
             pool.name, old.version + 1, True, Hyper(axes[0], axes[1]), (noise[0], noise[1])
         )
-        h, z = self._scores(clean, fitted, corrected=False)
-        keep = ~self._outliers(clean, h, z)[self._owner]
+        h, z, owner = self._scores(clean, fitted, corrected=False)
+        keep = ~self._outliers(clean, h, z, owner)[owner]
         factors = np.ones((2, len(NODES)))
         have = np.zeros(len(NODES), dtype=bool)
-        owner = self._owner
         for j, (lo, hi) in enumerate(BINS):
             inside = keep & (h >= lo) & (h <= hi)
             if inside.sum() < 30:

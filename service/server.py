@@ -600,7 +600,9 @@ class Server:
         """Online calibration's passes, off the query path (docs/calibration.md)."""
         calibrator = self.predictor.calibrator
         assert calibrator is not None
-        while not self._stop.wait(calibrator.config.interval):
+        while not self._stop.wait(1.0):
+            if not calibrator.due():
+                continue
             try:
                 done = self.predictor.calibrate()
             except Exception:  # a bad pass must not end the loop

@@ -223,3 +223,37 @@ def test_exported_pools_start_a_replica_warm_and_bad_entries_are_skipped() -> No
     assert fresh.params(None).calibrated
     assert fresh.params(None).hyper == pred.calibrator.params(None).hyper
     assert fresh.absorb(state) == 0  # not newer
+
+
+def test_passes_wait_for_the_interval_and_for_the_budget_the_last_one_spent() -> None:
+    """A pass runs ``interval`` after the last and once the observations since have paid
+    for what that one cost, so calibration stays a bounded share of ingest."""
+    now = [0.0]
+    settings_ = CalibrationConfig(min_samples=20, interval=5.0, cpu_per_observation=1e-4)
+    pred = Predictor(PredictorConfig(calibration_settings=settings_))
+    pred.calibrate_inline = False
+    cal = pred.calibrator
+    cal.clock = lambda: now[0]
+    assert cal.due()  # nothing spent yet
+    _observe(
+        pred, _fleet(np.random.default_rng(3), 8, 20.0), noise=0.09, rng=np.random.default_rng(4)
+    )
+    assert cal.calibrate() == 1
+    cost = cal.last_cost
+    assert cost > 0 and cal.budget <= settings_.cpu_per_observation * 1600 - cost + 1e-12
+    now[0] = 4.9
+    assert not cal.due()  # too soon
+    now[0] = 5.0
+    owed = cost - cal.budget  # observations must pay this before the next pass
+    assert (owed > 0) == (not cal.due())
+    n = 0
+    while not cal.due():
+        pred.observe(
+            Observation(obstacle="late", t=100 + n * 0.1, position=(n, 0.0), velocity=(10, 0.0))
+        )
+        n += 1
+        assert n < 1e6
+    assert n == pytest.approx(max(owed, 0) / settings_.cpu_per_observation, abs=2)
+    cal.budget = 1e9
+    pred.observe(Observation(obstacle="late", t=1e4, position=(0, 0.0), velocity=(10, 0.0)))
+    assert cal.budget <= 5.0  # what piles up while no pass is due is capped
