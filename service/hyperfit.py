@@ -10,6 +10,7 @@ serve --hyper FILE`` loads it as the service's default.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ import numpy as np
 
 from tubecast.schemas import InvalidRequest, Observation, codec
 
-from .core.fit import Bounds, Window, fit_axis_windows, log_likelihood
+from .core.fit import Bounds, Window, fit_axis_windows, fit_noise, log_likelihood
 from .core.hyper import AxisHyper, Hyper
 from .core.tube import PriorMean, prior_origin
 from .predictor import Predictor, PredictorConfig
@@ -97,7 +98,11 @@ def fit_recording(
             )
         axes.append(axis)
     hyper = Hyper(axes[0], axes[1])
+    noise = [fit_noise([w[k] for w in cut], axes[k]) for k in (0, 1)]
+    if progress:
+        progress(f"noise scale on the declared variances: x {noise[0]:.4g}, y {noise[1]:.4g}")
     summary = {
+        "noise_scale": noise,
         "tracks": len(tracks),
         "windows": len(cut),
         "window": window,
@@ -120,6 +125,8 @@ def _every_fifth(progress: Callable[[str], None], axis: str) -> Callable[[int, f
 def hyper_json(hyper: Hyper, summary: dict[str, Any] | None = None) -> str:
     """The θ file's text: ``{"x": {theta_f, theta_v, tau}, "y": {...}, "fit": summary}``."""
     data: dict[str, Any] = {name: vars(axis) for name, axis in (("x", hyper.x), ("y", hyper.y))}
+    if summary and "noise_scale" in summary:
+        data["noise_scale"] = summary["noise_scale"]
     if summary:
         data["fit"] = summary
     return json.dumps(data, indent=2) + "\n"
@@ -131,6 +138,13 @@ def save_hyper(hyper: Hyper, path: str | Path, summary: dict[str, Any] | None = 
 
 def load_hyper(path: str | Path) -> Hyper:
     """Read a file written by ``save_hyper``; ``ValueError`` says what is wrong with it."""
+    return load_seed(path)[0]
+
+
+def load_seed(path: str | Path) -> tuple[Hyper, tuple[float, float] | None]:
+    """θ and, when the file has one, the noise scale (``noise_scale``: two positive
+    factors): the starting state of online calibration. ``ValueError`` says what is wrong
+    with the file."""
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
         axes = [
@@ -141,4 +155,13 @@ def load_hyper(path: str | Path) -> Hyper:
         raise ValueError(
             f"{path}: expected {{'x': {{theta_f, theta_v, tau}}, 'y': {{...}}}}, got {e}"
         ) from None
-    return Hyper(axes[0], axes[1])
+    raw = data.get("noise_scale")
+    if raw is None:
+        return Hyper(axes[0], axes[1]), None
+    try:
+        cx, cy = (float(c) for c in raw)
+    except (TypeError, ValueError):
+        cx = cy = math.nan
+    if not (0 < cx < math.inf and 0 < cy < math.inf):
+        raise ValueError(f"{path}: noise_scale: expected two positive factors, got {raw!r}")
+    return Hyper(axes[0], axes[1]), (cx, cy)

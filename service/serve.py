@@ -216,11 +216,12 @@ def run(args: argparse.Namespace) -> int:
     workers = _number(args, "workers", int, 1)
     check_work = _number(args, "max_check_work", int, 0)
     hyper_file = args.hyper or os.environ.get(ENV["hyper"])
+    seed_noise = None
     if hyper_file:
-        from .hyperfit import load_hyper
+        from .hyperfit import load_seed
 
         try:
-            store.hyper = load_hyper(hyper_file)
+            store.hyper, seed_noise = load_seed(hyper_file)
         except ValueError as e:
             raise SystemExit(f"tubecast serve: --hyper: {e}") from None
     choice = args.hyper_mode or os.environ.get(ENV["hyper_mode"]) or "fixed"
@@ -252,6 +253,8 @@ def run(args: argparse.Namespace) -> int:
         hyper_mode=hyper_mode,
         calibration="online" if calibration == "online" else "off",
     )
+    if seed_noise is not None:
+        predictor_config.calibration_settings.seed_noise = seed_noise
     if check_work is not None:
         predictor_config.max_check_work = check_work or None
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once

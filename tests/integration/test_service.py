@@ -528,22 +528,31 @@ def test_status_self_finds_this_replica_from_the_serve_environment(
 
 
 def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:
-    """``--hyper FILE`` sets the service's θ; ``--hyper-mode fitted`` refits in the background."""
-    from tubecast.service import PredictorConfig, StoreConfig
+    """``--hyper FILE`` sets the service's θ and the calibration's starting noise scale;
+    ``--hyper-mode fitted`` refits in the background."""
+    from tubecast.service import CalibrationConfig, PredictorConfig, StoreConfig
     from tubecast.service.core.hyper import Hyper
     from tubecast.service.hyperfit import load_hyper, save_hyper
 
     path = tmp_path / "class.json"
-    save_hyper(Hyper.same(2.0, 2.0, 3.0), path)
+    save_hyper(Hyper.same(2.0, 2.0, 3.0), path, {"noise_scale": [4.0, 0.5]})
     fixed = spawn("--hyper", str(path))
     fitted = spawn("--hyper", str(path), "--hyper-mode", "fitted")
-    local = Predictor(PredictorConfig(store=StoreConfig(hyper=load_hyper(path))))
+    local = Predictor(
+        PredictorConfig(
+            store=StoreConfig(hyper=load_hyper(path)),
+            calibration_settings=CalibrationConfig(seed_noise=(4.0, 0.5)),
+        )
+    )
     local.observe(window("car"))
+    unseeded = Predictor(PredictorConfig(store=StoreConfig(hyper=load_hyper(path))))
+    unseeded.observe(window("car"))
     with client(fixed) as a, client(fitted) as b:
         a.ingest(IngestRequest(observations=window("car")))
         b.ingest(IngestRequest(observations=window("car")))
         want = local.tube("car", until=3.0)
         np.testing.assert_allclose(a.tube("car", until=3.0).var_x, want.var_x, rtol=1e-12)
+        assert not np.allclose(unseeded.tube("car", until=3.0).var_x, want.var_x, rtol=1e-3)
         wait_for(lambda: b.status()[0].counters.get("fits", 0) >= 1, what="a background fit")
         local.fit_hyper("car")
         refit = b.tube("car", until=3.0)

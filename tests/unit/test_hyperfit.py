@@ -14,7 +14,7 @@ from tests.unit.test_fit import sample_windows
 from tubecast.schemas import Observation
 from tubecast.service import Predictor, PredictorConfig
 from tubecast.service.core.hyper import AxisHyper, Hyper
-from tubecast.service.hyperfit import load_hyper, read_recording, save_hyper
+from tubecast.service.hyperfit import load_hyper, load_seed, read_recording, save_hyper
 
 TRUTH = Hyper(AxisHyper(4.0, 2.0, 3.0), AxisHyper(1.5, 6.0, 2.0))
 
@@ -56,6 +56,10 @@ def test_tubecast_fit_recovers_the_class_and_serve_can_load_it(tmp_path: Path) -
     printed = json.loads(done.stdout)
     hyper = load_hyper(out)
     assert printed["x"] == vars(hyper.x) and printed["fit"]["windows"] == 60
+    assert "noise scale on the declared variances" in done.stderr
+    _, noise = load_seed(out)
+    assert noise is not None and noise == tuple(printed["noise_scale"])
+    assert all(0.2 < c < 5.0 for c in noise), noise  # the declared variances are the truth
     for got, want in ((hyper.x, TRUTH.x), (hyper.y, TRUTH.y)):
         np.testing.assert_allclose(
             [got.theta_f, got.theta_v], [want.theta_f, want.theta_v], rtol=0.25
@@ -87,6 +91,23 @@ def test_hyper_files_round_trip_and_bad_ones_are_named(tmp_path: Path) -> None:
     path.write_text('{"x": {"theta_f": 1}}')
     with pytest.raises(ValueError, match=r"h\.json: expected"):
         load_hyper(path)
+
+
+@pytest.mark.parametrize("bad", [[1.0], [0.0, 1.0], [1.0, "nan"], [1.0, -2.0], "2", None])
+def test_a_seed_file_noise_scale_is_two_positive_factors(tmp_path: Path, bad) -> None:
+    path = tmp_path / "seed.json"
+    save_hyper(TRUTH, path, {"noise_scale": [3.0, 0.5]})
+    assert load_seed(path) == (TRUTH, (3.0, 0.5))
+    save_hyper(TRUTH, path)
+    assert load_seed(path) == (TRUTH, None)
+    data = json.loads(path.read_text())
+    data["noise_scale"] = bad
+    path.write_text(json.dumps(data))
+    if bad is None:
+        assert load_seed(path) == (TRUTH, None)
+        return
+    with pytest.raises(ValueError, match=r"seed\.json: noise_scale: expected two positive"):
+        load_seed(path)
 
 
 def observe(p: Predictor, name: str, times) -> None:
