@@ -174,6 +174,38 @@ def fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def pools_table(st: Any) -> str:
+    """A ``Status``'s calibration pools as a text table (docs/calibration.md): per pool,
+    whether calibrated, samples, per-axis coverage of μ ± 2σ at 0.5/1/2/3 s (nominal
+    95.45 %), θ_f and τ, and the noise scale."""
+
+    def pair(x: float, y: float, spec: str = ".3g") -> str:
+        return f"{x:{spec}}/{y:{spec}}"
+
+    horizons = ("0.5", "1", "2", "3")
+    head = (
+        f"{'pool':<16} {'calibrated':<10} {'samples':>7}  "
+        + "  ".join(f"{'cover ' + h + ' s':>13}" for h in horizons)
+        + f"  {'θ_f x/y':>13} {'τ x/y':>13} {'noise x/y':>15}"
+    )
+    lines = [f"calibration pools of replica {st.replica} ({st.calibration}):", head]
+    for p in st.pools:
+        cover = "  ".join(
+            f"{pair(*(100 * c for c in p.coverage[h]), spec='.1f') + ' %':>13}"
+            if h in p.coverage
+            else f"{'-':>13}"
+            for h in horizons
+        )
+        tx, ty = p.theta.get("x", {}), p.theta.get("y", {})
+        lines.append(
+            f"{p.pool:<16} {'yes' if p.calibrated else 'no (cold)':<10} {p.samples:>7}  {cover}"
+            f"  {pair(tx.get('theta_f', 0), ty.get('theta_f', 0)):>13}"
+            f" {pair(tx.get('tau', 0), ty.get('tau', 0)):>13}"
+            f" {pair(*p.noise_scale):>15}"
+        )
+    return "\n".join(lines)
+
+
 def status(args: argparse.Namespace) -> int:
     me = _self_network(args) if args.self_check else None
     if args.self_check and me is None:
@@ -213,6 +245,9 @@ def status(args: argparse.Namespace) -> int:
             f"within {args.timeout:g} s",
             file=sys.stderr,
         )
+    for st in found:
+        if st.pools:
+            print(pools_table(st), file=sys.stderr)
     for st in found:  # serving, so healthy; but an operator should see it at a glance
         if not st.synced:
             print(

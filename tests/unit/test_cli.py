@@ -311,3 +311,37 @@ def test_a_client_with_no_service_says_no_replica_within_its_budget() -> None:
     with Client(listen=[f"tcp/127.0.0.1:{free_port()}"], timeout=0.05, retries=0) as c:
         with pytest.raises(NoReplica):
             c.check(request)
+
+
+def test_status_shows_each_pool_calibrated_or_cold_with_its_coverage() -> None:
+    import numpy as np
+
+    from tests.unit.test_calibration import _fleet, _observe
+    from tubecast.schemas import Observation, PoolStatus, Status
+    from tubecast.service import Predictor
+    from tubecast.service.commands import pools_table
+
+    pred = Predictor()
+    _observe(
+        pred, _fleet(np.random.default_rng(5), 12, 30.0), noise=0.09, rng=np.random.default_rng(6)
+    )
+    for i in range(40):  # a second pool, seen too briefly to calibrate
+        t = i * 0.1
+        pred.observe(
+            Observation(obstacle="p", t=t, position=(t, 0), velocity=(1, 0), category="walker")
+        )
+    pred.calibrate()
+    pools = [PoolStatus.model_validate(p) for p in pred.pools()]
+    st = Status(
+        version="x", replica="r1", obstacles=13, uptime_s=1.0, calibration="online", pools=pools
+    )
+    table = pools_table(st).splitlines()
+    assert table[0] == "calibration pools of replica r1 (online):"
+    assert table[1].split()[:3] == ["pool", "calibrated", "samples"]
+    default, walker = table[2].split(), table[3].split()
+    warm = pools[0]
+    assert default[:3] == ["default", "yes", str(warm.samples)]
+    cx, cy = warm.coverage["1"]
+    assert f"{100 * cx:.1f}/{100 * cy:.1f}" in default
+    assert f"{warm.noise_scale[0]:.3g}/{warm.noise_scale[1]:.3g}" == default[-1]
+    assert walker[:3] == ["walker", "no", "(cold)"] and walker.count("-") == 4
