@@ -563,6 +563,7 @@ class ObstacleStore:
                 continue  # the peer would evict it at its next sweep
             window = entry.get("window", [])
             if self._holds(name, window, entry.get("intention"), entry.get("version")):
+                self._take_category(name, entry.get("category"))
                 continue  # what it has already (every resync, mostly): no validation
             peer = [r for r in map(_synced_row, window if isinstance(window, list) else []) if r]
             raw_i = entry.get("intention")
@@ -580,7 +581,18 @@ class ObstacleStore:
                 continue
             rows += took[0]
             intents += took[1]
+            self._take_category(name, entry.get("category"))
         return rows, intents
+
+    def _take_category(self, name: str, category: Any) -> None:
+        """A peer's category for an obstacle that has none here (its calibration pool)."""
+        if not (isinstance(category, str) and is_obstacle_id(category)):
+            return
+        with self._lock:
+            track = self._tracks.get(name)
+            if track is not None and track.category is None:
+                track.category = category
+                track.tube = None
 
     def _holds(self, name: str, window: Any, intention: Any, version: Any) -> bool:
         """Whether a peer's entry is exactly what is held here, at no newer version (then
@@ -671,7 +683,15 @@ class ObstacleStore:
         with self._lock:  # a copy of immutable rows only: the plain data is built after it
             # (built under the lock, 10,000 obstacles held every write and check 132 ms)
             held = [
-                (name, tuple(t.window), t.intention, t.intention_at, t.version, t.last_seen)
+                (
+                    name,
+                    tuple(t.window),
+                    t.intention,
+                    t.intention_at,
+                    t.version,
+                    t.last_seen,
+                    t.category,
+                )
                 for name, t in self._tracks.items()
             ]
         return {
@@ -681,6 +701,7 @@ class ObstacleStore:
                 "intention_at": at if at > -math.inf else None,
                 "version": version,
                 "idle_s": now - seen,
+                **({"category": category} if category is not None else {}),
             }
-            for name, window, intention, at, version, seen in held
+            for name, window, intention, at, version, seen, category in held
         }

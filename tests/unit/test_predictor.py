@@ -681,6 +681,28 @@ def test_a_sync_fills_a_gap_inside_the_window_and_takes_the_peers_version() -> N
     assert fresh.tube("car").version == theirs.version
 
 
+def test_a_sync_carries_the_category_that_picks_the_calibration_pool() -> None:
+    src = Predictor()
+    for t in np.linspace(0.0, 1.0, 10):
+        src.observe(
+            Observation(obstacle="car", t=t, position=(t, 0), velocity=(1, 0), category="truck")
+        )
+    state = src.store.export()
+    assert state["car"]["category"] == "truck"
+    dst = Predictor()
+    dst.store.absorb(state)
+    assert dst.tube("car").calibration.pool == "truck"
+    same = Predictor()  # the same rows already, without the category: it is taken still
+    same.store.absorb({"car": {**state["car"], "category": None}})
+    assert same.tube("car").calibration.pool == "default"
+    same.store.absorb(state)
+    assert same.tube("car").calibration.pool == "truck"
+    for bad in (3, "", "a b", "x" * 1000):
+        other = Predictor()
+        other.store.absorb({"car": {**state["car"], "category": bad}})
+        assert other.tube("car").calibration.pool == "default"
+
+
 def test_the_ttl_holds_in_process_too() -> None:
     """Only the service's sweeper evicted: a planner checking in process kept checking
     against obstacles dead for hours."""
