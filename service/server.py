@@ -608,6 +608,8 @@ class Server:
             except Exception:  # a bad pass must not end the loop
                 log.exception("calibration pass failed")
                 done = 0
+            self.metrics.inc("calibration.passes")
+            self.metrics.inc("calibration.cpu_ms", round(calibrator.last_cost * 1e3))
             if done:
                 self.metrics.inc("calibrations", done)
 
