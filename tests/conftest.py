@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import queue
+import re
+import signal
 import socket
+import subprocess
 import sys
+import threading
 import time
+import weakref
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -18,6 +24,73 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     from tubecast.service.predictor import warm_up
 
     warm_up()
+
+
+def pytest_terminal_summary(terminalreporter, config: pytest.Config) -> None:
+    """The random order's seed, also under ``-q`` (pytest-randomly's header is not)."""
+    seed = getattr(config.option, "randomly_seed", None)
+    if isinstance(seed, int):
+        terminalreporter.write_line(f"random order: --randomly-seed={seed} repeats it")
+
+
+@pytest.fixture(autouse=True)
+def _no_tubecast_settings_from_outside(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The user's own ``TUBECAST_*`` settings (a namespace, an endpoint) must not reach the
+    services the tests start; a test that wants one sets it."""
+    import os
+
+    for name in [k for k in os.environ if k.startswith("TUBECAST_")]:
+        monkeypatch.delenv(name)
+
+
+_LINES: weakref.WeakKeyDictionary[subprocess.Popen[str], queue.Queue[str | None]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def wait_line(proc: subprocess.Popen[str], pattern: str, timeout: float = 60.0) -> re.Match[str]:
+    """The next line of ``proc``'s stdout (a text pipe) that matches ``pattern``.
+
+    The pipe is read on a thread of its own, from the first call on: a process that hangs
+    fails the test after ``timeout`` instead of blocking it, and one that writes more
+    later never fills the pipe. ``AssertionError`` if it exits or times out first."""
+    lines = _LINES.get(proc)
+    if lines is None:
+        lines = _LINES[proc] = queue.Queue()
+        assert proc.stdout is not None, "start it with stdout=subprocess.PIPE, text=True"
+
+        def drain(out, into: queue.Queue[str | None]) -> None:
+            for line in out:
+                into.put(line)
+            into.put(None)
+
+        threading.Thread(target=drain, args=(proc.stdout, lines), daemon=True).start()
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            line = lines.get(timeout=left)
+        except queue.Empty:
+            break
+        if line is None:
+            lines.put(None)  # for the next caller
+            raise AssertionError(f"{proc.args!r} ended without a line matching {pattern!r}")
+        m = re.search(pattern, line)
+        if m:
+            return m
+    raise AssertionError(f"{proc.args!r}: no line matching {pattern!r} within {timeout} s")
+
+
+def stop(proc: subprocess.Popen[str], sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+    """Signal ``proc`` and wait; killed if it outlives ``timeout`` (no process outlives its
+    test). Returns its exit status."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+        raise
 
 
 def free_port() -> int:

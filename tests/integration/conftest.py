@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import free_port
+from tests.conftest import free_port, stop, wait_line
 
 
 def tubecast_exe() -> list[str]:
@@ -33,14 +31,16 @@ class Service:
     log: Path
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-        return self.process.wait(timeout)
+        return stop(self.process, sig, timeout)
 
 
 def start_service(
-    tmp: Path, *args: str, listen: str | None = None, timeout: float = 20.0
+    tmp: Path, *args: str, listen: str | None = None, timeout: float = 60.0
 ) -> Service:
+    """``tubecast serve --listen ENDPOINT ARGS``, returned once it prints that it is ready.
+
+    A service that hangs before its ready line fails the test after ``timeout``
+    (``wait_line``)."""
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
     log = tmp / f"serve-{endpoint.rsplit(':', 1)[-1]}.log"
     proc = subprocess.Popen(
@@ -50,19 +50,12 @@ def start_service(
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
-    deadline = time.monotonic() + timeout
-    assert proc.stdout is not None
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            if proc.poll() is not None:
-                raise AssertionError(f"tubecast serve exited {proc.returncode}:\n{log.read_text()}")
-            continue
-        m = re.search(r"ready replica=(\w+)", line)
-        if m:
-            return Service(endpoint, proc, m.group(1), log)
-    proc.kill()
-    raise AssertionError(f"tubecast serve not ready after {timeout} s:\n{log.read_text()}")
+    try:
+        m = wait_line(proc, r"ready replica=(\w+)", timeout)
+    except AssertionError as e:
+        stop(proc, signal.SIGKILL)
+        raise AssertionError(f"tubecast serve: {e}:\n{log.read_text()}") from None
+    return Service(endpoint, proc, m.group(1), log)
 
 
 @pytest.fixture

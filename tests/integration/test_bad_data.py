@@ -299,7 +299,7 @@ def test_an_oversized_payload_is_refused_before_it_waits_in_a_lane(spawn, open_s
     t = [1.0 + 3.0 * k / 1024 for k in range(1025)]
     long = WaypointsTrajectory(t=t, position=[[0.03 * k, 0.0] for k in range(1025)])
     names = [f"o{i}" for i in range(20)]
-    with client(svc) as c:
+    with client(svc, timeout=60.0, retries=0) as c:  # the long check, on a loaded machine
         c.ingest(IngestRequest(observations=[o for n in names for o in window(n)]))
         busy: list[object] = []
         request = CheckRequest(trajectories=[long] * 64, safety_distance=2.0, obstacles=names)

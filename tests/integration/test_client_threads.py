@@ -254,11 +254,12 @@ def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_error
     client = Client(connect=[endpoint], timeout=0.1, retries=0, hedge_after=0.005)
     stop = threading.Event()
     foreign: list[BaseException] = []
-    closed = [0]
+    closed, ran = [0], [0]
 
     def keep(call) -> None:
         i = 0
         while not stop.is_set():
+            ran[0] += 1
             try:
                 call(i)
             except TransportError as e:
@@ -282,9 +283,9 @@ def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_error
             wait_for(lambda: len(client.replicas) == 3, what="the fake replicas")
             for th in threads:
                 th.start()
-            time.sleep(1.0)
+            wait_for(lambda: ran[0] >= 60, what="every thread at work")
             client._finalizer()  # what atexit runs for it
-            time.sleep(0.5)
+            wait_for(lambda: closed[0] > 0, what="calls after the release told it is closed")
         finally:
             stop.set()
             for th in threads:

@@ -7,7 +7,7 @@ import signal
 import time
 from pathlib import Path
 
-from tests.conftest import wait_for
+from tests.conftest import stop, wait_for, wait_line
 from tests.integration.test_service import candidates, feed
 from tubecast.client import Client
 from tubecast.schemas import CheckRequest
@@ -89,7 +89,7 @@ def test_status_names_the_only_replica_when_it_stays_silent(spawn, tmp_path) -> 
         [*tubecast_exe(), "router", "--listen", ep], stdout=subprocess.PIPE, text=True
     )
     try:
-        assert router.stdout is not None and "ready" in router.stdout.readline()
+        wait_line(router, "ready")
         b = spawn("--connect", ep, "--mode", "client")
         cmd = [*tubecast_exe(), "status", "--wait", "--connect", ep, "--mode", "client"]
         cmd += ["--timeout", "2"]
@@ -106,7 +106,6 @@ def test_status_names_the_only_replica_when_it_stays_silent(spawn, tmp_path) -> 
         assert "no service answered" in done.stderr
         assert f"replica {b.zid} is alive (its token) but did not answer" in done.stderr
     finally:
-        router.terminate()
-        router.wait(10)
+        stop(router)
         if router.stdout is not None:
             router.stdout.close()

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import free_port, signal_a_zenoh_thread, wait_for
+from tests.conftest import free_port, signal_a_zenoh_thread, stop, wait_for, wait_line
 from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, feed
 from tubecast.client import Client, zenoh_config
@@ -180,8 +180,7 @@ def test_clients_listen_nowhere_and_a_joined_replica_on_loopback_only(spawn, tmp
         text=True,
     )
     try:
-        assert b.stdout is not None
-        assert "ready" in b.stdout.readline()
+        wait_line(b, "ready")
         joined = listening(b.pid)
         assert joined and all(addr.startswith(LOOPBACK) for addr in joined), joined
         with Client(connect=[a.endpoint]) as c:
@@ -192,8 +191,7 @@ def test_clients_listen_nowhere_and_a_joined_replica_on_loopback_only(spawn, tmp
         with Client(config=zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as c:
             assert listening(os.getpid()) == [f"0100007F:{port}"]
     finally:
-        b.terminate()
-        b.wait(10)
+        stop(b)
 
 
 def test_a_fresh_clients_ingest_reaches_every_replica(spawn) -> None:

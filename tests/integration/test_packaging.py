@@ -2,15 +2,28 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def build_wheel(out: Path) -> Path:
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The wheel, built from a copy of the sources: setuptools builds in the source
+    tree's ``build/``, which two builds at once (parallel workers) would share."""
+    src = tmp_path_factory.mktemp("src")
+    for name in ("pyproject.toml", "README.md", "LICENSE", "schemas", "client", "service"):
+        if (ROOT / name).is_dir():
+            shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+        elif (ROOT / name).exists():
+            shutil.copy2(ROOT / name, src / name)
+    out = tmp_path_factory.mktemp("dist")
     subprocess.run(
         [
             sys.executable,
@@ -22,16 +35,16 @@ def build_wheel(out: Path) -> Path:
             "-q",
             "-w",
             str(out),
-            str(ROOT),
+            str(src),
         ],
         check=True,
+        timeout=300,
     )
-    (wheel,) = out.glob("tubecast-*.whl")
-    return wheel
+    (built,) = out.glob("tubecast-*.whl")
+    return built
 
 
-def test_wheel_holds_only_the_namespace(tmp_path: Path) -> None:
-    wheel = build_wheel(tmp_path / "dist")
+def test_wheel_holds_only_the_namespace(wheel: Path) -> None:
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"tubecast"}
@@ -53,8 +66,7 @@ def test_wheel_holds_only_the_namespace(tmp_path: Path) -> None:
     )
 
 
-def test_installed_wheel_imports_namespaced_names_only(tmp_path: Path) -> None:
-    wheel = build_wheel(tmp_path / "dist")
+def test_installed_wheel_imports_namespaced_names_only(wheel: Path, tmp_path: Path) -> None:
     target = tmp_path / "site"
     subprocess.run(
         [

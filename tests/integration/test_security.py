@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, stop, wait_for, wait_line
 from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, window
 from tubecast.client import Client
@@ -259,7 +259,7 @@ def test_a_router_applies_the_roles_to_the_replicas_behind_it(
         text=True,
     )
     try:
-        assert router.stdout is not None and "ready" in router.stdout.readline()
+        wait_line(router, "ready")
         own = write(tmp_path, "login.json5", json5(CONFIG / "replica-login.json5"))
         svc = spawn("--config", str(own), "--connect", ep, "--mode", "client")
         env = {  # the container's health check: the replica's login, where serve connects
@@ -295,7 +295,6 @@ def test_a_router_applies_the_roles_to_the_replicas_behind_it(
                 with pytest.raises(NoReplica):
                     stranger.check(req)
     finally:
-        router.terminate()
-        router.wait(10)
+        stop(router)
         if router.stdout is not None:
             router.stdout.close()

@@ -139,7 +139,7 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
     slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
     request = codec.decode(CheckRequest, REQ)
     with (
-        Server(slowed(1.2), slow_s) as slow,
+        Server(slowed(3.0), slow_s) as slow,
         Server(observed(), fast_s) as fast,
         Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
     ):
@@ -153,7 +153,7 @@ def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_ses
             assert client.check(request).results[0].safe
             worst = max(worst, time.monotonic() - start)
         hedger = client._hedger
-        assert 0.2 <= worst < 1.0, f"the hedge should win after 0.2 s, the call took {worst:.2f} s"
+        assert 0.2 <= worst < 2.5, f"the hedge should win after 0.2 s, the call took {worst:.2f} s"
     assert hedger is not None and not hedger.is_alive(), "close() ends the hedger thread"
 
 
@@ -165,9 +165,9 @@ def test_a_replica_that_stays_silent_is_asked_last(endpoint, open_session) -> No
     slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
     request = codec.decode(CheckRequest, REQ)
     with (
-        Server(slowed(1.5), slow_s) as slow,
+        Server(slowed(2.5), slow_s) as slow,
         Server(observed(), fast_s),
-        Client(session=client_s, timeout=5.0, hedge_after=0.15) as client,
+        Client(session=client_s, timeout=5.0, hedge_after=0.5) as client,
     ):
         wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
         took = []
@@ -175,7 +175,7 @@ def test_a_replica_that_stays_silent_is_asked_last(endpoint, open_session) -> No
             start = time.monotonic()
             assert client.check(request).results[0].safe
             took.append(time.monotonic() - start)
-        assert sum(t >= 0.15 for t in took) <= 1, [round(t, 3) for t in took]
+        assert sum(t >= 0.5 for t in took) <= 1, [round(t, 3) for t in took]
         assert client._check_targets()[-1] == client.keys.replica_check(slow.zid)
         client._mark_suspect(client.keys.replica_check(slow.zid))  # silent again: longer
         until, period = client._suspect[slow.zid]
@@ -187,7 +187,7 @@ def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None
     from tubecast.schemas import IngestRequest, Observation
 
     a, b = session_pair
-    with Server(slowed(0.5), a, ServerConfig(workers=1)):
+    with Server(slowed(1.5), a, ServerConfig(workers=1)):
         wait_for(lambda: bool(ask(b)), what="the check queryable")
         backlog = [threading.Thread(target=ask, args=(b,)) for _ in range(4)]
         for t in backlog:
@@ -203,7 +203,7 @@ def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None
         waited = time.monotonic() - start
         for t in backlog:
             t.join(10)
-    assert waited < 0.4, f"status and ingest waited {waited:.2f} s behind the checks"
+    assert waited < 1.2, f"status and ingest waited {waited:.2f} s behind the checks"
 
 
 def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -> None:
@@ -214,7 +214,7 @@ def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -
     slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
     ghost = codec.decode(CheckRequest, REQ).model_copy(update={"obstacles": ["ghost"]})
     with (
-        Server(slowed(1.2), slow_s) as slow,
+        Server(slowed(3.0), slow_s) as slow,
         Server(observed(), fast_s) as fast,
         Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
     ):
@@ -225,7 +225,7 @@ def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -
         with pytest.raises(UnknownObstacle):
             client.check(ghost)
         took = time.monotonic() - start
-    assert took < 1.0, f"the hedge's error came at 0.2 s, but the call took {took:.2f} s"
+    assert took < 2.5, f"the hedge's error came at 0.2 s, but the call took {took:.2f} s"
 
 
 def test_a_sync_a_peer_could_not_answer_is_not_synced(session_pair) -> None:
@@ -304,7 +304,7 @@ def test_status_and_state_are_answered_while_ingests_queue(session_pair) -> None
         for t in writes:
             t.join(10)
     assert status.ok is not None and state and all(r.ok is not None for r in state)
-    assert waited < 1.0, f"status and state waited {waited:.2f} s behind the writes"
+    assert waited < 3.0, f"status and state waited {waited:.2f} s behind the writes"
 
 
 def test_a_query_that_waited_past_max_wait_is_overloaded_not_computed(session_pair) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from tests.conftest import wait_for
+from tests.conftest import stop, wait_for, wait_line
 from tests.data import paper_intention as intention
 from tests.integration.conftest import Service, tubecast_exe
 from tubecast.client import Client
@@ -63,7 +63,7 @@ def candidates() -> list:
 
 
 def client(svc: Service, **kw) -> Client:
-    c = Client(connect=[svc.endpoint], timeout=3.0, **kw)
+    c = Client(connect=[svc.endpoint], **{"timeout": 3.0, **kw})
     wait_for(lambda: bool(c.replicas), what="the replica's liveliness token")
     return c
 
@@ -883,10 +883,7 @@ def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:
         env={**os.environ, "TUBECAST_LISTEN": env_ep, "PYTHONUNBUFFERED": "1"},
     )
     try:
-        assert proc.stdout is not None
-        deadline = time.monotonic() + 60
-        while "ready" not in proc.stdout.readline() and time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()
+        wait_line(proc, "ready")
         text = log.read_text()
         assert f"TUBECAST_LISTEN ignored: {conf} sets listen/endpoints ['{mine}']" in text, text
         assert mine in text.split("ready:")[1], "the ready line names the endpoint in use"
@@ -895,8 +892,7 @@ def test_a_config_files_endpoints_win_over_the_environment(tmp_path) -> None:
         with Client(connect=[env_ep], timeout=0.5, retries=0) as c:
             assert c.status() == []
     finally:
-        proc.terminate()
-        proc.wait(10)
+        stop(proc)
 
 
 def test_idle_obstacles_leave_soon_after_the_ttl(spawn) -> None:

@@ -69,9 +69,13 @@ def test_a_state_past_the_payload_cap_syncs_in_parts(spawn) -> None:
         assert st_b.synced and st_b.obstacles == 5000, st_b
         assert st_b.counters["sync.peers"] >= 1 and st_b.counters["sync.failed"] == 0
         assert st_b.counters["sync.observations"] == 50_000
-        time.sleep(0.5)  # a resyncs from b when b's token appears (its own part is skipped)
-        st_a = next(st for st in c.status() if st.replica == a.zid)
-        assert st_a.synced and st_a.counters["sync.failed"] == 0, st_a.counters
+
+        def a_resynced() -> bool:  # from b, when b's token appears (its own part skipped)
+            st_a = next(st for st in c.status() if st.replica == a.zid)
+            assert st_a.synced and st_a.counters["sync.failed"] == 0, st_a.counters
+            return st_a.counters.get("sync.peers", 0) >= 1
+
+        wait_for(a_resynced, timeout=30, what="a's resync from b")
 
 
 def _intentions(endpoints: list[str], open_session) -> dict[str, list[float]]:
@@ -106,8 +110,10 @@ def test_an_intention_replayed_from_a_cache_does_not_pass_a_newer_one(spawn, ope
         c.ingest(IngestRequest(intentions=[new]))  # acknowledged, and newer
         b = spawn("--connect", a.endpoint, "--connect", sensor_ep)
         wait_for(lambda: len(c.replicas) == 2, what="replica b")
-        time.sleep(2.5)  # b's history, its sync, a's resync when b's token appeared
-        assert _intentions([a.endpoint, b.endpoint], open_session) == {
-            a.zid: [10.0, 20.0],
-            b.zid: [10.0, 20.0],
-        }
+        want = {a.zid: [10.0, 20.0], b.zid: [10.0, 20.0]}
+        held = lambda: _intentions([a.endpoint, b.endpoint], open_session)  # noqa: E731
+        wait_for(lambda: held() == want, timeout=30, what="the newer intention everywhere")
+        # and it stays: b's history (the cached older put), its sync, a's resync
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            assert held() == want

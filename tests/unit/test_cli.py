@@ -192,9 +192,8 @@ def test_ctrl_c_and_a_closed_pipe_end_without_a_traceback() -> None:
 def test_the_router_listens_where_its_config_says(tmp_path) -> None:
     """Its own default (loopback 7447) used to override the config file's endpoints."""
     import json
-    import signal
 
-    from tests.conftest import free_port
+    from tests.conftest import free_port, stop, wait_line
 
     assert "a router runs in router mode" in run("router", "--mode", "peer").stderr
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -204,12 +203,10 @@ def test_the_router_listens_where_its_config_says(tmp_path) -> None:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert "ready" in line and ep in line, line + (proc.stderr.read() if proc.stderr else "")
+        line = wait_line(proc, "ready").string
+        assert ep in line, line
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(10)
+        stop(proc)
 
 
 def test_the_router_stops_when_sigterm_lands_on_a_zenoh_thread() -> None:
@@ -218,7 +215,7 @@ def test_the_router_stops_when_sigterm_lands_on_a_zenoh_thread() -> None:
     suite's slow-exit flake)."""
     import signal
 
-    from tests.conftest import free_port, signal_a_zenoh_thread
+    from tests.conftest import free_port, signal_a_zenoh_thread, wait_line
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
@@ -226,7 +223,7 @@ def test_the_router_stops_when_sigterm_lands_on_a_zenoh_thread() -> None:
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )  # fmt: skip
     try:
-        assert proc.stdout is not None and "ready" in proc.stdout.readline()
+        wait_line(proc, "ready")
         signal_a_zenoh_thread(proc.pid, signal.SIGTERM)
         assert proc.wait(5) == 0
     finally:

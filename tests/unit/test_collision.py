@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -493,8 +494,9 @@ def test_compiled_search_equals_the_interpreted_one() -> None:
     for disable in ("0", "1"):
         env = {**os.environ, "NUMBA_DISABLE_JIT": disable}
         done = subprocess.run(
-            [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
-        )
+            [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600,
+            cwd=Path(__file__).resolve().parents[2],  # the script imports the tests package
+        )  # fmt: skip
         assert done.returncode == 0, done.stderr
         runs.append(json.loads(done.stdout))
     fast, slow = runs
