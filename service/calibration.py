@@ -16,6 +16,7 @@ anchored at least ``REACH / OPEN_PER_OBSTACLE`` apart; when a later observation 
 from __future__ import annotations
 
 import math
+import random
 import threading
 import time
 from collections import deque
@@ -49,6 +50,13 @@ back ones, for the same observations."""
 OUTLIER_Z = 8.0
 """A scored point this many robust standard deviations out marks its sample an outlier
 (a Gaussian gets there once in 10¹⁵): jumps, stuck sensors and garbage tracks."""
+OUTLIER_SCALE_Q = 0.9
+"""The robust standard deviation is this quantile of ``|z|`` over its Gaussian value:
+up to 10 % of the points may be garbage without moving it, and a heavy-tailed pool
+(aircraft that turn, a fleet whose obstacles differ) keeps its tails, which a median
+would call outliers and the factors would then leave out."""
+Z_AT_SCALE_Q = 1.6448536269514722
+"""The standard normal's ``|z|`` at ``OUTLIER_SCALE_Q``."""
 OUTLIER_TRACK_SHARE = 0.5
 """An obstacle with at least this share of outlier samples is left out whole."""
 
@@ -88,19 +96,88 @@ class Sample:
     """``future`` as an (k, 3) array, once the sample is closed."""
     judged: bool = False
     """Whether its points have entered the pool's coverage record."""
+    dropped: bool = False
+    """Whether it left the pool (``per_obstacle``) while still in the pool's deque."""
 
 
 @dataclass
 class Pool:
     name: str
     params: PoolParams
-    samples: deque[Sample]
+    samples: deque[Sample] = field(default_factory=deque)
+    """Samples in the order they joined; some may be ``dropped``."""
+    own: dict[str, list[Sample]] = field(default_factory=dict)
+    """Each obstacle's samples in the pool: a uniform reservoir of all it closed."""
+    closed: dict[str, int] = field(default_factory=dict)
+    """Samples each obstacle in ``own`` has closed so far."""
+    by_count: dict[int, dict[str, None]] = field(default_factory=dict)
+    """Obstacles by how many samples they hold, each in the order it got that count."""
+    top: int = 0
+    """The largest count in ``by_count``."""
+    live: int = 0
+    """Samples in the pool (not dropped)."""
     scored: int = 0
     fresh: int = 0
     """Samples closed since the last calibration."""
     hits: list[list[deque[bool]]] = field(default_factory=list)
     """Per node and axis: whether μ ± 2σ held each point scored under the parameters then
     in force (the last ``HIT_MEMORY``)."""
+
+    def add(self, sample: Sample, per_obstacle: int, most: int, rng: random.Random) -> bool:
+        """A closed sample joins (or, past its obstacle's share, may not: a reservoir);
+        past ``most`` the obstacle holding the most gives one up at random, the one longest
+        at that count first (so obstacles gone before others leave first). O(1)."""
+        name = sample.obstacle
+        own = self.own.get(name)
+        if own is None:
+            own = self.own[name] = []
+            self.closed[name] = 0
+        self.closed[name] += 1
+        # each of the samples closed so far is held with equal chance (a sample given up
+        # for room does not let the next one in for sure: that would favour the newest)
+        n = self.closed[name]
+        j = len(own) if n <= per_obstacle else rng.randrange(n)
+        if j >= per_obstacle:
+            return False
+        if j < len(own):
+            own[j].dropped = True
+            own[j] = sample
+        else:
+            self._count(name, len(own), len(own) + 1)
+            own.append(sample)
+            self.live += 1
+        self.samples.append(sample)
+        while self.live > most:
+            self._give_up(rng)
+        while self.samples and self.samples[0].dropped:
+            self.samples.popleft()
+        if len(self.samples) > 2 * most:  # dropped ones in the middle
+            self.samples = deque(s for s in self.samples if not s.dropped)
+        return True
+
+    def _give_up(self, rng: random.Random) -> None:
+        name = next(iter(self.by_count[self.top]))
+        own = self.own[name]
+        k = rng.randrange(len(own))
+        own[k].dropped = True
+        own[k] = own[-1]
+        own.pop()
+        self.live -= 1
+        self._count(name, len(own) + 1, len(own))
+        if not own:
+            del self.own[name], self.closed[name]
+
+    def _count(self, name: str, old: int, new: int) -> None:
+        if old:
+            bucket = self.by_count[old]
+            del bucket[name]
+            if not bucket:
+                del self.by_count[old]
+        if new:
+            self.by_count.setdefault(new, {})[name] = None
+        self.top = max(new, self.top)
+        while self.top and self.top not in self.by_count:
+            self.top -= 1
 
 
 HIT_MEMORY = 4000
@@ -114,10 +191,15 @@ class CalibrationConfig:
 
     min_samples: int = 60
     """Closed samples a pool needs before its own parameters replace the configured θ."""
-    max_samples: int = 1500
-    """Samples a pool keeps (the newest)."""
-    score_samples: int = 800
-    """Newest samples a pass scores to set the factors (and to find outliers)."""
+    max_samples: int = 3000
+    """Samples a pool keeps; when full, the obstacle holding the most gives one up."""
+    per_obstacle: int = 100
+    """Samples a pool keeps of one obstacle, drawn uniformly from all it closed (a
+    reservoir): a few long-lived obstacles must not make up the pool while the fleet is
+    many (30 of them fill it), and an obstacle's samples span its life, not its last
+    minute (an aircraft's landing is not its flight)."""
+    score_samples: int = 3000
+    """Samples a pass scores to set the factors and find outliers (the newest)."""
     fit_windows: int = 300
     """Newest clean samples whose windows θ and the noise scale are fitted to."""
     max_open: int = 4096
@@ -159,6 +241,8 @@ class Calibrator:
         """Monotonic seconds: when samples opened and passes ran (a replay of recorded
         data at its own pace sets its stream time here)."""
         self._lock = threading.Lock()
+        self._rng = random.Random(0)
+        """Reservoir draws (``per_obstacle``); seeded: the same stream, the same pools."""
         self._work = threading.Lock()  # one calibration pass at a time
         self._open: dict[str, tuple[str, list[Sample]]] = {}
         self._pool_open: dict[str, int] = {}
@@ -242,12 +326,11 @@ class Calibrator:
             found = Pool(
                 pool,
                 self._params.get(pool) or self._cold(pool),
-                deque(maxlen=self.config.max_samples),
                 hits=[[deque(maxlen=HIT_MEMORY) for _ in range(2)] for _ in NODES],
             )
             self._pools[pool] = found
-        found.samples.append(sample)
-        found.fresh += 1
+        if found.add(sample, self.config.per_obstacle, self.config.max_samples, self._rng):
+            found.fresh += 1
 
     # --- the background pass ------------------------------------------------------
 
@@ -285,7 +368,7 @@ class Calibrator:
                 for sample in held:
                     self._close(name, sample)
             pools = [
-                (p, list(p.samples))
+                (p, [s for s in p.samples if not s.dropped])
                 for p in self._pools.values()
                 if p.fresh >= min(self.config.min_fresh, self.config.min_samples)
             ]
@@ -365,7 +448,8 @@ class Calibrator:
                 continue
             for a in (0, 1):
                 za = np.abs(z[inside, a])
-                scale = np.median(za[np.isfinite(za)]) / 0.6745 if np.isfinite(za).any() else 0
+                finite = za[np.isfinite(za)]
+                scale = np.quantile(finite, OUTLIER_SCALE_Q) / Z_AT_SCALE_Q if len(finite) else 0
                 if scale > 0:
                     bad[owner[inside][za > OUTLIER_Z * scale]] = True
         if bad.any():
@@ -386,7 +470,8 @@ class Calibrator:
         clean = [s for s, b in zip(samples, out, strict=True) if not b]
         if len(clean) < self.config.min_samples // 2:
             clean = samples  # more outliers than data: nothing better to learn from
-        chosen = clean[-self.config.fit_windows :]
+        step = max(1, len(clean) // self.config.fit_windows)
+        chosen = clean[::-step][: self.config.fit_windows]  # spread over the pool
         axes: list[AxisHyper] = []
         noise: list[float] = []
         start = old.hyper or self.hyper
@@ -446,7 +531,7 @@ class Calibrator:
                         "pool": p.name,
                         "calibrated": q.calibrated,
                         "version": q.version,
-                        "samples": len(p.samples),
+                        "samples": p.live,
                         "scored": p.scored,
                         "coverage": coverage,
                         "theta": {k: vars(getattr(hyper, k)) for k in ("x", "y")},

@@ -257,3 +257,22 @@ def test_passes_wait_for_the_interval_and_for_the_budget_the_last_one_spent() ->
     cal.budget = 1e9
     pred.observe(Observation(obstacle="late", t=1e4, position=(0, 0.0), velocity=(10, 0.0)))
     assert cal.budget <= 5.0  # what piles up while no pass is due is capped
+
+
+def test_a_pool_keeps_a_spread_of_each_obstacles_samples_up_to_its_share() -> None:
+    """A few long-lived obstacles must not make up a pool, nor their last minute: each
+    keeps ``per_obstacle`` samples drawn from its whole life, the pool ``max_samples``."""
+    config = CalibrationConfig(min_samples=1, per_obstacle=8, max_samples=20)
+    pred = Predictor(PredictorConfig(calibration_settings=config))
+    pred.calibrate_inline = False
+    fleet = _fleet(np.random.default_rng(2), 3, 60.0)
+    _observe(pred, fleet, noise=0.04, rng=np.random.default_rng(3))
+    pred.calibrate()
+    (pool,) = pred.pools()
+    assert pool["samples"] == 20
+    held = pred.calibrator._pools["default"]
+    live = [s for s in held.samples if not s.dropped]
+    assert len(live) == 20 and all(len(v) <= 8 for v in held.own.values())
+    assert {id(s) for s in live} == {id(s) for v in held.own.values() for s in v}
+    spans = [max(s.t_b for s in v) - min(s.t_b for s in v) for v in held.own.values()]
+    assert min(spans) > 20.0, spans  # of 60 s each, not the newest 8 × 0.85 s
