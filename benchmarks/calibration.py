@@ -362,7 +362,10 @@ def evaluate(
                 continue
             tr = np.array([r[0] for r in rows])
             mu = np.array([r[1] for r in rows])
-            sd = np.maximum(np.array([r[2] for r in rows]), 1e-9)
+            sd = np.array([r[2] for r in rows])
+            if np.isnan(sd).all():
+                continue  # a point forecast (CV): no band to judge
+            sd = np.maximum(sd, 1e-9)
             inside = np.abs(tr - mu) <= KAPPA * sd
             nlpd = np.mean(0.5 * ((tr - mu) / sd) ** 2 + np.log(sd) + 0.5 * math.log(2 * math.pi))
             cov = inside.mean(axis=0) * 100
@@ -460,7 +463,10 @@ def reliability(all_stats, path: str, prior_mean: str) -> None:
                 continue
             tr = np.array([r[0] for r in rows])
             mu = np.array([r[1] for r in rows])
-            sd = np.maximum(np.array([r[2] for r in rows]), 1e-9)
+            sd = np.array([r[2] for r in rows])
+            if np.isnan(sd).all():
+                continue  # a point forecast (CV): no band to judge
+            sd = np.maximum(sd, 1e-9)
             z = np.abs(tr - mu) / sd
             ax.plot(nominal, [(z <= k).mean() * 100 for k in kappas], "o-", label=m)
         ax.plot([0, 100], [0, 100], "k--", lw=1, label="perfect")
