@@ -10,7 +10,11 @@ observation puts (not acknowledged: the figure is per observation taken). Each
 replica's threads are pinned to core 0 and the client to core 1; its CPU is read
 from ``/proc/PID/stat`` (user + system, every thread: the write path and the
 background calibration passes alike) from just before the first write until the
-last one has been taken. The requests are built before the clock starts. A
+last one has been taken, after the fleet's first ``--warm`` seconds were ingested
+untimed until an online replica's pool is calibrated (its first fits are a one-off
+start-up cost, printed apart). The requests are built before the clock starts. The
+first row is ``Predictor.ingest`` in this process (passes inline, paced by the
+stream's clock): the write path and the passes without zenoh or decoding. A
 replica's CPU per observation varies by tens of percent from one start to the
 next, so each figure is the median of the rounds, with their range. Target: ratio
 ≤ 1.25 (docs/calibration.md#cost).
@@ -84,8 +88,24 @@ def pin(pid: int, core: int) -> None:
             pass  # a thread that ended
 
 
-def feed(mode: str, observations: list[Observation], batch: int | None) -> dict[str, float]:
-    """The replica's CPU per observation taken (µs), and its calibration passes."""
+def warm_up(client: Client, mode: str, warm: list[Observation]) -> Status:
+    """The fleet's first seconds, untimed, until an online replica's pool is calibrated:
+    the one-off first fits are a start-up cost, not a per-observation one."""
+    for i in range(0, len(warm), 1000):
+        client.ingest(IngestRequest(observations=warm[i : i + 1000]))
+    deadline = time.monotonic() + 120
+    while mode == "online" and status(client).counters.get("calibrations", 0) < 1:
+        if time.monotonic() > deadline:
+            raise SystemExit("the online replica did not calibrate while warming up")
+        time.sleep(0.2)
+    return status(client)
+
+
+def feed(
+    mode: str, warm: list[Observation], observations: list[Observation], batch: int | None
+) -> dict[str, float]:
+    """The replica's CPU per observation taken (µs), and its calibration passes, after
+    ``warm`` (untimed)."""
     endpoint = free_endpoint()
     proc = start_service(endpoint, "--calibration", mode)
     try:
@@ -99,7 +119,7 @@ def feed(mode: str, observations: list[Observation], batch: int | None) -> dict[
                 if batch
                 else []
             )
-            client.status()  # the session is up and the replica known before the clock
+            before = warm_up(client, mode, warm).counters
             start = cpu_s(proc.pid)
             if batch:
                 for request in requests:
@@ -108,10 +128,10 @@ def feed(mode: str, observations: list[Observation], batch: int | None) -> dict[
                 for o in observations:
                     client.observe(o)
             # puts are not acknowledged: wait until the count stops rising
-            got, still = taken(client), 0
+            got, still = taken(client) - len(warm), 0
             while still < 10:
                 time.sleep(0.2)
-                now = taken(client)
+                now = taken(client) - len(warm)
                 still = still + 1 if now == got else 0
                 got = now
             spent = cpu_s(proc.pid) - start
@@ -122,8 +142,9 @@ def feed(mode: str, observations: list[Observation], batch: int | None) -> dict[
     return {
         "us": spent / got * 1e6,
         "taken": got / len(observations),
-        "passes": c.get("calibration.passes", 0),
-        "pass_s": c.get("calibration.cpu_ms", 0) / 1e3,
+        "first_s": before.get("calibration.cpu_ms", 0) / 1e3,
+        "passes": c.get("calibration.passes", 0) - before.get("calibration.passes", 0),
+        "pass_s": (c.get("calibration.cpu_ms", 0) - before.get("calibration.cpu_ms", 0)) / 1e3,
     }
 
 
@@ -132,21 +153,35 @@ def main() -> None:
     ap.add_argument("--obstacles", type=int, default=500)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rounds", type=int, default=3, help="off/online pairs per path")
+    ap.add_argument("--warm", type=float, default=20.0, help="untimed seconds first")
     args = ap.parse_args()
     os.sched_setaffinity(0, {1})  # the client on the other core
-    observations = fleet(args.obstacles, args.seconds)
+    everything = fleet(args.obstacles, args.warm + args.seconds)
+    cut = round(args.warm * 10) * args.obstacles
+    warm, observations = everything[:cut], everything[cut:]
     print(
         f"{args.obstacles} obstacles × {args.seconds:g} s at 10 Hz = "
-        f"{len(observations):,} observations; replica pinned to core 0, client to core 1; "
+        f"{len(observations):,} observations after {args.warm:g} s untimed (until the pool "
+        "is calibrated); replica pinned to core 0, client to core 1; "
         f"median of {args.rounds} alternating rounds (range)\n"
     )
     print("| path | off (µs/obs) | online (µs/obs) | ratio | passes (CPU µs/obs) | taken |")
     print("|---|---|---|---|---|---|")
+    local: dict[str, list[float]] = {"off": [], "online": []}
+    for k in range(args.rounds):
+        for mode in ("off", "online") if k % 2 == 0 else ("online", "off"):
+            local[mode].append(in_process(mode, warm, observations))
+    print(
+        f"| in process, Predictor.ingest | {spread(local['off'])} | {spread(local['online'])} "
+        f"| {statistics.median(local['online']) / statistics.median(local['off']):.2f} | | |",
+        flush=True,
+    )
+    first: list[float] = []
     for label, batch in (("ingest, 1,000 a request", 1000), ("puts, one at a time", None)):
         runs: dict[str, list[dict[str, float]]] = {"off": [], "online": []}
         for k in range(args.rounds):
             for mode in ("off", "online") if k % 2 == 0 else ("online", "off"):
-                runs[mode].append(feed(mode, observations, batch))
+                runs[mode].append(feed(mode, warm, observations, batch))
                 print(f"  {label}, {mode}: {runs[mode][-1]['us']:.2f} µs/obs", file=sys.stderr)
         off = [r["us"] for r in runs["off"]]
         on = [r["us"] for r in runs["online"]]
@@ -158,6 +193,35 @@ def main() -> None:
             f"| {passes:.2f} | ≥ {100 * taken:.0f} % |",
             flush=True,
         )
+        first.append(statistics.median(r["first_s"] for r in runs["online"]))
+    print(
+        f"\none-off, before the clock: the passes up to the first calibration took "
+        f"{statistics.median(first):.2f} CPU s (median)"
+    )
+
+
+def in_process(mode: str, warm: list[Observation], observations: list[Observation]) -> float:
+    """µs of CPU per observation of ``Predictor.ingest`` in this process, passes inline and
+    paced by the stream's own clock (as a live service's by the wall clock)."""
+    from tubecast.service import Predictor
+
+    pred = Predictor(calibration=mode)  # type: ignore[arg-type]
+    now = [0.0]
+    if pred.calibrator is not None:
+        pred.calibrator.clock = lambda: now[0]
+    first, timed = (
+        [IngestRequest(observations=part[i : i + 1000]) for i in range(0, len(part), 1000)]
+        for part in (warm, observations)
+    )
+    for request in first:
+        now[0] = request.observations[-1].t
+        pred.ingest(request)
+    assert mode == "off" or pred.pools()[0]["calibrated"], "not calibrated while warming up"
+    began = time.process_time()
+    for request in timed:
+        now[0] = request.observations[-1].t
+        pred.ingest(request)
+    return (time.process_time() - began) / len(observations) * 1e6
 
 
 def spread(xs: list[float]) -> str:

@@ -42,11 +42,13 @@ SLACK = 5e-7
 """Offsets meet ``REACH`` with this slack, and the bins after rounding to the
 microsecond: at 10 Hz an offset lands on 3.4 s exactly, and the rounding of a shifted
 clock must not decide which side it falls."""
+_CLOSE_AFTER = REACH + SLACK
 NOMINAL = math.erf(2.0 / math.sqrt(2.0))
 """Per-axis coverage of μ ± 2σ, 0.9545."""
 OPEN_PER_OBSTACLE = 4
 """Overlapping samples an obstacle holds open: four times the scored windows of back to
 back ones, for the same observations."""
+_OPEN_EVERY = REACH / OPEN_PER_OBSTACLE - SLACK
 OUTLIER_Z = 8.0
 """A scored point this many robust standard deviations out marks its sample an outlier
 (a Gaussian gets there once in 10¹⁵): jumps, stuck sensors and garbage tracks."""
@@ -212,7 +214,7 @@ class CalibrationConfig:
     """New samples a pool needs before it is calibrated again."""
     interval: float = 5.0
     """Least seconds between calibration passes (the service's background loop)."""
-    cpu_per_observation: float = 1.5e-6
+    cpu_per_observation: float = 1.0e-6
     """CPU seconds the passes may spend per accepted observation, on average: each
     observation adds this to a budget, and a pass waits until the budget holds what the
     last one cost. It keeps calibration a small share of ingest (benchmarks/
@@ -252,11 +254,26 @@ class Calibrator:
         self._params: dict[str, PoolParams] = {}
         """Read without the lock (a dict read is atomic): what tubes are made with."""
         self.last_pass = -math.inf
-        self.budget = 0.0
-        """CPU seconds the next passes may spend (``cpu_per_observation``); below zero
-        after a pass that spent more than had piled up."""
+        self._seen = 0
+        """Observations accepted so far (each earns the passes ``cpu_per_observation``)."""
+        self._spent = 0.0
+        """CPU seconds the passes have spent, less what the cap let go unearned."""
         self.last_cost = 0.0
         """CPU seconds the last pass took."""
+
+    @property
+    def budget(self) -> float:
+        """CPU seconds the next passes may spend (``cpu_per_observation`` each accepted
+        observation, at most ``BUDGET_CAP`` piled up); below zero after a pass that spent
+        more than had piled up."""
+        earned = self._seen * self.config.cpu_per_observation
+        if earned - self._spent > BUDGET_CAP:
+            self._spent = earned - BUDGET_CAP
+        return earned - self._spent
+
+    @budget.setter
+    def budget(self, value: float) -> None:
+        self._spent = self._seen * self.config.cpu_per_observation - value
 
     # --- the hot path -----------------------------------------------------------
 
@@ -275,23 +292,22 @@ class Calibrator:
         t: float,
         x: float,
         y: float,
-        window: Callable[[], Sequence[Sequence[float]]],
+        window: Callable[[str], Sequence[Sequence[float]]],
     ) -> None:
-        """An observation was accepted; ``window()`` gives the obstacle's window rows now
-        (called only when a sample opens)."""
+        """An observation was accepted; ``window(obstacle)`` gives the obstacle's window
+        rows now (called only when a sample opens)."""
         with self._lock:
-            self.budget = min(self.budget + self.config.cpu_per_observation, BUDGET_CAP)
+            self._seen += 1
             held = self._open.get(obstacle)
             if held is not None:
                 pool, samples = held
-                while samples and t - samples[0].t_b > REACH + SLACK:
+                while samples and t - samples[0].t_b > _CLOSE_AFTER:
                     self._close(pool, samples.pop(0))
                 point = (t, x, y)
                 for sample in samples:
                     sample.future.append(point)
                 if samples and (
-                    len(samples) >= OPEN_PER_OBSTACLE
-                    or t - samples[-1].t_b < REACH / OPEN_PER_OBSTACLE - SLACK
+                    len(samples) >= OPEN_PER_OBSTACLE or t - samples[-1].t_b < _OPEN_EVERY
                 ):
                     return
             pool = category or DEFAULT_POOL
@@ -300,7 +316,7 @@ class Calibrator:
                 or self._pool_open.get(pool, 0) >= self.config.pool_open
             ):
                 return
-        rows = np.array(window(), dtype=float)
+        rows = np.array(window(obstacle), dtype=float)
         if len(rows) < 2 or rows[-1, 0] != t:
             return
         with self._lock:
@@ -352,7 +368,7 @@ class Calibrator:
                 cost = time.thread_time() - began
                 with self._lock:
                     self.last_cost = cost
-                    self.budget -= cost
+                    self._spent += cost
 
     def _pass(self) -> int:
         """One pass: close stale samples, judge the new ones, refit the pools due."""

@@ -201,9 +201,7 @@ class Predictor:
         except StaleObservation as e:
             raise InvalidRequest(f"observation.t: {e}") from None
         if new and self.calibrator is not None:
-            self.calibrator.observed(
-                name, obs.category, row[0], row[1], row[2], lambda: self.store.rows(name)
-            )
+            self.calibrator.observed(name, obs.category, row[0], row[1], row[2], self.store.rows)
         return new
 
     def observe(
