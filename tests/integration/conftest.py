@@ -40,22 +40,28 @@ def start_service(
     """``tubecast serve --listen ENDPOINT ARGS``, returned once it prints that it is ready.
 
     A service that hangs before its ready line fails the test after ``timeout``
-    (``wait_line``)."""
-    endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
-    log = tmp / f"serve-{endpoint.rsplit(':', 1)[-1]}.log"
-    proc = subprocess.Popen(
-        [*tubecast_exe(), "serve", "--listen", endpoint, *args],
-        stdout=subprocess.PIPE,
-        stderr=log.open("w"),
-        text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    try:
-        m = wait_line(proc, r"ready replica=(\w+)", timeout)
-    except AssertionError as e:
-        stop(proc, signal.SIGKILL)
-        raise AssertionError(f"tubecast serve: {e}:\n{log.read_text()}") from None
-    return Service(endpoint, proc, m.group(1), log)
+    (``wait_line``). Without ``listen``, a free port is picked; another worker may take it
+    before the service binds it, and then the service starts again on another."""
+    for _ in range(3):
+        endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
+        log = tmp / f"serve-{endpoint.rsplit(':', 1)[-1]}.log"
+        proc = subprocess.Popen(
+            [*tubecast_exe(), "serve", "--listen", endpoint, *args],
+            stdout=subprocess.PIPE,
+            stderr=log.open("w"),
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        try:
+            m = wait_line(proc, r"ready replica=(\w+)", timeout)
+        except AssertionError as e:
+            stop(proc, signal.SIGKILL)
+            text = log.read_text()
+            if listen is None and "Address already in use" in text:
+                continue
+            raise AssertionError(f"tubecast serve: {e}:\n{text}") from None
+        return Service(endpoint, proc, m.group(1), log)
+    raise AssertionError(f"tubecast serve: three free ports were taken first:\n{text}")
 
 
 @pytest.fixture
