@@ -445,7 +445,7 @@ class Calibrator:
     def _windows(self, samples: list[Sample], axis: int) -> list[Window]:
         """One axis's (s, p, v, rp, rv) of each sample's window, positions relative to the
         prior mean (as the tube and the fits see them)."""
-        out = []
+        out: list[Window] = []
         for s in samples:
             r = s.rows
             p = r[:, 1 + axis] - prior_origin(r[0, 1:3], self.prior_mean)[axis]

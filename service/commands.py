@@ -191,7 +191,7 @@ def pools_table(st: Any) -> str:
     lines = [f"calibration pools of replica {st.replica} ({st.calibration}):", head]
     for p in st.pools:
         cover = "  ".join(
-            f"{pair(*(100 * c for c in p.coverage[h]), spec='.1f') + ' %':>13}"
+            f"{pair(100 * p.coverage[h][0], 100 * p.coverage[h][1], '.1f') + ' %':>13}"
             if h in p.coverage
             else f"{'-':>13}"
             for h in horizons
