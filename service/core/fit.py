@@ -148,12 +148,15 @@ def fit_axis_windows(
     return AxisHyper(float(tf), float(tv), float(tau))
 
 
-def _summed_log_likelihood(
+def _filter_windows(
     s: Any, p: Any, v: Any, rp: Any, rv: Any, starts: Any, tf: float, tv: float, tau: float,
-    noise: float,
+    noise: float, out: Any,
 ) -> float:  # fmt: skip
-    """``log_likelihood`` summed over windows laid end to end (window ``w`` is
-    ``starts[w]:starts[w + 1]``), with every noise variance times ``noise``."""
+    """The Kalman filter of the kernel's state ``(∫W, W)`` over windows laid end to end
+    (window ``w`` is ``starts[w]:starts[w + 1]``), every noise variance times ``noise``.
+    Returns ``log_likelihood`` summed over the windows (−inf if one has no state) and
+    writes each window's state at its newest observation, in the kernel's units, to
+    ``out[w] = (m0, m1, a, b, d)`` (mean and covariance; NaN for a window with none)."""
     tf2, tv2 = tf * tf, tv * tv
     total = 0.0
     for w in range(len(starts) - 1):
@@ -169,7 +172,9 @@ def _summed_log_likelihood(
             sa, sb, sd = a + noise * rp[k] / tf2, b, d + noise * rv[k] / tv2
             det = sa * sd - sb * sb
             if not det > 0.0:
-                return -math.inf
+                total = -math.inf
+                m0 = m1 = a = b = d = math.nan
+                break
             y0, y1 = p[k] / tf - m0, v[k] / tv - m1
             ia, ib, id_ = sd / det, -sb / det, sa / det
             total -= 0.5 * (
@@ -180,14 +185,23 @@ def _summed_log_likelihood(
             m0, m1 = m0 + k00 * y0 + k01 * y1, m1 + k10 * y0 + k11 * y1
             a, b, d = a - (k00 * a + k01 * b), b - (k00 * b + k01 * d), d - (k10 * b + k11 * d)
         total -= (starts[w + 1] - starts[w]) * math.log(tf * tv)
+        out[w, 0], out[w, 1], out[w, 2], out[w, 3], out[w, 4] = m0, m1, a, b, d
     return total
 
 
-_summed: Any = (
-    statespace.njit(cache=True, nogil=True)(_summed_log_likelihood)
+_filter: Any = (
+    statespace.njit(cache=True, nogil=True)(_filter_windows)
     if statespace.njit is not None
-    else _summed_log_likelihood
+    else _filter_windows
 )
+
+
+def _summed(*columns_starts_and_parameters: Any) -> float:
+    """``log_likelihood`` summed over windows laid end to end: ``_filter_windows``'s
+    arguments but ``out``."""
+    starts = columns_starts_and_parameters[5]
+    return float(_filter(*columns_starts_and_parameters, np.empty((len(starts), 5))))
+
 
 FD_STEP = 1e-2
 """Step of the central differences of the log-parameters' gradient. Wide on purpose: its
@@ -293,47 +307,7 @@ def warm_up() -> None:
     one = np.zeros(1)
     starts = np.array([0, 1], dtype=np.int64)
     _summed(one, one, one, one, one, starts, 1.0, 1.0, 1.0, 1.0)
-    _ends(one, one, one, one, one, starts, 1.0, 1.0, 1.0, 1.0, np.empty((1, 5)))
     from scipy.optimize import minimize  # noqa: F401  (its first import takes 0.4 s)
-
-
-def _window_ends(
-    s: Any, p: Any, v: Any, rp: Any, rv: Any, starts: Any, tf: float, tv: float, tau: float,
-    noise: float, out: Any,
-) -> None:  # fmt: skip
-    """The filtered state at the newest observation of each window laid end to end (as
-    ``_summed_log_likelihood``): ``out[w] = (m0, m1, a, b, d)``, mean and covariance of
-    ``(∫W, W)`` in the kernel's units."""
-    tf2, tv2 = tf * tf, tv * tv
-    for w in range(len(starts) - 1):
-        m0 = m1 = 0.0
-        a = b = d = 0.0
-        prev = 0.0
-        for k in range(starts[w], starts[w + 1]):
-            u = s[k] + tau
-            h = u - prev
-            prev = u
-            m0 += h * m1
-            a, b, d = (a + 2.0 * h * b + h * h * d + h**3 / 3.0, b + h * d + h * h / 2.0, d + h)
-            sa, sb, sd = a + noise * rp[k] / tf2, b, d + noise * rv[k] / tv2
-            det = sa * sd - sb * sb
-            if not det > 0.0:
-                m0 = m1 = a = b = d = math.nan
-                break
-            y0, y1 = p[k] / tf - m0, v[k] / tv - m1
-            ia, ib, id_ = sd / det, -sb / det, sa / det
-            k00, k01 = a * ia + b * ib, a * ib + b * id_
-            k10, k11 = b * ia + d * ib, b * ib + d * id_
-            m0, m1 = m0 + k00 * y0 + k01 * y1, m1 + k10 * y0 + k11 * y1
-            a, b, d = a - (k00 * a + k01 * b), b - (k00 * b + k01 * d), d - (k10 * b + k11 * d)
-        out[w, 0], out[w, 1], out[w, 2], out[w, 3], out[w, 4] = m0, m1, a, b, d
-
-
-_ends: Any = (
-    statespace.njit(cache=True, nogil=True)(_window_ends)
-    if statespace.njit is not None
-    else _window_ends
-)
 
 
 def forecasts(windows: Sequence[Window], hyper: AxisHyper, noise: float = 1.0) -> np.ndarray:
@@ -349,7 +323,7 @@ def forecasts(windows: Sequence[Window], hyper: AxisHyper, noise: float = 1.0) -
     starts[1:] = np.cumsum([len(w[0]) for w in windows])
     state = np.empty((len(windows), 5))
     tf, tv = hyper.theta_f, hyper.theta_v
-    _ends(*cols, starts, tf, tv, hyper.tau, noise, state)
+    _filter(*cols, starts, tf, tv, hyper.tau, noise, state)
     out = np.empty((len(windows), 6))
     out[:, 0] = tf * state[:, 0]
     out[:, 1] = tf * state[:, 1]
