@@ -35,32 +35,9 @@ def log_likelihood(
     Args:
         s: (n,) local times (oldest first); p, v: (n,) data; rp, rv: (n,) noise variances.
     """
-    tf, tv, tau = hyper.theta_f, hyper.theta_v, hyper.tau
-    tf2, tv2 = tf * tf, tv * tv
-    m0 = m1 = 0.0
-    a = b = d = 0.0
-    prev = 0.0
-    total = 0.0
-    for k in range(len(s)):
-        u = s[k] + tau
-        h = u - prev
-        prev = u
-        m0 += h * m1
-        a, b, d = (a + 2.0 * h * b + h * h * d + h**3 / 3.0, b + h * d + h * h / 2.0, d + h)
-        sa, sb, sd = a + rp[k] / tf2, b, d + rv[k] / tv2
-        det = sa * sd - sb * sb
-        if not det > 0.0:
-            return -math.inf
-        y0, y1 = p[k] / tf - m0, v[k] / tv - m1
-        ia, ib, id_ = sd / det, -sb / det, sa / det
-        total -= 0.5 * (
-            y0 * (ia * y0 + ib * y1) + y1 * (ib * y0 + id_ * y1) + math.log(det) + 2.0 * _LOG2PI
-        )
-        k00, k01 = a * ia + b * ib, a * ib + b * id_
-        k10, k11 = b * ia + d * ib, b * ib + d * id_
-        m0, m1 = m0 + k00 * y0 + k01 * y1, m1 + k10 * y0 + k11 * y1
-        a, b, d = a - (k00 * a + k01 * b), b - (k00 * b + k01 * d), d - (k10 * b + k11 * d)
-    return total - len(s) * math.log(tf * tv)
+    cols = [np.asarray(x, dtype=float) for x in (s, p, v, rp, rv)]
+    starts = np.array([0, len(cols[0])])
+    return _summed(*cols, starts, hyper.theta_f, hyper.theta_v, hyper.tau, 1.0)
 
 
 @dataclass(frozen=True)
