@@ -22,6 +22,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -57,7 +58,7 @@ OUTLIER_SCALE_Q = 0.9
 up to 10 % of the points may be garbage without moving it, and a heavy-tailed pool
 (aircraft that turn, a fleet whose obstacles differ) keeps its tails, which a median
 would call outliers and the factors would then leave out."""
-Z_AT_SCALE_Q = 1.6448536269514722
+Z_AT_SCALE_Q = NormalDist().inv_cdf(0.5 + OUTLIER_SCALE_Q / 2)
 """The standard normal's ``|z|`` at ``OUTLIER_SCALE_Q``."""
 OUTLIER_TRACK_SHARE = 0.5
 """An obstacle with at least this share of outlier samples is left out whole."""
@@ -99,7 +100,8 @@ class Sample:
     judged: bool = False
     """Whether its points have entered the pool's coverage record."""
     dropped: bool = False
-    """Whether it left the pool (``per_obstacle``) while still in the pool's deque."""
+    """Whether it left the pool (its obstacle's reservoir, or room for others) while still
+    in the pool's deque."""
 
 
 @dataclass
@@ -189,7 +191,7 @@ BUDGET_CAP = 5.0
 
 @dataclass
 class CalibrationConfig:
-    """Settings of online calibration (docs/configuration.md)."""
+    """Settings of online calibration (docs/calibration.md)."""
 
     min_samples: int = 60
     """Closed samples a pool needs before its own parameters replace the configured θ."""
@@ -203,7 +205,8 @@ class CalibrationConfig:
     score_samples: int = 3000
     """Samples a pass scores to set the factors and find outliers (the newest)."""
     fit_windows: int = 300
-    """Newest clean samples whose windows θ and the noise scale are fitted to."""
+    """Clean samples, spread over the pool, whose windows θ and the noise scale are
+    fitted to."""
     max_open: int = 4096
     """Samples open at once (obstacles being followed), across pools."""
     pool_open: int = 256
@@ -424,7 +427,7 @@ class Calibrator:
         if not samples:
             return np.zeros(0), np.zeros((0, 2)), np.zeros(0, dtype=int)
         hyper = params.hyper or self.hyper
-        points = [s.points for s in samples if s.points is not None]
+        points = [np.zeros((0, 3)) if s.points is None else s.points for s in samples]
         idx = np.repeat(np.arange(len(samples)), [len(p) for p in points])
         fut = np.concatenate(points)
         x = fut[:, 0] - np.array([s.t_b for s in samples])[idx]

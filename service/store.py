@@ -146,7 +146,7 @@ class StoreConfig:
     prior_mean: PriorMean = "window"
     """The GP's prior mean of position (``tube.PRIOR_MEANS``): ``window``, the oldest
     observation's position, so tubes do not depend on the frame's origin; or ``zero``, the
-    paper's (docs/numerics.md#prior-mean)."""
+    paper's (docs/calibration.md#translation-invariance)."""
 
 
 class ObstacleStore:

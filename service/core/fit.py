@@ -180,6 +180,15 @@ def _summed(*columns_starts_and_parameters: Any) -> float:
     return float(_filter(*columns_starts_and_parameters, np.empty((len(starts), 5))))
 
 
+def _end_to_end(windows: Sequence[Window]) -> tuple[list[np.ndarray], np.ndarray]:
+    """The windows' five columns laid end to end, and where each starts (``len + 1``):
+    the layout ``_filter_windows`` reads."""
+    cols = [np.concatenate([np.asarray(w[j], dtype=float) for w in windows]) for j in range(5)]
+    starts = np.zeros(len(windows) + 1, dtype=np.int64)
+    starts[1:] = np.cumsum([len(w[0]) for w in windows])
+    return cols, starts
+
+
 FD_STEP = 1e-2
 """Step of the central differences of the log-parameters' gradient. Wide on purpose: its
 truncation error is a function of the data's shape, the same in every frame, while the
@@ -211,9 +220,7 @@ def fit_axis_noise(
         raise ValueError("expected at least one window to fit, got none")
     bounds = bounds or Bounds()
     start = start or AxisHyper()
-    cols = [np.concatenate([np.asarray(w[j], dtype=float) for w in windows]) for j in range(5)]
-    starts = np.zeros(len(windows) + 1, dtype=np.int64)
-    starts[1:] = np.cumsum([len(w[0]) for w in windows])
+    cols, starts = _end_to_end(windows)
     box = [
         tuple(math.log(x) for x in b)
         for b in (
@@ -264,9 +271,7 @@ def fit_noise(windows: Sequence[Window], hyper: AxisHyper) -> float:
 
     if not windows:
         raise ValueError("expected at least one window to fit, got none")
-    cols = [np.concatenate([np.asarray(w[j], dtype=float) for w in windows]) for j in range(5)]
-    starts = np.zeros(len(windows) + 1, dtype=np.int64)
-    starts[1:] = np.cumsum([len(w[0]) for w in windows])
+    cols, starts = _end_to_end(windows)
     tf, tv, tau = hyper.theta_f, hyper.theta_v, hyper.tau
 
     def cost(x: float) -> float:
@@ -295,9 +300,7 @@ def forecasts(windows: Sequence[Window], hyper: AxisHyper, noise: float = 1.0) -
     with the declared noise variances times ``noise``. A window whose data give no state
     has NaN coefficients.
     """
-    cols = [np.concatenate([np.asarray(w[j], dtype=float) for w in windows]) for j in range(5)]
-    starts = np.zeros(len(windows) + 1, dtype=np.int64)
-    starts[1:] = np.cumsum([len(w[0]) for w in windows])
+    cols, starts = _end_to_end(windows)
     state = np.empty((len(windows), 5))
     tf, tv = hyper.theta_f, hyper.theta_v
     _filter(*cols, starts, tf, tv, hyper.tau, noise, state)
