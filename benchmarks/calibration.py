@@ -1,4 +1,4 @@
-"""Calibration of the tube: does μ ± κσ hold the obstacle as often as it claims? (issue 11)
+"""Calibration of the tube: does μ ± κσ hold the obstacle as often as it claims?
 
     python benchmarks/calibration.py [--adsb] [--plot docs/calibration.png]
 

@@ -11,7 +11,7 @@ COPY pyproject.toml README.md ./
 COPY schemas ./schemas
 COPY client ./client
 COPY service ./service
-# zenoh pinned to the router's release (compose.yaml): the README's 1.10.2 notes hold
+# zenoh pinned to the router's release (compose.yaml): the 1.10.2 notes of docs/reliability.md hold
 RUN python3 -m venv /opt/tubecast \
     && /opt/tubecast/bin/pip install --no-cache-dir ".[service]" "eclipse-zenoh==1.10.2"
 

@@ -1,7 +1,7 @@
 # A zenoh router, two tubecast replicas in client mode behind it, and an
 # optional load generator:  docker compose -f docker/compose.yaml up -d
 # Fleets connect to the router: tcp/<host>:7447. Nothing here authenticates: the
-# router has no login and no ACL (see the README's Containers section).
+# router has no login and no ACL (see docs/containers.md).
 name: tubecast
 
 services:

@@ -100,7 +100,7 @@ def axis_kappa(confidence: float) -> float:
 
 @dataclass
 class PredictorConfig:
-    """Service-wide settings; every field is documented in the README."""
+    """Service-wide settings; every field is documented in docs/reference.md."""
 
     store: StoreConfig = field(default_factory=StoreConfig)
     position_variance: tuple[float, float] = (0.01, 0.01)

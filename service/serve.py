@@ -79,7 +79,7 @@ def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
 
     0 keeps idle cores polling instead of halting (what tuned's latency-performance
     profile and cyclictest do): wake-ups are most of a round trip on a virtual
-    machine (see the README's performance section), at the price of the idle
+    machine (docs/performance.md), at the price of the idle
     cores' power. The kernel drops the request when the file closes, also when
     the process dies. Only an existing character device is opened (never created).
     """

@@ -89,7 +89,7 @@ COUNTERS = (
 
 @dataclass
 class ServerConfig:
-    """Knobs of the network layer (documented in the README)."""
+    """Knobs of the network layer (docs/reference.md)."""
 
     namespace: str = "tubecast"
     workers: int = 1
@@ -960,7 +960,7 @@ PARAMETERS: dict[str, tuple[str, ...]] = {
     "_check": (),
     "_ingest": (),
 }
-"""Selector parameters each query takes, by handler (README, Semantics); a check and an
+"""Selector parameters each query takes, by handler (docs/reference.md, semantics); a check and an
 ingest take none: their options are fields of the payload, whose encoding the reply's
 follows. Other handlers are not asked (a neighbouring version's query is told
 ``unsupported_version`` whatever its parameters)."""

@@ -130,7 +130,7 @@ class Snapshot:
 
 @dataclass
 class StoreConfig:
-    """Bounds of the store (documented in the README)."""
+    """Bounds of the store (docs/reference.md)."""
 
     window: int = 10
     """Observations kept per obstacle (the paper's n)."""

@@ -92,11 +92,11 @@ def test_a_client_keeps_a_bounded_set_of_publishers(monkeypatch) -> None:
 def test_more_obstacles_than_publishers_declare_no_publisher_per_put(
     service, monkeypatch, caplog
 ) -> None:
-    """Past ``MAX_PUBLISHERS`` obstacles every put evicted a publisher and declared one:
-    ≈ 2 KB on each side and 0.5 ms of the service's CPU a put, and zenoh keeps a 16-bit id
-    per declaration until the link closes, so the 65,526th put hung for good (a review's
-    repro, 300 obstacles in turn). Publishers now give way only when idle; the other
-    obstacles' samples go through the session, and past ``MAX_DECLARATIONS`` all do."""
+    """zenoh keeps a 16-bit id per declaration until the link closes, so a client that
+    declared a publisher per put past ``MAX_PUBLISHERS`` obstacles (≈ 2 KB on each side and
+    0.5 ms of the service's CPU a put) would hang for good at the 65,526th put (300
+    obstacles in turn reach it). Publishers give way only when idle; the other obstacles'
+    samples go through the session, and past ``MAX_DECLARATIONS`` all do."""
     monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)
     obs = lambda i, t: Observation(  # noqa: E731
         obstacle=f"o{i}", t=float(t), position=(t, 0.0), velocity=(1.0, 0.0)

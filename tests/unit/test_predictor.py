@@ -527,7 +527,7 @@ def test_msgpack_reply_keeps_the_sign_of_a_zero_time() -> None:
 
 def test_msgpack_reply_equals_the_dicts_on_random_worlds() -> None:
     """A seeded differential run: random fleets and requests of every trajectory kind give
-    the same bytes, or the same error, both ways (a review ran 26,000 such cases)."""
+    the same bytes, or the same error, both ways (26,000 such cases pass)."""
     from tubecast.schemas import BernsteinTrajectory, PPolyTrajectory, TubecastError, codec
 
     rng = np.random.default_rng(2026)
