@@ -11,7 +11,7 @@ import zenoh
 from tests.conftest import wait_for
 from tubecast.schemas import CheckRequest, Error, Observation, WaypointsTrajectory, codec
 from tubecast.service import Predictor
-from tubecast.service.server import Server, ServerConfig
+from tubecast.service.server import Lanes, Route, Server, ServerConfig
 
 REQ = codec.encode(
     CheckRequest(
@@ -533,7 +533,7 @@ def test_a_client_asks_the_next_replica_when_one_has_not_synced(endpoint, open_s
         Client(session=client_s, timeout=5.0) as client,
     ):
         wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
-        stale.synced = False  # as if its sync had failed
+        stale.sync.synced = False  # as if its sync had failed
         assert all(client.check(request).results[0].safe for _ in range(6))
         assert stale.status().counters["errors.insufficient_data"] >= 2
 
@@ -560,27 +560,25 @@ def test_stop_while_syncing_declares_nothing_more(session_pair) -> None:
         token.undeclare()
 
 
-def test_a_query_zenoh_dispatches_after_stop_began_is_still_answered(
-    session_pair, monkeypatch
-) -> None:
+def test_a_query_zenoh_dispatches_after_stop_began_is_still_answered(session_pair) -> None:
     """``undeclare`` returns before zenoh's dispatch thread has made its last calls: a
-    query it handed over after ``stop`` had ended the lanes was never answered, and its
-    caller waited out the whole timeout."""
+    query it hands over after ``stop`` has ended the lanes must still be answered, not
+    leave its caller waiting out the whole timeout."""
     a, b = session_pair
-    original = Server._enqueue
 
-    def lagging(self, handler, lane, key):
-        inner = original(self, handler, lane, key)
+    class Lagging(Lanes):
+        def admit(self, route: Route):
+            inner = super().admit(route)
 
-        def on_query(query: zenoh.Query) -> None:
-            if "_lag" in str(query.parameters):  # "_": a name no query refuses
-                time.sleep(0.3)  # a dispatch thread waiting for the GIL, say
-            inner(query)
+            def on_query(query: zenoh.Query) -> None:
+                if "_lag" in str(query.parameters):  # "_": a name no query refuses
+                    time.sleep(0.3)  # a dispatch thread waiting for the GIL, say
+                inner(query)
 
-        return on_query
+            return on_query
 
-    monkeypatch.setattr(Server, "_enqueue", lagging)
-    server = Server(Predictor(), a, ServerConfig(sync_timeout=0.2, sync_wait=0.0, catch_up=()))
+    config = ServerConfig(sync_timeout=0.2, sync_wait=0.0, catch_up=())
+    server = Server(Predictor(), a, config, lanes=Lagging)
     server.start()
     assert codes(ask(b, "tubecast/@v1/status")) == ["ok"]
     out: dict[str, object] = {}
@@ -606,4 +604,4 @@ def test_a_server_stopped_before_it_starts_declares_nothing(session_pair) -> Non
     server.stop()
     server.start()
     assert list(b.get("tubecast/@v1/status", timeout=0.5)) == []
-    assert not any(t.is_alive() for t, _ in server._workers)
+    assert not server.lanes.running

@@ -1,0 +1,193 @@
+"""The query handlers: each turns one query into its replies (docs/protocol.md#keys).
+
+A handler gets the query and the reply encoding and returns its main reply
+and any further ones; raising a ``TubecastError`` answers that coded error.
+"""
+
+from __future__ import annotations
+
+import time
+
+import zenoh
+
+from tubecast.schemas import (
+    CheckRequest,
+    IngestRequest,
+    InsufficientData,
+    InvalidRequest,
+    Keys,
+    PoolStatus,
+    Status,
+    TubecastError,
+    UnknownObstacle,
+    UnsupportedVersion,
+    codec,
+)
+
+from ..metrics import CHECK_STAGES, Metrics
+from ..predictor import Predictor, axis_kappa, check_width
+from .config import STATE_ROWS, VERSION
+from .itemwise import ingest_itemwise
+from .routes import Extra
+from .selectors import float_param, payload, request_encoding
+from .sync import StateSync
+
+
+class Handlers:
+    """The handlers of one replica, over its predictor and its sync state."""
+
+    def __init__(self, predictor: Predictor, keys: Keys, metrics: Metrics, sync: StateSync) -> None:
+        self.predictor = predictor
+        self.keys = keys
+        self.metrics = metrics
+        self.sync = sync
+        self.replica = sync.replica
+        self.started = time.monotonic()
+
+    def ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        data, penc = payload(query), request_encoding(query)
+        counts: dict[str, int] = {}
+        try:
+            reply = self.predictor.ingest(codec.decode(IngestRequest, data, penc), counts=counts)
+        except InvalidRequest as whole:  # some items are bad: store the others
+            reply = ingest_itemwise(self.predictor, codec.loads(data, penc), whole, counts)
+        for r in reply.rejected:
+            key = f"{r.item}.rejected"
+            counts[key] = counts.get(key, 0) + 1
+        for key, n in counts.items():
+            self.metrics.inc(key, n)
+        return codec.encode(reply, enc), []
+
+    def tube(self, query: zenoh.Query, enc: str) -> tuple[bytes | None, Extra]:
+        params = query.parameters
+        until = float_param(params, "until")
+        kappa = float_param(params, "kappa")
+        confidence = float_param(params, "confidence")
+        if confidence is not None:
+            if kappa is not None:
+                raise InvalidRequest("kappa: give kappa or confidence, not both")
+            if not 0.0 < confidence < 1.0:
+                raise InvalidRequest(f"confidence: expected 0 < p < 1, got {confidence!r}")
+            kappa = axis_kappa(confidence)
+        kappa = 2.0 if kappa is None else kappa
+        key = str(query.key_expr)
+        if "*" in key:
+            return None, self._tubes(key, until, kappa, enc)
+        try:
+            obstacle, _ = self.keys.parse_obstacle(key)
+        except ValueError as e:
+            raise InvalidRequest(f"key: {e}") from None
+        self.metrics.inc("tubes")
+        return codec.encode(self.predictor.tube(obstacle, until, kappa), enc), []
+
+    def _tubes(self, key: str, until: float | None, kappa: float, enc: str) -> Extra:
+        """A wildcard tube query: one reply per tracked obstacle it matches."""
+        kx = zenoh.KeyExpr(key)
+        # every tracked one: an intention alone is told it has no tube yet
+        matched = [n for n in self.predictor.tracked if kx.intersects(self.keys.tube(n))]
+        # bounded: each tube costs the ingest lane time and memory
+        check_width(len(matched), key, "narrow it, e.g. to obstacles/car-$*/tube")
+        if not matched:
+            raise UnknownObstacle(f"{key}: no tracked obstacle matches")
+        out: Extra = []
+        for name in matched:
+            try:
+                tube = self.predictor.tube(name, until, kappa)
+            except TubecastError as e:  # said, not skipped: "no such obstacle" is not
+                # "until too early" (an error reply carries no key: it names the obstacle)
+                details = {**(e.details or {}), "obstacle": name}
+                out.append(("", type(e)(f"{name}: {e.message}", details=details)))
+                continue
+            out.append((self.keys.tube(name), codec.encode(tube, enc)))
+        self.metrics.inc("tubes", sum(not isinstance(d, TubecastError) for _, d in out))
+        return out
+
+    def check(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        start = time.perf_counter()
+        req = codec.decode(CheckRequest, payload(query), request_encoding(query))
+        decoded = time.perf_counter()
+        if not self.sync.synced:
+            # named obstacles too: what a peer acknowledged (an intention, later rows) may
+            # be missing here while an older copy is held, and that check would say "safe"
+            raise InsufficientData(
+                f"replica {self.replica} has not synced the state of its peers: its data may "
+                "lack what they hold, for any obstacle, and that is never 'safe'; ask "
+                "another replica",
+                details={"synced": False, "retry_elsewhere": True},
+            )
+        if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
+            data = self.predictor.check_bytes(req)
+            checked = end = time.perf_counter()
+        else:
+            result = self.predictor.check_wire(req)
+            checked = time.perf_counter()
+            data = codec.dumps(result, enc)
+            end = time.perf_counter()
+        self.metrics.observe(
+            service=end - start,
+            decode=decoded - start,
+            check=checked - decoded,
+            encode=end - checked,
+        )
+        self.metrics.inc("checks")
+        # the store's size stands in for the default list (O(1); it counts unobserved ones too)
+        width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
+        self.metrics.inc("checks.pairs", len(req.trajectories) * width)
+        return data, []
+
+    def unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        raise UnsupportedVersion(
+            f"{query.key_expr}: this service speaks protocol @v1 only",
+            details={"supported": ["@v1"]},
+        )
+
+    def status(self) -> Status:
+        """This replica's ``Status``."""
+        counters = self.metrics.counters()
+        # the store counts the TTL's evictions and the writes of new obstacles its cap refused
+        store = self.predictor.store
+        counters["evictions"] = counters["evictions.ttl"] = store.evictions
+        counters["obstacles.refused"] = store.refusals
+        # a copy made under the GIL: the first sync adds its keys while status is answered
+        for key, value in list(self.sync.report.items()):
+            counters[f"sync.{key}"] = value
+        return Status(
+            version=VERSION,
+            replica=self.replica,
+            obstacles=len(self.predictor.obstacles),
+            uptime_s=time.monotonic() - self.started,
+            synced=self.sync.synced,
+            prior_mean=store.config.prior_mean,
+            calibration=self.predictor.config.calibration,
+            pools=[PoolStatus.model_validate(p) for p in self.predictor.pools()],
+            counters=counters,
+            latency_ms=self.metrics.summary_ms("service"),
+            stages_ms={n: s for n in CHECK_STAGES if (s := self.metrics.summary_ms(n))},
+        )
+
+    def status_reply(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        return codec.encode(self.status(), enc), []
+
+    def state(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        """The store's windows and intentions, in parts of about ``STATE_ROWS`` rows (one
+        reply of a large store would pass every payload cap)."""
+        items = list(self.predictor.store.export().items())
+        size = max(1, STATE_ROWS // max(1, self.predictor.store.config.window))
+        chunks = [items[i : i + size] for i in range(0, len(items), size)] or [[]]
+        calibrator = self.predictor.calibrator
+        pools = calibrator.export() if calibrator is not None else []
+        replies = [
+            codec.dumps(
+                {
+                    "replica": self.replica,
+                    "synced": self.sync.synced,
+                    "part": i,
+                    "parts": len(chunks),
+                    "obstacles": dict(c),
+                    **({"pools": pools} if i == 0 and pools else {}),
+                },
+                enc,
+            )
+            for i, c in enumerate(chunks)
+        ]
+        return replies[0], [(str(query.key_expr), r) for r in replies[1:]]
