@@ -26,7 +26,7 @@ from service_latency import (  # this folder is on sys.path
     throughput,
 )
 
-from tubecast.service.serve import CPU_LATENCY_DEVICE, hold_cpu_latency
+from tubecast.service.commands.cpu_latency import CPU_LATENCY_DEVICE, hold_cpu_latency
 
 
 def main() -> None:

@@ -47,12 +47,12 @@ others of any (multicast scouting is off in ``zenoh_config``)."""
 EMPTY = r"""
 import os, sys, threading, zenoh
 from tubecast.client import zenoh_config
-from tubecast.service import stopping
+from tubecast.service.commands import signals
 size = int(sys.argv[2])
 # listens on argv[1] (tcp/127.0.0.1) only, connects nowhere, no gossip
 conf = zenoh_config(mode="peer", listen=[sys.argv[1]], extra={"scouting/gossip/enabled": False})
 done = threading.Event()
-stopping.on_stop_signals(done.set)
+signals.on_stop_signals(done.set)
 
 
 def orphaned():  # stdin is the benchmark's pipe: EOF when it ends, however it ends
@@ -69,7 +69,7 @@ with zenoh.open(conf) as s:
             q.reply("bench/empty", reply)
     with s.declare_queryable("bench/empty", answer):
         print("ready", flush=True)
-        stopping.wait(done)
+        signals.wait(done)
 """
 
 

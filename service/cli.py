@@ -40,9 +40,10 @@ def _need_service_extra(command: str) -> None:
 
 def _command(name: str) -> Handler:
     def run(args: argparse.Namespace) -> int:
-        from . import commands
+        from importlib import import_module
 
-        return int(getattr(commands, name)(args))
+        module, _, function = name.rpartition(".")
+        return int(getattr(import_module(f"tubecast.service.commands.{module}"), function)(args))
 
     return run
 
@@ -78,7 +79,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from .serve import run
+    from .commands.serve import run
 
     return run(args)
 
@@ -230,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
             default=5.0,
             help="seconds per attempt (5)",
         )
-        p.set_defaults(run=_command(name), needs_service=False)
+        p.set_defaults(run=_command(f"queries.{name}"), needs_service=False)
 
     p = sub.add_parser("status", help="ask running services for their Status")
     _add_network(p)
@@ -249,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="health check: succeed only if the replica whose id `tubecast serve` wrote to "
         "$TUBECAST_ZID_FILE answers (network options default to the serve environment)",
     )
-    p.set_defaults(run=_command("status"), needs_service=False)
+    p.set_defaults(run=_command("queries.status"), needs_service=False)
 
     p = sub.add_parser("loadtest", help="N agents × M obstacles against a service")
     _add_network(p, listens=False)
@@ -295,11 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="window",
         help="fit under this prior mean of position: the one the service will use (window)",
     )
-    p.set_defaults(run=_command("fit"), needs_service=True)
+    p.set_defaults(run=_command("fit.fit"), needs_service=True)
 
     p = sub.add_parser("router", help="a zenoh router in Python (where no zenohd is at hand)")
     _add_network(p)
-    p.set_defaults(run=_command_module("router"), needs_service=False)
+    p.set_defaults(run=_command_module("commands.router"), needs_service=False)
 
     p = sub.add_parser("schema", help="write the JSON Schema of every message")
     p.add_argument("--out", default=None, help="folder to write into (default: print to stdout)")

@@ -35,8 +35,8 @@ from tubecast.schemas import (
     codec,
 )
 from tubecast.service import Predictor
+from tubecast.service.commands.cpu_latency import CPU_LATENCY_DEVICE
 from tubecast.service.metrics import CHECK_STAGES
-from tubecast.service.serve import CPU_LATENCY_DEVICE
 
 
 def window(name: str, epoch: float = 0.0, n: int = 10, speed: float = 10.0) -> list[Observation]:
@@ -706,7 +706,7 @@ def test_cpu_latency_rejects_a_bad_limit_before_starting(tmp_path, value: str) -
 
 
 def test_cpu_latency_opens_only_an_existing_character_device(tmp_path) -> None:
-    from tubecast.service.serve import hold_cpu_latency
+    from tubecast.service.commands.cpu_latency import hold_cpu_latency
 
     missing = tmp_path / "cpu_dma_latency"
     with pytest.raises(FileNotFoundError):

@@ -132,7 +132,7 @@ def test_out_of_range_options_are_usage_errors(args, message) -> None:
 
 
 def test_the_health_check_reaches_a_wildcard_listener_by_a_name_its_certificate_has() -> None:
-    from tubecast.service.commands import _loopback
+    from tubecast.service.commands.queries import _loopback
 
     assert _loopback("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
     assert _loopback("tcp/[::]:7447") == "tcp/127.0.0.1:7447"
@@ -233,11 +233,11 @@ def test_the_router_stops_when_sigterm_lands_on_a_zenoh_thread() -> None:
 
 STOPS = """
 import os, random, signal, sys, threading, time
-from tubecast.service import stopping
+from tubecast.service.commands import signals
 
-stopping.POLL = 0.0005
+signals.POLL = 0.0005
 current = [threading.Event()]
-stopping.on_stop_signals(lambda: current[0].set())
+signals.on_stop_signals(lambda: current[0].set())
 signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])  # threads from here on block it
 target = {}
 
@@ -258,7 +258,7 @@ while "id" not in target:
 threading.Thread(target=sender, daemon=True).start()
 for n in range(int(sys.argv[1])):
     current[0] = threading.Event()
-    stopping.wait(current[0])
+    signals.wait(current[0])
 print("stopped", n + 1, "times", flush=True)
 os._exit(0)
 """
@@ -316,7 +316,7 @@ def test_status_shows_each_pool_calibrated_or_cold_with_its_coverage() -> None:
     from tests.unit.test_calibration import _fleet, _observe
     from tubecast.schemas import Observation, PoolStatus, Status
     from tubecast.service import Predictor
-    from tubecast.service.commands import pools_table
+    from tubecast.service.commands.queries import pools_table
 
     pred = Predictor()
     _observe(

@@ -7,21 +7,20 @@ import contextlib
 import json
 import logging
 import os
-import stat
-import struct
 import threading
-from typing import BinaryIO, Literal, TypeVar
+from typing import Literal, TypeVar
 
 import zenoh
 
 from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
-from . import stopping
-from .core import numba_cache
-from .core.tube import PRIOR_MEANS
-from .predictor import Predictor, PredictorConfig
-from .server import Server, ServerConfig
-from .store import StoreConfig
+from ..core import numba_cache
+from ..core.tube import PRIOR_MEANS
+from ..predictor import Predictor, PredictorConfig
+from ..server import Server, ServerConfig
+from ..store import StoreConfig
+from . import signals
+from .cpu_latency import check_latency, hold_cpu_latency
 
 log = logging.getLogger("tubecast.serve")
 
@@ -70,37 +69,6 @@ def _write_zid(zid: str) -> str | None:
     return path
 
 
-CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
-"""Linux PM QoS: a limit written here holds, system-wide, while the file stays open."""
-
-
-def hold_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> BinaryIO:
-    """Keep the CPUs' wake-up latency ≤ ``us`` µs until the returned file is closed.
-
-    0 keeps idle cores polling instead of halting (what tuned's latency-performance
-    profile and cyclictest do): wake-ups are most of a round trip on a virtual
-    machine (docs/performance.md), at the price of the idle
-    cores' power. The kernel drops the request when the file closes, also when
-    the process dies. Only an existing character device is opened (never created).
-    """
-    _check_latency(us)
-    fd = os.open(device, os.O_WRONLY)
-    try:
-        if not stat.S_ISCHR(os.fstat(fd).st_mode):
-            raise OSError(f"{device} is not a character device")
-        os.write(fd, struct.pack("=i", us))
-    except OSError:
-        os.close(fd)
-        raise
-    return os.fdopen(fd, "wb", buffering=0)
-
-
-def _check_latency(us: int) -> None:
-    """What the kernel takes: a signed 32-bit count of µs, not negative."""
-    if not 0 <= us <= 2**31 - 1:
-        raise ValueError(f"expected a latency from 0 to {2**31 - 1} µs, got {us}")
-
-
 def _cpu_latency_us(args: argparse.Namespace) -> int | None:
     """``--cpu-latency`` (or its environment variable), checked; None when not asked."""
     raw = args.cpu_latency if args.cpu_latency is not None else os.environ.get(ENV["cpu_latency"])
@@ -111,7 +79,7 @@ def _cpu_latency_us(args: argparse.Namespace) -> int | None:
     except ValueError:
         raise SystemExit(f"tubecast serve: --cpu-latency: expected µs, got {raw!r}") from None
     try:
-        _check_latency(us)
+        check_latency(us)
     except ValueError as e:
         raise SystemExit(f"tubecast serve: --cpu-latency: {e}") from None
     return us
@@ -171,7 +139,7 @@ def _open(conf: zenoh.Config) -> zenoh.Session:
             opened.set()
 
     threading.Thread(target=work, name="tubecast-open", daemon=True).start()
-    stopping.wait(opened)
+    signals.wait(opened)
     if isinstance(out[0], BaseException):
         raise out[0]
     return out[0]
@@ -218,7 +186,7 @@ def run(args: argparse.Namespace) -> int:
     hyper_file = args.hyper or os.environ.get(ENV["hyper"])
     seed_noise = None
     if hyper_file:
-        from .hyperfit import load_seed
+        from ..hyperfit import load_seed
 
         try:
             store.hyper, seed_noise = load_seed(hyper_file)
@@ -258,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
     if check_work is not None:
         predictor_config.max_check_work = check_work or None
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
-    from .predictor import warm_up
+    from ..predictor import warm_up
 
     done, opened = threading.Event(), threading.Event()
     servers: list[Server] = []
@@ -276,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
         for server in servers:  # also while start() still syncs (up to --sync-wait)
             server.request_stop()
 
-    stopping.on_stop_signals(on_signal)
+    signals.on_stop_signals(on_signal)
     if numba_cache.COPY:  # made at import, before logging was set up
         log.info(
             "NUMBA_CACHE_DIR cannot be written: the kernels load from a copy in %s",
@@ -308,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
             zid_file = _write_zid(server.zid)
             print(f"tubecast serve: ready replica={server.zid}", flush=True)
             try:
-                stopping.wait(done)
+                signals.wait(done)
                 log.info("shutting down")
             finally:  # a stale id would let the next replica's health check pass for this one
                 if zid_file:

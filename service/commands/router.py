@@ -10,7 +10,7 @@ import zenoh
 
 from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 
-from . import stopping
+from . import signals
 
 
 def run(args: argparse.Namespace) -> int:
@@ -21,9 +21,9 @@ def run(args: argparse.Namespace) -> int:
     listen = args.listen or ([] if own else [DEFAULT_ENDPOINT])
     conf = zenoh_config(mode="router", listen=listen, connect=args.connect, config=args.config)
     done = threading.Event()
-    stopping.on_stop_signals(done.set)
+    signals.on_stop_signals(done.set)
     with zenoh.open(conf) as session:
         where = listen or json.loads(conf.get_json("listen/endpoints"))
         print(f"tubecast router: ready zid={session.info.zid()} listen={where}", flush=True)
-        stopping.wait(done)
+        signals.wait(done)
     return 0
