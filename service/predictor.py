@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Any, Literal
@@ -141,7 +142,11 @@ class Predictor:
         window: int | None = None,
         calibration: Literal["online", "off"] | None = None,
         prior_mean: PriorMean | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
     ) -> None:
+        """``clock`` (monotonic seconds) times the TTL and idleness; ``wall`` (the hosts'
+        shared clock) stamps intentions. Both are seams for simulations and tests."""
         # a copy: the keywords (and later changes) must not reach other predictors built from
         # the caller's config
         self.config = copy.deepcopy(config) if config is not None else PredictorConfig()
@@ -168,7 +173,10 @@ class Predictor:
         """Whether writes run a due calibration pass themselves (in process); the service
         turns it off and runs ``calibrate`` on its background thread."""
         self.store = ObstacleStore(
-            self.config.store, pools=self.calibrator.params if self.calibrator else None
+            self.config.store,
+            clock=clock,
+            wall=wall,
+            pools=self.calibrator.params if self.calibrator else None,
         )
 
     # --- writes ---------------------------------------------------------------

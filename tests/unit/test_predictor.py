@@ -152,7 +152,7 @@ def test_times_closer_than_the_minimum_spacing_are_refused() -> None:
 
 def test_a_window_that_gives_no_tube_is_insufficient_data(monkeypatch) -> None:
     """Should bad data get past ingestion, its checks name the obstacle; never "internal"."""
-    from tubecast.service import store
+    from tubecast.service.store import obstacles as store
 
     p = Predictor()
     feed(p)
@@ -323,8 +323,9 @@ def test_store_is_bounded_by_cap_and_ttl() -> None:
     least recently updated, so an acknowledged write was lost and a check of every known
     obstacle said "safe" with the colliding one gone. The TTL frees idle ones."""
     now = [0.0]
-    p = Predictor(PredictorConfig(store=StoreConfig(max_obstacles=3, ttl=10.0)))
-    p.store._clock = lambda: now[0]
+    p = Predictor(
+        PredictorConfig(store=StoreConfig(max_obstacles=3, ttl=10.0)), clock=lambda: now[0]
+    )
     obs = lambda name, t=0.0: Observation(  # noqa: E731
         obstacle=name, t=t, position=(t, 0), velocity=(1, 0)
     )
@@ -929,8 +930,7 @@ def test_an_obstacle_seen_again_after_its_eviction_never_reuses_a_version() -> N
     """Versions began at 1 again after an eviction (cap or TTL): the same (obstacle, version)
     then named two different tubes, and a consumer caching by it kept the old one."""
     now = [0.0]
-    p = Predictor(PredictorConfig(store=StoreConfig(ttl=10.0)))
-    p.store._clock = lambda: now[0]
+    p = Predictor(PredictorConfig(store=StoreConfig(ttl=10.0)), clock=lambda: now[0])
     obs = lambda name, t, y=0.0: Observation(  # noqa: E731
         obstacle=name, t=t, position=(t, y), velocity=(1.0, 0.0)
     )
@@ -993,8 +993,7 @@ def test_a_sync_keeps_the_newer_intention_and_the_newer_clearing() -> None:
     clock = iter(range(1, 1000))
 
     def replica() -> Predictor:
-        p = Predictor()
-        p.store._wall = lambda: float(next(clock))
+        p = Predictor(wall=lambda: float(next(clock)))
         for t in (0.0, 0.5, 1.0):
             p.observe(Observation(obstacle="car", t=t, position=(10 * t, 0), velocity=(10, 0)))
         return p
@@ -1038,8 +1037,7 @@ def test_a_stamp_ahead_of_the_clock_does_not_pin_an_intention() -> None:
     saying "accepted". Such a stamp now counts as now; and an ingest that still loses
     (this clock stepped back) is rejected, not acknowledged."""
     now = [100.0]
-    p = Predictor()
-    p.store._wall = lambda: now[0]
+    p = Predictor(wall=lambda: now[0])
     for t in (0.0, 0.5, 1.0):
         p.observe(Observation(obstacle="car", t=t, position=(10 * t, 0), velocity=(10, 0)))
 
@@ -1119,8 +1117,7 @@ def test_a_fit_of_an_obstacle_evicted_meanwhile_does_not_bring_it_back() -> None
     """A refit ends after its snapshot: if the obstacle was evicted in between, storing the
     fit made it a track again, empty, holding a slot of ``max_obstacles`` until the TTL."""
     now = [0.0]
-    p = Predictor(PredictorConfig(store=StoreConfig(ttl=10.0)))
-    p.store._clock = lambda: now[0]
+    p = Predictor(PredictorConfig(store=StoreConfig(ttl=10.0)), clock=lambda: now[0])
     feed(p, "car")
     now[0] += 20.0
     feed(p, "bus")
