@@ -7,11 +7,9 @@ between a ``Predictor`` and a ``tubecast.client.Client``.
 from __future__ import annotations
 
 import copy
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from statistics import NormalDist
 from typing import Any, Literal
 
 import numpy as np
@@ -23,12 +21,9 @@ from tubecast.schemas import (
     IngestRequest,
     InsufficientData,
     Intention,
-    Internal,
     InvalidRequest,
     Observation,
-    Overloaded,
     Rejection,
-    TooLarge,
     Tube,
     TubecastError,
     UnknownObstacle,
@@ -37,19 +32,17 @@ from tubecast.schemas import (
 )
 from tubecast.schemas.keys import check_obstacle_id
 from tubecast.schemas.models import (
-    MAX_COORDINATE,
     MAX_KAPPA,
-    MAX_OBSTACLES_PER_CHECK,
     MAX_TIME,
 )
 
-from . import result_bytes
+from . import checks, result_bytes
 from .calibration import CalibrationConfig, Calibrator
-from .core.collision import SearchBudget, Solution, search, solution
+from .confidence import DEFAULT_KAPPA, axis_kappa, kappa_for
+from .core.collision import solution
 from .core.fit import Bounds, fit_axis
 from .core.fit import warm_up as fit_warm_up
 from .core.hyper import Hyper
-from .core.trajectory import Path, from_model
 from .core.tube import PriorMean, TubeModel, prior_origin
 from .store import (
     IntentionRow,
@@ -59,44 +52,6 @@ from .store import (
     StoreConfig,
     as_pair,
 )
-
-DEFAULT_KAPPA = 2.0
-"""The paper's 2σ tube."""
-
-
-def kappa_for(kappa: float | None, confidence: float | None) -> float:
-    """κ of a check: given, or from a joint-box confidence ``p``: ``Φ⁻¹((1 + √p)/2)``."""
-    if kappa is not None:
-        return float(kappa)
-    if confidence is not None:
-        # Φ⁻¹((1 + √p)/2) = −Φ⁻¹((1 − √p)/2), with 1 − √p = (1 − p)/(1 + √p): for p a float
-        # step below 1, √p and (1 + √p)/2 round to 1, where Φ⁻¹ is infinite
-        # (abs: the lower quantile is ≤ 0, and −0.0 would be echoed as such)
-        return abs(NormalDist().inv_cdf((1.0 - confidence) / (2.0 * (1.0 + math.sqrt(confidence)))))
-    return DEFAULT_KAPPA
-
-
-def _names(names: list[str]) -> str:
-    """The first ten of ``names``, quoted, and how many more."""
-    more = f" (+{len(names) - 10} more)" if len(names) > 10 else ""
-    return ", ".join(map(repr, names[:10])) + more
-
-
-def check_width(count: int, what: str, narrow: str) -> None:
-    """``TooLarge`` when ``what`` covers more obstacles than a check may name (4,096): the
-    reply grows with them (10,000 obstacles × 64 candidates answered 127 MB)."""
-    if count > MAX_OBSTACLES_PER_CHECK:
-        raise TooLarge(
-            f"{what} covers {count:,} obstacles, more than the {MAX_OBSTACLES_PER_CHECK:,} "
-            f"a check may name: {narrow}",
-            details={"obstacles": count, "cap": MAX_OBSTACLES_PER_CHECK},
-        )
-
-
-def axis_kappa(confidence: float) -> float:
-    """Per-axis κ for a confidence ``p``: ``Φ⁻¹((1 + p)/2)`` (SPEC §2), as ``−Φ⁻¹((1 − p)/2)``
-    (exact for every p < 1: ``(1 + p)/2`` rounds to 1 a float step below it)."""
-    return abs(NormalDist().inv_cdf((1.0 - confidence) / 2.0))
 
 
 @dataclass
@@ -462,8 +417,9 @@ class Predictor:
         The service encodes this directly; building ~2 models per pair was
         most of a check's cost.
         """
-        inputs, raw = self._search(request)
-        return self._assemble(request, inputs, solution(*raw))
+        inputs = checks.gather(self, request)
+        raw = checks.search_all(inputs, request)
+        return checks.assemble(request, inputs, solution(*raw), self)
 
     def check_bytes(self, request: CheckRequest) -> bytes:
         """``codec.dumps(self.check_wire(request))``, msgpack, without building the dicts.
@@ -471,191 +427,15 @@ class Predictor:
         The service's reply to a msgpack check (a third of its time went into
         the dicts and their packing); identical bytes, held so by the tests.
         """
-        inputs, raw = self._search(request)
+        inputs = checks.gather(self, request)
+        raw = checks.search_all(inputs, request)
         res, ends, count, cuts, touched, n_empty = raw
         rare = n_empty or touched or request.include_tubes or inputs.unobserved or inputs.ignored
         if rare or not result_bytes.SUPPORTED:
             # errors, mended sets, tubes, unobserved obstacles and ignored fields are rare:
             # the dicts say them
-            return codec.dumps(self._assemble(request, inputs, solution(*raw)))
+            return codec.dumps(checks.assemble(request, inputs, solution(*raw), self))
         return result_bytes.pack(inputs.tubes, inputs.paths, inputs.kappa, res, ends, count, cuts)
-
-    def _search(self, request: CheckRequest) -> tuple[Inputs, tuple[Any, ...]]:
-        """A check's ``_inputs`` and the compiled pass over them."""
-        inputs = self._inputs(request)
-        try:
-            raw = search(
-                inputs.tubes, inputs.paths, request.safety_distance, inputs.kappa, request.horizon
-            )
-        except SearchBudget as e:
-            raise TooLarge(str(e), details={"budget": "search"}) from None
-        if not raw[5] and not np.isfinite(raw[0][2:]).all():  # spans fine, a distance is not
-            # the schema's bounds keep every distance finite; never send one that is not
-            raise Internal("a check overflowed: a distance or its time is not finite")
-        return inputs, raw
-
-    def _inputs(self, request: CheckRequest) -> Inputs:
-        """The tubes (request order, each once), paths and κ of a check; unknown obstacles,
-        bad trajectories, a check past ``max_check_work`` and a check of nothing raise."""
-        _held(request)
-        unobserved: list[str] = []
-        self.store.sweep_if_due()
-        if request.obstacles is None:
-            refused = self.store.refused()
-            if refused:
-                held = self.config.store.max_obstacles
-                raise Overloaded(
-                    f"the service holds its cap of {held:,} obstacles and refused "
-                    f"{len(refused):,} that may still be live ({_names(refused)}): a check "
-                    "against every known obstacle would miss them; name the obstacles to "
-                    "check, or raise the cap",
-                    details={"cap": held, "refused": refused[:32]},
-                )
-            names, unobserved = self.store.partition()
-            if not names:
-                raise InsufficientData(
-                    "no obstacle is tracked (none observed yet, or every one evicted by the "
-                    "TTL): a check against every observed "
-                    "obstacle would check nothing, and that is never 'safe'",
-                    details={"unobserved": unobserved[:32]} if unobserved else None,
-                )
-            check_width(  # the bound of a named list, and its why
-                len(names),
-                "a check against every observed obstacle",
-                "name the obstacles to check (those near the candidates, say)",
-            )
-        else:
-            names = list(dict.fromkeys(request.obstacles))
-            if not names:  # the schema refuses it too; a model built without validation may not
-                raise InvalidRequest("obstacles: an empty list would check nothing")
-        unknown = [n for n in names if n not in self.store]
-        if unknown:
-            capped = set(unknown) & set(self.store.refused())
-            raise UnknownObstacle(
-                f"obstacles not tracked: {_names(unknown)}"
-                + (" (refused at the cap here: another replica may hold them)" if capped else ""),
-                # replicas near the cap may have taken different ones: the client asks on
-                details={"obstacles": unknown, "retry_elsewhere": True}
-                if capped
-                else {"obstacles": unknown},
-            )
-        paths: list[Path] = []
-        for i, traj in enumerate(request.trajectories):
-            try:
-                paths.append(from_model(traj, i))
-            except ValueError as e:
-                raise InvalidRequest(f"trajectories.{i}: {e}") from None
-        cap = self.config.max_check_work
-        if cap is not None:
-            work = len(names) * sum(len(p.breakpoints) - 1 for p in paths)
-            if work > cap:
-                raise TooLarge(
-                    f"a check of {work:,} candidate pieces × obstacles exceeds the cap of "
-                    f"{cap:,}: name fewer obstacles, or split the candidates",
-                    details={"work": work, "cap": cap},
-                )
-        tubes: list[TubeModel] = []
-        for n in names:
-            try:
-                tubes.append(self.model(n))
-            except UnknownObstacle:
-                raise UnknownObstacle(
-                    f"obstacle {n!r} was evicted while checking", details={"obstacles": [n]}
-                ) from None
-        kappa = kappa_for(request.kappa, request.confidence)
-        return Inputs(tubes, paths, kappa, unobserved, ignored_fields(request))
-
-    def _assemble(self, request: CheckRequest, inputs: Inputs, sol: Solution) -> dict[str, Any]:
-        """The wire dicts of a solved check (or the error of a span left empty)."""
-        tubes, paths, kappa = inputs.tubes, inputs.paths, inputs.kappa
-        width = len(tubes)
-        if sol.empty:
-            k = next(k for k, (lo, hi) in enumerate(zip(sol.lo, sol.hi, strict=True)) if hi < lo)
-            j, i = divmod(k, width)
-            raise InvalidRequest(
-                f"trajectories.{j}: {_why_empty(paths[j], tubes[i], request.horizon)}",
-                details={"trajectory": j, "obstacle": tubes[i].obstacle},
-            )
-        out: list[dict[str, Any]] = []
-        least, where, span_lo, span_hi = sol.least, sol.where, sol.lo, sol.hi
-        for j, path in enumerate(paths):
-            obstacles = []
-            first = math.inf
-            for i, t in enumerate(tubes):
-                k = j * width + i
-                ax, ay, box, hit = sol.sets(k)
-                if hit and hit[0][0] < first:
-                    first = hit[0][0]
-                obstacles.append(
-                    {
-                        "obstacle": t.obstacle,
-                        "version": t.version,
-                        "as_of": t.as_of,
-                        "kappa": kappa,
-                        "collision": bool(hit),
-                        "intervals": hit,
-                        "box_intervals": box,
-                        "axis_intervals": {"x": ax, "y": ay},
-                        "min_distance": least[k],
-                        "min_distance_time": where[k],
-                        "span": (span_lo[k], span_hi[k]),
-                    }
-                )
-            trajectory: dict[str, Any] = {"trajectory": path.name, "safe": first == math.inf}
-            if first != math.inf:
-                trajectory["first_collision"] = first
-            if width:
-                row = least[j * width : (j + 1) * width]
-                k = j * width + row.index(min(row))
-                trajectory["min_distance"] = least[k]
-                trajectory["min_distance_time"] = where[k]
-            trajectory["obstacles"] = obstacles
-            out.append(trajectory)
-        wire: dict[str, Any] = {"results": out}
-        if request.include_tubes:
-            end = max(
-                (hi for lo, hi in zip(span_lo, span_hi, strict=True) if hi >= lo), default=None
-            )
-            wire["tubes"] = [
-                t.to_wire(max(end or 0.0, self.default_until(t)), kappa).model_dump(
-                    mode="json", exclude_none=True
-                )
-                for t in tubes
-            ]
-        if inputs.unobserved:
-            wire["unobserved"] = inputs.unobserved
-        if inputs.ignored:
-            wire["ignored"] = inputs.ignored
-        return wire
-
-
-@dataclass(slots=True)
-class Inputs:
-    """What a check runs on."""
-
-    tubes: list[TubeModel]
-    """Request order, each obstacle once."""
-    paths: list[Path]
-    kappa: float
-    unobserved: list[str]
-    """Obstacles a default check left out: an intention but no observation (no tube)."""
-    ignored: list[str]
-    """Fields of the request no model defines (``ignored_fields``)."""
-
-
-def _held(request: CheckRequest) -> None:
-    """The schema's bounds on a check's numbers, again: a caller may have assigned to the
-    model since it was built (pydantic checks construction only), and the engine would take
-    a negative Δ or a confidence of 1.5 as they come."""
-    d, k, c = request.safety_distance, request.kappa, request.confidence
-    if not (isinstance(d, (int, float)) and 0 < d <= MAX_COORDINATE):
-        raise InvalidRequest(
-            f"safety_distance: expected a value in (0, {MAX_COORDINATE:g}], got {d!r}"
-        )
-    if k is not None and not (isinstance(k, (int, float)) and 0 < k <= MAX_KAPPA):
-        raise InvalidRequest(f"kappa: expected a value in (0, {MAX_KAPPA:g}], got {k!r}")
-    if c is not None and not (isinstance(c, (int, float)) and 0 < c < 1):
-        raise InvalidRequest(f"confidence: expected a value in (0, 1), got {c!r}")
 
 
 def _valid_id(obstacle: str) -> None:
@@ -664,20 +444,6 @@ def _valid_id(obstacle: str) -> None:
         check_obstacle_id(obstacle)
     except ValueError as e:
         raise InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
-
-
-def _why_empty(path: Path, tube: TubeModel, horizon: tuple[float, float] | None) -> str:
-    """Why a path's checked span against ``tube`` is empty (SPEC §3: domain ∩ [t_b, ∞) ∩
-    horizon), naming the cause that applies."""
-    where = f"the trajectory [{path.t0!r}, {path.t1!r}]"
-    if horizon is not None and (path.t1 < horizon[0] or path.t0 > horizon[1]):
-        return f"{where} lies outside the horizon [{horizon[0]!r}, {horizon[1]!r}]"
-    end = path.t1 if horizon is None else min(path.t1, horizon[1])
-    part = where if end == path.t1 else f"{where} within the horizon"
-    return (
-        f"nothing to check against obstacle {tube.obstacle!r}: {part} ends at {end!r}, "
-        f"before its newest observation {tube.as_of!r}"
-    )
 
 
 def warm_up() -> None:

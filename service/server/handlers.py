@@ -24,8 +24,10 @@ from tubecast.schemas import (
     codec,
 )
 
+from ..checks import check_width
+from ..confidence import axis_kappa
 from ..metrics import CHECK_STAGES, Metrics
-from ..predictor import Predictor, axis_kappa, check_width
+from ..predictor import Predictor
 from .config import STATE_ROWS, VERSION
 from .itemwise import ingest_itemwise
 from .routes import Extra

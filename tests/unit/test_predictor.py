@@ -832,18 +832,18 @@ def test_a_synced_row_a_hair_from_one_held_loses_to_it() -> None:
 def test_a_check_that_overflowed_is_internal_never_sent(monkeypatch) -> None:
     """The schema's bounds keep distances finite; should one not be, no reply carries it."""
     from tubecast.schemas import Internal
-    from tubecast.service import predictor
+    from tubecast.service import checks
 
     p = Predictor()
     feed(p)
-    real = predictor.search
+    real = checks.search
 
     def overflowing(*args, **kwargs):
         res, *rest = real(*args, **kwargs)
         res[2, 0] = np.inf
         return (res, *rest)
 
-    monkeypatch.setattr(predictor, "search", overflowing)
+    monkeypatch.setattr(checks, "search", overflowing)
     for answer in (p.check, p.check_bytes, p.check_wire):
         with pytest.raises(Internal, match="not finite"):
             answer(request())
