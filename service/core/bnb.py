@@ -15,8 +15,7 @@ at grazes.
 * Minimum distance: depth-first branch and bound on the same bounds to
   ``tol`` (absolute plus relative), seeded first from the ends and middle of
   every piece of the span (so a piece far from the closest approach is pruned
-  at its root: a third to two fifths of a far pair's search) and then from a
-  grid on each piece. A node on which d is
+  at its root) and then from a grid on each piece. A node on which d is
   certified monotone, or d² convex (interval bounds on d''), is settled
   exactly: at an end, or at the root of the slope.
 
@@ -58,10 +57,9 @@ SPLITS_FIXED = 2**20
 SPLITS_PER_CUT = 16
 """A check's split budget: a random world needs fewer than 16 per piece, a near graze at
 κ = 1000 about 2,000 once; a candidate riding the boundary (d = Δ to rounding along an
-arc) ≈ 100,000 per 1 ms piece, all the way down to ``EPS_T`` leaves (3 ms at κ = 2, 25
-at κ = 1000: 64 × 1,024 such pieces held a worker for minutes). At ≈ 0.3 µs a split a
-check pays at most ≈ 0.3 s beyond its size before it is refused; every answer given is
-the full search's."""
+arc) ≈ 100,000 per 1 ms piece, all the way down to ``EPS_T`` leaves. The budget bounds
+the splits a check makes beyond its size before it is refused; every answer given is the
+full search's."""
 
 
 def _bernstein_tables() -> np.ndarray:
@@ -79,8 +77,7 @@ TABLES = _bernstein_tables()
 
 # --- one polynomial, as a row of a 2-D array --------------------------------------
 # Rows are passed as (array, row index), never as slices: in compiled code a
-# slice is a reference-counted view, and those atomic counts were 44% of the
-# time here.
+# slice is a reference-counted view, counted with atomic instructions.
 
 
 def _degree(c: Any, r: int) -> int:
@@ -747,8 +744,7 @@ def _check(
     infinity). Paths: rows of ``PATH_COLUMNS``, one per breakpoint, each path's block
     ending in a flagged row (a path has one piece fewer than breakpoints). Pair
     ``k = j · width + i`` is tube i against path j. Few arrays, because each array a
-    compiled call is handed costs ~75 ns to unbox (13 of them were a fifth of a 1 × 1
-    check).
+    compiled call is handed is unboxed on every call.
 
     ``floats`` (≥ ``float_size``) gets ``res`` (4, n) first: each pair's span start
     and end, minimum distance and its time; then ``bounds`` (n_ends, 2) the intervals
@@ -770,8 +766,8 @@ def _check(
             n_paths += 1
     n_pairs = width * n_paths
     ob = 4 * n_pairs  # res (4, n) flat before it: span start, end, minimum, its time
-    # few views (each costs ~17 ns a call, and 27 were a tenth of a 1 × 1 check);
-    # contiguous slices keep numba's C layout
+    # few views (each is made anew on every call); contiguous slices keep numba's C
+    # layout
     o = ob + 2 * n_ends
     lists = floats[o : o + 16 * room].reshape((8, room, 2))  # 0-3: the piece's, 4-7: the pair's
     o += 16 * room
@@ -926,7 +922,7 @@ def _check(
 if njit is not None:
     # Every array handed to a compiled call is reference-counted with atomic
     # instructions; helpers called per node are inlined so numba can drop those
-    # counts (they were 30 % of the time). Per-piece work stays in functions.
+    # counts. Per-piece work stays in functions.
     _fn = njit(cache=True, error_model="numpy")
     _inline = njit(cache=True, error_model="numpy", inline="always")
     for _name in ("_range1", "_axis", "_joint", "_middle", "_value", "_append", "_ranges",
