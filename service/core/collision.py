@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from . import bnb
+from . import bnb, search_layout
 from .intervals import Interval, merge
 from .trajectory import Path
 from .tube import TubeModel
 
-EPS_T = bnb.EPS_T
-MIN_TOL = bnb.MIN_TOL
+EPS_T = search_layout.EPS_T
+MIN_TOL = search_layout.MIN_TOL
 
 
 NONE: tuple[()] = ()
@@ -166,13 +166,13 @@ class _Work(threading.local):
     """
 
     def __init__(self) -> None:
-        self.buffers: dict[int, bnb.Buffers] = {}
+        self.buffers: dict[int, search_layout.Buffers] = {}
 
-    def get(self, n: int) -> bnb.Buffers:
+    def get(self, n: int) -> search_layout.Buffers:
         """Buffers for ``n`` pairs: 16n + 64 intervals, ``ROOM`` a piece."""
         out = self.buffers.get(n)
         if out is None:
-            out = bnb.buffers(n, 16 * n + 64, ROOM)
+            out = search_layout.buffers(n, 16 * n + 64, ROOM)
             if n <= SMALL:
                 if len(self.buffers) >= 8:  # ≤ 8 × 70 kB a thread, whatever is asked
                     self.buffers.clear()
@@ -230,10 +230,10 @@ def search(
             rows, prows, ints, floats, width, h_lo, h_hi, float(kappa), float(delta), room,
             len(ends),
         )  # fmt: skip
-        if status == bnb.STATUS_OK:
+        if status == search_layout.STATUS_OK:
             pairs = tuple(touched[:n_touched].tolist()) if n_touched else ()
             return res, ends, count, cuts, pairs, n_empty
-        if status == bnb.STATUS_BUDGET:
+        if status == search_layout.STATUS_BUDGET:
             raise SearchBudget(
                 "the exact search ran out of its budget: a candidate rides a tube's boundary "
                 "(d = Δ to rounding) over many pieces; check fewer pieces at a time, or keep "
@@ -241,7 +241,7 @@ def search(
             )
         # a pair with more intervals than the buffers hold (rare): retry, allocating
         room *= 8
-        ints, floats, res, ends, cuts, touched = bnb.buffers(n, 8 * len(ends), room)
+        ints, floats, res, ends, cuts, touched = search_layout.buffers(n, 8 * len(ends), room)
 
 
 def solution(

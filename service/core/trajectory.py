@@ -11,9 +11,9 @@ import numpy as np
 
 from tubecast.schemas.models import MAX_COORDINATE
 
-from .bnb import PATH_COLUMNS, path_rows
-from .bnb import TABLES as BERNSTEIN
+from .bernstein import TABLES as BERNSTEIN
 from .poly import DEG, ascending_pieces
+from .search_layout import PATH_COLUMNS, path_rows
 from .statespace import njit
 
 
@@ -42,7 +42,7 @@ class Path:
 
     @classmethod
     def _from_rows(cls, rows: np.ndarray, k1: int, name: str | int) -> Path:
-        """From ``bnb``'s rows (m + 1, ``PATH_COLUMNS``), built and validated by the caller;
+        """From the search's rows (m + 1, ``PATH_COLUMNS``), built and validated by the caller;
         ``breakpoints``, ``ascending`` and ``coef`` are views of them."""
         m = len(rows) - 1
         ascending = rows[:m, 2:].reshape(m, 2, DEG + 1)
@@ -58,12 +58,12 @@ class Path:
 
     @cached_property
     def ascending(self) -> np.ndarray:
-        """Coefficients as ascending powers, (m, 2, 8), for ``bnb``."""
+        """Coefficients as ascending powers, (m, 2, 8), for the collision search."""
         return ascending_pieces(self.coef)
 
     @cached_property
     def rows(self) -> np.ndarray:
-        """Breakpoints and pieces in ``bnb``'s layout (``bnb.path_rows``)."""
+        """Breakpoints and pieces in the collision search's layout (``path_rows``)."""
         return path_rows(self.breakpoints, self.ascending)
 
     @property
@@ -180,7 +180,7 @@ def _waypoints(
 
 
 def _pieces(t: Any, p: Any, v: Any) -> tuple[Any, float]:
-    """``bnb``'s rows (m + 1, ``PATH_COLUMNS``) of the pieces between waypoints (ascending
+    """The search's rows (m + 1, ``PATH_COLUMNS``) of the pieces between waypoints (ascending
     power coefficients): linear when ``v`` has no rows, else cubic Hermite; and the largest
     |coordinate| of their Bézier control points (the path lies in their hull; NaN or inf
     when not finite, −1 when the times are not strictly increasing between finite ends).

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from . import bnb, poly, statespace
+from . import poly, search_layout, statespace
 from .correction import correct_forecast
 from .hyper import AxisHyper, Hyper
 
@@ -112,13 +112,13 @@ class TubeModel:
 
     @cached_property
     def ascending(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance as ascending power coefficients, each (n, 2, 8), for ``bnb``."""
+        """Mean and variance as ascending power coefficients, each (n, 2, 8), for the search."""
         return poly.ascending_pieces(self.mean), poly.ascending_pieces(self.var)
 
     @cached_property
     def packed(self) -> np.ndarray:
-        """This tube's rows in ``bnb``'s layout (``bnb.tube_rows``)."""
-        return bnb.tube_rows(self.knots, *self.ascending, self.as_of)
+        """This tube's rows in the collision search's layout (``search_layout.tube_rows``)."""
+        return search_layout.tube_rows(self.knots, *self.ascending, self.as_of)
 
     def _locate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)

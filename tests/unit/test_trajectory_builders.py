@@ -119,8 +119,8 @@ def test_bad_waypoints_say_what_is_wrong(t, p, v, message) -> None:
 
 def test_waypoint_paths_are_built_in_the_search_layout() -> None:
     """``rows`` are built first and ``breakpoints``, ``ascending`` and ``coef`` are views of
-    them: they must agree with the layout ``bnb.path_rows`` makes from the pieces."""
-    from tubecast.service.core.bnb import path_rows
+    them: they must agree with the layout ``search_layout.path_rows`` makes from the pieces."""
+    from tubecast.service.core.search_layout import path_rows
     from tubecast.service.core.trajectory import Path, from_waypoints
 
     t = [0.0, 1.0, 3.0, 3.5]
