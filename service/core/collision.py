@@ -2,7 +2,7 @@
 
 Every (tube, path) pair is cut at the union of both breakpoints inside the
 checked span, so on each piece the error ``e = ψ − μ`` and the variance ``S``
-are single polynomials on ``z ∈ [0, 1]``. ``bnb.check`` then finds, in one
+are single polynomials on ``z ∈ [0, 1]``. ``pair_search.check`` then finds, in one
 compiled pass over all pairs:
 
 * per axis, ``{t : d_x ≤ Δ}``: its boundaries are the roots of
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from . import bnb, search_layout
+from . import pair_search, search_layout
 from .intervals import Interval, merge
 from .trajectory import Path
 from .tube import TubeModel
@@ -114,7 +114,7 @@ _packed_bytes = 0
 
 
 def _tube_rows(tubes: list[TubeModel]) -> np.ndarray:
-    """Tubes concatenated for ``bnb``: their ``TubeModel.packed`` rows, joined.
+    """Tubes concatenated for ``pair_search``: their ``TubeModel.packed`` rows, joined.
 
     Agents of one fleet ask about the same obstacles between observations, so
     the last few packings are kept (at most 32 and 16 MB), keyed by the
@@ -146,7 +146,7 @@ def _tube_rows(tubes: list[TubeModel]) -> np.ndarray:
 
 
 def _path_rows(paths: list[Path]) -> np.ndarray:
-    """The paths' rows (``Path.rows``) concatenated for ``bnb``."""
+    """The paths' rows (``Path.rows``) concatenated for ``pair_search``."""
     return paths[0].rows if len(paths) == 1 else np.concatenate([p.rows for p in paths])
 
 
@@ -158,7 +158,7 @@ SMALL = 64
 
 
 class _Work(threading.local):
-    """This thread's buffers for ``bnb.check`` for the last few small pair counts
+    """This thread's buffers for ``pair_search.check`` for the last few small pair counts
     (allocating them was a fifth of a 1 × 1 call's Python).
 
     What ``search`` returns from them holds until this thread's next search: every
@@ -188,7 +188,7 @@ _EVER = (-np.inf, np.inf)
 
 
 Raw = tuple[np.ndarray, np.ndarray, int, np.ndarray, tuple[int, ...], int]
-"""What the compiled pass wrote for ``n`` pairs (``bnb.check``): ``res`` (4, n) span
+"""What the compiled pass wrote for ``n`` pairs (``pair_search.check``): ``res`` (4, n) span
 start and end, minimum distance and its time; ``ends`` (≥ count, 2) every interval
 of every set in pair then set order; ``count`` rows of it in use; ``cuts`` (4n + 1,)
 the offsets of pair k's set s at ``4k + s``; the touched pairs (minimum at Δ where
@@ -197,7 +197,7 @@ tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 check."""
 
 
 class SearchBudget(ValueError):
-    """A check whose exact search needed far more work than its size allows (``bnb``'s
+    """A check whose exact search needed far more work than its size allows (``pair_search``'s
     split budget): refused, never answered "safe"."""
 
 
@@ -226,7 +226,7 @@ def search(
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     room = ROOM
     while True:
-        status, count, n_touched, n_empty = bnb.check(
+        status, count, n_touched, n_empty = pair_search.check(
             rows, prows, ints, floats, width, h_lo, h_hi, float(kappa), float(delta), room,
             len(ends),
         )  # fmt: skip

@@ -1,7 +1,7 @@
 """Coefficient layouts shared by tubes and trajectories.
 
 PPoly's layout (highest power first, pieces in columns) is the wire and API
-form; the compiled collision search (``bnb``) wants ascending powers per piece.
+form; the compiled collision search (``pair_search``) wants ascending powers per piece.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """What the compiled collision search shares with Python: rows, buffers, codes, tolerances.
 
-Tubes and paths reach ``bnb.check`` as rows (``tube_rows``, ``path_rows``), and it
-writes its answers into two buffers made ahead (``buffers``): a compiled call
+Tubes and paths reach ``pair_search.check`` as rows (``tube_rows``, ``path_rows``),
+and it writes its answers into two buffers made ahead (``buffers``): a compiled call
 unboxes every array it is handed, so it is handed few. The status codes say why a
 check stopped; ``EPS_T``, ``MIN_TOL`` and ``TOUCH`` are the tolerances its answers
 keep.

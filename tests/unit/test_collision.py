@@ -509,10 +509,10 @@ def test_compiled_search_equals_the_interpreted_one() -> None:
 
 def test_warm_up_compiles_what_real_checks_run() -> None:
     """One compiled signature serves every check: none compiles on a live query."""
-    from tubecast.service.core import bnb
+    from tubecast.service.core import pair_search
     from tubecast.service.core.collision import warm_up
 
-    if not hasattr(bnb.check, "signatures"):
+    if not hasattr(pair_search.check, "signatures"):
         pytest.skip("numba is not installed")
     warm_up()
     rng = np.random.default_rng(2)
@@ -520,7 +520,7 @@ def test_warm_up_compiles_what_real_checks_run() -> None:
     t_b = max(t.as_of for t in tubes)
     paths = [from_waypoints([t_b, t_b + 2.0], rng.normal(0, 5, (2, 2))) for _ in range(2)]
     check_pairs(tubes, paths, [(i, j) for j in range(2) for i in range(3)], 1.0, horizon=(0, 9))
-    assert len(bnb.check.signatures) == 1, bnb.check.signatures
+    assert len(pair_search.check.signatures) == 1, pair_search.check.signatures
 
 
 def test_packed_tubes_are_reused_only_for_the_same_tubes() -> None:

@@ -1,23 +1,13 @@
-"""The search of ``collision`` for every pair at once, as scalar code compiled with numba.
+"""The compiled search of ``collision``: every (tube, path) pair in one call, ``check``.
 
-For each pair the checked span is cut at both sets of breakpoints; on each
-piece ``e = ψ − μ`` and ``S = σ²`` become Bernstein coefficients on [0, 1] and
-a node is split by de Casteljau at ½, so it costs O(n²) additions. A node's
-bounds are coefficient ranges (derivative ranges from differences),
-intersected with the mean-value form ``d(½) ± ½ max|d'|``, which stays tight
-at grazes.
-
-* Axis and Euclidean sets: a node is dropped, kept, or, when its slope
-  bounds exclude zero, holds one boundary that a bracketing root finder
-  (Illinois) places to ~1e-13 s. Nodes still undecided below ``eps_t`` count
-  as inside: endpoints err by at most ``eps_t`` on the safe side and no set is
-  ever missed. The Euclidean search runs only inside the box set.
-* Minimum distance: depth-first branch and bound on the same bounds to
-  ``tol`` (absolute plus relative), seeded first from the ends and middle of
-  every piece of the span (so a piece far from the closest approach is pruned
-  at its root) and then from a grid on each piece. A node on which d is
-  certified monotone, or d² convex (interval bounds on d''), is settled
-  exactly: at an end, or at the root of the slope.
+For each pair the checked span is cut at both sets of breakpoints; on each piece the
+error ``e = ψ − μ`` and the variance ``S = σ²`` are re-based to ``z ∈ [0, 1]`` and
+turned into Bernstein coefficients (``bernstein``), and ``piece_search`` finds the
+piece's axis sets, its Euclidean set (inside their box set only) and the minimum of d.
+That minimum is seeded first from the ends and middle of every piece of the span, so a
+piece far from the closest approach is pruned at its root. The pieces' intervals join
+into the pair's, written with its span and minimum into the buffers ``search_layout``
+describes.
 
 Without numba the same code runs interpreted: exact, only slower.
 """
@@ -41,8 +31,6 @@ from .search_layout import (
 )
 from .separation import _axis_d, _value
 from .statespace import njit
-
-# --- all pairs ----------------------------------------------------------------
 
 
 def _at(a: float, b: float, z: float) -> float:
@@ -110,7 +98,7 @@ def _check(
     """Every pair of ``width`` tubes and the paths: span, the four interval lists and the
     minimum distance.
 
-    Tubes: rows of ``TUBE_COLUMNS``, one per knot, each tube's block ending in a
+    Tubes: rows of ``TUBE_COLUMNS`` (``search_layout``), one per knot, each tube's block ending in a
     flagged row (piece ``i`` starts at knot ``i``; a tube's last piece extends to
     infinity). Paths: rows of ``PATH_COLUMNS``, one per breakpoint, each path's block
     ending in a flagged row (a path has one piece fewer than breakpoints). Pair
@@ -293,7 +281,10 @@ def _check(
 if njit is not None:
     # Every array handed to a compiled call is reference-counted with atomic
     # instructions; helpers called per node are inlined so numba can drop those
-    # counts. Per-piece work stays in functions.
+    # counts. Per-piece work stays in functions. numba's cache checks only the file a
+    # kernel is defined in, and ``check`` (as ``piece_search``'s searches) holds the
+    # helpers it calls from sibling modules: after editing one of those, delete the
+    # cached ``*.nbi`` and ``*.nbc`` files, or the cached kernels run the old helpers.
     _fn = njit(cache=True, error_model="numpy")
     _inline = njit(cache=True, error_model="numpy", inline="always")
     for _name in ("_d_abs", "_preseed", "_cut"):
