@@ -42,7 +42,7 @@ def _at(a: float, b: float, z: float) -> float:
     return a + (b - a) * z
 
 
-def _d_abs(tubes: Any, paths: Any, kt: int, kp: int, t: float, kappa: float) -> float:
+def _d_at_time(tubes: Any, paths: Any, kt: int, kp: int, t: float, kappa: float) -> float:
     """d at absolute time ``t`` from tube piece ``kt`` and path piece ``kp``'s raw rows."""
     total = 0.0
     xt, xp = t - tubes[kt, 0], t - paths[kp, 0]
@@ -65,13 +65,13 @@ def _preseed(
 ) -> tuple[float, float]:  # fmt: skip
     """The least d at the ends and middle of every piece of [lo, hi]: a first bound for
     the minimum search, so pieces far from the closest approach are pruned at their root."""
-    best, best_t = _d_abs(tubes, paths, kt, kp, lo, kappa), lo
+    best, best_t = _d_at_time(tubes, paths, kt, kp, lo, kappa), lo
     a = lo
     while True:
         b, kt_next, kp_next = _cut(tubes, paths, kt, k1, kp, j1, hi)
         for g in range(2):
             t = b if g else 0.5 * (a + b)
-            d = _d_abs(tubes, paths, kt, kp, t, kappa)
+            d = _d_at_time(tubes, paths, kt, kp, t, kappa)
             if d < best:
                 best, best_t = d, t
         if b >= hi:
@@ -287,7 +287,7 @@ if njit is not None:
     # cached ``*.nbi`` and ``*.nbc`` files, or the cached kernels run the old helpers.
     _fn = njit(cache=True, error_model="numpy")
     _inline = njit(cache=True, error_model="numpy", inline="always")
-    for _name in ("_d_abs", "_preseed", "_cut"):
+    for _name in ("_d_at_time", "_preseed", "_cut"):
         globals()[_name] = _inline(globals()[_name])
     globals()["_at"] = _fn(_at)
     check: Any = njit(cache=True, error_model="numpy", nogil=True)(_check)

@@ -62,7 +62,7 @@ def _joint(
     (piece units), bounds of d·d', and whether d can be smooth there (each axis 0
     throughout, or sign-definite e, d_a > 0 and σ_a > 0: what ``_convexity`` needs first;
     when this is False it would return -inf)."""
-    ex, ey, sx, sy = _middle(pw, ne, ns, zm)
+    ex, ey, sx, sy = _rows_at(pw, ne, ns, zm)
     sq_lo = sq_hi = sq_mid = 0.0
     num_lo = num_hi = 0.0
     smooth = True
@@ -98,7 +98,7 @@ def _joint(
     return lo, max(hi, lo), dm, num_lo, num_hi, smooth
 
 
-def _middle(pw: Any, ne: int, ns: int, z: float) -> tuple[float, float, float, float]:
+def _rows_at(pw: Any, ne: int, ns: int, z: float) -> tuple[float, float, float, float]:
     """e_x, e_y, S_x, S_y at ``z`` (piece units); loops inline, no array views or calls."""
     ex = ey = sx = sy = 0.0
     for j in range(ne, -1, -1):
@@ -119,7 +119,7 @@ def _value(pw: Any, ne: int, ns: int, mode: int, z: float, kappa: float) -> floa
         for j in range(ns, -1, -1):
             s = s * z + pw[2 + mode, j]
         return _axis_d(e, s, kappa)
-    ex, ey, sx, sy = _middle(pw, ne, ns, z)
+    ex, ey, sx, sy = _rows_at(pw, ne, ns, z)
     dx, dy = _axis_d(ex, sx, kappa), _axis_d(ey, sy, kappa)
     return math.sqrt(dx * dx + dy * dy)
 
@@ -199,5 +199,5 @@ def _slope(pw: Any, ne: int, ns: int, gx: float, gy: float, z: float, kappa: flo
 if njit is not None:
     # called per node: inlined, so numba can drop the rows' reference counts
     _inline = njit(cache=True, error_model="numpy", inline="always")
-    for _name in ("_axis_d", "_axis", "_joint", "_middle", "_value", "_convexity", "_slope"):
+    for _name in ("_axis_d", "_axis", "_joint", "_rows_at", "_value", "_convexity", "_slope"):
         globals()[_name] = _inline(globals()[_name])
