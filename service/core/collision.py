@@ -1,4 +1,4 @@
-"""Exact collision sets between agent paths and tubes (SPEC §3).
+"""Exact collision sets between agent paths and tubes (docs/collisions.md).
 
 Every (tube, path) pair is cut at the union of both breakpoints inside the
 checked span, so on each piece the error ``e = ψ − μ`` and the variance ``S``
@@ -40,7 +40,7 @@ NONE: tuple[()] = ()
 
 @dataclass(slots=True)
 class PairResult:
-    """Everything SPEC §3 asks for, for one path against one tube (absolute times).
+    """Everything docs/collisions.md asks for, for one path against one tube (absolute times).
 
     Interval lists are sorted, disjoint and closed; an empty one is ``NONE``,
     so a check of many far-apart pairs does not allocate four lists per pair
@@ -279,8 +279,8 @@ def solve(
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> Solution:
-    """SPEC §3 for every pair, path-major (pair ``j · len(tubes) + i`` is tube i against
-    path j), in one compiled pass."""
+    """The collision sets (docs/collisions.md) of every pair, path-major (pair
+    ``j · len(tubes) + i`` is tube i against path j), in one compiled pass."""
     return solution(*search(tubes, paths, delta, kappa, horizon))
 
 
@@ -292,8 +292,9 @@ def check_pairs(
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> list[PairResult]:
-    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each
-    (every pair is searched: the compiled pass takes them all)."""
+    """The collision sets (docs/collisions.md) of every ``(tube index, path index)`` in
+    ``pairs``, one ``PairResult`` each (every pair is searched: the compiled pass takes them
+    all)."""
     sol = solve(tubes, paths, delta, kappa, horizon)
     c, out, width = sol.cuts, [], len(tubes)
     for i, j in pairs:

@@ -1,4 +1,4 @@
-"""Hyperparameters of the shifted cubic-spline kernel (SPEC §2)."""
+"""Hyperparameters of the shifted cubic-spline kernel (docs/model.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The shifted cubic-spline kernel of SPEC §2 and its derivative blocks (dense form).
+"""The shifted cubic-spline kernel of docs/model.md and its derivative blocks (dense form).
 
 The engine itself uses the equivalent state-space form (``statespace``), which is
 O(N) and better conditioned; these blocks state the model, build dense Gram

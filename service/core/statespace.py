@@ -2,7 +2,7 @@
 
 The shifted cubic-spline kernel is the integrated Wiener process started at
 ``u = 0``: with a standard Brownian motion ``W``, position ``f = θ_f ∫₀ᵘ W``
-and velocity ``g = θ_v W`` have exactly the covariances of SPEC §2. So the
+and velocity ``g = θ_v W`` have exactly the covariances of docs/model.md. So the
 joint position/velocity posterior of equation (1) equals a Kalman filter plus
 Rauch–Tung–Striebel smoother on the state ``z = (∫W, W)`` (tests prove the
 equality against a dense evaluation of equation (1)). Every 2×2 operation is

@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 
 PriorMean = Literal["zero", "window"]
 PRIOR_MEANS: tuple[PriorMean, ...] = ("zero", "window")
-"""The GP's prior mean of position. ``zero`` is SPEC §2's (the paper's): positions far from
+"""The GP's prior mean of position. ``zero`` is docs/model.md's (the paper's): positions far from
 the origin are pulled towards it, by ≈ 10⁻⁶ of their distance with one observation (5 m at a
 UTM northing of 5·10⁶ m, 1 mm with ten). ``window``: the oldest observation's position in the
 window, so a tube does not depend on where the frame's origin is."""
@@ -218,7 +218,7 @@ def build_tube(
         hyper: kernel hyperparameters per axis.
         intention: ``(t_I, position (2,), velocity (2,), pos var (2,), vel var (2,))``
             with ``t_I > t[-1]``, appended as one more observation.
-        prior_mean: ``"zero"`` (SPEC §2, the paper's) or ``"window"``: the prior mean is
+        prior_mean: ``"zero"`` (docs/model.md, the paper's) or ``"window"``: the prior mean is
             the oldest observation's position, so the tube moves with the data
             (``PRIOR_MEANS``).
         noise_scale: per-axis factors on the observations' measurement variances (not on
