@@ -1,8 +1,8 @@
-"""Exact collision sets between agent paths and tubes (SPEC §3).
+"""Exact collision sets between agent paths and tubes (docs/collisions.md).
 
 Every (tube, path) pair is cut at the union of both breakpoints inside the
 checked span, so on each piece the error ``e = ψ − μ`` and the variance ``S``
-are single polynomials on ``z ∈ [0, 1]``. ``bnb.check`` then finds, in one
+are single polynomials on ``z ∈ [0, 1]``. ``pair_search.check`` then finds, in one
 compiled pass over all pairs:
 
 * per axis, ``{t : d_x ≤ Δ}``: its boundaries are the roots of
@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from . import bnb
+from . import pair_search, search_layout
 from .intervals import Interval, merge
 from .trajectory import Path
 from .tube import TubeModel
 
-EPS_T = bnb.EPS_T
-MIN_TOL = bnb.MIN_TOL
+EPS_T = search_layout.EPS_T
+MIN_TOL = search_layout.MIN_TOL
 
 
 NONE: tuple[()] = ()
@@ -40,7 +40,7 @@ NONE: tuple[()] = ()
 
 @dataclass(slots=True)
 class PairResult:
-    """Everything SPEC §3 asks for, for one path against one tube (absolute times).
+    """Everything docs/collisions.md asks for, for one path against one tube (absolute times).
 
     Interval lists are sorted, disjoint and closed; an empty one is ``NONE``,
     so a check of many far-apart pairs does not allocate four lists per pair
@@ -114,7 +114,7 @@ _packed_bytes = 0
 
 
 def _tube_rows(tubes: list[TubeModel]) -> np.ndarray:
-    """Tubes concatenated for ``bnb``: their ``TubeModel.packed`` rows, joined.
+    """Tubes concatenated for ``pair_search``: their ``TubeModel.packed`` rows, joined.
 
     Agents of one fleet ask about the same obstacles between observations, so
     the last few packings are kept (at most 32 and 16 MB), keyed by the
@@ -146,7 +146,7 @@ def _tube_rows(tubes: list[TubeModel]) -> np.ndarray:
 
 
 def _path_rows(paths: list[Path]) -> np.ndarray:
-    """The paths' rows (``Path.rows``) concatenated for ``bnb``."""
+    """The paths' rows (``Path.rows``) concatenated for ``pair_search``."""
     return paths[0].rows if len(paths) == 1 else np.concatenate([p.rows for p in paths])
 
 
@@ -158,7 +158,7 @@ SMALL = 64
 
 
 class _Work(threading.local):
-    """This thread's buffers for ``bnb.check`` for the last few small pair counts
+    """This thread's buffers for ``pair_search.check`` for the last few small pair counts
     (allocating them was a fifth of a 1 × 1 call's Python).
 
     What ``search`` returns from them holds until this thread's next search: every
@@ -166,13 +166,13 @@ class _Work(threading.local):
     """
 
     def __init__(self) -> None:
-        self.buffers: dict[int, bnb.Buffers] = {}
+        self.buffers: dict[int, search_layout.Buffers] = {}
 
-    def get(self, n: int) -> bnb.Buffers:
+    def get(self, n: int) -> search_layout.Buffers:
         """Buffers for ``n`` pairs: 16n + 64 intervals, ``ROOM`` a piece."""
         out = self.buffers.get(n)
         if out is None:
-            out = bnb.buffers(n, 16 * n + 64, ROOM)
+            out = search_layout.buffers(n, 16 * n + 64, ROOM)
             if n <= SMALL:
                 if len(self.buffers) >= 8:  # ≤ 8 × 70 kB a thread, whatever is asked
                     self.buffers.clear()
@@ -188,7 +188,7 @@ _EVER = (-np.inf, np.inf)
 
 
 Raw = tuple[np.ndarray, np.ndarray, int, np.ndarray, tuple[int, ...], int]
-"""What the compiled pass wrote for ``n`` pairs (``bnb.check``): ``res`` (4, n) span
+"""What the compiled pass wrote for ``n`` pairs (``pair_search.check``): ``res`` (4, n) span
 start and end, minimum distance and its time; ``ends`` (≥ count, 2) every interval
 of every set in pair then set order; ``count`` rows of it in use; ``cuts`` (4n + 1,)
 the offsets of pair k's set s at ``4k + s``; the touched pairs (minimum at Δ where
@@ -197,7 +197,7 @@ tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 check."""
 
 
 class SearchBudget(ValueError):
-    """A check whose exact search needed far more work than its size allows (``bnb``'s
+    """A check whose exact search needed far more work than its size allows (``pair_search``'s
     split budget): refused, never answered "safe"."""
 
 
@@ -226,14 +226,14 @@ def search(
     h_lo, h_hi = (float(horizon[0]), float(horizon[1])) if horizon is not None else _EVER
     room = ROOM
     while True:
-        status, count, n_touched, n_empty = bnb.check(
+        status, count, n_touched, n_empty = pair_search.check(
             rows, prows, ints, floats, width, h_lo, h_hi, float(kappa), float(delta), room,
             len(ends),
         )  # fmt: skip
-        if status == bnb.STATUS_OK:
+        if status == search_layout.STATUS_OK:
             pairs = tuple(touched[:n_touched].tolist()) if n_touched else ()
             return res, ends, count, cuts, pairs, n_empty
-        if status == bnb.STATUS_BUDGET:
+        if status == search_layout.STATUS_BUDGET:
             raise SearchBudget(
                 "the exact search ran out of its budget: a candidate rides a tube's boundary "
                 "(d = Δ to rounding) over many pieces; check fewer pieces at a time, or keep "
@@ -241,7 +241,7 @@ def search(
             )
         # a pair with more intervals than the buffers hold (rare): retry, allocating
         room *= 8
-        ints, floats, res, ends, cuts, touched = bnb.buffers(n, 8 * len(ends), room)
+        ints, floats, res, ends, cuts, touched = search_layout.buffers(n, 8 * len(ends), room)
 
 
 def solution(
@@ -279,8 +279,8 @@ def solve(
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> Solution:
-    """SPEC §3 for every pair, path-major (pair ``j · len(tubes) + i`` is tube i against
-    path j), in one compiled pass."""
+    """The collision sets (docs/collisions.md) of every pair, path-major (pair
+    ``j · len(tubes) + i`` is tube i against path j), in one compiled pass."""
     return solution(*search(tubes, paths, delta, kappa, horizon))
 
 
@@ -292,8 +292,9 @@ def check_pairs(
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> list[PairResult]:
-    """SPEC §3 for every ``(tube index, path index)`` in ``pairs``, one ``PairResult`` each
-    (every pair is searched: the compiled pass takes them all)."""
+    """The collision sets (docs/collisions.md) of every ``(tube index, path index)`` in
+    ``pairs``, one ``PairResult`` each (every pair is searched: the compiled pass takes them
+    all)."""
     sol = solve(tubes, paths, delta, kappa, horizon)
     c, out, width = sol.cuts, [], len(tubes)
     for i, j in pairs:
