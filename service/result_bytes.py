@@ -135,7 +135,7 @@ def _write(
     res: Any, ends: Any, cuts: Any, n_paths: int, width: int, heads: Any, hoff: Any,
     names: Any, noff: Any, kappa: float, out: Any,
 ) -> int:  # fmt: skip
-    """The ``results`` array into ``out``; returns its length (see ``bnb.check`` for the
+    """The ``results`` array into ``out``; returns its length (see ``pair_search.check`` for the
     inputs: pair ``j · width + i`` is tube i against path j)."""
     box = np.empty(1)
     raw = box.view(np.uint8)

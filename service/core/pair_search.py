@@ -281,10 +281,9 @@ def _check(
 if njit is not None:
     # Every array handed to a compiled call is reference-counted with atomic
     # instructions; helpers called per node are inlined so numba can drop those
-    # counts. Per-piece work stays in functions. numba's cache checks only the file a
-    # kernel is defined in, and ``check`` (as ``piece_search``'s searches) holds the
-    # helpers it calls from sibling modules: after editing one of those, delete the
-    # cached ``*.nbi`` and ``*.nbc`` files, or the cached kernels run the old helpers.
+    # counts. Per-piece work stays in functions. ``check`` holds the helpers it calls
+    # from sibling modules, so ``numba_cache.drop_stale`` clears every module's cache
+    # when any module's source changes (numba checks only the kernel's own file).
     _fn = njit(cache=True, error_model="numpy")
     _inline = njit(cache=True, error_model="numpy", inline="always")
     for _name in ("_d_at_time", "_preseed", "_cut"):

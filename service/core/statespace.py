@@ -17,14 +17,16 @@ fallback in place of a failing Cholesky of a dense 2N × 2N system.
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 
-from .numba_cache import ensure_writable
+from .numba_cache import drop_stale, ensure_writable
 
 njit: Any
 _cache = ensure_writable()  # before numba reads NUMBA_CACHE_DIR
+drop_stale(os.path.dirname(os.path.abspath(__file__)))  # before any kernel is loaded
 try:  # pragma: no cover - exercised when numba is installed
     from numba import njit
     from numba.core import config as _numba_config

@@ -62,3 +62,35 @@ def test_an_unwritable_cache_is_copied_and_a_writable_one_is_kept(
         if copy:
             shutil.rmtree(copy)
     monkeypatch.setattr(numba_cache, "COPY", None)
+
+
+def test_a_change_to_any_kernel_module_drops_every_cached_kernel(tmp_path, monkeypatch) -> None:
+    """numba checks a cached kernel against its own file only; a helper it inlined from a
+    sibling module may have changed. Any module's edit drops every module's cache files,
+    and an unchanged tree keeps them."""
+    from tubecast.service.core.numba_cache import drop_stale
+
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    (tmp_path / "caller.py").write_text("def check(): pass\n")
+    (tmp_path / "helper.py").write_text("def step(): return 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+
+    def compiled() -> list[str]:
+        for name in ("caller.check-1.py311.nbi", "caller.check-1.py311.0.nbc", "other.f-1.nbi"):
+            (cache / name).write_bytes(b"")
+        return sorted(p.name for p in cache.iterdir() if p.suffix in (".nbi", ".nbc"))
+
+    compiled()
+    assert drop_stale(str(tmp_path)) == 2, "a cache of unknown provenance is dropped"
+    assert [p.name for p in cache.glob("*.nb?")] == ["other.f-1.nbi"], "not ours: kept"
+    kept = compiled()
+    assert drop_stale(str(tmp_path)) == 0
+    assert sorted(p.name for p in cache.glob("*.nb?")) == kept, "unchanged sources keep it"
+    (tmp_path / "helper.py").write_text("def step(): return 2\n")
+    assert drop_stale(str(tmp_path)) == 2, "the caller's cache goes when a helper changes"
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "elsewhere"))
+    nested = tmp_path / "elsewhere" / "core_123"
+    nested.mkdir(parents=True)
+    (nested / "helper.step-1.py311.nbi").write_bytes(b"")
+    assert drop_stale(str(tmp_path)) == 1, "NUMBA_CACHE_DIR's subfolders are ours too"
