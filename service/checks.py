@@ -21,12 +21,8 @@ from tubecast.schemas import (
     TooLarge,
     UnknownObstacle,
 )
-from tubecast.schemas.models import (
-    MAX_COORDINATE,
-    MAX_KAPPA,
-    MAX_OBSTACLES_PER_CHECK,
-    ignored_fields,
-)
+from tubecast.schemas.limits import MAX_COORDINATE, MAX_KAPPA, MAX_OBSTACLES_PER_CHECK
+from tubecast.schemas.models import ignored_fields
 
 from .confidence import kappa_for
 from .core.collision import SearchBudget, Solution, search

@@ -31,10 +31,7 @@ from tubecast.schemas import (
     ignored_fields,
 )
 from tubecast.schemas.keys import check_obstacle_id
-from tubecast.schemas.models import (
-    MAX_KAPPA,
-    MAX_TIME,
-)
+from tubecast.schemas.limits import MAX_KAPPA, MAX_TIME
 
 from . import checks, result_bytes
 from .calibration import CalibrationConfig, Calibrator

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from tubecast.schemas.models import MAX_COORDINATE
+from tubecast.schemas.limits import MAX_COORDINATE
 
 from .bernstein import TABLES as BERNSTEIN
 from .poly import DEG, ascending_pieces

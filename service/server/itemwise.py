@@ -16,7 +16,8 @@ from tubecast.schemas import (
     WireModel,
     codec,
 )
-from tubecast.schemas.models import MAX_IGNORED, MAX_INGEST_ITEMS
+from tubecast.schemas.limits import MAX_INGEST_ITEMS
+from tubecast.schemas.models import MAX_IGNORED
 
 from ..predictor import Predictor
 

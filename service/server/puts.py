@@ -14,7 +14,8 @@ import zenoh
 from zenoh import ext as zext
 
 from tubecast.schemas import Intention, Keys, Observation, TubecastError, WireModel, codec
-from tubecast.schemas.models import MAX_INGEST_ITEMS, ignored_fields
+from tubecast.schemas.limits import MAX_INGEST_ITEMS
+from tubecast.schemas.models import ignored_fields
 
 from ..metrics import Metrics, Throttle
 from ..predictor import Predictor

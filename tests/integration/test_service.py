@@ -770,7 +770,7 @@ def test_only_tubes_answer_wildcard_queries(service: Service, open_session) -> N
 def test_a_wildcard_tube_query_has_the_bound_of_a_check(service: Service, open_session) -> None:
     """A wildcard tube query had no bound: 10,000 obstacles took 2.3 s and 22 MB of the
     ingest lane; and the ``tubes`` counter missed its replies."""
-    from tubecast.schemas.models import MAX_OBSTACLES_PER_CHECK as cap
+    from tubecast.schemas.limits import MAX_OBSTACLES_PER_CHECK as cap
 
     s = open_session(connect=[service.endpoint])
     rows = [

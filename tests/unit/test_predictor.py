@@ -367,7 +367,7 @@ def test_store_is_bounded_by_cap_and_ttl() -> None:
 def test_a_check_of_every_observed_obstacle_has_the_named_lists_bound() -> None:
     """Without ``obstacles`` a check had no bound on its width: 10,000 known obstacles and
     64 candidates answered 127 MB, which took the client 25 s and 2.5 GB to decode."""
-    from tubecast.schemas.models import MAX_OBSTACLES_PER_CHECK as cap
+    from tubecast.schemas.limits import MAX_OBSTACLES_PER_CHECK as cap
 
     p = Predictor()
     rows = [
@@ -612,7 +612,7 @@ def test_the_window_can_also_be_bounded_by_age() -> None:
 
 
 def test_tube_parameters_keep_the_request_bounds() -> None:
-    from tubecast.schemas.models import MAX_COORDINATE
+    from tubecast.schemas.limits import MAX_COORDINATE
     from tubecast.service.core.trajectory import MAX_REACH
 
     assert MAX_REACH == MAX_COORDINATE  # the core's copy of the schema's bound
