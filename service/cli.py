@@ -9,6 +9,8 @@ from collections.abc import Callable, Sequence
 from importlib import util
 from typing import Any
 
+from .settings import BY_NAME, SERVE, SETTINGS, Setting
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -84,119 +86,47 @@ def _serve(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _help(s: Setting) -> str:
+    """A setting's help line, with its default and environment variable."""
+    if s.default is None and s.shown is None:
+        return f"{s.help} (${s.variable})"
+    return f"{s.help} (default {s.default_text.strip('`')}; ${s.variable})"
+
+
 def _serve_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="check worker threads (default 1; two more answer the other queries)",
-    )
-    p.add_argument("--window", type=int, default=None, help="observations per obstacle (10)")
-    p.add_argument(
-        "--max-age",
-        type=float,
-        default=None,
-        metavar="S",
-        help="also drop observations older than the newest one by more than S seconds",
-    )
-    p.add_argument("--max-obstacles", type=int, default=None, help="tracked obstacles cap")
-    p.add_argument(
-        "--max-check-work",
-        type=int,
-        default=None,
-        metavar="N",
-        help="largest check, candidate pieces × obstacles (4194304; 0: no limit), else too_large",
-    )
-    p.add_argument(
-        "--ttl", type=float, default=None, help="evict obstacles idle this long, s (0: never)"
-    )
-    p.add_argument(
-        "--sync-timeout",
-        type=float,
-        default=None,
-        metavar="S",
-        help="how long one state sync round waits for the peers' replies (2)",
-    )
-    p.add_argument(
-        "--sync-wait",
-        type=float,
-        default=None,
-        metavar="S",
-        help="retry a state sync no live peer completed for up to S s before serving (15)",
-    )
-    p.add_argument(
-        "--max-wait",
-        type=float,
-        default=None,
-        metavar="S",
-        help="answer a query queued longer than S s overloaded, without computing it (5; 0: never)",
-    )
-    p.add_argument(
-        "--hyper", default=None, metavar="FILE", help="service θ from `tubecast fit` (paper's)"
-    )
-    p.add_argument(
-        "--hyper-mode",
-        choices=("fixed", "fitted"),
-        default=None,
-        help="fixed θ, or refit each obstacle's θ to its window in the background (fixed)",
-    )
-    p.add_argument(
-        "--prior-mean",
-        choices=("zero", "window"),
-        default=None,
-        help="the GP's prior mean of position: the oldest observation's position in each "
-        "window, so tubes do not depend on the frame's origin, or zero, the paper's (window)",
-    )
-    p.add_argument(
-        "--calibration",
-        choices=("online", "off"),
-        default=None,
-        help="learn θ, a noise scale and a per-horizon correction per category from the "
-        "service's own scored predictions, or use the configured θ as they are (online)",
-    )
-    p.add_argument(
-        "--cpu-latency",
-        type=int,
-        default=None,
-        metavar="US",
-        help="hold the CPUs' wake-up latency at ≤ US µs while serving (Linux PM QoS, "
-        "/dev/cpu_dma_latency; 0: idle cores poll instead of halting; needs the device)",
-    )
-    p.add_argument("--log-level", default=None, help="python log level (default INFO)")
-    p.add_argument(
-        "--zenoh-log",
-        default=None,
-        help="also enable zenoh's own log at this level (info, debug, ...)",
-    )
+    """``serve``'s own options, from the settings table."""
+    for s in SETTINGS:
+        if s.group != SERVE or not s.flag:
+            continue
+        kw: dict[str, Any] = {"default": None, "help": _help(s)}
+        if s.choices is not None:
+            kw["choices"] = s.choices
+        elif s.kind is not str:
+            kw["type"] = s.kind
+        if s.metavar is not None:
+            kw["metavar"] = s.metavar
+        p.add_argument(s.option, **kw)
 
 
 def _add_network(p: argparse.ArgumentParser, *, listens: bool = True) -> None:
     """The zenoh options; ``listens=False``: ``--listen`` is kept off the help (a command
     that only connects out refuses it, saying why)."""
+    for name in ("connect", "listen"):
+        s = BY_NAME[name]
+        shown = listens or name != "listen"
+        p.add_argument(
+            s.option,
+            action="append",
+            default=[],
+            metavar=s.metavar,
+            help=s.help if shown else argparse.SUPPRESS,
+        )
+    mode, config, namespace = BY_NAME["mode"], BY_NAME["config"], BY_NAME["namespace"]
+    p.add_argument(mode.option, choices=mode.choices, default=None, help=mode.help)
+    p.add_argument(config.option, default=None, metavar=config.metavar, help=config.help)
     p.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447",
+        namespace.option, default=None, help=f"{namespace.help} (default {namespace.default})"
     )
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (repeatable)" if listens else argparse.SUPPRESS,
-    )
-    p.add_argument(
-        "--mode", choices=("peer", "client", "router"), default=None, help="zenoh session mode"
-    )
-    p.add_argument(
-        "--config",
-        default=None,
-        metavar="FILE",
-        help="zenoh JSON5 config file (TLS, ACL, ... pass through)",
-    )
-    p.add_argument("--namespace", default=None, help="key-expression namespace (default tubecast)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -41,6 +41,7 @@ from .core.fit import Bounds, fit_axis
 from .core.fit import warm_up as fit_warm_up
 from .core.hyper import Hyper
 from .core.tube import PriorMean, TubeModel, prior_origin
+from .settings import default
 from .store import (
     IntentionRow,
     ObstacleStore,
@@ -53,7 +54,7 @@ from .store import (
 
 @dataclass
 class PredictorConfig:
-    """Service-wide settings; every field is documented in docs/reference.md."""
+    """Service-wide settings; the service-level ones are in docs/configuration.md."""
 
     store: StoreConfig = field(default_factory=StoreConfig)
     position_variance: tuple[float, float] = (0.01, 0.01)
@@ -62,20 +63,20 @@ class PredictorConfig:
     """Default measurement variance of velocities when an observation omits it, (m/s)²."""
     horizon: float = 5.0
     """Default tube length after the last data time (newest observation or intention), s."""
-    hyper_mode: Literal["fixed", "fitted"] = "fixed"
+    hyper_mode: Literal["fixed", "fitted"] = default("hyper_mode")
     """``fixed``: the service's (or a per-obstacle) θ, as the paper. ``fitted``: each obstacle's
     θ are refitted to its window (``refit``), warm-started from its last fit."""
     refit_every: int = 5
     """In ``fitted`` mode, refit after this many new observations of an obstacle."""
     fit_bounds: Bounds | None = None
     """Search box of fits (e.g. ``Bounds.physical(max_speed, max_accel)``); None: loose."""
-    calibration: Literal["online", "off"] = "online"
+    calibration: Literal["online", "off"] = default("calibration")
     """``online``: tubes use their category's learnt θ, noise scale and per-horizon
     correction once it has enough scored predictions (docs/calibration.md); ``off``: the
     configured θ as they are."""
     calibration_settings: CalibrationConfig = field(default_factory=CalibrationConfig)
     """Pool sizes and the pass interval of online calibration."""
-    max_check_work: int | None = 2**22
+    max_check_work: int | None = default("max_check_work")
     """Largest check, in candidate pieces × obstacles (1–3 µs each, so 5–13 s at the cap):
     past it a check is ``too_large`` instead of holding a worker for minutes (64 × 1,024
     pieces against 4,096 obstacles would take 5–14). Every candidate piece counts against

@@ -8,7 +8,7 @@ import json
 import logging
 import os
 import threading
-from typing import Literal, TypeVar
+from typing import Any, Literal
 
 import zenoh
 
@@ -18,36 +18,15 @@ from ..core import numba_cache
 from ..core.tube import PRIOR_MEANS
 from ..predictor import Predictor, PredictorConfig
 from ..server import Server, ServerConfig
+from ..settings import BY_NAME, SETTINGS, default
 from ..store import StoreConfig
 from . import signals
 from .cpu_latency import check_latency, hold_cpu_latency
 
 log = logging.getLogger("tubecast.serve")
 
-N = TypeVar("N", int, float)
 
-ENV = {
-    "listen": "TUBECAST_LISTEN",
-    "connect": "TUBECAST_CONNECT",
-    "mode": "TUBECAST_MODE",
-    "config": "TUBECAST_CONFIG",
-    "namespace": "TUBECAST_NAMESPACE",
-    "workers": "TUBECAST_WORKERS",
-    "window": "TUBECAST_WINDOW",
-    "max_age": "TUBECAST_MAX_AGE",
-    "max_obstacles": "TUBECAST_MAX_OBSTACLES",
-    "max_check_work": "TUBECAST_MAX_CHECK_WORK",
-    "ttl": "TUBECAST_TTL",
-    "sync_timeout": "TUBECAST_SYNC_TIMEOUT",
-    "sync_wait": "TUBECAST_SYNC_WAIT",
-    "max_wait": "TUBECAST_MAX_WAIT",
-    "hyper": "TUBECAST_HYPER",
-    "hyper_mode": "TUBECAST_HYPER_MODE",
-    "prior_mean": "TUBECAST_PRIOR_MEAN",
-    "calibration": "TUBECAST_CALIBRATION",
-    "log_level": "TUBECAST_LOG",
-    "cpu_latency": "TUBECAST_CPU_LATENCY",
-}
+ENV = {s.name: s.variable for s in SETTINGS}
 """Environment equivalents of the options; a command-line value wins."""
 
 
@@ -56,7 +35,7 @@ JOINED_ENDPOINT = "tcp/127.0.0.1:0"
 a free loopback port, so peers on this host can still reach it directly; other hosts only
 through the endpoints named."""
 
-ZID_FILE = "TUBECAST_ZID_FILE"
+ZID_FILE = ENV["zid_file"]
 """Where ``serve`` writes its replica id (for ``tubecast status --self``); unset: nowhere."""
 
 
@@ -98,9 +77,11 @@ def _cpu_latency(us: int | None) -> contextlib.AbstractContextManager[object]:
     return held
 
 
-def _number(args: argparse.Namespace, name: str, kind: type[N], least: N) -> N | None:
-    """``--name`` or its environment variable as ``kind`` ≥ ``least``; None when neither
-    is set. Anything else stops the service before it starts, naming the setting."""
+def _number(args: argparse.Namespace, name: str) -> Any:
+    """``--name`` or its environment variable as the setting's kind, at least its least;
+    None when neither is set. Anything else stops the service before it starts, naming
+    the setting."""
+    kind, least = BY_NAME[name].kind, BY_NAME[name].least
     raw: str | int | float | None = getattr(args, name)
     where = "--" + name.replace("_", "-")
     if raw is None:
@@ -146,7 +127,7 @@ def _open(conf: zenoh.Config) -> zenoh.Session:
 
 
 def run(args: argparse.Namespace) -> int:
-    level = args.log_level or os.environ.get(ENV["log_level"], "INFO")
+    level = args.log_level or os.environ.get(ENV["log_level"]) or default("log_level")
     logging.basicConfig(
         level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
@@ -163,26 +144,26 @@ def run(args: argparse.Namespace) -> int:
             log.warning(
                 "%s ignored: %s sets %s/endpoints %s", ENV[kind], config_file, kind, sets[kind]
             )
-    mode = args.mode or os.environ.get(ENV["mode"]) or "peer"
+    mode = args.mode or os.environ.get(ENV["mode"]) or default("mode")
     if not listen and not connect and not config_file:
         listen = [DEFAULT_ENDPOINT]
     elif not listen and sets["listen"] is None and mode != "client":
         listen = [JOINED_ENDPOINT]  # zenoh's own default is every interface
     store = StoreConfig()
-    window = _number(args, "window", int, 1)
+    window = _number(args, "window")
     if window is not None:
         store.window = window
-    max_age = _number(args, "max_age", float, 0.0)
+    max_age = _number(args, "max_age")
     if max_age is not None:
         store.max_age = max_age
-    cap = _number(args, "max_obstacles", int, 1)
+    cap = _number(args, "max_obstacles")
     if cap is not None:
         store.max_obstacles = cap
-    ttl = _number(args, "ttl", float, 0)
+    ttl = _number(args, "ttl")
     if ttl is not None:
         store.ttl = ttl if ttl > 0 else None
-    workers = _number(args, "workers", int, 1)
-    check_work = _number(args, "max_check_work", int, 0)
+    workers = _number(args, "workers")
+    check_work = _number(args, "max_check_work")
     hyper_file = args.hyper or os.environ.get(ENV["hyper"])
     seed_noise = None
     if hyper_file:
@@ -192,20 +173,20 @@ def run(args: argparse.Namespace) -> int:
             store.hyper, seed_noise = load_seed(hyper_file)
         except ValueError as e:
             raise SystemExit(f"tubecast serve: --hyper: {e}") from None
-    choice = args.hyper_mode or os.environ.get(ENV["hyper_mode"]) or "fixed"
+    choice = args.hyper_mode or os.environ.get(ENV["hyper_mode"]) or default("hyper_mode")
     if choice not in ("fixed", "fitted"):
         raise SystemExit(f"tubecast serve: hyper mode must be fixed or fitted, got {choice!r}")
     hyper_mode: Literal["fixed", "fitted"] = "fitted" if choice == "fitted" else "fixed"
-    prior = args.prior_mean or os.environ.get(ENV["prior_mean"]) or "window"
+    prior = args.prior_mean or os.environ.get(ENV["prior_mean"]) or default("prior_mean")
     if prior not in PRIOR_MEANS:
         raise SystemExit(f"tubecast serve: prior mean must be zero or window, got {prior!r}")
     store.prior_mean = "window" if prior == "window" else "zero"
-    sync_timeout = _number(args, "sync_timeout", float, 0.01)
-    sync_wait = _number(args, "sync_wait", float, 0.0)
-    max_wait = _number(args, "max_wait", float, 0.0)
+    sync_timeout = _number(args, "sync_timeout")
+    sync_wait = _number(args, "sync_wait")
+    max_wait = _number(args, "max_wait")
     server_config = ServerConfig(
-        namespace=args.namespace or os.environ.get(ENV["namespace"], "tubecast"),
-        workers=1 if workers is None else workers,
+        namespace=args.namespace or os.environ.get(ENV["namespace"]) or default("namespace"),
+        workers=ServerConfig.workers if workers is None else workers,
         sync_timeout=ServerConfig.sync_timeout if sync_timeout is None else sync_timeout,
         sync_wait=ServerConfig.sync_wait if sync_wait is None else sync_wait,
         max_wait=ServerConfig.max_wait if max_wait is None else (max_wait or None),
@@ -213,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
         # idle obstacles leave within ttl + ttl/10 (the sweep's period), not ttl + 5 s
         evict_every=min(5.0, max(0.05, store.ttl / 10)) if store.ttl else 5.0,
     )
-    calibration = args.calibration or os.environ.get(ENV["calibration"]) or "online"
+    calibration = args.calibration or os.environ.get(ENV["calibration"]) or default("calibration")
     if calibration not in ("online", "off"):
         raise SystemExit(f"tubecast serve: calibration must be online or off, got {calibration!r}")
     predictor_config = PredictorConfig(

@@ -1,4 +1,4 @@
-"""Knobs and constants of the zenoh server (docs/reference.md#service-settings)."""
+"""Knobs and constants of the zenoh server (docs/configuration.md)."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 
 from tubecast.schemas import errors as codes
+
+from ..settings import default
 
 try:
     VERSION = version("tubecast")
@@ -15,10 +17,10 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 @dataclass
 class ServerConfig:
-    """Knobs of the network layer (docs/reference.md#service-settings)."""
+    """Knobs of the network layer (docs/configuration.md)."""
 
-    namespace: str = "tubecast"
-    workers: int = 1
+    namespace: str = default("namespace")
+    workers: int = default("workers")
     """Threads answering checks (one more answers the other queries)."""
     queue_size: int = 256
     """Queries waiting in a lane before new ones get ``overloaded``."""
@@ -26,9 +28,9 @@ class ServerConfig:
     """Samples per observation key asked from advanced publishers' caches on start."""
     evict_every: float = 5.0
     """Seconds between TTL sweeps of the store."""
-    sync_timeout: float = 2.0
+    sync_timeout: float = default("sync_timeout")
     """How long one sync round waits for the peers' ``state``, s."""
-    sync_wait: float = 15.0
+    sync_wait: float = default("sync_wait")
     """How long a starting replica retries a sync that no live peer completed before it
     serves anyway, refusing every check until a later sync succeeds (its data may lack
     what the peers hold, for any obstacle), s. A stopped peer's token goes with its lease (10 s);
@@ -36,7 +38,7 @@ class ServerConfig:
     catch_up: tuple[float, ...] = (2.0, 6.0)
     """Seconds after start of extra syncs: writes the peers acknowledged while this
     replica's writers were still relinking to it reach it only through them."""
-    max_wait: float | None = 5.0
+    max_wait: float | None = default("max_wait")
     """A query that waited longer than this in its lane is answered ``overloaded`` without
     being computed (its caller, at the client's default timeout of 5 s, is gone), s; None:
     every query is answered however long it waited."""

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..core.hyper import Hyper
 from ..core.tube import PriorMean, TubeModel
+from ..settings import default
 
 FAR_FROM_ORIGIN = 1e4
 """Positions farther than this (m) from the origin, under the zero prior mean, are pulled
@@ -83,20 +84,20 @@ class Snapshot:
 
 @dataclass
 class StoreConfig:
-    """Bounds of the store (docs/reference.md)."""
+    """Bounds of the store (docs/configuration.md)."""
 
-    window: int = 10
+    window: int = default("window")
     """Observations kept per obstacle (the paper's n)."""
-    max_age: float | None = None
+    max_age: float | None = default("max_age")
     """Drop observations older than ``t_b − max_age`` from the window, s."""
-    ttl: float | None = 300.0
+    ttl: float | None = default("ttl")
     """Evict obstacles not updated for this many wall-clock seconds (None: never)."""
-    max_obstacles: int = 10_000
+    max_obstacles: int = default("max_obstacles")
     """Track at most this many obstacles; a new one past them is refused (``Overloaded``),
     since evicting a tracked one would lose accepted data. The TTL frees idle ones."""
     hyper: Hyper = field(default_factory=Hyper)
     """Service-wide kernel hyperparameters; per-obstacle overrides win."""
-    prior_mean: PriorMean = "window"
+    prior_mean: PriorMean = default("prior_mean")  # noqa: RUF009 - a str, immutable
     """The GP's prior mean of position (``tube.PRIOR_MEANS``): ``window``, the oldest
     observation's position, so tubes do not depend on the frame's origin; or ``zero``, the
     paper's (docs/calibration.md#translation-invariance)."""
