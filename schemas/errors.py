@@ -1,22 +1,27 @@
-"""Error codes of the wire protocol and the exceptions built from them.
+"""Error codes and the exceptions built from them.
 
 Exception hierarchy::
 
-    TubecastError                 (any failure; ``.code`` is a wire code)
-    ├── InvalidRequest            invalid_request      – the message is malformed or out of range
-    ├── UnknownObstacle           unknown_obstacle     – a named obstacle is not tracked
-    ├── InsufficientData          insufficient_data    – too little data to predict
-    ├── TooLarge                  too_large            – payload or check work over its cap
-    ├── UnsupportedVersion        unsupported_version  – wrong protocol version chunk
-    ├── Overloaded                overloaded           – the service sheds load; retry later
-    ├── Internal                  internal             – a bug in the service
-    └── TransportError            (client side only, never sent on the wire)
-        ├── Timeout               no reply before the deadline
-        └── NoReplica             no service answered (empty reply list)
+    Exception
+    └── TubecastError               any tubecast failure; ``.code`` names it
+        │   wire codes (``ERROR_CODES``): sent in ``Error`` replies
+        ├── InvalidRequest          invalid_request      the message is malformed or out of range
+        ├── UnknownObstacle         unknown_obstacle     a named obstacle is not tracked
+        ├── InsufficientData        insufficient_data    too little data to predict
+        ├── TooLarge                too_large            payload or check work over its cap
+        ├── UnsupportedVersion      unsupported_version  wrong protocol version chunk
+        ├── Overloaded              overloaded           the service sheds load; retry later
+        ├── Internal                internal             the service failed (a bug)
+        │   client codes (``CLIENT_CODES``): raised by the client, never sent
+        └── TransportError          transport            no answer reached the client
+            ├── Timeout             timeout              none before the deadline
+            │                                            (also a builtin ``TimeoutError``)
+            └── NoReplica           no_replica           no service answered at all
 
 The service raises these and maps them onto ``Error`` replies; the client
 raises them again from the replies it receives, so the same ``except`` works
-in process and over zenoh.
+in process and over zenoh. A ``TransportError`` means nothing was decided:
+its codes are the client's own, so they never pass for a service's answer.
 """
 
 from __future__ import annotations
@@ -50,12 +55,23 @@ ERROR_CODES: Final = (
 )
 """Every code an ``Error`` reply may carry."""
 
+TRANSPORT: Final = "transport"
+"""The client got no answer it could use (closed, or the session failed); client side only."""
+TIMEOUT: Final = "timeout"
+"""No reply arrived before the client's deadline; client side only."""
+NO_REPLICA: Final = "no_replica"
+"""No service answered the query; client side only."""
+
+CLIENT_CODES: Final = (TRANSPORT, TIMEOUT, NO_REPLICA)
+"""Codes of the client's own failures: never on the wire, so never in :data:`ERROR_CODES`."""
+
 RETRYABLE_CODES: Final = frozenset({OVERLOADED})
 """Codes a client may retry (on the same or another replica)."""
 
 
 class TubecastError(Exception):
-    """Base of every tubecast failure; ``code`` is one of :data:`ERROR_CODES`."""
+    """Base of every tubecast failure; ``code`` is one of :data:`ERROR_CODES`, or of
+    :data:`CLIENT_CODES` for a ``TransportError``."""
 
     code: ClassVar[str] = INTERNAL
 
@@ -99,15 +115,19 @@ class Internal(TubecastError):
 class TransportError(TubecastError):
     """The client could not get an answer; nothing was decided. Retryable."""
 
-    code = INTERNAL
+    code = TRANSPORT
 
 
-class Timeout(TransportError):
-    """No reply arrived before the client's deadline."""
+class Timeout(TransportError, TimeoutError):
+    """No reply arrived before the client's deadline (``except TimeoutError`` catches it)."""
+
+    code = TIMEOUT
 
 
 class NoReplica(TransportError):
     """The query matched no service, or every service dropped it."""
+
+    code = NO_REPLICA
 
 
 _BY_CODE: dict[str, type[TubecastError]] = {
@@ -125,6 +145,7 @@ _BY_CODE: dict[str, type[TubecastError]] = {
 
 
 def exception_for(code: str, message: str, details: dict[str, Any] | None = None) -> TubecastError:
-    """Build the exception that matches a wire ``code`` (unknown codes map to ``Internal``)."""
+    """Build the exception that matches a wire ``code``. Any other code maps to ``Internal``,
+    a client code too: a service that sends one has failed, it did not time out."""
     cls = _BY_CODE.get(code, Internal)
     return cls(message, details=details)

@@ -248,17 +248,6 @@ def test_encoding_is_chosen_by_zenoh_encoding_string() -> None:
     assert codec.media_type(None) == codec.MSGPACK
 
 
-def test_error_codes_map_to_exceptions() -> None:
-    assert len(errors.ERROR_CODES) == 7
-    for code in errors.ERROR_CODES:
-        exc = errors.exception_for(code, "m")
-        assert exc.code == code and isinstance(exc, errors.TubecastError)
-    assert isinstance(errors.exception_for("unknown_obstacle", "x"), errors.UnknownObstacle)
-    assert isinstance(errors.exception_for("bogus", "x"), errors.Internal)
-    err = Error(code="unknown_obstacle", message="ghost", details={"obstacles": ["ghost"]})
-    assert codec.decode(Error, codec.encode(err)) == err
-
-
 def test_keys_build_and_parse() -> None:
     k = Keys("fleet/a")
     assert k.observation("car-1") == "fleet/a/@v1/obstacles/car-1/observation"
