@@ -31,14 +31,12 @@ from zenoh import ext as zext
 from tubecast.schemas import (
     CheckRequest,
     CheckResult,
-    Error,
     IngestReply,
     IngestRequest,
     Intention,
     Keys,
     NoReplica,
     Observation,
-    Rejection,
     Status,
     Timeout,
     TransportError,
@@ -50,6 +48,14 @@ from tubecast.schemas import (
 )
 
 from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config, zenoh_message
+from .replies import (
+    UNATTRIBUTED,
+    answer_of,
+    decode_reply,
+    first_refusal,
+    is_final,
+    merge_ingest_replies,
+)
 
 M = TypeVar("M", bound=BaseModel)
 log = logging.getLogger("tubecast.client")
@@ -302,7 +308,7 @@ class Client:
             targets = keys() if callable(keys) else keys
             asked.append(targets)
             outcome = self._round(targets, payload, params, deadline)
-            return _decode_reply(model, outcome) if isinstance(outcome, zenoh.Sample) else outcome
+            return decode_reply(model, outcome) if isinstance(outcome, zenoh.Sample) else outcome
 
         return self._retrying(
             once,
@@ -376,13 +382,13 @@ class Client:
         replied, error = False, None
         try:
             for reply in replies:
-                answer = _answer(reply)
+                answer = answer_of(reply)
                 if isinstance(answer, zenoh.Sample):
                     self._answered(keys[0])
                     return answer
                 if answer is not None:
                     replied, error = True, error or answer
-                    if _final(error):
+                    if is_final(error):
                         return error
         finally:
             if watched:
@@ -412,9 +418,9 @@ class Client:
 
         def on_reply(reply: zenoh.Reply) -> None:
             if r.won is None:
-                answer = _answer(reply)
+                answer = answer_of(reply)
                 # a good reply, or an error no retry would change: the first key's wait ends
-                if isinstance(answer, zenoh.Sample) or _final(answer):
+                if isinstance(answer, zenoh.Sample) or is_final(answer):
                     r.won_key = key  # first: whoever sees ``won`` sees its key
                     r.won = answer
                     r.token.cancel()
@@ -467,7 +473,7 @@ class Client:
                 if r.todo:  # silent, or refused as another replica may not: ask the next
                     self._launch(r)
                 continue
-            answer = _answer(reply)
+            answer = answer_of(reply)
             if answer is None:
                 continue
             r.answered.add(key)
@@ -476,7 +482,7 @@ class Client:
                 return answer
             if first_error is None:
                 first_error = answer
-                if _final(first_error):
+                if is_final(first_error):
                     return first_error
         return first_error
 
@@ -553,10 +559,10 @@ class Client:
         def newest(
             good: dict[str, zenoh.Sample], bad: dict[str, TubecastError]
         ) -> Tube | TubecastError | None:
-            tubes = [_decode_reply(Tube, s) for s in good.values()]
+            tubes = [decode_reply(Tube, s) for s in good.values()]
             if tubes:
                 return max(tubes, key=lambda t: (t.as_of, t.version))
-            refusal = _first_error(bad)
+            refusal = first_refusal(bad)
             return None if refusal is None else refusal[1]
 
         return self._every(key, None, ";".join(params), newest)
@@ -576,12 +582,12 @@ class Client:
         def acknowledged(
             good: dict[str, zenoh.Sample], bad: dict[str, TubecastError]
         ) -> IngestReply | TubecastError | None:
-            replies = {zid: _decode_reply(IngestReply, s) for zid, s in good.items()}
+            replies = {zid: decode_reply(IngestReply, s) for zid, s in good.items()}
             seen = set(replies) | set(bad)
             # a reply without its replier's id (none seen here) cannot be matched to a token
-            attributed = not any(z.startswith(_UNATTRIBUTED) for z in seen)
+            attributed = not any(z.startswith(UNATTRIBUTED) for z in seen)
             missing = sorted(set(self.replicas) - seen) if attributed else []
-            refusal = _first_error(bad)
+            refusal = first_refusal(bad)
             if (refusal or missing) and replies:
                 where = f"stored by replica {', '.join(sorted(replies))}, not by "
                 if refusal is not None:
@@ -590,7 +596,7 @@ class Client:
                 return Timeout(f"write {where}{', '.join(missing)} (no answer)")
             if refusal is not None:
                 return refusal[1]
-            return _merged(list(replies.items()), total) if replies else None
+            return merge_ingest_replies(list(replies.items()), total) if replies else None
 
         return self._every(self.keys.ingest, payload, "", acknowledged)
 
@@ -609,7 +615,7 @@ class Client:
             return decide(*self._replies(key, payload, params, deadline))
 
         # a replica still silent or refusing (TransportError, overloaded) is asked again
-        return self._retrying(once, key, lambda e: not _final(e) or isinstance(e, TransportError))
+        return self._retrying(once, key, lambda e: not is_final(e) or isinstance(e, TransportError))
 
     def _replies(
         self, key: str, payload: bytes | None, params: str, deadline: float
@@ -627,11 +633,11 @@ class Client:
         good: dict[str, zenoh.Sample] = {}
         bad: dict[str, TubecastError] = {}
         for reply in self.session.get(_selector(key, params), **kwargs):
-            answer = _answer(reply)
+            answer = answer_of(reply)
             if answer is None:
                 continue
             rid = reply.replier_id
-            zid = str(rid.zid) if rid is not None else f"{_UNATTRIBUTED}{len(good) + len(bad)}"
+            zid = str(rid.zid) if rid is not None else f"{UNATTRIBUTED}{len(good) + len(bad)}"
             if isinstance(answer, zenoh.Sample):
                 good[zid] = answer
                 bad.pop(zid, None)
@@ -653,7 +659,7 @@ class Client:
             )
             for reply in replies:
                 if reply.ok is not None:
-                    out.append(_decode_reply(Status, reply.ok))
+                    out.append(decode_reply(Status, reply.ok))
         except zenoh.ZError:
             self._ensure_open()  # closed by another thread meanwhile: TransportError
             raise
@@ -773,9 +779,6 @@ class _Round:
 ZENOH_OPEN_TIMEOUT_MS = 10_000
 """zenoh's default ``transport/unicast/open_timeout``: a config that leaves it gets ours."""
 
-_UNATTRIBUTED = "unattributed-"
-"""Stands in for the zenoh id of a reply that does not carry its replier's."""
-
 _IP_PROTOCOLS = ("tcp/", "udp/", "tls/", "quic/", "ws/")
 
 
@@ -876,23 +879,6 @@ def _unclaim(r: _Round, key: str) -> None:
     r.todo.insert(0, key)
 
 
-def _answer(reply: zenoh.Reply) -> zenoh.Sample | TubecastError | None:
-    """A reply as the service's answer or error; None for zenoh's own timeout (silence)."""
-    if reply.ok is not None:
-        return reply.ok
-    if reply.err is None or _zenoh_timeout(reply.err):
-        return None
-    return _error_from(reply.err)
-
-
-def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
-    """An error that asking again, or elsewhere, would not change (a replica that refuses a
-    check because it has not synced says so in ``details``: another one may answer)."""
-    if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
-        return False
-    return not (answer.details or {}).get("retry_elsewhere")
-
-
 _DECLARED: dict[str, int] = {}
 """Advanced publishers declared so far, by session id (``MAX_DECLARATIONS``)."""
 _DECLARED_LOCK = threading.Lock()
@@ -943,40 +929,6 @@ def _drop(publishers: list[Any]) -> None:
     publishers.clear()
 
 
-def _first_error(bad: dict[str, TubecastError]) -> tuple[str, TubecastError] | None:
-    """The refusal to act on among replicas' (their zenoh id and error): one a retry may
-    change first."""
-    return min(bad.items(), key=lambda refusal: _final(refusal[1]), default=None)
-
-
-def _merged(replies: list[tuple[str, IngestReply]], total: int) -> IngestReply:
-    """One ``IngestReply`` for the replicas' own: the same when they agree; otherwise
-    an item any replica rejected is rejected (naming that replica), so ``accepted``
-    counts what every replica stored."""
-    first = replies[0][1]
-    if all(r == first for _, r in replies[1:]):
-        return first
-    rejected: dict[tuple[str, int], Rejection] = {}
-    for zid, r in replies:
-        for x in r.rejected:
-            if (x.item, x.index) not in rejected:
-                rejected[(x.item, x.index)] = x.model_copy(
-                    update={"message": f"{x.message} (replica {zid})"}
-                )
-    order = sorted(rejected, key=lambda k: (k[0] != "observations", k[1]))
-    return IngestReply(
-        accepted=total - len(rejected),
-        duplicates=min(r.duplicates for _, r in replies),
-        rejected=[rejected[k] for k in order],
-        ignored=first.ignored,  # the request's fields: the same for every replica
-    )
-
-
-def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
-    """zenoh answers a query that outlived its timeout with this error, not with silence."""
-    return err.payload.to_bytes() == b"Timeout"
-
-
 def _release(
     publishers: OrderedDict[str, Any],
     lock: threading.Lock,
@@ -1005,25 +957,3 @@ def _release(
     except Exception:
         if not quiet:
             raise
-
-
-def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
-    """A service's good reply as ``model``; one that does not decode is the service's fault
-    (``Internal``), never the caller's ``InvalidRequest``."""
-    try:
-        payload, enc = sample.payload.to_bytes(), codec.media_type(sample.encoding)
-        return codec.decode_reply(model, payload, enc)
-    except TubecastError as e:
-        raise errors.Internal(
-            f"the reply on {sample.key_expr} is not a valid {model.__name__}: {e.message}"
-        ) from None
-
-
-def _error_from(err: zenoh.ReplyError) -> TubecastError:
-    try:
-        # the request cap still holds: an error is a line or two, a huge one is not ours
-        enc = codec.media_type(err.encoding)
-        e = codec.decode(Error, err.payload.to_bytes(), enc, strict_keys=False)
-    except TubecastError:
-        return errors.Internal(f"undecodable error reply: {err.payload.to_bytes()[:200]!r}")
-    return errors.exception_for(e.code, e.message, e.details)

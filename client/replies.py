@@ -1,0 +1,97 @@
+"""What the replies to a query say: answers, coded errors, silence, and their merging.
+
+A zenoh reply is a service's answer (a sample), its coded error, or zenoh's own
+timeout, which is silence.
+"""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+import zenoh
+from pydantic import BaseModel
+
+from tubecast.schemas import Error, IngestReply, Rejection, TubecastError, codec, errors
+
+M = TypeVar("M", bound=BaseModel)
+
+Answer = zenoh.Sample | TubecastError
+"""A replica's answer to a query, or its coded error."""
+
+UNATTRIBUTED = "unattributed-"
+"""Stands in for the zenoh id of a reply that does not carry its replier's."""
+
+
+def answer_of(reply: zenoh.Reply) -> Answer | None:
+    """A reply as the service's answer or error; None for zenoh's own timeout (silence)."""
+    if reply.ok is not None:
+        return reply.ok
+    if reply.err is None or zenoh_timed_out(reply.err):
+        return None
+    return error_from(reply.err)
+
+
+def zenoh_timed_out(err: zenoh.ReplyError) -> bool:
+    """zenoh answers a query that outlived its timeout with this error, not with silence."""
+    return err.payload.to_bytes() == b"Timeout"
+
+
+def error_from(err: zenoh.ReplyError) -> TubecastError:
+    """A service's ``Error`` reply as its exception; one that does not decode is the
+    service's failure (``Internal``)."""
+    try:
+        # the request cap still holds: an error is a line or two, a huge one is not ours
+        enc = codec.media_type(err.encoding)
+        e = codec.decode(Error, err.payload.to_bytes(), enc, strict_keys=False)
+    except TubecastError:
+        return errors.Internal(f"undecodable error reply: {err.payload.to_bytes()[:200]!r}")
+    return errors.exception_for(e.code, e.message, e.details)
+
+
+def is_final(answer: Answer | None) -> bool:
+    """An error that asking again, or elsewhere, would not change (a replica that refuses a
+    check because it has not synced says so in ``details``: another one may answer)."""
+    if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
+        return False
+    return not (answer.details or {}).get("retry_elsewhere")
+
+
+def decode_reply(model: type[M], sample: zenoh.Sample) -> M:
+    """A service's good reply as ``model``; one that does not decode is the service's fault
+    (``Internal``), never the caller's ``InvalidRequest``."""
+    try:
+        payload, enc = sample.payload.to_bytes(), codec.media_type(sample.encoding)
+        return codec.decode_reply(model, payload, enc)
+    except TubecastError as e:
+        raise errors.Internal(
+            f"the reply on {sample.key_expr} is not a valid {model.__name__}: {e.message}"
+        ) from None
+
+
+def first_refusal(bad: dict[str, TubecastError]) -> tuple[str, TubecastError] | None:
+    """The refusal to act on among replicas' (their zenoh id and error): one a retry may
+    change first."""
+    return min(bad.items(), key=lambda refusal: is_final(refusal[1]), default=None)
+
+
+def merge_ingest_replies(replies: list[tuple[str, IngestReply]], total: int) -> IngestReply:
+    """One ``IngestReply`` for the replicas' own: the same when they agree; otherwise
+    an item any replica rejected is rejected (naming that replica), so ``accepted``
+    counts what every replica stored."""
+    first = replies[0][1]
+    if all(r == first for _, r in replies[1:]):
+        return first
+    rejected: dict[tuple[str, int], Rejection] = {}
+    for zid, r in replies:
+        for x in r.rejected:
+            if (x.item, x.index) not in rejected:
+                rejected[(x.item, x.index)] = x.model_copy(
+                    update={"message": f"{x.message} (replica {zid})"}
+                )
+    order = sorted(rejected, key=lambda k: (k[0] != "observations", k[1]))
+    return IngestReply(
+        accepted=total - len(rejected),
+        duplicates=min(r.duplicates for _, r in replies),
+        rejected=[rejected[k] for k in order],
+        ignored=first.ignored,  # the request's fields: the same for every replica
+    )
