@@ -18,7 +18,6 @@ import threading
 import time
 import warnings
 import weakref
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,6 @@ from typing import Any, TypeVar
 
 import zenoh
 from pydantic import BaseModel
-from zenoh import ext as zext
 
 from tubecast.schemas import (
     CheckRequest,
@@ -48,6 +46,7 @@ from tubecast.schemas import (
 )
 
 from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config, zenoh_message
+from .publishers import PublisherLimits, PublisherPool
 from .replies import (
     UNATTRIBUTED,
     answer_of,
@@ -93,7 +92,10 @@ class Client:
 
     A fresh client's first query or put waits, up to ``DISCOVERY_S``, until
     it has seen a replica and no new one for ``SETTLE_S``: sent earlier, an
-    ``ingest`` reached only the replicas already known, and was acknowledged.
+    ``ingest`` would reach only the replicas already known, and be acknowledged.
+
+    ``publisher_limits`` bounds the publishers it keeps and says whose declaration
+    budget it spends (``PublisherLimits``; read at every put).
     """
 
     def __init__(
@@ -110,6 +112,7 @@ class Client:
         hedge_after: float = 0.5,
         cache: int = 10,
         session: zenoh.Session | None = None,
+        publisher_limits: PublisherLimits | None = None,
     ) -> None:
         if encoding not in (codec.MSGPACK, codec.JSON):
             raise ValueError(
@@ -123,7 +126,6 @@ class Client:
         self._encoding = zenoh.Encoding(encoding)
         self.retries = max(0, int(retries))
         self.hedge_after = float(hedge_after)
-        self._cache = max(1, int(cache))
         self._where = ""
         """Where this client looks, for "nobody answered" messages."""
         if session is None:
@@ -144,10 +146,6 @@ class Client:
             self._owns_session = False
         self.session = session
         self._lock = threading.Lock()
-        self._publishers: OrderedDict[str, tuple[Any, float]] = OrderedDict()
-        """Advanced publishers by key, with when each was last used (monotonic)."""
-        self._zid = str(session.info.zid())
-        """The session's id: clients that share a session share its ``_DECLARED`` count."""
         self._replicas: dict[str, float] = {}
         self._discovered = False
         self._last_new = math.inf
@@ -157,6 +155,13 @@ class Client:
         self._rr = itertools.count()
         self._closing = threading.Event()
         """Set by ``close()``, or by the release at exit of a client never closed."""
+        self._publishers = PublisherPool(
+            session,
+            encoding,
+            max(1, int(cache)),
+            self._closing,
+            publisher_limits or PublisherLimits(),
+        )
         self._hedge_lock = threading.Lock()
         self._hedge_cv = threading.Condition(self._hedge_lock)
         self._rounds: set[_Round] = set()
@@ -172,7 +177,7 @@ class Client:
         )
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
-        self._held = (self._publishers, self._lock, self._closing, self._liveliness, owned)
+        self._held = (self._closing, self._publishers, self._liveliness, owned)
         """What ``_release`` lets go of (none of it refers back to the client)."""
         self._finalizer = weakref.finalize(self, _release, *self._held, quiet=True)
 
@@ -186,10 +191,8 @@ class Client:
 
     def close(self) -> None:
         """Undeclare publishers and close the session (when this client opened it)."""
-        with self._lock:
-            if self._closing.is_set():  # closed, or released at exit
-                return
-            self._closing.set()  # from here no publisher is declared (see _publisher)
+        if not self._publishers.begin_close():  # closed, or released at exit
+            return
         with self._hedge_lock:
             hedger = self._hedger
         if hedger is not None:
@@ -669,43 +672,9 @@ class Client:
     # --- writes ------------------------------------------------------------------------
 
     def _publisher(self, key: str) -> Any:
-        """The advanced publisher of ``key``, or, when none may be declared for it now, a
-        ``_Plain`` one that puts through the session (``PUBLISHER_IDLE_S``,
-        ``MAX_DECLARATIONS``)."""
-        old: list[Any] = []
-        self._ensure_open()  # the first put waits for the replicas (not under the lock)
-        now = time.monotonic()
-        with self._lock:
-            if self._closing.is_set():  # closed by another thread meanwhile
-                raise TransportError("client is closed")
-            held = self._publishers.get(key)
-            if held is not None:
-                self._publishers[key] = (held[0], now)
-                self._publishers.move_to_end(key)
-                return held[0]
-            pubs = self._publishers
-            room = len(pubs) < MAX_PUBLISHERS
-            if not room:  # the least recently used gives way only when idle
-                room = now - next(iter(pubs.values()))[1] >= PUBLISHER_IDLE_S
-            if not (room and _declare(self._zid)):
-                return _Plain(self.session, key, self.encoding)
-            # least recently used first: each publisher keeps a cache, a token and a
-            # heartbeat, so a tracker of ever new ids would grow without bound
-            while len(pubs) >= MAX_PUBLISHERS:
-                old.append(pubs.popitem(last=False)[1])
-            pub = zext.declare_advanced_publisher(
-                self.session,
-                key,
-                encoding=zenoh.Encoding(self.encoding),
-                cache=zext.CacheConfig(self._cache),
-                sample_miss_detection=zext.MissDetectionConfig(
-                    heartbeat=0.5, sporadic_heartbeat=None
-                ),
-                publisher_detection=True,
-            )
-            pubs[key] = (pub, now)
-        _drop(old)
-        return pub
+        """The publisher of ``key`` (``PublisherPool.get``), once the replicas are known."""
+        self._ensure_open()  # the first put waits for the replicas (not under the pool's lock)
+        return self._publishers.get(key)
 
     def observe(self, observation: Observation | Sequence[Observation]) -> int:
         """Publish observations (fire and forget, cached for late joiners); returns the count."""
@@ -726,7 +695,8 @@ class Client:
 
     def _put(self, pub: Any, data: bytes | None, stamped: bool = False) -> None:
         """``data`` on ``pub`` (None: a delete). One that another thread's new obstacles
-        evicted meanwhile still sends: it lives while this thread holds it (``_drop``).
+        evicted meanwhile still sends: it lives while this thread holds it
+        (``undeclare_by_dropping``).
 
         ``stamped``: with this session's timestamp, which the publisher's cache keeps, so
         a replica that gets it replayed later knows how old it is (intentions)."""
@@ -826,20 +796,6 @@ SETTLE_S = 0.05
 """...and then for more to appear: a mesh's tokens come in one burst, within milliseconds."""
 SUSPECT_MAX_S = 30.0
 """Longest a silent replica is asked last (its liveliness lease usually ends it sooner)."""
-MAX_PUBLISHERS = 256
-"""Obstacle publishers a client keeps (least recently used go): each holds a cache of its
-recent samples for late-joining replicas, a liveliness token and a heartbeat."""
-PUBLISHER_IDLE_S = 10.0
-"""The least recently used publisher gives way to a new obstacle's only once idle this long;
-until then that obstacle's samples go through the session, with no publisher. An agent
-streaming 300 obstacles declared a publisher at every put, which cost it and the service
-≈ 2 KB each and the service 0.5 ms of CPU (against 0.08), and spent ``MAX_DECLARATIONS``."""
-MAX_DECLARATIONS = 30_000
-"""Advanced publishers one zenoh session declares, over the clients that share it.
-zenoh 1.10 gives each key expression declared on a link a 16-bit id that it keeps until
-the link closes (``FaceState.local_mappings``), so the 65,526th declaration spun for
-ever, holding the client's lock. Past this many, samples of obstacles without a
-publisher go through the session."""
 _NEVER = (-math.inf, 1.0)
 """The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
 
@@ -879,60 +835,9 @@ def _unclaim(r: _Round, key: str) -> None:
     r.todo.insert(0, key)
 
 
-_DECLARED: dict[str, int] = {}
-"""Advanced publishers declared so far, by session id (``MAX_DECLARATIONS``)."""
-_DECLARED_LOCK = threading.Lock()
-
-
-def _declare(zid: str) -> bool:
-    """Count one more publisher declared on session ``zid``; False once it has declared
-    ``MAX_DECLARATIONS`` (the first time, the log says so)."""
-    with _DECLARED_LOCK:
-        n = _DECLARED.get(zid, 0)
-        _DECLARED[zid] = min(n + 1, MAX_DECLARATIONS + 1)  # past it: said
-    if n == MAX_DECLARATIONS:
-        log.warning(
-            "zenoh session %s has declared %d publishers, zenoh's limit for a session: "
-            "samples of obstacles without one now go through the session (no cache for "
-            "late-joining replicas, no recovery of lost samples); a new session declares "
-            "again",
-            zid,
-            MAX_DECLARATIONS,
-        )
-    return n < MAX_DECLARATIONS
-
-
-class _Plain:
-    """Puts of one key through the session, for an obstacle no publisher may be declared
-    for now: delivered alike, but not cached for late joiners nor recovered if lost."""
-
-    __slots__ = ("_encoding", "_key", "_session")
-
-    def __init__(self, session: zenoh.Session, key: str, encoding: str) -> None:
-        self._session, self._key, self._encoding = session, key, encoding
-
-    def put(self, data: bytes, **kw: Any) -> None:
-        self._session.put(self._key, data, encoding=self._encoding, **kw)
-
-    def delete(self, **kw: Any) -> None:
-        self._session.delete(self._key, **kw)
-
-
-def _drop(publishers: list[Any]) -> None:
-    """Release publishers by dropping the last references, which undeclares them.
-
-    Never with ``undeclare()``: in zenoh-python 1.10 it stops an advanced publisher's
-    heartbeat task holding the GIL, waiting for a zenoh thread that may itself wait for
-    the GIL (the direct callbacks here), so every Python thread stalled for zenoh's 10 s.
-    A drop does the same with the GIL released. One that another thread is putting on
-    goes when that put ends; one left over goes with the session."""
-    publishers.clear()
-
-
 def _release(
-    publishers: OrderedDict[str, Any],
-    lock: threading.Lock,
     closing: threading.Event,
+    publishers: PublisherPool,
     liveliness: Any,
     session: Any,
     quiet: bool = False,
@@ -940,14 +845,10 @@ def _release(
     """What a client lets go of: by ``close``, or at exit or collection for one never
     closed (``quiet``: nobody to raise to). ``session`` is the client's own, or None.
 
-    At exit other threads may still be using it: they now see it closed, and the
-    publishers leave the dict under its lock (each drop lets other threads run, and
-    one evicting meanwhile found the dict changing under it: KeyError)."""
+    At exit other threads may still be using it: setting ``closing`` first makes them
+    see it closed, whatever they call next."""
     closing.set()
-    with lock:
-        pubs = list(publishers.values())
-        publishers.clear()
-    _drop(pubs)
+    publishers.release()
     try:
         try:
             liveliness.undeclare()

@@ -3,7 +3,7 @@
 pyo3 refused to undeclare a publisher another thread was putting on ("Already borrowed"):
 ``close()`` raised it and left the session open, and a thread whose new obstacle evicted
 a publisher in use got a RuntimeError. Publishers are now released by dropping them
-(``client._drop``), which also ends a GIL stall of explicit undeclares.
+(``publishers.undeclare_by_dropping``), which also ends a GIL stall of explicit undeclares.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import zenoh
 
 from tests.conftest import wait_for
 from tubecast.client import Client
-from tubecast.client import client as client_module
 from tubecast.client import trajectories as tr
+from tubecast.client.publishers import PublisherLimits
 from tubecast.schemas import CheckRequest, Keys, Observation, TransportError, TubecastError
 
 REQUEST = CheckRequest(trajectories=[tr.straight(0, 1, (0, 0), (1, 0))], safety_distance=1)
@@ -86,10 +86,9 @@ def test_close_while_another_thread_publishes_closes_the_session(service) -> Non
         assert len(ended) == 1 and isinstance(ended[0], TransportError), ended
 
 
-def test_a_publisher_evicted_while_in_use_fails_no_thread(service, monkeypatch) -> None:
-    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)
-    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
-    with Client(connect=[service.endpoint], timeout=3.0) as c:
+def test_a_publisher_evicted_while_in_use_fails_no_thread(service) -> None:
+    limits = PublisherLimits(most=4, idle_s=0.0)  # every new obstacle evicts
+    with Client(connect=[service.endpoint], timeout=3.0, publisher_limits=limits) as c:
         wait_for(lambda: bool(c.replicas), what="the replica")
         stop = time.monotonic() + 2.0
         failures: list[BaseException] = []
@@ -121,17 +120,16 @@ def test_a_publisher_evicted_while_in_use_fails_no_thread(service, monkeypatch) 
         assert failures == [] and sent[0] > 0
 
 
-def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, monkeypatch):
+def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair):
     """zenoh-python 1.10's ``AdvancedPublisher.undeclare()`` stops the publisher's
     heartbeat task while holding the GIL. Hedges that time out run their direct callbacks
     on zenoh's two ``net`` threads, which wait for the GIL. So each eviction, and
     ``close()``, stalled every Python thread for zenoh's 10 s. Publishers are now
     dropped instead. Before, the first stall came within about 300 observations; now
     the worst is ≈ 50 ms."""
-    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
-    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
+    limits = PublisherLimits(most=4, idle_s=0.0)  # every new obstacle evicts
     a, b = session_pair
-    client = Client(session=b, timeout=0.1, retries=0, hedge_after=0.005)
+    client = Client(session=b, timeout=0.1, retries=0, hedge_after=0.005, publisher_limits=limits)
     done = threading.Event()
 
     def checks() -> None:
@@ -157,7 +155,7 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair, 
                 th.join(15)
             assert worst < 5.0, f"an observation took {worst:.1f} s (after {n})"
             # and close(), releasing 64 publishers, while hedges still time out
-            monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 64)
+            limits.most = 64
             client.observe([o for i in range(64) for o in window(f"c{i}", 1)])
             done.clear()
             checkers = [threading.Thread(target=checks) for _ in range(6)]
@@ -242,16 +240,17 @@ def test_close_during_a_call_raises_instead_of_answering_no_replicas(endpoint, o
 
 
 def test_the_release_of_a_client_never_closed_leaves_its_threads_transport_errors(
-    endpoint, open_session, monkeypatch
+    endpoint, open_session
 ):
     """What runs at exit for a client never closed (its finalizer), while other threads
     still use it. It emptied the publishers without the client's lock, and each drop
     lets other threads run: one evicting meanwhile got ``KeyError``. And the client did
     not count as closed, so calls on the closed session raised raw ``zenoh.ZError``."""
-    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)  # every new obstacle evicts
-    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
+    limits = PublisherLimits(most=4, idle_s=0.0)  # every new obstacle evicts
     a = open_session(listen=[endpoint])
-    client = Client(connect=[endpoint], timeout=0.1, retries=0, hedge_after=0.005)
+    client = Client(
+        connect=[endpoint], timeout=0.1, retries=0, hedge_after=0.005, publisher_limits=limits
+    )
     stop = threading.Event()
     foreign: list[BaseException] = []
     closed, ran = [0], [0]

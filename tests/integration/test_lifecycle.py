@@ -14,7 +14,7 @@ from tests.conftest import free_port, signal_a_zenoh_thread, stop, wait_for, wai
 from tests.integration.conftest import tubecast_exe
 from tests.integration.test_service import candidates, feed
 from tubecast.client import Client, zenoh_config
-from tubecast.client import client as client_module
+from tubecast.client.publishers import DeclarationBudget, PublisherLimits
 from tubecast.schemas import (
     CheckRequest,
     IngestRequest,
@@ -73,60 +73,34 @@ def test_a_process_that_never_closes_its_client_still_exits() -> None:
     assert done.returncode == 1 and "an agent's bug" in done.stderr
 
 
-def test_a_client_keeps_a_bounded_set_of_publishers(monkeypatch) -> None:
-    """One advanced publisher per obstacle id, forever, grew CPU and memory on the client
-    and on every replica (their heartbeats and caches) for a tracker of ever new ids."""
-    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)
-    monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)  # each new one evicts
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    with Client(listen=[ep]) as c:
-        for i in range(10):
-            c.observe(Observation(obstacle=f"o{i}", t=0.0, position=(0, 0), velocity=(1, 0)))
-        assert list(c._publishers) == [
-            f"tubecast/@v1/obstacles/o{i}/observation" for i in range(6, 10)
-        ]
-        c.observe(Observation(obstacle="o6", t=1.0, position=(0, 0), velocity=(1, 0)))
-        assert list(c._publishers)[-1].endswith("/o6/observation")  # used last: kept longest
-
-
-def test_more_obstacles_than_publishers_declare_no_publisher_per_put(
-    service, monkeypatch, caplog
-) -> None:
-    """zenoh keeps a 16-bit id per declaration until the link closes, so a client that
-    declared a publisher per put past ``MAX_PUBLISHERS`` obstacles (≈ 2 KB on each side and
-    0.5 ms of the service's CPU a put) would hang for good at the 65,526th put (300
-    obstacles in turn reach it). Publishers give way only when idle; the other obstacles'
-    samples go through the session, and past ``MAX_DECLARATIONS`` all do."""
-    monkeypatch.setattr(client_module, "MAX_PUBLISHERS", 4)
+def test_more_obstacles_than_publishers_declare_no_publisher_per_put(service, caplog) -> None:
+    """A client streaming more obstacles than it keeps publishers for declares none per put
+    (``PublisherLimits``, ``DeclarationBudget``: ``tests/integration/test_publishers.py``)
+    and past its session's budget none at all, yet every sample arrives, with a
+    publisher or through the session; a second client on the session shares its budget."""
+    budget = DeclarationBudget(limit=6)
+    limits = PublisherLimits(most=4, budget=budget)
     obs = lambda i, t: Observation(  # noqa: E731
         obstacle=f"o{i}", t=float(t), position=(t, 0.0), velocity=(1.0, 0.0)
     )
-    with Client(connect=[service.endpoint], timeout=3.0) as c:
+    with Client(connect=[service.endpoint], timeout=3.0, publisher_limits=limits) as c:
+        zid = str(c.session.info.zid())
         wait_for(lambda: bool(c.replicas), what="the replica")
         for t in range(3):
             for i in range(10):  # ten obstacles in turn, as a tracker streams them
                 c.observe(obs(i, t))
-        declared = client_module._DECLARED
-        assert declared[c._zid] == 4  # the first four, kept: none idle for 10 s
-        assert [k.split("/")[3] for k in c._publishers] == ["o0", "o1", "o2", "o3"]
-        monkeypatch.setattr(client_module, "PUBLISHER_IDLE_S", 0.0)
-        monkeypatch.setattr(client_module, "MAX_DECLARATIONS", 6)
+        assert budget.spent(zid) == 4  # the first four, kept: none idle for 10 s
+        limits.idle_s = 0.0
         with caplog.at_level("WARNING", logger="tubecast.client"):
             for i in range(10, 20):  # idle ones give way, until the declarations are spent
                 c.observe(obs(i, 0))
-        # six declared, then counted past them (so said once)
-        assert declared[c._zid] == 7 and [k.split("/")[3] for k in c._publishers] == [
-            "o2",
-            "o3",
-            "o10",
-            "o11",
-        ]
+        assert budget.spent(zid) == 7  # six declared, then counted past them (so said once)
         spent = [r for r in caplog.records if "declared 6 publishers" in r.getMessage()]
-        assert len(spent) == 1  # said once
+        assert len(spent) == 1
         # the limit is the session's: a second client on it declares none
-        with Client(session=c.session, timeout=3.0) as other:
+        with Client(session=c.session, timeout=3.0, publisher_limits=limits) as other:
             other.observe(obs(20, 0))
-            assert other._publishers == {} and declared[c._zid] == 7
+            assert budget.spent(zid) == 7
         wait_for(  # every sample arrived, with a publisher or without
             lambda: c.status()[0].counters["observations.accepted"] == 41,
             what="the 41 observations",
