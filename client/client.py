@@ -9,10 +9,8 @@ liveliness tokens, failing over to the others.
 
 from __future__ import annotations
 
-import itertools
 import json
 import logging
-import math
 import queue
 import threading
 import time
@@ -47,6 +45,7 @@ from tubecast.schemas import (
 
 from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config, zenoh_message
 from .publishers import PublisherLimits, PublisherPool
+from .replicas import DISCOVERY_S, ReplicaSet
 from .replies import (
     UNATTRIBUTED,
     answer_of,
@@ -95,7 +94,9 @@ class Client:
     ``ingest`` would reach only the replicas already known, and be acknowledged.
 
     ``publisher_limits`` bounds the publishers it keeps and says whose declaration
-    budget it spends (``PublisherLimits``; read at every put).
+    budget it spends (``PublisherLimits``; read at every put). ``replica_set`` is the
+    ``ReplicaSet`` it keeps its replicas in (one per client, of its namespace), one of
+    its own unless given.
     """
 
     def __init__(
@@ -113,6 +114,7 @@ class Client:
         cache: int = 10,
         session: zenoh.Session | None = None,
         publisher_limits: PublisherLimits | None = None,
+        replica_set: ReplicaSet | None = None,
     ) -> None:
         if encoding not in (codec.MSGPACK, codec.JSON):
             raise ValueError(
@@ -121,6 +123,11 @@ class Client:
         if not 0 < timeout <= MAX_TIMEOUT:  # inf passed, then every query failed in zenoh
             raise ValueError(f"expected a timeout in (0, {MAX_TIMEOUT:g}] s, got {timeout!r}")
         self.keys = Keys(namespace)
+        if replica_set is not None and replica_set.keys != self.keys:
+            raise ValueError(
+                f"expected a replica set of namespace {namespace!r}, "
+                f"got one of {replica_set.keys.namespace!r}"
+            )
         self.timeout = float(timeout)
         self.encoding = encoding
         self._encoding = zenoh.Encoding(encoding)
@@ -145,14 +152,7 @@ class Client:
         else:
             self._owns_session = False
         self.session = session
-        self._lock = threading.Lock()
-        self._replicas: dict[str, float] = {}
-        self._discovered = False
-        self._last_new = math.inf
-        """When a replica not seen before appeared (monotonic)."""
-        self._suspect: dict[str, tuple[float, float]] = {}
-        """Replica id → (asked last until then, that period): silent replicas go last."""
-        self._rr = itertools.count()
+        self._replicas = replica_set or ReplicaSet(self.keys)
         self._closing = threading.Event()
         """Set by ``close()``, or by the release at exit of a client never closed."""
         self._publishers = PublisherPool(
@@ -166,15 +166,7 @@ class Client:
         self._hedge_cv = threading.Condition(self._hedge_lock)
         self._rounds: set[_Round] = set()
         self._hedger: threading.Thread | None = None
-        # direct: an indirect callback runs on a non-daemon thread, which the interpreter
-        # waits for at exit, so a process that never closed its client never ended; and
-        # through a weak reference: zenoh holding the bound method kept every client that
-        # was not closed alive, with its session and sockets, until the process ended
-        self._liveliness = session.liveliness().declare_subscriber(
-            self.keys.all_replicas,
-            zenoh.handlers.Callback(_weakly(self._on_replica), indirect=False),
-            history=True,
-        )
+        self._liveliness = self._replicas.subscribe(session)
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
         self._held = (self._closing, self._publishers, self._liveliness, owned)
@@ -205,86 +197,18 @@ class Client:
             raise TransportError("client is closed")
         if self.session.is_closed():  # a session it was given, closed by its owner
             raise TransportError("the client's zenoh session is closed")
-        if not self._discovered:
-            self._discover()
-
-    def _discover(self) -> None:
-        """Wait (once) until a replica is known and no new one appeared for ``SETTLE_S``."""
-        deadline = time.monotonic() + min(DISCOVERY_S, self.timeout)
-        while time.monotonic() < deadline:
-            with self._lock:
-                settled = bool(self._replicas) and time.monotonic() - self._last_new >= SETTLE_S
-            if settled or self._closing.wait(0.005):
-                break
-        self._discovered = True
-
-    # --- replicas -------------------------------------------------------------------
-
-    def _on_replica(self, sample: zenoh.Sample) -> None:
-        try:
-            zid = self.keys.parse_replica(str(sample.key_expr))
-        except ValueError:
-            return
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self._replicas.pop(zid, None)
-                self._suspect.pop(zid, None)
-            else:
-                if zid not in self._replicas:
-                    self._last_new = time.monotonic()
-                self._replicas[zid] = time.monotonic()
-                self._suspect.pop(zid, None)
+        self._replicas.settle(min(DISCOVERY_S, self.timeout), self._closing)
 
     @property
     def replicas(self) -> list[str]:
         """Zenoh ids of the replicas currently alive (from their liveliness tokens); none
         once the client is closed (it no longer hears of them). The first call waits, as a
         first query does, for the tokens to arrive (up to ``DISCOVERY_S``): read right
-        after the client opened, it listed one replica of two, or none."""
-        if not self._discovered and not self._closing.is_set():
-            self._discover()
-        with self._lock:
-            return [] if self._closing.is_set() else sorted(self._replicas)
-
-    def _check_targets(self) -> list[str]:
-        """Replica check keys, round-robin, suspects last; the shared key when no replica is
-        known (with one, a hedge to the shared key reached the same replica: every slow
-        check was computed twice)."""
-        with self._lock:
-            now = time.monotonic()
-            alive = sorted(self._replicas)
-            fresh = [z for z in alive if self._suspect.get(z, _NEVER)[0] <= now]
-            stale = [z for z in alive if z not in fresh]
-        k = next(self._rr)
-        if fresh:
-            fresh = fresh[k % len(fresh) :] + fresh[: k % len(fresh)]
-        if stale:  # rotated too: after a partition heals, no one replica takes every check
-            stale = stale[k % len(stale) :] + stale[: k % len(stale)]
-        return [self.keys.replica_check(z) for z in fresh + stale] or [self.keys.check]
-
-    def _mark_suspect(self, key: str) -> None:
-        """The replica of ``key`` was silent: ask it last for 2 s, twice as long each time it
-        stays silent (up to 30 s), until it answers or its token comes back."""
-        try:
-            zid = self.keys.parse_replica(key)
-        except ValueError:
-            return
-        with self._lock:
-            if zid not in self._replicas:  # its token is gone: kept, it would stay for good
-                return
-            period = min(2 * self._suspect.get(zid, _NEVER)[1], SUSPECT_MAX_S)
-            self._suspect[zid] = (time.monotonic() + period, period)
-
-    def _answered(self, key: str) -> None:
-        """The replica of ``key`` answered: no longer suspect."""
-        if not self._suspect:  # the common case: no lock, no parsing
-            return
-        try:
-            zid = self.keys.parse_replica(key)
-        except ValueError:
-            return
-        with self._lock:
-            self._suspect.pop(zid, None)
+        after the client opened, it could list one replica of two, or none."""
+        if not self._closing.is_set():
+            self._replicas.settle(min(DISCOVERY_S, self.timeout), self._closing)
+        alive = self._replicas.alive()
+        return [] if self._closing.is_set() else alive
 
     # --- queries ----------------------------------------------------------------------
 
@@ -387,7 +311,7 @@ class Client:
             for reply in replies:
                 answer = answer_of(reply)
                 if isinstance(answer, zenoh.Sample):
-                    self._answered(keys[0])
+                    self._replicas.answered(keys[0])
                     return answer
                 if answer is not None:
                     replied, error = True, error or answer
@@ -397,9 +321,9 @@ class Client:
             if watched:
                 self._unwatch(r)
         if not replied:  # silent until a hedge won, or the timeout
-            self._mark_suspect(keys[0])
+            self._replicas.silent(keys[0])
         if r.won is not None:
-            self._answered(r.won_key)
+            self._replicas.answered(r.won_key)
             return r.won
         return self._hedged(r, error)
 
@@ -472,7 +396,7 @@ class Client:
             if reply is None:  # that query is finished
                 r.pending.discard(key)
                 if key not in r.answered:
-                    self._mark_suspect(key)
+                    self._replicas.silent(key)
                 if r.todo:  # silent, or refused as another replica may not: ask the next
                     self._launch(r)
                 continue
@@ -481,7 +405,7 @@ class Client:
                 continue
             r.answered.add(key)
             if isinstance(answer, zenoh.Sample):
-                self._answered(key)
+                self._replicas.answered(key)
                 return answer
             if first_error is None:
                 first_error = answer
@@ -546,7 +470,7 @@ class Client:
 
     def check(self, request: CheckRequest) -> CheckResult:
         """Check candidate trajectories against the tubes (SPEC §3)."""
-        return self._query(self._check_targets, _encode(request, self.encoding), CheckResult)
+        return self._query(self._replicas.check_keys, _encode(request, self.encoding), CheckResult)
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
         """The exact tube of one obstacle: the newest any replica holds (every replica is
@@ -767,18 +691,6 @@ def _check_endpoint(name: str, endpoint: str) -> None:
             )
 
 
-def _weakly(method: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
-    """``method`` called through a weak reference to its object (a no-op once it is gone)."""
-    ref = weakref.WeakMethod(method)
-
-    def call(sample: zenoh.Sample) -> None:
-        bound = ref()
-        if bound is not None:
-            bound(sample)
-
-    return call
-
-
 def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
     """``key(obstacle)``; an id that is not one is ``InvalidRequest``, as the service says."""
     try:
@@ -789,15 +701,6 @@ def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
 
 MAX_TIMEOUT = 1e6
 """Largest per-try timeout a Client takes, s (zenoh refuses an infinite one)."""
-DISCOVERY_S = 1.0
-"""Longest a fresh client waits to see a replica before its first query or put (never more
-than its ``timeout``); with none in sight it goes on, and the query fails as it would."""
-SETTLE_S = 0.05
-"""...and then for more to appear: a mesh's tokens come in one burst, within milliseconds."""
-SUSPECT_MAX_S = 30.0
-"""Longest a silent replica is asked last (its liveliness lease usually ends it sooner)."""
-_NEVER = (-math.inf, 1.0)
-"""The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
 
 
 def _open(

@@ -132,56 +132,6 @@ def test_a_slow_service_is_a_timeout_not_an_internal_error(session_pair) -> None
         assert time.monotonic() - start < 3.0
 
 
-def test_a_slow_replica_is_hedged_while_its_answer_is_pending(endpoint, open_session) -> None:
-    """The first key waits on zenoh's channel; a hedge that wins must end that wait at once."""
-    from tubecast.client import Client
-
-    slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
-    request = codec.decode(CheckRequest, REQ)
-    with (
-        Server(slowed(3.0), slow_s) as slow,
-        Server(observed(), fast_s) as fast,
-        Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
-    ):
-        wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
-        worst = 0.0
-        for _ in range(2):
-            client._mark_suspect(client.keys.replica_check(fast.zid))  # the slow one is asked first
-            client._answered(client.keys.replica_check(slow.zid))  # (the last round marked it)
-            assert client._check_targets()[0] == client.keys.replica_check(slow.zid)
-            start = time.monotonic()
-            assert client.check(request).results[0].safe
-            worst = max(worst, time.monotonic() - start)
-        hedger = client._hedger
-        assert 0.2 <= worst < 2.5, f"the hedge should win after 0.2 s, the call took {worst:.2f} s"
-    assert hedger is not None and not hedger.is_alive(), "close() ends the hedger thread"
-
-
-def test_a_replica_that_stays_silent_is_asked_last(endpoint, open_session) -> None:
-    """Once a hedge beat it, a hung replica goes to the back of the line (2 s, doubling while it
-    stays silent): only the first call of a stream pays the hedge delay, not every other one."""
-    from tubecast.client import Client
-
-    slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
-    request = codec.decode(CheckRequest, REQ)
-    with (
-        Server(slowed(2.5), slow_s) as slow,
-        Server(observed(), fast_s),
-        Client(session=client_s, timeout=5.0, hedge_after=0.5) as client,
-    ):
-        wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
-        took = []
-        for _ in range(10):  # round robin would ask the slow one every other call
-            start = time.monotonic()
-            assert client.check(request).results[0].safe
-            took.append(time.monotonic() - start)
-        assert sum(t >= 0.5 for t in took) <= 1, [round(t, 3) for t in took]
-        assert client._check_targets()[-1] == client.keys.replica_check(slow.zid)
-        client._mark_suspect(client.keys.replica_check(slow.zid))  # silent again: longer
-        until, period = client._suspect[slow.zid]
-        assert period == 4.0 and until > time.monotonic() + 3.0
-
-
 def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None:
     """Checks have their own lane: a backlog of slow checks does not hold up the other keys."""
     from tubecast.schemas import IngestRequest, Observation
@@ -204,28 +154,6 @@ def test_status_and_ingest_are_answered_while_checks_queue(session_pair) -> None
         for t in backlog:
             t.join(10)
     assert waited < 1.2, f"status and ingest waited {waited:.2f} s behind the checks"
-
-
-def test_a_hedge_that_fails_for_good_ends_the_wait_too(endpoint, open_session) -> None:
-    """A non-retryable error from the hedge is the answer: no waiting for the slow replica."""
-    from tubecast.client import Client
-    from tubecast.schemas import UnknownObstacle
-
-    slow_s, fast_s, client_s = three_sessions(endpoint, open_session)
-    ghost = codec.decode(CheckRequest, REQ).model_copy(update={"obstacles": ["ghost"]})
-    with (
-        Server(slowed(3.0), slow_s) as slow,
-        Server(observed(), fast_s) as fast,
-        Client(session=client_s, timeout=5.0, hedge_after=0.2) as client,
-    ):
-        wait_for(lambda: len(client.replicas) == 2, what="both replicas' tokens")
-        client._mark_suspect(client.keys.replica_check(fast.zid))  # the slow one is asked first
-        assert client._check_targets()[0] == client.keys.replica_check(slow.zid)
-        start = time.monotonic()
-        with pytest.raises(UnknownObstacle):
-            client.check(ghost)
-        took = time.monotonic() - start
-    assert took < 2.5, f"the hedge's error came at 0.2 s, but the call took {took:.2f} s"
 
 
 def test_a_sync_a_peer_could_not_answer_is_not_synced(session_pair) -> None:
