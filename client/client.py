@@ -9,7 +9,6 @@ liveliness tokens, failing over to the others.
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import threading
@@ -43,7 +42,6 @@ from tubecast.schemas import (
     ignored_fields,
 )
 
-from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config, zenoh_message
 from .publishers import PublisherLimits, PublisherPool
 from .replicas import DISCOVERY_S, ReplicaSet
 from .replies import (
@@ -53,6 +51,15 @@ from .replies import (
     first_refusal,
     is_final,
     merge_ingest_replies,
+)
+from .session import (
+    Guard,
+    check_endpoints,
+    check_options,
+    default_connect,
+    open_session,
+    release,
+    whereabouts,
 )
 
 M = TypeVar("M", bound=BaseModel)
@@ -116,12 +123,7 @@ class Client:
         publisher_limits: PublisherLimits | None = None,
         replica_set: ReplicaSet | None = None,
     ) -> None:
-        if encoding not in (codec.MSGPACK, codec.JSON):
-            raise ValueError(
-                f"expected encoding {codec.MSGPACK!r} or {codec.JSON!r}, got {encoding!r}"
-            )
-        if not 0 < timeout <= MAX_TIMEOUT:  # inf passed, then every query failed in zenoh
-            raise ValueError(f"expected a timeout in (0, {MAX_TIMEOUT:g}] s, got {timeout!r}")
+        check_options(encoding, timeout)
         self.keys = Keys(namespace)
         if replica_set is not None and replica_set.keys != self.keys:
             raise ValueError(
@@ -135,26 +137,19 @@ class Client:
         self.hedge_after = float(hedge_after)
         self._where = ""
         """Where this client looks, for "nobody answered" messages."""
+        self._owns_session = session is None
         if session is None:
-            for name, value in (("connect", connect), ("listen", listen)):
-                if isinstance(value, str):  # iterated, it would be one endpoint per character
-                    raise ValueError(f"expected a list of {name} endpoints, got {value!r}")
-                for endpoint in value:
-                    _check_endpoint(name, endpoint)
-            if not connect and not listen and config is None:
-                connect = [DEFAULT_ENDPOINT]
-            if connect:
-                self._where = f"; this client connects to {', '.join(connect)}"
-            if namespace != "tubecast":
-                self._where += f" (namespace {namespace!r})"
-            session = _open(mode, connect, listen, config, self.timeout)
-            self._owns_session = True
-        else:
-            self._owns_session = False
+            check_endpoints(connect, listen)
+            connect = default_connect(connect, listen, config)
+            self._where = whereabouts(connect, namespace)
+            session = open_session(mode, connect, listen, config, self.timeout)
         self.session = session
-        self._replicas = replica_set or ReplicaSet(self.keys)
-        self._closing = threading.Event()
+        self._guard = Guard(session)
+        self._closing = self._guard.closing
         """Set by ``close()``, or by the release at exit of a client never closed."""
+        self._replicas = replica_set or ReplicaSet(self.keys)
+        self._ready = _readiness(self._guard, self._replicas, min(DISCOVERY_S, self.timeout))
+        """Raise once closed; the first time, wait for the replicas' tokens."""
         self._publishers = PublisherPool(
             session,
             encoding,
@@ -170,8 +165,8 @@ class Client:
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
         self._held = (self._closing, self._publishers, self._liveliness, owned)
-        """What ``_release`` lets go of (none of it refers back to the client)."""
-        self._finalizer = weakref.finalize(self, _release, *self._held, quiet=True)
+        """What ``release`` lets go of (none of it refers back to the client)."""
+        self._finalizer = weakref.finalize(self, release, *self._held, quiet=True)
 
     # --- lifecycle ----------------------------------------------------------------
 
@@ -190,14 +185,7 @@ class Client:
         if hedger is not None:
             hedger.join(1.0)
         if self._finalizer.detach() is not None:  # not released at exit meanwhile
-            _release(*self._held)
-
-    def _ensure_open(self) -> None:
-        if self._closing.is_set():  # close(), or the release at exit of one never closed
-            raise TransportError("client is closed")
-        if self.session.is_closed():  # a session it was given, closed by its owner
-            raise TransportError("the client's zenoh session is closed")
-        self._replicas.settle(min(DISCOVERY_S, self.timeout), self._closing)
+            release(*self._held)
 
     @property
     def replicas(self) -> list[str]:
@@ -253,16 +241,16 @@ class Client:
         ``timeout × (retries + 1)``: it returns an answer, an error (raised unless
         ``retryable``; the last one is raised when the tries run out) or None (silence:
         ``Timeout`` past the deadline, else ``NoReplica``)."""
-        self._ensure_open()
+        self._ready()
         deadline = time.monotonic() + self.timeout * (self.retries + 1)
         last: TubecastError | None = None
         for attempt in range(self.retries + 1):
             if attempt:  # closed meanwhile, also when its session was given and stays open
-                self._ensure_open()
+                self._guard.check()
             try:
                 outcome = once(deadline)
             except zenoh.ZError:
-                self._ensure_open()  # closed by another thread while this query was out
+                self._guard.check()  # closed by another thread while this query was out
                 raise
             if isinstance(outcome, TubecastError):
                 if not retryable(outcome):
@@ -274,7 +262,7 @@ class Client:
             if attempt == self.retries or left <= 0:  # no sleep after the last try
                 break
             self._closing.wait(min(0.05 * 2 ** (attempt + 1), 0.5, left))  # close() ends it
-        self._ensure_open()  # closed by another thread: the silence was not the replicas'
+        self._guard.check()  # closed by another thread: the silence was not the replicas'
         if last is not None:
             raise last
         if callable(where):
@@ -574,7 +562,7 @@ class Client:
 
     def status(self) -> list[Status]:
         """``Status`` of every replica that answers within the timeout."""
-        self._ensure_open()
+        self._ready()
         params = "encoding=json" if self.encoding == codec.JSON else ""
         out = []
         try:
@@ -588,16 +576,16 @@ class Client:
                 if reply.ok is not None:
                     out.append(decode_reply(Status, reply.ok))
         except zenoh.ZError:
-            self._ensure_open()  # closed by another thread meanwhile: TransportError
+            self._guard.check()  # closed by another thread meanwhile: TransportError
             raise
-        self._ensure_open()  # its session closed under it: the replies stopped, not the replicas
+        self._guard.check()  # its session closed under it: the replies stopped, not the replicas
         return out
 
     # --- writes ------------------------------------------------------------------------
 
     def _publisher(self, key: str) -> Any:
         """The publisher of ``key`` (``PublisherPool.get``), once the replicas are known."""
-        self._ensure_open()  # the first put waits for the replicas (not under the pool's lock)
+        self._ready()  # the first put waits for the replicas (not under the pool's lock)
         return self._publishers.get(key)
 
     def observe(self, observation: Observation | Sequence[Observation]) -> int:
@@ -631,7 +619,7 @@ class Client:
             else:
                 pub.put(data, **kwargs)
         except zenoh.ZError:
-            self._ensure_open()  # closed by another thread meanwhile: TransportError
+            self._guard.check()  # closed by another thread meanwhile: TransportError
             raise
 
     def set_intention(self, intention: Intention) -> None:
@@ -670,62 +658,12 @@ class _Round:
     """Hedges the hedger thread is sending right now (outside its lock)."""
 
 
-ZENOH_OPEN_TIMEOUT_MS = 10_000
-"""zenoh's default ``transport/unicast/open_timeout``: a config that leaves it gets ours."""
-
-_IP_PROTOCOLS = ("tcp/", "udp/", "tls/", "quic/", "ws/")
-
-
-def _check_endpoint(name: str, endpoint: str) -> None:
-    """A ``host:port`` endpoint without its port (or with a word for it) opened without
-    complaint, and only the first query failed, as "no replica", seconds later."""
-    if not isinstance(endpoint, str):
-        raise ValueError(f"expected {name} endpoints as strings, got {endpoint!r}")
-    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
-    if locator.startswith(_IP_PROTOCOLS):
-        port = locator.rsplit(":", 1)[-1] if ":" in locator.split("/", 1)[1] else ""
-        if not port.isdigit() or locator.endswith("]"):
-            raise ValueError(
-                f"expected a {name} endpoint like tcp/127.0.0.1:7447 (host and port), "
-                f"got {endpoint!r}"
-            )
-
-
 def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
     """``key(obstacle)``; an id that is not one is ``InvalidRequest``, as the service says."""
     try:
         return key(obstacle)
     except ValueError as e:
         raise errors.InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
-
-
-MAX_TIMEOUT = 1e6
-"""Largest per-try timeout a Client takes, s (zenoh refuses an infinite one)."""
-
-
-def _open(
-    mode: str,
-    connect: Sequence[str],
-    listen: Sequence[str],
-    config: str | Path | zenoh.Config | None,
-    timeout: float,
-) -> zenoh.Session:
-    """A client's own session: listening nowhere unless told to, and giving up a handshake
-    with a peer that never answers (a hung replica) within ``timeout``, not zenoh's 10 s."""
-    try:
-        extra: dict[str, Any] = {}
-        if not listen and file_endpoints(config)["listen"] is None:
-            extra["listen/endpoints"] = []  # zenoh's peer default is every interface
-        conf = zenoh_config(mode=mode, connect=connect, listen=listen, config=config, extra=extra)
-        # zenoh's 10 s held open() and close() that long, whatever the timeout; a config
-        # that sets another keeps it
-        key = "transport/unicast/open_timeout"
-        if json.loads(conf.get_json(key)) == ZENOH_OPEN_TIMEOUT_MS:
-            conf.insert_json5(key, str(int(min(10.0, max(1.0, timeout)) * 1e3)))
-        return zenoh.open(conf)
-    except zenoh.ZError as e:  # a malformed endpoint, an unreadable config file
-        where = f" with {config}" if isinstance(config, (str, Path)) else ""
-        raise TransportError(f"cannot open a zenoh session{where}: {zenoh_message(e)}") from None
 
 
 def _selector(key: str, params: str) -> str:
@@ -738,26 +676,13 @@ def _unclaim(r: _Round, key: str) -> None:
     r.todo.insert(0, key)
 
 
-def _release(
-    closing: threading.Event,
-    publishers: PublisherPool,
-    liveliness: Any,
-    session: Any,
-    quiet: bool = False,
-) -> None:
-    """What a client lets go of: by ``close``, or at exit or collection for one never
-    closed (``quiet``: nobody to raise to). ``session`` is the client's own, or None.
+def _readiness(guard: Guard, replicas: ReplicaSet, discovery_s: float) -> Callable[[], None]:
+    """What a call checks first: ``TransportError`` once the client or its session is
+    closed; the first time, a wait (up to ``discovery_s``) for the replicas' tokens. It
+    refers to no client, so the client holds it without a reference cycle."""
 
-    At exit other threads may still be using it: setting ``closing`` first makes them
-    see it closed, whatever they call next."""
-    closing.set()
-    publishers.release()
-    try:
-        try:
-            liveliness.undeclare()
-        finally:
-            if session is not None:  # it releases whatever is left declared on it
-                session.close()
-    except Exception:
-        if not quiet:
-            raise
+    def ready() -> None:
+        guard.check()
+        replicas.settle(discovery_s, guard.closing)
+
+    return ready
