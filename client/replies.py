@@ -1,7 +1,8 @@
 """What the replies to a query say: answers, coded errors, silence, and their merging.
 
 A zenoh reply is a service's answer (a sample), its coded error, or zenoh's own
-timeout, which is silence.
+timeout, which is silence. ``Replies`` collects one round's, either until the first
+answer settles it or from every replica that answers.
 """
 
 from __future__ import annotations
@@ -95,3 +96,62 @@ def merge_ingest_replies(replies: list[tuple[str, IngestReply]], total: int) -> 
         rejected=[rejected[k] for k in order],
         ignored=first.ignored,  # the request's fields: the same for every replica
     )
+
+
+class Replies:
+    """The replies of one query round.
+
+    ``every`` False: the round asks replicas in turn for one answer, and ``first`` is
+    the first good reply, else the first error (None: silence); a good reply, or a first
+    error no retry would change, settles the round. ``every`` True: the round asks every
+    replica on one key and waits for all of them; ``good`` and ``bad`` hold each replier's
+    answer (a good reply wins over the same replier's error), ``samples`` every good reply
+    in the order it came."""
+
+    __slots__ = ("bad", "every", "first", "good", "samples")
+
+    def __init__(self, every: bool) -> None:
+        self.every = every
+        self.first: Answer | None = None
+        self.good: dict[str, zenoh.Sample] = {}
+        self.bad: dict[str, TubecastError] = {}
+        self.samples: list[zenoh.Sample] = []
+
+    @property
+    def consolidation(self) -> zenoh.ConsolidationMode | None:
+        """How zenoh should consolidate the replies: every replica replies on the same key,
+        and zenoh's default keeps one (a refusal could hide behind an acknowledgement)."""
+        return zenoh.ConsolidationMode.NONE if self.every else None
+
+    def settles(self, answer: Answer | None) -> bool:
+        """Whether ``answer``, from a hedge, settles the round whatever came before."""
+        return not self.every and (isinstance(answer, zenoh.Sample) or is_final(answer))
+
+    def add(self, reply: zenoh.Reply, answer: Answer) -> bool:
+        """Record ``answer`` (of ``reply``); True when the round is settled."""
+        if self.every:
+            rid = reply.replier_id
+            n = len(self.good) + len(self.bad)
+            zid = str(rid.zid) if rid is not None else f"{UNATTRIBUTED}{n}"
+            if isinstance(answer, zenoh.Sample):
+                self.good[zid] = answer
+                self.bad.pop(zid, None)
+                self.samples.append(answer)
+            elif zid not in self.good:
+                self.bad[zid] = answer
+            return False
+        if isinstance(answer, zenoh.Sample):
+            self.first = answer
+            return True
+        if self.first is None:
+            self.first = answer
+        return is_final(self.first)
+
+    def settle(self, answer: Answer) -> None:
+        """A hedge's answer that ``settles`` the round: the round's outcome."""
+        self.first = answer
+
+    def attributed(self) -> bool:
+        """Whether every reply named its replier (a reply without cannot be matched to a
+        replica's token)."""
+        return not any(z.startswith(UNATTRIBUTED) for z in (*self.good, *self.bad))

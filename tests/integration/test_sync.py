@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import time
 
+import zenoh
+
 from tests.conftest import free_port, wait_for
 from tests.integration.test_service import candidates, intention, window
 from tubecast.client import Client
-from tubecast.schemas import CheckRequest, IngestRequest, codec
+from tubecast.schemas import CheckRequest, CheckResult, IngestRequest, codec
 
 
 def test_late_replica_syncs_plain_puts_from_a_peer(spawn, open_session) -> None:
@@ -25,8 +27,7 @@ def test_late_replica_syncs_plain_puts_from_a_peer(spawn, open_session) -> None:
         assert st_b.synced and st_b.obstacles == 1
         assert st_b.counters["sync.observations"] == 10 and st_b.counters["sync.intentions"] == 1
         req = CheckRequest(trajectories=candidates(), safety_distance=2.0, obstacles=["plain"])
-        via_a = c._query([c.keys.replica_check(a.zid)], codec.encode(req), type(c.check(req)))
-        via_b = c._query([c.keys.replica_check(b.zid)], codec.encode(req), type(c.check(req)))
+        via_a, via_b = (_check_on(s, c.keys.replica_check(r.zid), req) for r in (a, b))
         assert via_a == via_b and not via_a.results[0].safe
 
 
@@ -41,6 +42,13 @@ def test_late_replica_recovers_published_history(spawn) -> None:
         tube = sensor.tube("cached")
         assert tube.window == 10 and tube.intention_time == 3.0
         assert b.process.poll() is None
+
+
+def _check_on(session: zenoh.Session, key: str, req: CheckRequest) -> CheckResult:
+    """``req`` checked by the one replica whose check key is ``key``."""
+    (reply,) = session.get(key, payload=codec.encode(req), timeout=5.0)
+    assert reply.ok is not None, reply.err and reply.err.payload.to_bytes()
+    return codec.decode_reply(CheckResult, reply.ok.payload.to_bytes())
 
 
 def _tube_version(c: Client, name: str) -> int:
