@@ -177,7 +177,7 @@ class Hedger:
 
     def _hedge_now(self, r: Round) -> None:
         """Ask the next key of ``r`` from the caller's thread; none once closing."""
-        if self._closing.is_set():  # on a session it was given, hedges went on after close()
+        if self._closing.is_set():  # a given session stays open after close(): no more hedges
             r.todo.clear()
             return
         key, handler = self._claim(r)

@@ -1,4 +1,4 @@
-"""Convenience builders for the three trajectory kinds of SPEC §4."""
+"""Convenience builders for the three trajectory kinds of docs/protocol.md."""
 
 from __future__ import annotations
 

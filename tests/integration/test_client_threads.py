@@ -1,9 +1,9 @@
 """One Client shared by threads: publishers released while another thread puts on them.
 
-pyo3 refused to undeclare a publisher another thread was putting on ("Already borrowed"):
-``close()`` raised it and left the session open, and a thread whose new obstacle evicted
-a publisher in use got a RuntimeError. Publishers are now released by dropping them
-(``publishers.undeclare_by_dropping``), which also ends a GIL stall of explicit undeclares.
+pyo3 refuses to undeclare a publisher another thread is putting on ("Already borrowed"),
+which would make ``close()`` raise and leave the session open, and fail a thread whose new
+obstacle evicts a publisher in use. So publishers are released by dropping them
+(``publishers.undeclare_by_dropping``), which also avoids the GIL stall of explicit undeclares.
 """
 
 from __future__ import annotations
@@ -124,9 +124,8 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair):
     """zenoh-python 1.10's ``AdvancedPublisher.undeclare()`` stops the publisher's
     heartbeat task while holding the GIL. Hedges that time out run their direct callbacks
     on zenoh's two ``net`` threads, which wait for the GIL. So each eviction, and
-    ``close()``, stalled every Python thread for zenoh's 10 s. Publishers are now
-    dropped instead. Before, the first stall came within about 300 observations; now
-    the worst is ≈ 50 ms."""
+    ``close()``, would stall every Python thread for zenoh's 10 s: publishers are
+    dropped instead."""
     limits = PublisherLimits(most=4, idle_s=0.0)  # every new obstacle evicts
     a, b = session_pair
     client = Client(session=b, timeout=0.1, retries=0, hedge_after=0.005, publisher_limits=limits)
@@ -146,7 +145,7 @@ def test_evicting_publishers_while_hedges_time_out_stalls_nothing(session_pair):
             for th in checkers:
                 th.start()
             worst, n, cap = 0.0, 0, time.monotonic() + 30.0
-            while n < 1000 and time.monotonic() < cap:  # the first stall came within ≈ 300
+            while n < 1000 and time.monotonic() < cap:  # evictions enough for a stall to show
                 t = time.monotonic()
                 client.observe(window(f"o{n}", 1))
                 worst, n = max(worst, time.monotonic() - t), n + 1

@@ -239,7 +239,7 @@ def test_a_client_that_cannot_open_says_why_in_tubecast_terms(tmp_path) -> None:
 
 
 def test_an_ingested_item_without_its_obstacle_is_rejected_as_in_process(service) -> None:
-    """SPEC §5: code moves between Predictor and Client unchanged. The client refused the
+    """docs/api.md: code moves between Predictor and Client unchanged. The client refused the
     whole request before sending; the service (and Predictor) store the good items and
     reject the nameless one by index."""
     from tubecast.service import Predictor
