@@ -1,44 +1,36 @@
-"""``Client``: the ``Predictor`` surface over zenoh (SPEC §5).
+"""``Client``: the ``Predictor`` surface over zenoh (docs/api.md).
 
 Many agents may share one service; one ``Client`` may be shared by many
 threads. Writes go through zenoh advanced publishers (a per-key cache and
 miss detection, so a replica that starts late recovers recent samples from
 the publishers themselves); queries go to a replica chosen from the
 liveliness tokens, failing over to the others.
+
+``Client`` builds requests and reads answers; the rest is delegated: the session
+(``session``), the replicas alive and suspect (``replicas``), the one query path
+(``queries``, over ``hedging`` and ``retry``), what replies say (``replies``), and
+the publishers (``publishers``).
 """
 
 from __future__ import annotations
 
-import itertools
-import json
-import logging
-import math
-import queue
-import threading
-import time
 import warnings
 import weakref
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import zenoh
 from pydantic import BaseModel
-from zenoh import ext as zext
 
 from tubecast.schemas import (
     CheckRequest,
     CheckResult,
-    Error,
     IngestReply,
     IngestRequest,
     Intention,
     Keys,
-    NoReplica,
     Observation,
-    Rejection,
     Status,
     Timeout,
     TransportError,
@@ -49,10 +41,21 @@ from tubecast.schemas import (
     ignored_fields,
 )
 
-from .config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config, zenoh_message
-
-M = TypeVar("M", bound=BaseModel)
-log = logging.getLogger("tubecast.client")
+from .hedging import Hedger
+from .publishers import PublisherLimits, PublisherPool
+from .queries import Queries, Query, at
+from .replicas import DISCOVERY_S, ReplicaSet
+from .replies import Replies, decode_reply, first_refusal, is_final, merge_ingest_replies
+from .retry import RetryBudget
+from .session import (
+    Guard,
+    check_endpoints,
+    check_options,
+    default_connect,
+    open_session,
+    release,
+    whereabouts,
+)
 
 
 def _encode(model: BaseModel, encoding: str) -> bytes:
@@ -87,7 +90,12 @@ class Client:
 
     A fresh client's first query or put waits, up to ``DISCOVERY_S``, until
     it has seen a replica and no new one for ``SETTLE_S``: sent earlier, an
-    ``ingest`` reached only the replicas already known, and was acknowledged.
+    ``ingest`` would reach only the replicas already known, and be acknowledged.
+
+    ``publisher_limits`` bounds the publishers it keeps and says whose declaration
+    budget it spends (``PublisherLimits``; read at every put). ``replica_set`` is the
+    ``ReplicaSet`` it keeps its replicas in (one per client, of its namespace), one of
+    its own unless given.
     """
 
     def __init__(
@@ -104,71 +112,52 @@ class Client:
         hedge_after: float = 0.5,
         cache: int = 10,
         session: zenoh.Session | None = None,
+        publisher_limits: PublisherLimits | None = None,
+        replica_set: ReplicaSet | None = None,
     ) -> None:
-        if encoding not in (codec.MSGPACK, codec.JSON):
-            raise ValueError(
-                f"expected encoding {codec.MSGPACK!r} or {codec.JSON!r}, got {encoding!r}"
-            )
-        if not 0 < timeout <= MAX_TIMEOUT:  # inf passed, then every query failed in zenoh
-            raise ValueError(f"expected a timeout in (0, {MAX_TIMEOUT:g}] s, got {timeout!r}")
+        check_options(encoding, timeout)
         self.keys = Keys(namespace)
+        if replica_set is not None and replica_set.keys != self.keys:
+            raise ValueError(
+                f"expected a replica set of namespace {namespace!r}, "
+                f"got one of {replica_set.keys.namespace!r}"
+            )
         self.timeout = float(timeout)
         self.encoding = encoding
-        self._encoding = zenoh.Encoding(encoding)
         self.retries = max(0, int(retries))
         self.hedge_after = float(hedge_after)
-        self._cache = max(1, int(cache))
-        self._where = ""
-        """Where this client looks, for "nobody answered" messages."""
+        where = ""  # where this client looks, for "nobody answered" messages
+        self._owns_session = session is None
         if session is None:
-            for name, value in (("connect", connect), ("listen", listen)):
-                if isinstance(value, str):  # iterated, it would be one endpoint per character
-                    raise ValueError(f"expected a list of {name} endpoints, got {value!r}")
-                for endpoint in value:
-                    _check_endpoint(name, endpoint)
-            if not connect and not listen and config is None:
-                connect = [DEFAULT_ENDPOINT]
-            if connect:
-                self._where = f"; this client connects to {', '.join(connect)}"
-            if namespace != "tubecast":
-                self._where += f" (namespace {namespace!r})"
-            session = _open(mode, connect, listen, config, self.timeout)
-            self._owns_session = True
-        else:
-            self._owns_session = False
+            check_endpoints(connect, listen)
+            connect = default_connect(connect, listen, config)
+            where = whereabouts(connect, namespace)
+            session = open_session(mode, connect, listen, config, self.timeout)
         self.session = session
-        self._lock = threading.Lock()
-        self._publishers: OrderedDict[str, tuple[Any, float]] = OrderedDict()
-        """Advanced publishers by key, with when each was last used (monotonic)."""
-        self._zid = str(session.info.zid())
-        """The session's id: clients that share a session share its ``_DECLARED`` count."""
-        self._replicas: dict[str, float] = {}
-        self._discovered = False
-        self._last_new = math.inf
-        """When a replica not seen before appeared (monotonic)."""
-        self._suspect: dict[str, tuple[float, float]] = {}
-        """Replica id → (asked last until then, that period): silent replicas go last."""
-        self._rr = itertools.count()
-        self._closing = threading.Event()
-        """Set by ``close()``, or by the release at exit of a client never closed."""
-        self._hedge_lock = threading.Lock()
-        self._hedge_cv = threading.Condition(self._hedge_lock)
-        self._rounds: set[_Round] = set()
-        self._hedger: threading.Thread | None = None
-        # direct: an indirect callback runs on a non-daemon thread, which the interpreter
-        # waits for at exit, so a process that never closed its client never ended; and
-        # through a weak reference: zenoh holding the bound method kept every client that
-        # was not closed alive, with its session and sockets, until the process ended
-        self._liveliness = session.liveliness().declare_subscriber(
-            self.keys.all_replicas,
-            zenoh.handlers.Callback(_weakly(self._on_replica), indirect=False),
-            history=True,
+        self._guard = guard = Guard(session)
+        closing = guard.closing
+        self._replicas = replicas = replica_set or ReplicaSet(self.keys)
+        self._ready = _readiness(guard, replicas, min(DISCOVERY_S, self.timeout))
+        """Raise once closed; the first time, wait for the replicas' tokens."""
+        limits = publisher_limits or PublisherLimits()
+        self._publishers = PublisherPool(session, encoding, max(1, int(cache)), closing, limits)
+        self._hedger = Hedger(
+            session,
+            encoding,
+            self.timeout,
+            self.hedge_after,
+            closing,
+            replicas.silent,
+            replicas.answered,
         )
+        budget = RetryBudget(self.timeout, self.retries, closing, guard.check, where)
+        self._queries = Queries(self._hedger, budget, self._ready, guard.check)
+        self._liveliness = replicas.subscribe(session)
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
-        self._held = (self._publishers, self._lock, self._closing, self._liveliness, owned)
-        """What ``_release`` lets go of (none of it refers back to the client)."""
-        self._finalizer = weakref.finalize(self, _release, *self._held, quiet=True)
+        self._held = (closing, self._publishers, self._liveliness, owned)
+        """What ``release`` lets go of (none of it refers back to the client)."""
+        self._finalizer = weakref.finalize(self, release, *self._held, quiet=True)
 
     # --- lifecycle ----------------------------------------------------------------
 
@@ -180,364 +169,35 @@ class Client:
 
     def close(self) -> None:
         """Undeclare publishers and close the session (when this client opened it)."""
-        with self._lock:
-            if self._closing.is_set():  # closed, or released at exit
-                return
-            self._closing.set()  # from here no publisher is declared (see _publisher)
-        with self._hedge_lock:
-            hedger = self._hedger
-        if hedger is not None:
-            hedger.join(1.0)
-        if self._finalizer.detach() is not None:  # not released at exit meanwhile
-            _release(*self._held)
-
-    def _ensure_open(self) -> None:
-        if self._closing.is_set():  # close(), or the release at exit of one never closed
-            raise TransportError("client is closed")
-        if self.session.is_closed():  # a session it was given, closed by its owner
-            raise TransportError("the client's zenoh session is closed")
-        if not self._discovered:
-            self._discover()
-
-    def _discover(self) -> None:
-        """Wait (once) until a replica is known and no new one appeared for ``SETTLE_S``."""
-        deadline = time.monotonic() + min(DISCOVERY_S, self.timeout)
-        while time.monotonic() < deadline:
-            with self._lock:
-                settled = bool(self._replicas) and time.monotonic() - self._last_new >= SETTLE_S
-            if settled or self._closing.wait(0.005):
-                break
-        self._discovered = True
-
-    # --- replicas -------------------------------------------------------------------
-
-    def _on_replica(self, sample: zenoh.Sample) -> None:
-        try:
-            zid = self.keys.parse_replica(str(sample.key_expr))
-        except ValueError:
+        if not self._publishers.begin_close():  # closed, or released at exit
             return
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self._replicas.pop(zid, None)
-                self._suspect.pop(zid, None)
-            else:
-                if zid not in self._replicas:
-                    self._last_new = time.monotonic()
-                self._replicas[zid] = time.monotonic()
-                self._suspect.pop(zid, None)
+        self._hedger.join(1.0)
+        if self._finalizer.detach() is not None:  # not released at exit meanwhile
+            release(*self._held)
 
     @property
     def replicas(self) -> list[str]:
         """Zenoh ids of the replicas currently alive (from their liveliness tokens); none
         once the client is closed (it no longer hears of them). The first call waits, as a
         first query does, for the tokens to arrive (up to ``DISCOVERY_S``): read right
-        after the client opened, it listed one replica of two, or none."""
-        if not self._discovered and not self._closing.is_set():
-            self._discover()
-        with self._lock:
-            return [] if self._closing.is_set() else sorted(self._replicas)
-
-    def _check_targets(self) -> list[str]:
-        """Replica check keys, round-robin, suspects last; the shared key when no replica is
-        known (with one, a hedge to the shared key reached the same replica: every slow
-        check was computed twice)."""
-        with self._lock:
-            now = time.monotonic()
-            alive = sorted(self._replicas)
-            fresh = [z for z in alive if self._suspect.get(z, _NEVER)[0] <= now]
-            stale = [z for z in alive if z not in fresh]
-        k = next(self._rr)
-        if fresh:
-            fresh = fresh[k % len(fresh) :] + fresh[: k % len(fresh)]
-        if stale:  # rotated too: after a partition heals, no one replica takes every check
-            stale = stale[k % len(stale) :] + stale[: k % len(stale)]
-        return [self.keys.replica_check(z) for z in fresh + stale] or [self.keys.check]
-
-    def _mark_suspect(self, key: str) -> None:
-        """The replica of ``key`` was silent: ask it last for 2 s, twice as long each time it
-        stays silent (up to 30 s), until it answers or its token comes back."""
-        try:
-            zid = self.keys.parse_replica(key)
-        except ValueError:
-            return
-        with self._lock:
-            if zid not in self._replicas:  # its token is gone: kept, it would stay for good
-                return
-            period = min(2 * self._suspect.get(zid, _NEVER)[1], SUSPECT_MAX_S)
-            self._suspect[zid] = (time.monotonic() + period, period)
-
-    def _answered(self, key: str) -> None:
-        """The replica of ``key`` answered: no longer suspect."""
-        if not self._suspect:  # the common case: no lock, no parsing
-            return
-        try:
-            zid = self.keys.parse_replica(key)
-        except ValueError:
-            return
-        with self._lock:
-            self._suspect.pop(zid, None)
+        after the client opened, it could list one replica of two, or none."""
+        closing = self._guard.closing
+        if not closing.is_set():
+            self._replicas.settle(min(DISCOVERY_S, self.timeout), closing)
+        alive = self._replicas.alive()
+        return [] if closing.is_set() else alive
 
     # --- queries ----------------------------------------------------------------------
 
-    def _query(
-        self,
-        keys: Sequence[str] | Callable[[], Sequence[str]],
-        payload: bytes | None,
-        model: type[M],
-        params: str = "",
-    ) -> M:
-        """First good reply among ``keys``, hedged, with bounded retries.
-
-        The first key is asked at once; when it has not answered within
-        ``hedge_after`` seconds the next key is asked too (a hung replica
-        then costs ``hedge_after``, not the whole timeout), and so on. The
-        first successful reply wins. Empty answers are retried with backoff.
-        """
-
-        asked: list[Sequence[str]] = []
-
-        def once(deadline: float) -> M | TubecastError | None:
-            # each attempt asks the replicas known now: one that came up during the first
-            # attempt's timeout, or the rest after a crash, is tried at once
-            targets = keys() if callable(keys) else keys
-            asked.append(targets)
-            outcome = self._round(targets, payload, params, deadline)
-            return _decode_reply(model, outcome) if isinstance(outcome, zenoh.Sample) else outcome
-
-        return self._retrying(
-            once,
-            lambda: str(list(dict.fromkeys(k for ks in asked for k in ks))),
-            lambda e: e.code in errors.RETRYABLE_CODES,
-        )
-
-    def _retrying(
-        self,
-        once: Callable[[float], Any],
-        where: str | Callable[[], str],
-        retryable: Callable[[TubecastError], bool],
-    ) -> Any:
-        """``once(deadline)`` up to ``retries + 1`` times, with backoff, within
-        ``timeout × (retries + 1)``: it returns an answer, an error (raised unless
-        ``retryable``; the last one is raised when the tries run out) or None (silence:
-        ``Timeout`` past the deadline, else ``NoReplica``)."""
-        self._ensure_open()
-        deadline = time.monotonic() + self.timeout * (self.retries + 1)
-        last: TubecastError | None = None
-        for attempt in range(self.retries + 1):
-            if attempt:  # closed meanwhile, also when its session was given and stays open
-                self._ensure_open()
-            try:
-                outcome = once(deadline)
-            except zenoh.ZError:
-                self._ensure_open()  # closed by another thread while this query was out
-                raise
-            if isinstance(outcome, TubecastError):
-                if not retryable(outcome):
-                    raise outcome
-                last = outcome
-            elif outcome is not None:
-                return outcome
-            left = deadline - time.monotonic()
-            if attempt == self.retries or left <= 0:  # no sleep after the last try
-                break
-            self._closing.wait(min(0.05 * 2 ** (attempt + 1), 0.5, left))  # close() ends it
-        self._ensure_open()  # closed by another thread: the silence was not the replicas'
-        if last is not None:
-            raise last
-        if callable(where):
-            where = where()
-        if time.monotonic() >= deadline:
-            raise Timeout(
-                f"no reply from {where} within {self.timeout * (self.retries + 1):g} s "
-                f"({self.retries + 1} tries of up to {self.timeout:g} s)"
-            )
-        raise NoReplica(
-            f"no tubecast service answered on {where}{self._where}: is one running there?"
-        )
-
-    def _round(
-        self, keys: Sequence[str], payload: bytes | None, params: str, deadline: float
-    ) -> zenoh.Sample | TubecastError | None:
-        """One round over ``keys``: a Sample, the first error reply, or None (silence).
-
-        The first key is asked on zenoh's own channel, so no Python callback
-        runs per reply (that cost ~0.1 ms of CPU per query). While it is
-        silent the hedger thread asks the next keys; the first good reply
-        wins, and a hedge that wins, or fails for good, ends the wait on the
-        first key (its cancellation token).
-        """
-        r = _Round(list(keys[1:]), payload, params, deadline, time.monotonic() + self.hedge_after)
-        replies = self.session.get(
-            _selector(keys[0], params), cancellation_token=r.token, **self._get_args(r)
-        )
-        watched = bool(r.todo)
-        if watched:  # only now: a hedge must not cancel a query not yet asked
-            self._watch(r)
-        replied, error = False, None
-        try:
-            for reply in replies:
-                answer = _answer(reply)
-                if isinstance(answer, zenoh.Sample):
-                    self._answered(keys[0])
-                    return answer
-                if answer is not None:
-                    replied, error = True, error or answer
-                    if _final(error):
-                        return error
-        finally:
-            if watched:
-                self._unwatch(r)
-        if not replied:  # silent until a hedge won, or the timeout
-            self._mark_suspect(keys[0])
-        if r.won is not None:
-            self._answered(r.won_key)
-            return r.won
-        return self._hedged(r, error)
-
-    def _get_args(self, r: _Round) -> dict[str, Any]:
-        kwargs: dict[str, Any] = {
-            "timeout": max(0.01, min(self.timeout, r.deadline - time.monotonic()))
-        }
-        if r.payload is not None:
-            kwargs["payload"] = r.payload
-            kwargs["encoding"] = self._encoding
-        return kwargs
-
-    def _claim(self, r: _Round) -> tuple[str, zenoh.handlers.Callback]:
-        """Take the next key of ``r`` and the handler its replies go through (to ``r.inbox``)."""
-        key = r.todo.pop(0)
-        if r.inbox is None:
-            r.inbox = queue.Queue()
-        inbox = r.inbox
-
-        def on_reply(reply: zenoh.Reply) -> None:
-            if r.won is None:
-                answer = _answer(reply)
-                # a good reply, or an error no retry would change: the first key's wait ends
-                if isinstance(answer, zenoh.Sample) or _final(answer):
-                    r.won_key = key  # first: whoever sees ``won`` sees its key
-                    r.won = answer
-                    r.token.cancel()
-            inbox.put((key, reply))
-
-        def on_done() -> None:
-            inbox.put((key, None))
-
-        r.pending.add(key)
-        # direct: the callbacks only enqueue, so a Python thread per query is not worth it
-        return key, zenoh.handlers.Callback(on_reply, on_done, indirect=False)
-
-    def _send(self, r: _Round, key: str, handler: zenoh.handlers.Callback) -> None:
-        self.session.get(_selector(key, r.params), handler, **self._get_args(r))
-
-    def _launch(self, r: _Round) -> None:
-        """Ask the next key of ``r`` (from the caller's thread); none once closing."""
-        if self._closing.is_set():  # on a session it was given, hedges went on after close()
-            r.todo.clear()
-            return
-        key, handler = self._claim(r)
-        try:
-            self._send(r, key, handler)
-        except Exception:
-            _unclaim(r, key)
-            raise
-
-    def _hedged(
-        self, r: _Round, first_error: TubecastError | None
-    ) -> zenoh.Sample | TubecastError | None:
-        """The rest of a round once its first key is done: the hedges, here on this thread."""
-        if r.todo and not r.pending:
-            self._launch(r)
-        while r.pending:
-            wait = r.deadline - time.monotonic()
-            if r.todo:
-                wait = min(wait, self.hedge_after)
-            assert r.inbox is not None  # made by the launch that filled r.pending
-            try:
-                key, reply = r.inbox.get(timeout=max(wait, 0.0))
-            except queue.Empty:
-                if r.todo and time.monotonic() < r.deadline:
-                    self._launch(r)
-                    continue
-                return first_error
-            if reply is None:  # that query is finished
-                r.pending.discard(key)
-                if key not in r.answered:
-                    self._mark_suspect(key)
-                if r.todo:  # silent, or refused as another replica may not: ask the next
-                    self._launch(r)
-                continue
-            answer = _answer(reply)
-            if answer is None:
-                continue
-            r.answered.add(key)
-            if isinstance(answer, zenoh.Sample):
-                self._answered(key)
-                return answer
-            if first_error is None:
-                first_error = answer
-                if _final(first_error):
-                    return first_error
-        return first_error
-
-    def _watch(self, r: _Round) -> None:
-        with self._hedge_lock:
-            self._rounds.add(r)
-            if self._hedger is None:
-                self._hedger = threading.Thread(
-                    target=self._hedge_loop, name="tubecast-hedger", daemon=True
-                )
-                self._hedger.start()
-
-    def _unwatch(self, r: _Round) -> None:
-        """After this the hedger no longer touches ``r`` (it waits for a hedge being sent)."""
-        with self._hedge_cv:
-            self._rounds.discard(r)
-            while r.sending:
-                self._hedge_cv.wait()
-
-    def _hedge_loop(self) -> None:
-        """Launch the hedges of rounds whose first key has been silent for ``hedge_after``.
-
-        Polling (every ``hedge_after`` / 10, 5–50 ms) instead of a timer per
-        query keeps the common case free of thread hand-offs. Queries are
-        sent outside the lock, so a congested link stalls only its own
-        round; after 5 s without rounds the thread ends (``_watch`` starts
-        another).
-        """
-        tick = min(0.05, max(0.005, self.hedge_after / 10))
-        idle = 0.0
-        while not self._closing.wait(tick):
-            now = time.monotonic()
-            due: list[tuple[_Round, str, zenoh.handlers.Callback]] = []
-            with self._hedge_lock:
-                if not self._rounds:
-                    idle += tick
-                    if idle >= 5.0:
-                        self._hedger = None
-                        return
-                    continue
-                idle = 0.0
-                for r in self._rounds:
-                    if r.todo and now >= r.due and now < r.deadline:
-                        r.due = now + self.hedge_after
-                        r.sending += 1
-                        due.append((r, *self._claim(r)))
-            for r, key, handler in due:
-                try:
-                    self._send(r, key, handler)
-                except Exception:  # e.g. closing: the caller hedges on its own
-                    log.debug("hedge to %s not sent", key, exc_info=True)
-                    with self._hedge_lock:
-                        _unclaim(r, key)
-                finally:
-                    with self._hedge_cv:
-                        r.sending -= 1
-                        self._hedge_cv.notify_all()
-
     def check(self, request: CheckRequest) -> CheckResult:
-        """Check candidate trajectories against the tubes (SPEC §3)."""
-        return self._query(self._check_targets, _encode(request, self.encoding), CheckResult)
+        """Check candidate trajectories against the tubes (docs/collisions.md)."""
+
+        def decide(replies: Replies) -> CheckResult | TubecastError | None:
+            first = replies.first
+            return decode_reply(CheckResult, first) if isinstance(first, zenoh.Sample) else first
+
+        payload = _encode(request, self.encoding)
+        return self._queries.ask(Query(self._replicas.check_keys, decide, payload))
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
         """The exact tube of one obstacle: the newest any replica holds (every replica is
@@ -550,16 +210,16 @@ class Client:
             params.append("encoding=json")
         key = _obstacle_key(self.keys.tube, obstacle)
 
-        def newest(
-            good: dict[str, zenoh.Sample], bad: dict[str, TubecastError]
-        ) -> Tube | TubecastError | None:
-            tubes = [_decode_reply(Tube, s) for s in good.values()]
+        def newest(replies: Replies) -> Tube | TubecastError | None:
+            tubes = [decode_reply(Tube, s) for s in replies.good.values()]
             if tubes:
                 return max(tubes, key=lambda t: (t.as_of, t.version))
-            refusal = _first_error(bad)
+            refusal = first_refusal(replies.bad)
             return None if refusal is None else refusal[1]
 
-        return self._every(key, None, ";".join(params), newest)
+        return self._queries.ask(
+            Query(at(key), newest, params=";".join(params), every=True, retryable=_not_final)
+        )
 
     def ingest(self, request: IngestRequest) -> IngestReply:
         """Acknowledged write: every item stored or rejected with its reason (one that names
@@ -573,133 +233,37 @@ class Client:
         payload = _encode(request, self.encoding)
         total = len(request.observations) + len(request.intentions)
 
-        def acknowledged(
-            good: dict[str, zenoh.Sample], bad: dict[str, TubecastError]
-        ) -> IngestReply | TubecastError | None:
-            replies = {zid: _decode_reply(IngestReply, s) for zid, s in good.items()}
-            seen = set(replies) | set(bad)
-            # a reply without its replier's id (none seen here) cannot be matched to a token
-            attributed = not any(z.startswith(_UNATTRIBUTED) for z in seen)
-            missing = sorted(set(self.replicas) - seen) if attributed else []
-            refusal = _first_error(bad)
-            if (refusal or missing) and replies:
-                where = f"stored by replica {', '.join(sorted(replies))}, not by "
+        def acknowledged(replies: Replies) -> IngestReply | TubecastError | None:
+            stored = {zid: decode_reply(IngestReply, s) for zid, s in replies.good.items()}
+            seen = set(stored) | set(replies.bad)
+            missing = sorted(set(self.replicas) - seen) if replies.attributed() else []
+            refusal = first_refusal(replies.bad)
+            if (refusal or missing) and stored:
+                where = f"stored by replica {', '.join(sorted(stored))}, not by "
                 if refusal is not None:
                     zid, e = refusal
                     return type(e)(f"{e.message} ({where}{zid})", details=e.details)
                 return Timeout(f"write {where}{', '.join(missing)} (no answer)")
             if refusal is not None:
                 return refusal[1]
-            return _merged(list(replies.items()), total) if replies else None
+            return merge_ingest_replies(list(stored.items()), total) if stored else None
 
-        return self._every(self.keys.ingest, payload, "", acknowledged)
-
-    def _every(
-        self,
-        key: str,
-        payload: bytes | None,
-        params: str,
-        decide: Callable[[dict[str, zenoh.Sample], dict[str, TubecastError]], Any],
-    ) -> Any:
-        """Ask every replica answering ``key`` (consolidation NONE) and let ``decide`` read
-        their replies by replica: an answer, an error (raised when no retry would change
-        it), or None (nothing yet); with bounded retries as ``_query``."""
-
-        def once(deadline: float) -> Any:
-            return decide(*self._replies(key, payload, params, deadline))
-
-        # a replica still silent or refusing (TransportError, overloaded) is asked again
-        return self._retrying(once, key, lambda e: not _final(e) or isinstance(e, TransportError))
-
-    def _replies(
-        self, key: str, payload: bytes | None, params: str, deadline: float
-    ) -> tuple[dict[str, zenoh.Sample], dict[str, TubecastError]]:
-        """One query on ``key``: the good replies and the errors, by replica zenoh id."""
-        kwargs: dict[str, Any] = {
-            "timeout": max(0.01, min(self.timeout, deadline - time.monotonic())),
-            # every replica replies on the same key: the default consolidation keeps one
-            # (a refusal could then hide behind another replica's acknowledgement)
-            "consolidation": zenoh.ConsolidationMode.NONE,
-        }
-        if payload is not None:
-            kwargs["payload"] = payload
-            kwargs["encoding"] = self._encoding
-        good: dict[str, zenoh.Sample] = {}
-        bad: dict[str, TubecastError] = {}
-        for reply in self.session.get(_selector(key, params), **kwargs):
-            answer = _answer(reply)
-            if answer is None:
-                continue
-            rid = reply.replier_id
-            zid = str(rid.zid) if rid is not None else f"{_UNATTRIBUTED}{len(good) + len(bad)}"
-            if isinstance(answer, zenoh.Sample):
-                good[zid] = answer
-                bad.pop(zid, None)
-            elif zid not in good:
-                bad[zid] = answer
-        return good, bad
+        return self._queries.ask(
+            Query(at(self.keys.ingest), acknowledged, payload, every=True, retryable=_not_final)
+        )
 
     def status(self) -> list[Status]:
-        """``Status`` of every replica that answers within the timeout."""
-        self._ensure_open()
+        """``Status`` of every replica that answers within the timeout (one try)."""
         params = "encoding=json" if self.encoding == codec.JSON else ""
-        out = []
-        try:
-            replies = self.session.get(
-                _selector(self.keys.status, params),
-                timeout=self.timeout,
-                # replicas reply on one key; the default consolidation would keep one
-                consolidation=zenoh.ConsolidationMode.NONE,
-            )
-            for reply in replies:
-                if reply.ok is not None:
-                    out.append(_decode_reply(Status, reply.ok))
-        except zenoh.ZError:
-            self._ensure_open()  # closed by another thread meanwhile: TransportError
-            raise
-        self._ensure_open()  # its session closed under it: the replies stopped, not the replicas
-        return out
+
+        def statuses(replies: Replies) -> list[Status] | None:
+            return [decode_reply(Status, s) for s in replies.samples] or None
+
+        return self._queries.ask(
+            Query(at(self.keys.status), statuses, params=params, every=True, tries=1, silence=list)
+        )
 
     # --- writes ------------------------------------------------------------------------
-
-    def _publisher(self, key: str) -> Any:
-        """The advanced publisher of ``key``, or, when none may be declared for it now, a
-        ``_Plain`` one that puts through the session (``PUBLISHER_IDLE_S``,
-        ``MAX_DECLARATIONS``)."""
-        old: list[Any] = []
-        self._ensure_open()  # the first put waits for the replicas (not under the lock)
-        now = time.monotonic()
-        with self._lock:
-            if self._closing.is_set():  # closed by another thread meanwhile
-                raise TransportError("client is closed")
-            held = self._publishers.get(key)
-            if held is not None:
-                self._publishers[key] = (held[0], now)
-                self._publishers.move_to_end(key)
-                return held[0]
-            pubs = self._publishers
-            room = len(pubs) < MAX_PUBLISHERS
-            if not room:  # the least recently used gives way only when idle
-                room = now - next(iter(pubs.values()))[1] >= PUBLISHER_IDLE_S
-            if not (room and _declare(self._zid)):
-                return _Plain(self.session, key, self.encoding)
-            # least recently used first: each publisher keeps a cache, a token and a
-            # heartbeat, so a tracker of ever new ids would grow without bound
-            while len(pubs) >= MAX_PUBLISHERS:
-                old.append(pubs.popitem(last=False)[1])
-            pub = zext.declare_advanced_publisher(
-                self.session,
-                key,
-                encoding=zenoh.Encoding(self.encoding),
-                cache=zext.CacheConfig(self._cache),
-                sample_miss_detection=zext.MissDetectionConfig(
-                    heartbeat=0.5, sporadic_heartbeat=None
-                ),
-                publisher_detection=True,
-            )
-            pubs[key] = (pub, now)
-        _drop(old)
-        return pub
 
     def observe(self, observation: Observation | Sequence[Observation]) -> int:
         """Publish observations (fire and forget, cached for late joiners); returns the count."""
@@ -712,27 +276,10 @@ class Client:
                 )
             by_obstacle.setdefault(obs.obstacle, []).append(obs)
         for name, group in by_obstacle.items():
-            key = self.keys.observation(name)
-            pub = self._publisher(key)
+            pub = self._publisher(self.keys.observation(name))
             for obs in group:  # one sample each, so the per-key cache holds the window
                 self._put(pub, _encode(obs, self.encoding))
         return len(items)
-
-    def _put(self, pub: Any, data: bytes | None, stamped: bool = False) -> None:
-        """``data`` on ``pub`` (None: a delete). One that another thread's new obstacles
-        evicted meanwhile still sends: it lives while this thread holds it (``_drop``).
-
-        ``stamped``: with this session's timestamp, which the publisher's cache keeps, so
-        a replica that gets it replayed later knows how old it is (intentions)."""
-        kwargs = {"timestamp": self.session.new_timestamp()} if stamped else {}
-        try:
-            if data is None:
-                pub.delete(**kwargs)
-            else:
-                pub.put(data, **kwargs)
-        except zenoh.ZError:
-            self._ensure_open()  # closed by another thread meanwhile: TransportError
-            raise
 
     def set_intention(self, intention: Intention) -> None:
         """Publish an obstacle's intention (replaces the previous one)."""
@@ -746,64 +293,45 @@ class Client:
         key = _obstacle_key(self.keys.intention, obstacle)
         self._put(self._publisher(key), None, True)
 
+    def _publisher(self, key: str) -> Any:
+        """The publisher of ``key`` (``PublisherPool.get``), once the replicas are known."""
+        self._ready()  # the first put waits for the replicas (not under the pool's lock)
+        return self._publishers.get(key)
 
-@dataclass(eq=False)
-class _Round:
-    """One query round: its remaining keys, and the hedges in flight."""
+    def _put(self, pub: Any, data: bytes | None, stamped: bool = False) -> None:
+        """``data`` on ``pub`` (None: a delete). One that another thread's new obstacles
+        evicted meanwhile still sends: it lives while this thread holds it
+        (``undeclare_by_dropping``).
 
-    todo: list[str]
-    payload: bytes | None
-    params: str
-    deadline: float
-    due: float
-    """When the hedger asks the next key."""
-    token: zenoh.CancellationToken = field(default_factory=zenoh.CancellationToken)
-    """Cancels the wait on the first key (a hedge won)."""
-    inbox: queue.Queue[tuple[str, zenoh.Reply | None]] | None = None
-    """Replies of the hedges (made with the first hedge: most rounds have none)."""
-    pending: set[str] = field(default_factory=set)
-    answered: set[str] = field(default_factory=set)
-    won: zenoh.Sample | TubecastError | None = None
-    won_key: str = ""
-    """A hedge's good reply, or its error that no retry would change."""
-    sending: int = 0
-    """Hedges the hedger thread is sending right now (outside its lock)."""
-
-
-ZENOH_OPEN_TIMEOUT_MS = 10_000
-"""zenoh's default ``transport/unicast/open_timeout``: a config that leaves it gets ours."""
-
-_UNATTRIBUTED = "unattributed-"
-"""Stands in for the zenoh id of a reply that does not carry its replier's."""
-
-_IP_PROTOCOLS = ("tcp/", "udp/", "tls/", "quic/", "ws/")
+        ``stamped``: with this session's timestamp, which the publisher's cache keeps, so
+        a replica that gets it replayed later knows how old it is (intentions)."""
+        kwargs = {"timestamp": self.session.new_timestamp()} if stamped else {}
+        try:
+            if data is None:
+                pub.delete(**kwargs)
+            else:
+                pub.put(data, **kwargs)
+        except zenoh.ZError:
+            self._guard.check()  # closed by another thread meanwhile: TransportError
+            raise
 
 
-def _check_endpoint(name: str, endpoint: str) -> None:
-    """A ``host:port`` endpoint without its port (or with a word for it) opened without
-    complaint, and only the first query failed, as "no replica", seconds later."""
-    if not isinstance(endpoint, str):
-        raise ValueError(f"expected {name} endpoints as strings, got {endpoint!r}")
-    locator = endpoint.split("#", 1)[0].split("?", 1)[0]
-    if locator.startswith(_IP_PROTOCOLS):
-        port = locator.rsplit(":", 1)[-1] if ":" in locator.split("/", 1)[1] else ""
-        if not port.isdigit() or locator.endswith("]"):
-            raise ValueError(
-                f"expected a {name} endpoint like tcp/127.0.0.1:7447 (host and port), "
-                f"got {endpoint!r}"
-            )
+def _readiness(guard: Guard, replicas: ReplicaSet, discovery_s: float) -> Callable[[], None]:
+    """What a call checks first: ``TransportError`` once the client or its session is
+    closed; the first time, a wait (up to ``discovery_s``) for the replicas' tokens. It
+    refers to no client, so the client holds it without a reference cycle."""
+
+    def ready() -> None:
+        guard.check()
+        replicas.settle(discovery_s, guard.closing)
+
+    return ready
 
 
-def _weakly(method: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
-    """``method`` called through a weak reference to its object (a no-op once it is gone)."""
-    ref = weakref.WeakMethod(method)
-
-    def call(sample: zenoh.Sample) -> None:
-        bound = ref()
-        if bound is not None:
-            bound(sample)
-
-    return call
+def _not_final(e: TubecastError) -> bool:
+    """A fan-out asks again a replica still silent or refusing (``TransportError``,
+    ``overloaded``): only an error no retry would change is raised at once."""
+    return not is_final(e) or isinstance(e, TransportError)
 
 
 def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
@@ -812,218 +340,3 @@ def _obstacle_key(key: Callable[[str], str], obstacle: str) -> str:
         return key(obstacle)
     except ValueError as e:
         raise errors.InvalidRequest(f"obstacle: {e}", details={"obstacle": obstacle}) from None
-
-
-MAX_TIMEOUT = 1e6
-"""Largest per-try timeout a Client takes, s (zenoh refuses an infinite one)."""
-DISCOVERY_S = 1.0
-"""Longest a fresh client waits to see a replica before its first query or put (never more
-than its ``timeout``); with none in sight it goes on, and the query fails as it would."""
-SETTLE_S = 0.05
-"""...and then for more to appear: a mesh's tokens come in one burst, within milliseconds."""
-SUSPECT_MAX_S = 30.0
-"""Longest a silent replica is asked last (its liveliness lease usually ends it sooner)."""
-MAX_PUBLISHERS = 256
-"""Obstacle publishers a client keeps (least recently used go): each holds a cache of its
-recent samples for late-joining replicas, a liveliness token and a heartbeat."""
-PUBLISHER_IDLE_S = 10.0
-"""The least recently used publisher gives way to a new obstacle's only once idle this long;
-until then that obstacle's samples go through the session, with no publisher. An agent
-streaming 300 obstacles declared a publisher at every put, which cost it and the service
-≈ 2 KB each and the service 0.5 ms of CPU (against 0.08), and spent ``MAX_DECLARATIONS``."""
-MAX_DECLARATIONS = 30_000
-"""Advanced publishers one zenoh session declares, over the clients that share it.
-zenoh 1.10 gives each key expression declared on a link a 16-bit id that it keeps until
-the link closes (``FaceState.local_mappings``), so the 65,526th declaration spun for
-ever, holding the client's lock. Past this many, samples of obstacles without a
-publisher go through the session."""
-_NEVER = (-math.inf, 1.0)
-"""The suspicion of a replica never silent: over long ago; the next lasts 2 s."""
-
-
-def _open(
-    mode: str,
-    connect: Sequence[str],
-    listen: Sequence[str],
-    config: str | Path | zenoh.Config | None,
-    timeout: float,
-) -> zenoh.Session:
-    """A client's own session: listening nowhere unless told to, and giving up a handshake
-    with a peer that never answers (a hung replica) within ``timeout``, not zenoh's 10 s."""
-    try:
-        extra: dict[str, Any] = {}
-        if not listen and file_endpoints(config)["listen"] is None:
-            extra["listen/endpoints"] = []  # zenoh's peer default is every interface
-        conf = zenoh_config(mode=mode, connect=connect, listen=listen, config=config, extra=extra)
-        # zenoh's 10 s held open() and close() that long, whatever the timeout; a config
-        # that sets another keeps it
-        key = "transport/unicast/open_timeout"
-        if json.loads(conf.get_json(key)) == ZENOH_OPEN_TIMEOUT_MS:
-            conf.insert_json5(key, str(int(min(10.0, max(1.0, timeout)) * 1e3)))
-        return zenoh.open(conf)
-    except zenoh.ZError as e:  # a malformed endpoint, an unreadable config file
-        where = f" with {config}" if isinstance(config, (str, Path)) else ""
-        raise TransportError(f"cannot open a zenoh session{where}: {zenoh_message(e)}") from None
-
-
-def _selector(key: str, params: str) -> str:
-    return f"{key}?{params}" if params else key
-
-
-def _unclaim(r: _Round, key: str) -> None:
-    """``key`` of ``r`` was not asked after all: it is next again."""
-    r.pending.discard(key)
-    r.todo.insert(0, key)
-
-
-def _answer(reply: zenoh.Reply) -> zenoh.Sample | TubecastError | None:
-    """A reply as the service's answer or error; None for zenoh's own timeout (silence)."""
-    if reply.ok is not None:
-        return reply.ok
-    if reply.err is None or _zenoh_timeout(reply.err):
-        return None
-    return _error_from(reply.err)
-
-
-def _final(answer: zenoh.Sample | TubecastError | None) -> bool:
-    """An error that asking again, or elsewhere, would not change (a replica that refuses a
-    check because it has not synced says so in ``details``: another one may answer)."""
-    if not isinstance(answer, TubecastError) or answer.code in errors.RETRYABLE_CODES:
-        return False
-    return not (answer.details or {}).get("retry_elsewhere")
-
-
-_DECLARED: dict[str, int] = {}
-"""Advanced publishers declared so far, by session id (``MAX_DECLARATIONS``)."""
-_DECLARED_LOCK = threading.Lock()
-
-
-def _declare(zid: str) -> bool:
-    """Count one more publisher declared on session ``zid``; False once it has declared
-    ``MAX_DECLARATIONS`` (the first time, the log says so)."""
-    with _DECLARED_LOCK:
-        n = _DECLARED.get(zid, 0)
-        _DECLARED[zid] = min(n + 1, MAX_DECLARATIONS + 1)  # past it: said
-    if n == MAX_DECLARATIONS:
-        log.warning(
-            "zenoh session %s has declared %d publishers, zenoh's limit for a session: "
-            "samples of obstacles without one now go through the session (no cache for "
-            "late-joining replicas, no recovery of lost samples); a new session declares "
-            "again",
-            zid,
-            MAX_DECLARATIONS,
-        )
-    return n < MAX_DECLARATIONS
-
-
-class _Plain:
-    """Puts of one key through the session, for an obstacle no publisher may be declared
-    for now: delivered alike, but not cached for late joiners nor recovered if lost."""
-
-    __slots__ = ("_encoding", "_key", "_session")
-
-    def __init__(self, session: zenoh.Session, key: str, encoding: str) -> None:
-        self._session, self._key, self._encoding = session, key, encoding
-
-    def put(self, data: bytes, **kw: Any) -> None:
-        self._session.put(self._key, data, encoding=self._encoding, **kw)
-
-    def delete(self, **kw: Any) -> None:
-        self._session.delete(self._key, **kw)
-
-
-def _drop(publishers: list[Any]) -> None:
-    """Release publishers by dropping the last references, which undeclares them.
-
-    Never with ``undeclare()``: in zenoh-python 1.10 it stops an advanced publisher's
-    heartbeat task holding the GIL, waiting for a zenoh thread that may itself wait for
-    the GIL (the direct callbacks here), so every Python thread stalled for zenoh's 10 s.
-    A drop does the same with the GIL released. One that another thread is putting on
-    goes when that put ends; one left over goes with the session."""
-    publishers.clear()
-
-
-def _first_error(bad: dict[str, TubecastError]) -> tuple[str, TubecastError] | None:
-    """The refusal to act on among replicas' (their zenoh id and error): one a retry may
-    change first."""
-    return min(bad.items(), key=lambda refusal: _final(refusal[1]), default=None)
-
-
-def _merged(replies: list[tuple[str, IngestReply]], total: int) -> IngestReply:
-    """One ``IngestReply`` for the replicas' own: the same when they agree; otherwise
-    an item any replica rejected is rejected (naming that replica), so ``accepted``
-    counts what every replica stored."""
-    first = replies[0][1]
-    if all(r == first for _, r in replies[1:]):
-        return first
-    rejected: dict[tuple[str, int], Rejection] = {}
-    for zid, r in replies:
-        for x in r.rejected:
-            if (x.item, x.index) not in rejected:
-                rejected[(x.item, x.index)] = x.model_copy(
-                    update={"message": f"{x.message} (replica {zid})"}
-                )
-    order = sorted(rejected, key=lambda k: (k[0] != "observations", k[1]))
-    return IngestReply(
-        accepted=total - len(rejected),
-        duplicates=min(r.duplicates for _, r in replies),
-        rejected=[rejected[k] for k in order],
-        ignored=first.ignored,  # the request's fields: the same for every replica
-    )
-
-
-def _zenoh_timeout(err: zenoh.ReplyError) -> bool:
-    """zenoh answers a query that outlived its timeout with this error, not with silence."""
-    return err.payload.to_bytes() == b"Timeout"
-
-
-def _release(
-    publishers: OrderedDict[str, Any],
-    lock: threading.Lock,
-    closing: threading.Event,
-    liveliness: Any,
-    session: Any,
-    quiet: bool = False,
-) -> None:
-    """What a client lets go of: by ``close``, or at exit or collection for one never
-    closed (``quiet``: nobody to raise to). ``session`` is the client's own, or None.
-
-    At exit other threads may still be using it: they now see it closed, and the
-    publishers leave the dict under its lock (each drop lets other threads run, and
-    one evicting meanwhile found the dict changing under it: KeyError)."""
-    closing.set()
-    with lock:
-        pubs = list(publishers.values())
-        publishers.clear()
-    _drop(pubs)
-    try:
-        try:
-            liveliness.undeclare()
-        finally:
-            if session is not None:  # it releases whatever is left declared on it
-                session.close()
-    except Exception:
-        if not quiet:
-            raise
-
-
-def _decode_reply(model: type[M], sample: zenoh.Sample) -> M:
-    """A service's good reply as ``model``; one that does not decode is the service's fault
-    (``Internal``), never the caller's ``InvalidRequest``."""
-    try:
-        payload, enc = sample.payload.to_bytes(), codec.media_type(sample.encoding)
-        return codec.decode_reply(model, payload, enc)
-    except TubecastError as e:
-        raise errors.Internal(
-            f"the reply on {sample.key_expr} is not a valid {model.__name__}: {e.message}"
-        ) from None
-
-
-def _error_from(err: zenoh.ReplyError) -> TubecastError:
-    try:
-        # the request cap still holds: an error is a line or two, a huge one is not ours
-        enc = codec.media_type(err.encoding)
-        e = codec.decode(Error, err.payload.to_bytes(), enc, strict_keys=False)
-    except TubecastError:
-        return errors.Internal(f"undecodable error reply: {err.payload.to_bytes()[:200]!r}")
-    return errors.exception_for(e.code, e.message, e.details)
