@@ -1,4 +1,4 @@
-"""``tubecast`` command line (SPEC §6). Heavy imports happen inside each command."""
+"""``tubecast`` command line (docs/cli.md). Heavy imports happen inside each command."""
 
 from __future__ import annotations
 

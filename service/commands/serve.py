@@ -50,17 +50,19 @@ def _write_zid(zid: str) -> str | None:
 
 def _cpu_latency_us(args: argparse.Namespace) -> int | None:
     """``--cpu-latency`` (or its environment variable), checked; None when not asked."""
-    raw = args.cpu_latency if args.cpu_latency is not None else os.environ.get(ENV["cpu_latency"])
+    raw, where = args.cpu_latency, "--cpu-latency"
+    if raw is None:
+        raw, where = os.environ.get(ENV["cpu_latency"]), ENV["cpu_latency"]
     if raw is None or raw == "":
         return None
     try:
         us = int(raw)
     except ValueError:
-        raise SystemExit(f"tubecast serve: --cpu-latency: expected µs, got {raw!r}") from None
+        raise SystemExit(f"tubecast serve: {where}: expected µs, got {raw!r}") from None
     try:
         check_latency(us)
     except ValueError as e:
-        raise SystemExit(f"tubecast serve: --cpu-latency: {e}") from None
+        raise SystemExit(f"tubecast serve: {where}: {e}") from None
     return us
 
 
