@@ -22,8 +22,8 @@ recorded flights that the `traffic` package ships (install it, `pip install
 
 Positions are absolute in each track's frame (flights end 10⁵ m from their first
 point), so the prior mean matters: ``--prior-mean window`` (``serve --prior-mean
-window``) puts it at each window's first observation; ``zero`` (the default, SPEC
-§2's and the service's) makes the fits raise θ to explain the offset. The
+window``) puts it at each window's first observation; ``zero`` (the paper's,
+docs/model.md) makes the fits raise θ to explain the offset. The
 class-level θ are printed, marked where they reach the fit's bounds.
 """
 

@@ -10,7 +10,7 @@ interleaves: one sequential client doing a 10-obstacle × 2-candidate check vs.
 the same payload to the empty queryable (p50, p99), and N agent processes
 hammering each in turn (throughput). A
 third client, a bare ``get`` of the check plus the decode of its reply into a
-``CheckResult`` (SPEC §5's return type), shows what is left for any client.
+``CheckResult`` (the return type of docs/api.md), shows what is left for any client.
 Ratios are what to read; absolute numbers depend on the machine.
 """
 
@@ -147,7 +147,7 @@ def bare_get(session, key: str, payload: bytes, encoding) -> bytes:
 def one(ep: str, n: int, empty_ep: str) -> tuple[np.ndarray, ...]:
     """Interleaved, per round: ``Client.check``; a bare ``get`` of the same check on the
     replica's key (the service and zenoh, nothing of the client); the decode of that
-    reply into a ``CheckResult`` (what any client must do: SPEC §5 returns the models);
+    reply into a ``CheckResult`` (what any client must do: docs/api.md returns the models);
     the empty queryable (on ``empty_ep``)."""
     import zenoh
 

@@ -1,4 +1,4 @@
-"""tubecast wire contract: models, codec, key expressions and error codes (SPEC §4)."""
+"""tubecast wire contract: models, codec, key expressions and error codes (docs/protocol.md)."""
 
 from . import codec, errors, keys
 from .errors import (

@@ -17,7 +17,7 @@ SCHEMA_DIR = Path(__file__).parent / "json"
 
 
 def schemas() -> dict[str, dict[str, Any]]:
-    """``{message name: JSON Schema}`` for every message of SPEC §4."""
+    """``{message name: JSON Schema}`` for every message of docs/protocol.md."""
     return {
         m.__name__: {"$schema": DIALECT, **_standard(m.model_json_schema(mode="validation"))}
         for m in MESSAGES

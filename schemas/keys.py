@@ -1,4 +1,4 @@
-"""Key expressions of the wire protocol (SPEC §4), built and parsed in one place."""
+"""Key expressions of the wire protocol (docs/protocol.md#keys), built and parsed in one place."""
 
 from __future__ import annotations
 

@@ -63,7 +63,7 @@ ObstacleId = Annotated[
     StringConstraints(pattern=OBSTACLE_ID_PATTERN),
     Field(description="Obstacle id: letters, digits, '_', '.', '-'; at most 64 characters."),
 ]
-"""An obstacle id (SPEC §4's pattern, checked in pydantic's core: decoding runs no Python
+"""An obstacle id (docs/protocol.md#keys, checked in pydantic's core: decoding runs no Python
 per id). It is also a safe key chunk: no ``*``, ``$``, ``/`` or ``?``."""
 
 EchoedId = ObstacleId

@@ -57,7 +57,7 @@ class WireModel(BaseModel):
 class RequestModel(WireModel):
     """Base of what clients send: fields it does not define are kept, not dropped.
 
-    SPEC §4 lets a message carry extra fields, so they are no error; but a misspelt
+    The protocol lets a message carry extra fields, so they are no error; but a misspelt
     optional one (``kapa``, ``position_varience``) would silently take its default, so
     ``ignored_fields`` lists them and replies say which were ignored.
     """
@@ -145,8 +145,9 @@ Flag = Annotated[bool, BeforeValidator(_flag)]
 
 
 def _items_named(schema: dict[str, Any]) -> None:
-    """Each item of an ``IngestRequest`` names its obstacle (SPEC §4), though a put on an
-    obstacle's own key need not: required here, in the schema, not in the shared item."""
+    """Each item of an ``IngestRequest`` names its obstacle (docs/protocol.md#messages),
+    though a put on an obstacle's own key need not: required here, in the schema, not in
+    the shared item."""
     for field_name in ("observations", "intentions"):
         prop = schema["properties"][field_name]
         obstacle = {"type": "string", "pattern": OBSTACLE_ID_PATTERN}  # not null, here
@@ -542,9 +543,9 @@ class Error(WireModel):
 
     code: str = Field(json_schema_extra={"enum": list(ERROR_CODES)})
     """One of ``invalid_request``, ``unknown_obstacle``, ``insufficient_data``, ``too_large``,
-    ``unsupported_version``, ``overloaded``, ``internal``: an enum in the JSON Schema (SPEC
-    §4's closed list, for @v1), a str in Python, so this client takes an error of a newer
-    service as ``TubecastError`` rather than refuse it."""
+    ``unsupported_version``, ``overloaded``, ``internal``: an enum in the JSON Schema (the
+    closed list of docs/protocol.md#errors, for @v1), a str in Python, so this client
+    takes an error of a newer service as ``TubecastError`` rather than refuse it."""
     message: str
     """Human-readable reason."""
     details: dict[str, Any] | None = None

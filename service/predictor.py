@@ -1,4 +1,4 @@
-"""``Predictor``: the in-process engine behind the service (SPEC §5).
+"""``Predictor``: the in-process engine behind the service (docs/api.md).
 
 It takes and returns ``tubecast.schemas`` models, so code moves unchanged
 between a ``Predictor`` and a ``tubecast.client.Client``.
@@ -406,7 +406,7 @@ class Predictor:
         return model.to_wire(end, kappa)
 
     def check(self, request: CheckRequest) -> CheckResult:
-        """SPEC §3 for every candidate against every requested obstacle."""
+        """docs/collisions.md for every candidate against every requested obstacle."""
         return CheckResult.model_validate(self.check_wire(request))
 
     def check_wire(self, request: CheckRequest) -> dict[str, Any]:

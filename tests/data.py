@@ -1,4 +1,5 @@
-"""Shared test data: the paper's merging-like intention (SPEC §7 variances)."""
+"""Shared test data: the paper's merging-like intention (variances of
+docs/model.md#paper-scenarios)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Independent references for the numerics: equation (1) of the paper, evaluated densely.
 
-Written from SPEC §2 alone (the kernel blocks and the joint position/velocity
+Written from docs/model.md alone (the kernel blocks and the joint position/velocity
 posterior), sharing no code with ``tubecast.service``.
 """
 

@@ -118,7 +118,7 @@ def draw(scenario: Scenario, result: CheckResult, out: Path) -> list[Path]:
         0.004,
         "paper's θ_f = 10, θ_v = 30: the kernel reads a velocity v as a slope "
         "v·θ_f/θ_v, so the mean lags the true obstacle (dotted),\nand a verdict may rest "
-        "on that lag (docs/reference.md: a note on the paper's hyperparameters)",
+        "on that lag (docs/model.md: the paper's hyperparameters)",
         fontsize=7,
         color="gray",
     )

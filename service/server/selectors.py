@@ -2,7 +2,7 @@
 
 A parameter nobody reads is refused, not ignored: ignored, ``kapa=3`` would
 give a tube at the default κ and a check's ``?kappa=3`` a verdict at κ = 2
-(docs/reference.md#selector-parameters).
+(docs/protocol.md#tubes-and-selector-parameters).
 """
 
 from __future__ import annotations

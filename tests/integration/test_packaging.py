@@ -1,4 +1,4 @@
-"""The real wheel installs only the ``tubecast`` namespace (SPEC §1)."""
+"""The real wheel installs only the ``tubecast`` namespace (README, Architecture)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The service over real zenoh on loopback, started as a subprocess (SPEC §4–6)."""
+"""The service over real zenoh on loopback, started as a subprocess (docs/protocol.md,
+docs/api.md, docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -742,8 +743,8 @@ def test_the_readme_python_example_runs_as_written(service: Service) -> None:
 
 def test_only_tubes_answer_wildcard_queries(service: Service, open_session) -> None:
     """A wildcard query is answered only where the queryable's key includes it: tubes by
-    ``obstacles/*/tube`` (SPEC §4), nothing by ``tubecast/@v1/**``, so an ACL written for the
-    key expressions cannot be walked around."""
+    ``obstacles/*/tube`` (docs/protocol.md#keys), nothing by ``tubecast/@v1/**``, so an ACL
+    written for the key expressions cannot be walked around."""
     s = open_session(connect=[service.endpoint])
     with client(service) as c:
         feed(c, ["car"])

@@ -21,7 +21,7 @@ from tubecast.service.core.collision import MIN_TOL, check_pairs
 from tubecast.service.core.trajectory import from_bernstein, from_ppoly, from_waypoints
 from tubecast.service.core.tube import build_tube
 
-ENDPOINT_TOL = 1e-6  # s, SPEC §3
+ENDPOINT_TOL = 1e-6  # s, docs/collisions.md#exactness
 
 
 def window(rng: np.random.Generator, intention: bool):
@@ -223,7 +223,7 @@ def test_exact_tangency_counts_as_contact(direction) -> None:
 @pytest.mark.parametrize("origin", [1e5, 1e6, 1e9])
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (0.6, 0.8), (0.0, 1.0)])
 def test_far_from_the_origin_a_graze_a_few_ulps_deep_is_found(origin, direction) -> None:
-    """The README's claim: far out, grazes deeper than the coordinates' rounding are found,
+    """docs/collisions.md: far out, grazes deeper than the coordinates' rounding are found,
     and a clearance as small is not taken for one."""
     tube, _ = paper_tube(origin=origin)
     ulp = float(np.spacing(origin))

@@ -1,4 +1,4 @@
-"""``Predictor``: the in-process surface of SPEC §5 on top of the store and the core."""
+"""``Predictor``: the in-process surface of docs/api.md on top of the store and the core."""
 
 from __future__ import annotations
 
@@ -1068,7 +1068,7 @@ def test_a_stamp_ahead_of_the_clock_does_not_pin_an_intention() -> None:
 @pytest.mark.parametrize("y", [200.0, 5.2e6])
 def test_window_prior_mean_checks_far_obstacles_where_they_were_seen(y, caplog) -> None:
     """One observation of a car at a UTM northing, an agent standing on that point: under
-    the window prior mean it collides, as at 200 m; the zero prior mean (SPEC §2) pulls the
+    the window prior mean it collides, as at 200 m; the zero prior mean (docs/model.md) pulls the
     tube metres towards the origin, and the store says so in the log."""
     stand = CheckRequest(
         trajectories=[WaypointsTrajectory(t=[1.7e9, 1.7e9 + 0.05], position=[(450.0, y)] * 2)],
@@ -1089,7 +1089,7 @@ def test_window_prior_mean_checks_far_obstacles_where_they_were_seen(y, caplog) 
 
 
 def test_fields_no_message_defines_are_listed_in_the_reply() -> None:
-    """SPEC §4 lets messages carry extra fields, but a misspelt optional one takes its
+    """The protocol lets messages carry extra fields, but a misspelt optional one takes its
     default unseen (``kapa`` checked at κ = 2): the reply lists every one it ignored."""
     p = Predictor()
     typo = Observation.model_validate(

@@ -254,7 +254,7 @@ def test_keys_build_and_parse() -> None:
     assert k.check == "fleet/a/@v1/check" and k.replica_check("z") == "fleet/a/@v1/replicas/z/check"
     assert k.parse_obstacle(k.tube("x.y")) == ("x.y", "tube")
     assert k.parse_replica(k.replica_check("abc")) == "abc"
-    assert k.tube("a..b") == "fleet/a/@v1/obstacles/a..b/tube"  # SPEC's pattern allows it
+    assert k.tube("a..b") == "fleet/a/@v1/obstacles/a..b/tube"  # the id pattern allows it
     for bad in ("a*", "a/b", "$x", "..", ".a", "", "abc\n", "a\nb", "x" * 65):
         with pytest.raises(ValueError, match="expected"):
             k.tube(bad)
@@ -392,7 +392,7 @@ def _keywords(node: object, found: set[str]) -> set[str]:
 def test_json_schemas_use_only_standard_keywords() -> None:
     """A strict validator (Ajv's default) refused CheckRequest: pydantic writes OpenAPI's
     ``discriminator`` beside the union. Every keyword is 2020-12's now; an ingest item's
-    ``obstacle`` may not be null (the service refuses it), and error codes are the SPEC's."""
+    ``obstacle`` may not be null (the service refuses it), and error codes are the protocol's."""
     for name, schema in schemas().items():
         assert _keywords(schema, set()) <= KEYWORDS_2020_12, name
     ingest, error = schemas()["IngestRequest"], schemas()["Error"]

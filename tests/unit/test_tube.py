@@ -12,8 +12,8 @@ from tests.reference import dense_posterior, mp_posterior
 from tubecast.service.core.hyper import AxisHyper, Hyper
 from tubecast.service.core.tube import TubeModel, build_tube
 
-MEAN_TOL = 1e-8  # × (1 + largest |value| in the data), SPEC §2
-SIGMA_TOL = 1e-6  # relative, SPEC §2
+MEAN_TOL = 1e-8  # × (1 + largest |value| in the data), docs/model.md#tube
+SIGMA_TOL = 1e-6  # relative, docs/model.md#tube
 
 
 def random_window(rng: np.random.Generator, n: int, epoch: float, intention: bool):
@@ -35,7 +35,8 @@ def random_window(rng: np.random.Generator, n: int, epoch: float, intention: boo
 
 
 def axis_data(t, pos, vel, pvar, vvar, intent, axis):
-    """Local data times and values of one axis, intention appended (as SPEC §2 says)."""
+    """Local data times and values of one axis, intention appended (as
+    docs/model.md#intention says)."""
     times = t if intent is None else np.append(t, intent[0])
     s = times - times[0]
     cols = [a[:, axis] for a in (pos, vel, pvar, vvar)]
@@ -53,7 +54,7 @@ def query_times(rng: np.random.Generator, knots: np.ndarray, k: int = 40) -> np.
 
 
 def compare(tube: TubeModel, data, hyper: Hyper, rng, *, mp: bool = False) -> tuple[float, float]:
-    """Worst mean and sigma errors in units of SPEC's tolerances, both axes."""
+    """Worst mean and sigma errors in units of docs/model.md's tolerances, both axes."""
     t, pos, vel, pvar, vvar, intent = data
     q_abs = query_times(rng, tube.knots)
     mean, var = tube.mean_at(q_abs), tube.var_at(q_abs)
@@ -270,7 +271,7 @@ def test_window_prior_mean_is_equation_1_in_the_windows_frame(origin, n) -> None
 
 
 def test_zero_prior_mean_pulls_far_data_towards_the_origin() -> None:
-    """Why ``window`` exists: one observation at a UTM northing, under SPEC's zero prior mean,
+    """Why ``window`` exists: one observation at a UTM northing, under the paper's zero prior mean,
     leaves the tube's mean metres short of where the obstacle was measured."""
     args = (np.array([1.7e9]), np.array([[4.5e5, 5.2e6]]), np.array([[10.0, 0.0]]))
     noise = (np.full((1, 2), 0.01), np.full((1, 2), 0.01))
