@@ -46,7 +46,7 @@ from tubecast.service.core.correction import NODES
 from tubecast.service.core.fit import Bounds, fit_axis, fit_axis_windows
 from tubecast.service.core.hyper import AxisHyper, Hyper
 from tubecast.service.core.tube import build_tube, prior_origin
-from tubecast.service.hyperfit import windows
+from tubecast.service.recording_fit import windows
 
 HORIZONS = (0.5, 1.0, 2.0, 3.0)
 NOMINAL_Q = math.erf(math.sqrt(2.0))

@@ -33,7 +33,7 @@ from tubecast.schemas import (
 from tubecast.schemas.keys import check_obstacle_id
 from tubecast.schemas.limits import MAX_KAPPA, MAX_TIME
 
-from . import checks, result_bytes
+from . import check_reply, checks
 from .calibration import CalibrationConfig, Calibrator
 from .confidence import DEFAULT_KAPPA, axis_kappa, kappa_for
 from .core.collision import solution
@@ -429,11 +429,11 @@ class Predictor:
         raw = checks.search_all(inputs, request)
         res, ends, count, cuts, touched, n_empty = raw
         rare = n_empty or touched or request.include_tubes or inputs.unobserved or inputs.ignored
-        if rare or not result_bytes.SUPPORTED:
+        if rare or not check_reply.SUPPORTED:
             # errors, mended sets, tubes, unobserved obstacles and ignored fields are rare:
             # the dicts say them
             return codec.dumps(checks.assemble(request, inputs, solution(*raw), self))
-        return result_bytes.pack(inputs.tubes, inputs.paths, inputs.kappa, res, ends, count, cuts)
+        return check_reply.pack(inputs.tubes, inputs.paths, inputs.kappa, res, ends, count, cuts)
 
 
 def _valid_id(obstacle: str) -> None:

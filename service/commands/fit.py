@@ -9,7 +9,7 @@ import sys
 def fit(args: argparse.Namespace) -> int:
     """``tubecast fit``: class-level θ from a recording, printed and optionally written."""
     from ..core.fit import Bounds
-    from ..hyperfit import fit_recording, hyper_json, save_hyper
+    from ..recording_fit import fit_recording, hyper_json, save_hyper
 
     bounds = None
     if args.max_speed is not None or args.max_accel is not None:

@@ -169,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     hyper_file = args.hyper or os.environ.get(ENV["hyper"])
     seed_noise = None
     if hyper_file:
-        from ..hyperfit import load_seed
+        from ..recording_fit import load_seed
 
         try:
             store.hyper, seed_noise = load_seed(hyper_file)

@@ -208,7 +208,7 @@ def search(
     kappa: float = 2.0,
     horizon: tuple[float, float] | None = None,
 ) -> Raw:
-    """The compiled pass of ``solve``, its arrays as written (for ``result_bytes``).
+    """The compiled pass of ``solve``, its arrays as written (for ``check_reply``).
 
     Small checks write into this thread's arrays (``_Work``): read them before the
     thread's next search.

@@ -77,8 +77,8 @@ def drop_stale(source_dir: str) -> int:
     names = sorted(f for f in os.listdir(source_dir) if f.endswith(".py"))
     digest = hashlib.sha256()
     for name in names:
-        with open(os.path.join(source_dir, name), "rb") as f:
-            digest.update(name.encode() + b"\0" + f.read() + b"\0")
+        with open(os.path.join(source_dir, name), "rb") as source:
+            digest.update(name.encode() + b"\0" + source.read() + b"\0")
     stamp = digest.hexdigest()
     root = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(source_dir, "__pycache__")
     path = os.path.join(root, STAMP)

@@ -36,7 +36,7 @@ Item = tuple[zenoh.Query, Route, float] | None
 class Lanes:
     """The bounded queues of one replica and the workers that answer them."""
 
-    NAMES: tuple[LaneName, ...] = ("check", "control", "admin")
+    NAMES: tuple[LaneName, ...] = ("check", "data", "admin")
 
     def __init__(self, metrics: Metrics, replica: str, size: int, max_wait: float | None) -> None:
         self.metrics = metrics
@@ -49,7 +49,7 @@ class Lanes:
     def start(self, check_workers: int) -> None:
         """Start ``check_workers`` threads on the check lane and one on each other lane."""
         lanes = [self.queues["check"]] * max(1, check_workers)
-        lanes += [self.queues["control"], self.queues["admin"]]
+        lanes += [self.queues["data"], self.queues["admin"]]
         for lane in lanes:
             t = threading.Thread(target=self._work, args=(lane,), name="tubecast-worker")
             t.daemon = True

@@ -89,19 +89,19 @@ class Server:
         """The route table: the routes declared before the first sync, and those after."""
         k, h = self.keys, self.handlers
         early = [
-            Route("ingest", k.ingest, h.ingest, "control"),
+            Route("ingest", k.ingest, h.ingest, "data"),
             Route("status", k.status, h.status_reply, "admin", parameters=("encoding",)),
             Route("state", k.state, h.state, "admin", parameters=("encoding",)),
         ]
         tube = ("until", "kappa", "confidence", "encoding")
         serving = [
-            Route("tube", k.all_tubes, h.tube, "control", parameters=tube),
+            Route("tube", k.all_tubes, h.tube, "data", parameters=tube),
             Route("check", k.check, h.check, "check", complete=True, timed=True),
             Route("check", k.replica_check(self.zid), h.check, "check", timed=True),
         ]
         for other in OTHER_VERSIONS:
             key = f"{self.config.namespace}/{other}/**"
-            serving.append(Route("unsupported", key, h.unsupported, "control", parameters=None))
+            serving.append(Route("unsupported", key, h.unsupported, "data", parameters=None))
         return early, serving
 
     # --- lifecycle --------------------------------------------------------------

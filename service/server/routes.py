@@ -14,7 +14,7 @@ Extra = list[tuple[str, bytes | TubecastError]]
 """A handler's further replies: on a key, or an error (one obstacle of a wildcard tube)."""
 Handler = Callable[[zenoh.Query, str], tuple[bytes | None, Extra]]
 """Answers one query in the reply encoding given: its main reply (or None) and the rest."""
-LaneName = Literal["check", "control", "admin"]
+LaneName = Literal["check", "data", "admin"]
 
 
 @dataclass(frozen=True)

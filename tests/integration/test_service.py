@@ -533,7 +533,7 @@ def test_serve_loads_a_fitted_class_and_refits_online(spawn, tmp_path) -> None:
     ``--hyper-mode fitted`` refits in the background."""
     from tubecast.service import CalibrationConfig, PredictorConfig, StoreConfig
     from tubecast.service.core.hyper import Hyper
-    from tubecast.service.hyperfit import load_hyper, save_hyper
+    from tubecast.service.recording_fit import load_hyper, save_hyper
 
     path = tmp_path / "class.json"
     save_hyper(Hyper.same(2.0, 2.0, 3.0), path, {"noise_scale": [4.0, 0.5]})
@@ -702,7 +702,7 @@ def test_cpu_latency_is_held_while_serving_and_released_after(spawn) -> None:
 def test_cpu_latency_rejects_a_bad_limit_before_starting(tmp_path, value: str) -> None:
     done = _serve_with(tmp_path, TUBECAST_CPU_LATENCY=value)
     assert done.returncode != 0
-    assert "tubecast serve: --cpu-latency: expected" in done.stderr
+    assert "tubecast serve: TUBECAST_CPU_LATENCY: expected" in done.stderr
     assert repr(value) in done.stderr or value in done.stderr
 
 

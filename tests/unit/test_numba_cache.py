@@ -25,7 +25,7 @@ def test_the_service_imports_as_another_user_with_an_unwritable_cache_folder() -
     numba falls back there)."""
     pytest.importorskip("numba")
     code = (
-        "import os, tubecast.service.predictor, tubecast.service.result_bytes; "
+        "import os, tubecast.service.predictor, tubecast.service.check_reply; "
         "from numba.core import config; "
         "print(os.environ['NUMBA_CACHE_DIR'], config.CACHE_DIR)"
     )

@@ -490,12 +490,12 @@ def test_msgpack_reply_is_the_wire_dicts_packed_byte_for_byte() -> None:
 def test_warm_up_compiles_the_writer_live_checks_use() -> None:
     """After ``warm_up`` no check compiles the msgpack writer or the waypoint builder
     again (a live query would wait seconds)."""
-    from tubecast.service import result_bytes
+    from tubecast.service import check_reply
     from tubecast.service.core import trajectory
     from tubecast.service.core.trajectory import from_waypoints
     from tubecast.service.predictor import warm_up
 
-    if not hasattr(result_bytes.write, "signatures"):
+    if not hasattr(check_reply.write, "signatures"):
         pytest.skip("numba is not installed")
     warm_up()
     p = Predictor()
@@ -507,7 +507,7 @@ def test_warm_up_compiles_the_writer_live_checks_use() -> None:
         p.check_bytes(req)
     p.check_bytes(CheckRequest(trajectories=[hermite], safety_distance=2.0))
     from_waypoints([0, 1, 2], [[0, 0], [1, 1], [2, 0]], np.ones((3, 2))[:, ::-1])  # a view
-    assert len(result_bytes.write.signatures) == 1, result_bytes.write.signatures
+    assert len(check_reply.write.signatures) == 1, check_reply.write.signatures
     assert len(trajectory._pieces.signatures) == 1, trajectory._pieces.signatures
 
 

@@ -1,9 +1,8 @@
 """A ``CheckResult``'s msgpack bytes written straight from the search's arrays.
 
-``Predictor.check_wire`` builds plain dicts that msgpack then walks: for a
-10 × 2 check that is about a third of the service's time (dicts 25 µs, packing
-23 µs, the arrays turned into lists 8 µs). This writes the same bytes in one
-compiled pass; the test suite holds them equal to ``codec.dumps(check_wire(r))``
+``Predictor.check_wire`` builds plain dicts that msgpack then walks, a large
+share of the service's time per check (docs/performance.md). This writes the
+same bytes in one compiled pass; the test suite holds them equal to ``codec.dumps(check_wire(r))``
 byte for byte. Keys, obstacle heads and names are packed by msgpack itself
 (once per key, tube version and name), so only floats, booleans and container
 headers are written here.

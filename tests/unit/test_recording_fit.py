@@ -14,7 +14,7 @@ from tests.unit.test_fit import sample_windows
 from tubecast.schemas import Observation
 from tubecast.service import Predictor, PredictorConfig
 from tubecast.service.core.hyper import AxisHyper, Hyper
-from tubecast.service.hyperfit import load_hyper, load_seed, read_recording, save_hyper
+from tubecast.service.recording_fit import load_hyper, load_seed, read_recording, save_hyper
 
 TRUTH = Hyper(AxisHyper(4.0, 2.0, 3.0), AxisHyper(1.5, 6.0, 2.0))
 
@@ -154,7 +154,7 @@ def test_the_mode_is_selectable_per_obstacle() -> None:
 def test_a_fit_under_the_window_prior_mean_does_not_depend_on_the_origin(tmp_path) -> None:
     """``tubecast fit --prior-mean window`` fits the data as a ``window`` service sees it:
     the same θ for a recording moved 5·10⁶ m away; under ``zero`` the move changes them."""
-    from tubecast.service.hyperfit import fit_recording, windows
+    from tubecast.service.recording_fit import fit_recording, windows
 
     near = record(tmp_path / "near.jsonl", tracks=12)
     far = tmp_path / "far.jsonl"
