@@ -32,7 +32,7 @@ def check_options(encoding: str, timeout: float) -> None:
     """``ValueError`` for an encoding the codec lacks, or a timeout zenoh cannot keep."""
     if encoding not in (codec.MSGPACK, codec.JSON):
         raise ValueError(f"expected encoding {codec.MSGPACK!r} or {codec.JSON!r}, got {encoding!r}")
-    if not 0 < timeout <= MAX_TIMEOUT:  # with inf, every query failed inside zenoh
+    if not 0 < timeout <= MAX_TIMEOUT:  # zenoh fails every query whose timeout is inf
         raise ValueError(f"expected a timeout in (0, {MAX_TIMEOUT:g}] s, got {timeout!r}")
 
 

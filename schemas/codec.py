@@ -43,8 +43,8 @@ MSGPACK_ALIASES: Final = (
 def request_media_type(encoding: object | None) -> str:
     """``media_type`` of a request's payload, refusing an encoding that names another format.
 
-    A payload sent as ``text/plain`` (often JSON) was read as msgpack and refused as
-    "not valid msgpack", which sent its author looking in the wrong place.
+    A payload sent as ``text/plain`` (often JSON) is refused by its encoding's name, not
+    as "not valid msgpack", which would send its author looking in the wrong place.
     """
     text = "" if encoding is None else str(encoding).split(";")[0].strip()
     if text in MSGPACK_ALIASES or media_type(text) == JSON:
@@ -58,9 +58,9 @@ def request_media_type(encoding: object | None) -> str:
 def dumps(data: Any, encoding: str = MSGPACK) -> bytes:
     """Serialise plain data (dicts, lists, numbers, strings); non-finite floats raise.
 
-    JSON goes through pydantic's serializer (4× the json module's speed), which
-    would write NaN and Infinity as bare constants: when those appear, even
-    inside a string, the json module decides (and raises on a real one).
+    JSON goes through pydantic's serializer (faster than the json module; see
+    docs/performance.md), which would write NaN and Infinity as bare constants: when
+    those appear, even inside a string, the json module decides (and raises on a real one).
     """
     if encoding == JSON:
         out = pydantic_core.to_json(data)
@@ -80,9 +80,9 @@ def check_size(size: int, cap: int = MAX_PAYLOAD_BYTES) -> None:
 
 
 _REPLY_DECODER: Final = msgspec.msgpack.Decoder()
-"""msgspec's msgpack parser, for replies: a 5.4 kB CheckResult in 26 µs against msgpack's
-41 µs (p50s right after a get); it refuses bad bytes, trailing and truncated ones as
-msgpack does (its ``DecodeError`` is a ``ValueError``)."""
+"""msgspec's msgpack parser, for replies: faster than msgpack's (docs/performance.md); it
+refuses bad bytes, trailing and truncated ones as msgpack does (its ``DecodeError`` is a
+``ValueError``)."""
 
 
 def loads(
@@ -170,7 +170,7 @@ def decode_reply(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
     answer in tens of MB), parsed by msgspec.
 
     One difference from ``decode``: msgspec reads map keys that are not strings, which
-    msgpack refused, and leaves them to pydantic, which refuses one where it types the
+    msgpack refuses, and leaves them to pydantic, which refuses one where it types the
     keys (``Error.details``) and ignores one where it would ignore an unknown field.
     Requests keep ``strict_keys``: their keys are the caller's, refused when not strings."""
     return decode(model, payload, encoding, cap=None, strict_keys=False)

@@ -27,7 +27,7 @@ def schemas() -> dict[str, dict[str, Any]]:
 def _standard(node: Any) -> Any:
     """``node`` without OpenAPI's ``discriminator``, which pydantic writes beside a tagged
     union's ``oneOf``: not a JSON Schema keyword, so a strict validator (Ajv's default)
-    refused to compile the schema. The members' ``kind`` constants already discriminate."""
+    refuses to compile the schema. The members' ``kind`` constants already discriminate."""
     if isinstance(node, dict):
         return {k: _standard(v) for k, v in node.items() if k != "discriminator"}
     if isinstance(node, list):

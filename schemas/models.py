@@ -131,7 +131,7 @@ class Intention(RequestModel):
 
 
 def _flag(value: object) -> object:
-    """``true`` or ``false`` only (lax pydantic read ``"no"`` as False and ``1`` as True);
+    """``true`` or ``false`` only (lax pydantic would read ``"no"`` as False and ``1`` as True);
     a numpy bool, as ``mask.any()`` gives, is one."""
     if isinstance(value, bool):
         return value
@@ -389,8 +389,8 @@ class CheckRequest(RequestModel):
     horizon: Window | None = None
     """Only check ``[t0, t1]`` (absolute seconds)."""
     include_tubes: Flag = False
-    """Also return the tubes used (``true`` or ``false`` only: ``"no"`` read as lax pydantic
-    reads a bool was False, ``"yes"`` True)."""
+    """Also return the tubes used (``true`` or ``false`` only: lax pydantic would read ``"no"``
+    as False, ``"yes"`` as True)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> CheckRequest:

@@ -41,7 +41,7 @@ def _names(names: list[str]) -> str:
 
 def check_width(count: int, what: str, narrow: str) -> None:
     """``TooLarge`` when ``what`` covers more obstacles than a check may name (4,096): the
-    reply grows with them (10,000 obstacles × 64 candidates answered 127 MB)."""
+    reply grows with obstacles × candidates."""
     if count > MAX_OBSTACLES_PER_CHECK:
         raise TooLarge(
             f"{what} covers {count:,} obstacles, more than the {MAX_OBSTACLES_PER_CHECK:,} "

@@ -58,7 +58,7 @@ class Metrics:
 
 class Throttle:
     """At most one log line per ``every`` seconds per topic (a broken sensor at 100 Hz
-    wrote 100 warnings a second); says how many it held back."""
+    would write 100 a second); says how many it held back."""
 
     def __init__(self, every: float) -> None:
         self.every = every

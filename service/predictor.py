@@ -77,11 +77,11 @@ class PredictorConfig:
     calibration_settings: CalibrationConfig = field(default_factory=CalibrationConfig)
     """Pool sizes and the pass interval of online calibration."""
     max_check_work: int | None = default("max_check_work")
-    """Largest check, in candidate pieces × obstacles (1–3 µs each, so 5–13 s at the cap):
-    past it a check is ``too_large`` instead of holding a worker for minutes (64 × 1,024
-    pieces against 4,096 obstacles would take 5–14). Every candidate piece counts against
-    every checked obstacle, whatever the horizon; without ``obstacles``, every observed
-    one. None: no limit."""
+    """Largest check, in candidate pieces × obstacles (cost per unit: docs/performance.md):
+    past it a check is ``too_large`` instead of holding a worker for minutes, as 64 × 1,024
+    pieces against 4,096 obstacles would. Every candidate piece counts against every
+    checked obstacle, whatever the horizon; without ``obstacles``, every observed one.
+    None: no limit."""
 
 
 class Predictor:
@@ -412,8 +412,8 @@ class Predictor:
     def check_wire(self, request: CheckRequest) -> dict[str, Any]:
         """``check`` as plain wire data: what ``codec.encode`` of its ``CheckResult`` holds.
 
-        The service encodes this directly; building ~2 models per pair was
-        most of a check's cost.
+        The service encodes this directly; building ~2 models per pair would
+        dominate a check's cost.
         """
         inputs = checks.gather(self, request)
         raw = checks.search_all(inputs, request)
@@ -422,8 +422,8 @@ class Predictor:
     def check_bytes(self, request: CheckRequest) -> bytes:
         """``codec.dumps(self.check_wire(request))``, msgpack, without building the dicts.
 
-        The service's reply to a msgpack check (a third of its time went into
-        the dicts and their packing); identical bytes, held so by the tests.
+        The service's reply to a msgpack check, skipping the dicts and their packing
+        (docs/performance.md); identical bytes, held so by the tests.
         """
         inputs = checks.gather(self, request)
         raw = checks.search_all(inputs, request)

@@ -203,8 +203,8 @@ def status(args: argparse.Namespace) -> int:
     print(json.dumps([s.model_dump(mode="json") for s in found], indent=2))
     if not found:
         print("tubecast status: no service answered", file=sys.stderr)
-    # a hung replica keeps its token (until its lease ends) and answers nothing: it was
-    # left out of the list without a word (also when it was the only one)
+    # a hung replica keeps its token (until its lease ends) and answers nothing: name it
+    # rather than leave it out of the list silently (also when it is the only one)
     silent = sorted(set(live) - {s.replica for s in found})
     for zid in silent:
         print(

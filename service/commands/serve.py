@@ -109,7 +109,7 @@ def _env_list(name: str) -> list[str]:
 def _open(conf: zenoh.Config) -> zenoh.Session:
     """``zenoh.open`` on a helper thread while the main thread waits in Python: a client
     waiting for its router sits in zenoh's open, and a signal's handler, which runs only
-    on the main thread between bytecodes, waited until the open returned."""
+    on the main thread between bytecodes, would otherwise wait until the open returns."""
     out: list[zenoh.Session | BaseException] = []
     opened = threading.Event()
 
@@ -217,10 +217,10 @@ def run(args: argparse.Namespace) -> int:
     def on_signal() -> None:
         done.set()
         if not opened.is_set():
-            # compiling (up to a minute on a first start), or opening the session (a client
-            # waiting for its router): nothing accepted yet. As PID 1 in a container the
-            # default action is ignored, so `docker stop` waited out its grace and killed;
-            # numba writes its cache files atomically
+            # compiling (slow on a first start), or opening the session (a client waiting
+            # for its router): nothing accepted yet. As PID 1 in a container the default
+            # action is ignored, so without this `docker stop` would wait out its grace
+            # period and kill; numba writes its cache files atomically
             log.info("stopped before serving")
             logging.shutdown()
             os._exit(0)

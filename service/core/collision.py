@@ -44,7 +44,7 @@ class PairResult:
 
     Interval lists are sorted, disjoint and closed; an empty one is ``NONE``,
     so a check of many far-apart pairs does not allocate four lists per pair
-    (the garbage collector then cost more than the search).
+    (otherwise the garbage collector would cost more than the search).
     """
 
     span: tuple[float, float] | None
@@ -77,7 +77,7 @@ class Solution:
     """(n,) starts of the checked spans."""
     hi: list[float]
     """(n,) their ends; ``hi < lo`` where the span is empty (two lists: pairing them
-    was a twentieth of a 1 × 1 call)."""
+    would cost a small call noticeably)."""
     empty: int
     """How many spans are empty."""
     least: list[float]
@@ -159,7 +159,7 @@ SMALL = 64
 
 class _Work(threading.local):
     """This thread's buffers for ``pair_search.check`` for the last few small pair counts
-    (allocating them was a fifth of a 1 × 1 call's Python).
+    (allocating them per call would dominate a small check's Python).
 
     What ``search`` returns from them holds until this thread's next search: every
     caller turns it into lists or bytes first.
@@ -193,7 +193,7 @@ start and end, minimum distance and its time; ``ends`` (≥ count, 2) every inte
 of every set in pair then set order; ``count`` rows of it in use; ``cuts`` (4n + 1,)
 the offsets of pair k's set s at ``4k + s``; the touched pairs (minimum at Δ where
 the set search found nothing, usually none); how many spans are empty. A plain
-tuple: it is built once per call, and a class cost 0.4 µs of a 1 × 1 check."""
+tuple: it is built once per call, and a class would add overhead to every small check."""
 
 
 class SearchBudget(ValueError):

@@ -289,7 +289,8 @@ def warm_up() -> None:
     one = np.zeros(1)
     starts = np.array([0, 1], dtype=np.int64)
     _summed(one, one, one, one, one, starts, 1.0, 1.0, 1.0, 1.0)
-    from scipy.optimize import minimize  # noqa: F401  (its first import takes 0.4 s)
+    # its first import is slow: paid here, not by the first pass
+    from scipy.optimize import minimize  # noqa: F401
 
 
 def forecasts(windows: Sequence[Window], hyper: AxisHyper, noise: float = 1.0) -> np.ndarray:

@@ -2,8 +2,8 @@
 ``NUMBA_CACHE_DIR`` cannot be written; and no kernel loaded from a stale cache.
 
 numba refuses to decorate a ``cache=True`` function whose cache folder it cannot
-write ("no locator available"), so the service died at import when the image ran
-as another user (Kubernetes' ``runAsUser``, OpenShift's random ids) or with a
+write ("no locator available"), so the service would die at import when the image
+runs as another user (Kubernetes' ``runAsUser``, OpenShift's random ids) or with a
 read-only root file system. A copy keeps the kernels the image compiled.
 """
 

@@ -107,7 +107,7 @@ def _axis_set(
         if h_lo > -math.inf:
             # mean-value form: near a tangency of |e| − κσ (e' = κσ' there) the ranges are
             # loose by the node's width times |e'| + κ|σ'|, this by its square; without it
-            # clearances up to 10⁻⁷ m (10⁻⁴ at κ = 1000) reached leaves, counted as inside
+            # clearances up to 10⁻⁷ m (10⁻⁴ at κ = 1000) reach leaves and count as inside
             dm = _value(pw, ne, ns, axis, 0.5 * (zl + zr), kappa)
             half = 0.5 * max(abs(h_lo), abs(h_hi))
             if dm - half > lim:

@@ -110,8 +110,8 @@ def from_bernstein(t0: float, t1: float, control_points: Any, name: str | int = 
     n = len(p) - 1
     width = t1 - t0
     # Σ_i P_i b_{i,n}(w) = Σ_k C(n,k) Δ^k P_0 w^k, with forward differences of the points:
-    # nearby points subtract exactly, whereas the alternating binomial sums this replaced
-    # cancelled terms 35× the coordinates (2·10⁻⁸ m off at 10⁶ m: a 2·10⁻⁹ m graze missed)
+    # nearby points subtract exactly, whereas alternating binomial sums cancel terms up to
+    # 35× the coordinates (2·10⁻⁸ m off at 10⁶ m: enough to miss a 2·10⁻⁹ m graze)
     asc = np.empty((n + 1, 2))
     diff = p.copy()
     for k in range(n + 1):

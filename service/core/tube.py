@@ -287,6 +287,6 @@ def build_tube(
 
 
 def warm_up() -> None:
-    """Compile the numba kernel now (≈ 1 s once, cached on disk) instead of on the first tube."""
+    """Compile the numba kernel now (once, cached on disk) instead of on the first tube."""
     one = np.zeros((1, 2))
     build_tube(np.zeros(1), one, one, one, one)

@@ -4,10 +4,10 @@ starts, watches and ends them; and the embedded service.
 Agents are separate processes started with ``spawn`` (never ``fork`` after zenoh is
 open), each with its own zenoh session. The parent shares no lock with its children: a
 child killed while it held one (a ``Value``'s lock, an ``Event``'s condition, a
-``Queue``'s writer) left the others, or the parent's ``set()``, blocked for good. Flags
-and counters are lock-free shared memory with one writer each, and every child talks to
-the parent over a pipe of its own, so a dead child is an end of file there and an exit
-code, both seen while the parent waits.
+``Queue``'s writer) would leave the others, or the parent's ``set()``, blocked for
+good. Flags and counters are lock-free shared memory with one writer each, and every
+child talks to the parent over a pipe of its own, so a dead child is an end of file
+there and an exit code, both seen while the parent waits.
 """
 
 from __future__ import annotations
@@ -172,9 +172,9 @@ def _checks(
     an agent slow to build requests, shows in it instead of only slowing the schedule
     down. One check is in flight at a time, so checks due while one waits are sent
     late, back to back, and those still due at ``end_at`` are ``missed``, not sent
-    after it (a backlog ran 8 s past a 2 s load). ``phase`` spreads agents over a
-    period. ``sent_latencies`` run from sending, ``failed`` are the failures' (from
-    sending), in s.
+    after it (a backlog would otherwise run well past the load's end). ``phase`` spreads
+    agents over a period. ``sent_latencies`` run from sending, ``failed`` are the
+    failures' (from sending), in s.
     """
     from tubecast.schemas import (
         CheckRequest,
@@ -418,8 +418,8 @@ NETWORK_ENV = (
     "TUBECAST_ZID_FILE",
 )
 """``tubecast serve`` settings a started service does not inherit: it is reached on its
-``--listen`` endpoint, in the namespace its caller names (a ``TUBECAST_NAMESPACE`` of the
-shell put it where the loadtest's agents never looked)."""
+``--listen`` endpoint, in the namespace its caller names (a shell's ``TUBECAST_NAMESPACE``
+would put it where the loadtest's agents never look)."""
 
 
 def start_service(listen: str, *args: str, timeout: float = 120.0) -> subprocess.Popen[str]:
@@ -483,7 +483,7 @@ def await_line(proc: subprocess.Popen[Any], pattern: bytes, timeout: float) -> b
 def exit_code(proc: subprocess.Popen[Any], grace: float = 2.0) -> int | None:
     """``proc``'s exit code, or None while it runs: waits up to ``grace`` s, because its
     stdout ends (``await_line`` returns) just before it has exited, so ``poll()`` right
-    then said "still running" for a service that had refused its settings."""
+    then can say "still running" for a service that has refused its settings."""
     try:
         return proc.wait(grace)
     except subprocess.TimeoutExpired:

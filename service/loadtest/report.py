@@ -30,8 +30,8 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
 
 def _accepted(before: list[Any], after: list[Any], window: float) -> dict[str, float]:
     """``observations.accepted`` per s of each replica that answered both before and after
-    the load (each replica takes every observation, so the sum over them was a multiple
-    of the feed, and a replica gone by the end made it negative)."""
+    the load (each replica takes every observation, so a sum over them would be a multiple
+    of the feed, and a replica gone by the end would make it negative)."""
     counted = {s.replica: s.counters.get("observations.accepted", 0) for s in before}
     out = {}
     for s in after:

@@ -123,7 +123,7 @@ class StateExchange:
 
     def _holds(self, name: str, window: Any, intention: Any, version: Any) -> bool:
         """Whether a peer's entry is exactly what is held here, at no newer version (then
-        absorbing it would change nothing; 10,000 obstacles took 1.1 s to find that out)."""
+        absorbing it would change nothing, and it is skipped)."""
         with self._lock:
             track = self._tracks.get(name)
             if track is None or not isinstance(version, int) or version > track.version:
@@ -143,10 +143,10 @@ class StateExchange:
     ) -> tuple[int, int]:
         """``absorb`` of one obstacle, under the lock.
 
-        The newer intention wins, the clearing of one too (its stamp stays behind): a
-        peer that missed an intention put, or a clear, offered the older one, and a
-        mutual sync swapped two replicas' intentions. Peers that send no stamps (older
-        versions) are taken as before, when neither side has one.
+        The newer intention wins, the clearing of one too (its stamp stays behind), so a
+        peer that missed an intention put or a clear cannot bring back the older one, nor
+        a mutual sync swap two replicas' intentions. Entries without stamps (from older
+        versions) are taken when neither side has one.
         """
         track = self._tracks.get(name)
         old = list(track.window) if track is not None else []
@@ -208,7 +208,7 @@ class StateExchange:
         how long each has been idle (so a synced copy leaves when the TTL says)."""
         now = self._clock()
         with self._lock:  # a copy of immutable rows only: the plain data is built after it
-            # (built under the lock, 10,000 obstacles held every write and check 132 ms)
+            # (building it under the lock would stall every write and check of a large store)
             held = [
                 (
                     name,

@@ -194,9 +194,9 @@ class ObstacleStore(StateExchange):
             return True
 
     def _stamp(self, at: float | None) -> float:
-        """When an intention (or its clearing) was sent: ``at``, but never after now. A
-        publisher whose clock ran 10 minutes ahead pinned its intention that long: every
-        newer one, every clear, and acknowledged writes (stamped now) lost to it."""
+        """When an intention (or its clearing) was sent: ``at``, but never after now, so a
+        publisher whose clock runs ahead cannot pin its intention over every newer one,
+        every clear and acknowledged writes (stamped now)."""
         now = self._wall()
         return now if at is None else min(at, now)
 
@@ -281,8 +281,8 @@ class ObstacleStore(StateExchange):
 
     def sweep_if_due(self) -> None:
         """``evict_expired`` when a tenth of the TTL (at most 5 s) has passed since the last
-        sweep: a predictor in process has no service's sweeper thread, and its checks kept
-        obstacles long dead."""
+        sweep: a predictor in process has no service's sweeper thread, and without this its
+        checks would keep obstacles long dead."""
         ttl = self.config.ttl
         if ttl is not None and self._clock() - self._swept >= min(5.0, ttl / 10):
             self.evict_expired()
@@ -380,7 +380,7 @@ class ObstacleStore(StateExchange):
             ti, pos, vel, pv, vv = snap.intention
             intent = (ti, np.array(pos), np.array(vel), np.array(pv), np.array(vv))
         if self.config.prior_mean == "zero" and not self._warned_far:
-            far = max(abs(a[-1, 1]), abs(a[-1, 2]))  # the newest: every build asks (0.4 µs)
+            far = max(abs(a[-1, 1]), abs(a[-1, 2]))  # the newest: every build asks (cheap)
             if far > FAR_FROM_ORIGIN:
                 self._warned_far = True  # once: a fleet in world coordinates is all far
                 log.warning(
