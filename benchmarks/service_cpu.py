@@ -1,0 +1,140 @@
+"""The service's CPU per check against an empty queryable's CPU per query, same run.
+
+    python benchmarks/service_cpu.py [--queries 3000] [--rounds 3]
+
+Starts `tubecast serve` and an empty queryable (replies of a CheckResult's size at
+once) pinned to core 0, feeds 10 obstacles, and from core 1 sends sequential bare
+``get``s of one pre-encoded 10-obstacle × 2-candidate check (msgpack) to the
+replica, then the same payload to the empty queryable, alternating, for
+``--rounds``. Each process's CPU comes from ``/proc/PID/stat`` (user + system),
+before and after, so the client's own work does not count. The same check in
+process (``Predictor.check_bytes``, warm, ``time.process_time``) is the engine's
+share. What is read: the service's CPU per check beyond the engine's, over the
+empty queryable's CPU per query (target ≤ 1.5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import time
+
+import numpy as np
+from service_latency import (
+    bench_config,
+    endpoints,
+    exit_on_sigterm,
+    feed,
+    request,
+    serve_in,
+    start_empty,
+    wait_answer,
+)
+
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of process ``pid`` and its threads so far."""
+    with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def in_process(n: int) -> float:
+    """CPU seconds per warm ``check_bytes`` of the benchmark's check, in this process."""
+    from tubecast.schemas import IngestRequest, Observation
+    from tubecast.service import Predictor
+
+    p = Predictor(calibration="off")
+    p.ingest(
+        IngestRequest(
+            observations=[
+                Observation(
+                    obstacle=f"o{i}",
+                    t=t,
+                    position=(3 * i + 10 * t, 2.0 * i - 9),
+                    velocity=(10 / 3, 0.0),
+                )
+                for i in range(10)
+                for t in np.linspace(0, 1, 10)
+            ]
+        )
+    )
+    req = request()
+    for _ in range(200):
+        p.check_bytes(req)
+    t0 = time.process_time()
+    for _ in range(n):
+        p.check_bytes(req)
+    return (time.process_time() - t0) / n
+
+
+def timed(session, key: str, payload: bytes, encoding, n: int, pid: int) -> float:
+    """CPU seconds of process ``pid`` per ``get`` of ``payload`` on ``key``, ``n`` of them."""
+    before = cpu_s(pid)
+    for _ in range(n):
+        replies = list(session.get(key, payload=payload, encoding=encoding))
+        if not replies or replies[0].ok is None:
+            raise SystemExit(f"{key}: no reply, or an error")
+    return (cpu_s(pid) - before) / n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--queries", type=int, default=3000)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args()
+    exit_on_sigterm()
+    import zenoh
+
+    from tubecast.client import Client
+    from tubecast.schemas import Keys, codec
+
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        raise SystemExit("needs two cores: the processes measured on one, the client on another")
+    os.sched_setaffinity(0, {cores[0]})  # the service and the empty queryable inherit it
+    with contextlib.ExitStack() as stack:
+        ep, empty_ep = endpoints()
+        serve = serve_in(stack, ep)
+        size = feed(ep)
+        empty = start_empty(stack, empty_ep, size)
+        os.sched_setaffinity(0, {cores[1]})
+        payload = codec.encode(request())
+        enc = zenoh.Encoding(codec.MSGPACK)
+        with Client(connect=[ep]) as c:
+            replica = c.replicas[0]
+        key = Keys().replica_check(replica)
+        service, floor = [], []
+        with zenoh.open(bench_config(ep, empty_ep)) as s:
+            wait_answer(s, key, f"answer of {key}", payload=payload, encoding=enc)
+            wait_answer(s, "bench/empty", "answer of the empty queryable")
+            for _ in range(300):  # warm both, and zenoh's buffers
+                list(s.get(key, payload=payload, encoding=enc))
+                list(s.get("bench/empty", payload=payload, encoding=enc))
+            for r in range(args.rounds):
+                service.append(timed(s, key, payload, enc, args.queries, serve.pid))
+                floor.append(timed(s, "bench/empty", payload, enc, args.queries, empty.pid))
+                print(
+                    f"  round {r + 1}: service {service[-1] * 1e6:6.1f} µs/check, "
+                    f"empty queryable {floor[-1] * 1e6:6.1f} µs/query",
+                    flush=True,
+                )
+        engine = in_process(args.queries)
+    svc, empty_q = float(np.median(service)), float(np.median(floor))
+    print(
+        f"10 obstacles × 2 candidates, reply {size} B, {args.queries} sequential gets a "
+        f"round, median of {args.rounds} rounds (service and empty queryable on core "
+        f"{cores[0]}, client on core {cores[1]}):"
+    )
+    print(f"  service CPU per check       {svc * 1e6:7.1f} µs")
+    print(f"  the check in process        {engine * 1e6:7.1f} µs  (Predictor.check_bytes, warm)")
+    print(f"  empty queryable per query   {empty_q * 1e6:7.1f} µs")
+    ratio = (svc - engine) / empty_q
+    print(f"  (service − in process) / empty = {ratio:.2f}  (target ≤ 1.5)")
+
+
+if __name__ == "__main__":
+    main()
