@@ -508,6 +508,8 @@ def test_a_query_zenoh_dispatches_after_stop_began_is_still_answered(session_pai
     config = ServerConfig(sync_timeout=0.2, sync_wait=0.0, catch_up=())
     server = Server(Predictor(), a, config, lanes=Lagging)
     server.start()
+    # the status queryable reaches b's session a moment after start returns
+    wait_for(lambda: bool(ask(b, "tubecast/@v1/status")), what="the status queryable")
     assert codes(ask(b, "tubecast/@v1/status")) == ["ok"]
     out: dict[str, object] = {}
 
