@@ -23,6 +23,7 @@ ENV PATH=/opt/tubecast/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     TUBECAST_LISTEN=tcp/0.0.0.0:7447 \
     TUBECAST_ZID_FILE=/tmp/tubecast.zid \
+    TUBECAST_METRICS_HOST=0.0.0.0 \
     NUMBA_CACHE_DIR=/opt/numba-cache
 # Compile the numba kernels once here (≈ 25 s), not at every start. The cache is
 # this CPU's: on another model a replica compiles at each start (≈ 40 s, hence the
@@ -33,7 +34,8 @@ RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin tube
 USER 10001
 # Mount configs here: their relative paths (users.txt, certificates) start here.
 WORKDIR /etc/tubecast
-EXPOSE 7447
+# 9464: Prometheus metrics, served when TUBECAST_METRICS_PORT=9464 is set
+EXPOSE 7447 9464
 # Ask the service itself: succeed only when this replica answers Status.
 HEALTHCHECK --interval=10s --timeout=8s --start-period=90s --retries=3 \
     CMD ["tubecast", "status", "--self", "--timeout", "3"]

@@ -22,6 +22,8 @@ services:
       TUBECAST_CONNECT: tcp/router:7447
       TUBECAST_LISTEN: ""  # behind the router: no listener of its own (the image's default)
       TUBECAST_LOG: INFO
+      # Prometheus metrics: set TUBECAST_METRICS_PORT: "9464" and scrape each replica's
+      # tubecast:9464/metrics from a Prometheus on this network (docs/reliability.md)
     depends_on:
       - router
     deploy:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 from collections import Counter, deque
@@ -14,14 +15,21 @@ worker to wake up or finish earlier checks), decoding the request, the check
 itself, encoding the result, handing the reply to zenoh."""
 
 
+BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 5.0)
+"""Upper bounds (s) of the duration histograms' buckets; one more bucket takes the rest."""
+
+
 class Metrics:
-    """Monotonic counters plus the last ``window`` samples of each named duration."""
+    """Monotonic counters, the last ``window`` samples of each named duration, and a
+    histogram of every sample since the start (for Prometheus)."""
 
     def __init__(self, window: int = 4096) -> None:
         self._lock = threading.Lock()
         self._counters: Counter[str] = Counter()
         self._window = window
         self._samples: dict[str, deque[float]] = {}
+        self._buckets: dict[str, list[int]] = {}
+        self._sums: dict[str, float] = {}
 
     def inc(self, name: str, by: int = 1) -> None:
         with self._lock:
@@ -34,7 +42,25 @@ class Metrics:
                 samples = self._samples.get(name)
                 if samples is None:
                     samples = self._samples[name] = deque(maxlen=self._window)
+                    self._buckets[name] = [0] * (len(BUCKETS) + 1)
                 samples.append(value)
+                self._buckets[name][bisect.bisect_left(BUCKETS, value)] += 1
+                self._sums[name] = self._sums.get(name, 0.0) + value
+
+    def histograms(self) -> dict[str, tuple[list[tuple[str, int]], float]]:
+        """Per duration: cumulative ``(upper bound, count)`` buckets ending with ``+Inf``,
+        and the sum of every sample, s (Prometheus's histogram)."""
+        with self._lock:
+            held = {name: (list(b), self._sums[name]) for name, b in self._buckets.items()}
+        out: dict[str, tuple[list[tuple[str, int]], float]] = {}
+        for name, (counts, total) in held.items():
+            bounds = [repr(b) for b in BUCKETS] + ["+Inf"]
+            running, cumulative = 0, []
+            for bound, n in zip(bounds, counts, strict=True):
+                running += n
+                cumulative.append((bound, running))
+            out[name] = (cumulative, total)
+        return out
 
     def counters(self) -> dict[str, int]:
         with self._lock:

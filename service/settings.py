@@ -263,6 +263,24 @@ SETTINGS: tuple[Setting, ...] = (
         metavar="US",
     ),
     Setting(
+        "metrics_port",
+        None,
+        "serve Prometheus metrics at http://HOST:PORT/metrics (0: a free port)",
+        "serve the replica's metrics in Prometheus text format at "
+        "`http://HOST:PORT/metrics` (0: a free port, printed in the ready line); unset: no "
+        "metrics endpoint ([reliability.md](reliability.md#metrics))",
+        kind=int,
+        least=0,
+        metavar="PORT",
+    ),
+    Setting(
+        "metrics_host",
+        "127.0.0.1",
+        "the address the metrics endpoint listens on",
+        "the address the metrics endpoint listens on (the image sets `0.0.0.0`)",
+        metavar="HOST",
+    ),
+    Setting(
         "log_level",
         "INFO",
         "python log level",

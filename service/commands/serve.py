@@ -79,6 +79,25 @@ def _cpu_latency(us: int | None) -> contextlib.AbstractContextManager[object]:
     return held
 
 
+def _exporter(args: argparse.Namespace) -> Any:
+    """The metrics endpoint, bound now when ``--metrics-port`` (or its variable) asks for
+    one: a taken port stops the service before the kernels' warm-up, naming it."""
+    port = _number(args, "metrics_port")
+    if port is None:
+        return None
+    host = args.metrics_host or os.environ.get(ENV["metrics_host"]) or default("metrics_host")
+    if port > 65535:
+        raise SystemExit(f"tubecast serve: metrics port: expected at most 65535, got {port}")
+    from ..server.exporter import Exporter
+
+    try:
+        exporter = Exporter(port, host)
+    except OSError as e:
+        raise SystemExit(f"tubecast serve: metrics on {host}:{port}: {e}") from None
+    log.info("metrics at %s", exporter.url)
+    return exporter
+
+
 def _number(args: argparse.Namespace, name: str) -> Any:
     """``--name`` or its environment variable as the setting's kind, at least its least;
     None when neither is set. Anything else stops the service before it starts, naming
@@ -209,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
     if check_work is not None:
         predictor_config.max_check_work = check_work or None
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
+    exporter = _exporter(args)
     from ..predictor import warm_up
 
     done, opened = threading.Event(), threading.Event()
@@ -241,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
         opened.set()
         server = Server(Predictor(predictor_config), session, server_config)
         servers.append(server)
+        if exporter is not None:  # a syncing replica is seen too
+            exporter.attach(server)
         if done.is_set():  # a signal while the session opened
             log.info("shutting down before serving")
             return 0
@@ -257,7 +279,8 @@ def run(args: argparse.Namespace) -> int:
                 ),
             )
             zid_file = _write_zid(server.zid)
-            print(f"tubecast serve: ready replica={server.zid}", flush=True)
+            metrics = f" metrics={exporter.url}" if exporter is not None else ""
+            print(f"tubecast serve: ready replica={server.zid}{metrics}", flush=True)
             try:
                 signals.wait(done)
                 log.info("shutting down")
@@ -265,4 +288,6 @@ def run(args: argparse.Namespace) -> int:
                 if zid_file:
                     with contextlib.suppress(OSError):
                         os.remove(zid_file)
+                if exporter is not None:
+                    exporter.stop()
     return 0

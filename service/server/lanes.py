@@ -67,6 +67,10 @@ class Lanes:
         for t, _ in self._workers:
             t.join(max(0.0, deadline - time.monotonic()))
 
+    def depths(self) -> dict[str, int]:
+        """Queries waiting in each lane now."""
+        return {name: q.qsize() for name, q in self.queues.items()}
+
     @property
     def running(self) -> bool:
         """Whether any worker thread is alive."""
