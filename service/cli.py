@@ -228,6 +228,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(run=_command("fit.fit"), needs_service=True)
 
+    p = sub.add_parser("view", help="a live web view of the replicas' tubes and pools")
+    _add_network(p)
+    p.add_argument("--port", type=_at_least(int, 0, 65535), default=8040, help="HTTP port (8040)")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="HTTP address to listen on (default 127.0.0.1)"
+    )
+    p.add_argument(
+        "--horizon", type=_at_least(float, 0.1, 600.0), default=3.0, help="seconds drawn (3)"
+    )
+    p.add_argument(
+        "--interval", type=_at_least(float, 0.05, 60.0), default=0.5, help="seconds between looks"
+    )
+    p.add_argument(
+        "--timeout", type=_at_least(float, 0.01, 3600.0), default=2.0, help="query timeout (2)"
+    )
+    p.set_defaults(run=_command("view.run"), needs_service=False)
+
     p = sub.add_parser("router", help="a zenoh router in Python (where no zenohd is at hand)")
     _add_network(p)
     p.set_defaults(run=_command_module("commands.router"), needs_service=False)

@@ -1,0 +1,47 @@
+"""``tubecast view``: serve the live web view until SIGTERM/SIGINT (docs/cli.md#view)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+
+from . import signals
+
+log = logging.getLogger("tubecast.view")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tubecast.client import Client
+
+    from ..view.watch import Watcher
+    from ..view.web import bind
+
+    logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        http = bind(args.host, args.port)  # before zenoh opens: a taken port fails at once
+    except OSError as e:
+        raise SystemExit(f"tubecast view: {args.host}:{args.port}: {e}") from None
+    done = threading.Event()
+    signals.on_stop_signals(done.set)
+    with Client(
+        connect=args.connect,
+        listen=args.listen,
+        mode=args.mode or "peer",
+        namespace=args.namespace or "tubecast",
+        timeout=args.timeout,
+        config=args.config,
+    ) as client:
+        watcher = Watcher(client, horizon=args.horizon, interval=args.interval)
+        http.watcher = watcher
+        watcher.start()
+        threading.Thread(target=http.serve_forever, name="tubecast-view-http", daemon=True).start()
+        host, port = str(http.server_address[0]), int(http.server_address[1])
+        print(f"tubecast view: http://{host}:{port}/", flush=True)
+        try:
+            signals.wait(done)
+        finally:
+            http.shutdown()
+            http.server_close()
+            watcher.stop()
+    return 0

@@ -1,0 +1,137 @@
+"""The view's one page: a canvas of the tubes and a table of the pools, fed by /events."""
+
+PAGE = """<!doctype html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<title>tubecast view</title>
+<style>
+  body { margin: 0; font: 13px system-ui, sans-serif; display: flex; height: 100vh; }
+  #map { flex: 1; background: #fbfbf8; cursor: grab; }
+  aside { width: 320px; overflow: auto; padding: 8px 12px; border-left: 1px solid #ddd; }
+  h1 { font-size: 15px; margin: 4px 0 8px; }
+  table { border-collapse: collapse; width: 100%; margin-bottom: 10px; }
+  td, th { padding: 2px 4px; text-align: right; border-bottom: 1px solid #eee; }
+  td:first-child, th:first-child { text-align: left; }
+  .off { color: #a33; } .on { color: #286; }
+  button { margin-right: 4px; }
+  #obstacles tr { cursor: pointer; } #obstacles tr.followed { background: #eef; }
+</style>
+</head>
+<body>
+<canvas id="map"></canvas>
+<aside>
+  <h1>tubecast view</h1>
+  <div><button id="pause">pause</button><button id="fit">fit all</button>
+    <span id="summary">waiting for the replicas…</span></div>
+  <p>Tubes: μ ± 2σ boxes over the next <span id="horizon">?</span> s, darker nearer now.
+    Drag to pan, wheel to zoom, click a row to follow an obstacle.</p>
+  <h2>Calibration pools</h2>
+  <table id="pools"><thead><tr><th>pool</th><th>state</th><th>samples</th>
+    <th>cov x @1 s</th><th>cov y @1 s</th></tr></thead><tbody></tbody></table>
+  <h2>Obstacles</h2>
+  <table id="obstacles"><thead><tr><th>id</th><th>pool</th><th>as of</th></tr></thead>
+    <tbody></tbody></table>
+</aside>
+<script>
+const canvas = document.getElementById("map"), ctx = canvas.getContext("2d");
+let state = {obstacles: [], pools: [], replicas: 0}, paused = false, follow = null;
+let view = {x: 0, y: 0, scale: 4}, fitted = false;
+const colours = {};
+function colour(pool) {
+  if (!(pool in colours)) {
+    const h = [...String(pool)].reduce((a, c) => (a * 31 + c.charCodeAt(0)) % 360, 7);
+    colours[pool] = h;
+  }
+  return colours[pool];
+}
+function resize() { canvas.width = canvas.clientWidth; canvas.height = canvas.clientHeight; }
+function toScreen(x, y) {
+  return [canvas.width / 2 + (x - view.x) * view.scale,
+          canvas.height / 2 - (y - view.y) * view.scale];
+}
+function fitAll() {
+  const pts = state.obstacles.flatMap(o => o.samples.map(s => [s[1], s[2]]));
+  if (!pts.length) return;
+  const xs = pts.map(p => p[0]), ys = pts.map(p => p[1]);
+  const w = Math.max(...xs) - Math.min(...xs) + 20, h = Math.max(...ys) - Math.min(...ys) + 20;
+  view.x = (Math.max(...xs) + Math.min(...xs)) / 2;
+  view.y = (Math.max(...ys) + Math.min(...ys)) / 2;
+  view.scale = Math.min(canvas.width / w, canvas.height / h);
+  fitted = true;
+}
+function draw() {
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  if (follow) {
+    const o = state.obstacles.find(o => o.id === follow);
+    if (o) { view.x = o.samples[0][1]; view.y = o.samples[0][2]; }
+  }
+  for (const o of state.obstacles) {
+    const hue = colour(o.category || "default"), n = o.samples.length;
+    o.samples.forEach((s, i) => {
+      const [x0, y0] = toScreen(s[1] - 2 * s[3], s[2] + 2 * s[4]);
+      const [x1, y1] = toScreen(s[1] + 2 * s[3], s[2] - 2 * s[4]);
+      ctx.fillStyle = `hsla(${hue}, 60%, 45%, ${0.35 * (1 - i / n) + 0.05})`;
+      ctx.fillRect(x0, y0, x1 - x0, y1 - y0);
+    });
+    ctx.strokeStyle = `hsl(${hue}, 60%, 30%)`;
+    ctx.beginPath();
+    o.samples.forEach((s, i) => {
+      const [x, y] = toScreen(s[1], s[2]);
+      i ? ctx.lineTo(x, y) : ctx.moveTo(x, y);
+    });
+    ctx.stroke();
+    const [x, y] = toScreen(o.samples[0][1], o.samples[0][2]);
+    ctx.fillStyle = "#222";
+    ctx.fillText(o.id, x + 4, y - 4);
+  }
+}
+function tables() {
+  document.getElementById("summary").textContent =
+    `${state.obstacles.length} obstacles, ${state.replicas} replica(s)`;
+  document.getElementById("horizon").textContent = state.horizon;
+  const cov = (p, axis) => {
+    const c = p.coverage && p.coverage["1"];
+    return c ? (100 * c[axis]).toFixed(1) + " %" : "–";
+  };
+  document.querySelector("#pools tbody").innerHTML = state.pools.map(p =>
+    `<tr><td>${p.pool}</td><td class="${p.calibrated ? "on" : "off"}">` +
+    `${p.calibrated ? "calibrated" : "cold"}</td><td>${p.samples}</td>` +
+    `<td>${cov(p, 0)}</td><td>${cov(p, 1)}</td></tr>`).join("");
+  const rows = state.obstacles.slice(0, 500).map(o =>
+    `<tr data-id="${o.id}" class="${o.id === follow ? "followed" : ""}"><td>${o.id}</td>` +
+    `<td>${o.category || "default"}</td><td>${o.as_of.toFixed(2)}</td></tr>`);
+  document.querySelector("#obstacles tbody").innerHTML = rows.join("");
+}
+document.querySelector("#obstacles").addEventListener("click", e => {
+  const row = e.target.closest("tr[data-id]");
+  if (row) { follow = follow === row.dataset.id ? null : row.dataset.id; tables(); draw(); }
+});
+document.getElementById("pause").onclick = e => {
+  paused = !paused; e.target.textContent = paused ? "resume" : "pause";
+};
+document.getElementById("fit").onclick = () => { follow = null; fitAll(); draw(); };
+let drag = null;
+canvas.onmousedown = e => { drag = [e.clientX, e.clientY]; };
+window.onmouseup = () => { drag = null; };
+canvas.onmousemove = e => {
+  if (!drag) return;
+  view.x -= (e.clientX - drag[0]) / view.scale; view.y += (e.clientY - drag[1]) / view.scale;
+  drag = [e.clientX, e.clientY]; follow = null; draw();
+};
+canvas.onwheel = e => { e.preventDefault(); view.scale *= e.deltaY < 0 ? 1.2 : 1 / 1.2; draw(); };
+window.onresize = () => { resize(); draw(); };
+resize();
+const events = new EventSource("events");
+events.onmessage = e => {
+  if (paused) return;
+  state = JSON.parse(e.data);
+  if (!fitted) fitAll();
+  tables(); draw();
+  document.body.dataset.version = state.version;
+  document.body.dataset.obstacles = state.obstacles.length;
+};
+</script>
+</body>
+</html>
+"""
