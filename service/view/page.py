@@ -1,5 +1,15 @@
 """The view's one page: a canvas of the tubes and a table of the pools, fed by /events."""
 
+import json
+from typing import Any
+
+
+def render(snapshot: dict[str, Any]) -> bytes:
+    """The page with ``snapshot`` in it, so it draws before its first event arrives."""
+    data = json.dumps(snapshot, separators=(",", ":")).replace("</", "<\\/")
+    return PAGE.replace("/*SNAPSHOT*/null", data).encode()
+
+
 PAGE = """<!doctype html>
 <html lang="en">
 <head>
@@ -7,8 +17,11 @@ PAGE = """<!doctype html>
 <title>tubecast view</title>
 <style>
   body { margin: 0; font: 13px system-ui, sans-serif; display: flex; height: 100vh; }
-  #map { flex: 1; background: #fbfbf8; cursor: grab; }
-  aside { width: 320px; overflow: auto; padding: 8px 12px; border-left: 1px solid #ddd; }
+  main { flex: 1; min-width: 0; position: relative; }
+  #map { position: absolute; inset: 0; width: 100%; height: 100%; background: #fbfbf8;
+    cursor: grab; }
+  aside { width: 320px; flex: none; overflow: auto; padding: 8px 12px;
+    border-left: 1px solid #ddd; }
   h1 { font-size: 15px; margin: 4px 0 8px; }
   table { border-collapse: collapse; width: 100%; margin-bottom: 10px; }
   td, th { padding: 2px 4px; text-align: right; border-bottom: 1px solid #eee; }
@@ -19,7 +32,7 @@ PAGE = """<!doctype html>
 </style>
 </head>
 <body>
-<canvas id="map"></canvas>
+<main><canvas id="map"></canvas></main>
 <aside>
   <h1>tubecast view</h1>
   <div><button id="pause">pause</button><button id="fit">fit all</button>
@@ -37,12 +50,9 @@ PAGE = """<!doctype html>
 const canvas = document.getElementById("map"), ctx = canvas.getContext("2d");
 let state = {obstacles: [], pools: [], replicas: 0}, paused = false, follow = null;
 let view = {x: 0, y: 0, scale: 4}, fitted = false;
-const colours = {};
-function colour(pool) {
-  if (!(pool in colours)) {
-    const h = [...String(pool)].reduce((a, c) => (a * 31 + c.charCodeAt(0)) % 360, 7);
-    colours[pool] = h;
-  }
+const colours = {}, HUES = [210, 25, 130, 280, 0, 180, 55, 320];
+function colour(pool) {  // a distinct hue per pool, in the order pools appear
+  if (!(pool in colours)) colours[pool] = HUES[Object.keys(colours).length % HUES.length];
   return colours[pool];
 }
 function resize() { canvas.width = canvas.clientWidth; canvas.height = canvas.clientHeight; }
@@ -54,7 +64,7 @@ function fitAll() {
   const pts = state.obstacles.flatMap(o => o.samples.map(s => [s[1], s[2]]));
   if (!pts.length) return;
   const xs = pts.map(p => p[0]), ys = pts.map(p => p[1]);
-  const w = Math.max(...xs) - Math.min(...xs) + 20, h = Math.max(...ys) - Math.min(...ys) + 20;
+  const w = Math.max(...xs) - Math.min(...xs) + 40, h = Math.max(...ys) - Math.min(...ys) + 40;
   view.x = (Math.max(...xs) + Math.min(...xs)) / 2;
   view.y = (Math.max(...ys) + Math.min(...ys)) / 2;
   view.scale = Math.min(canvas.width / w, canvas.height / h);
@@ -71,8 +81,11 @@ function draw() {
     o.samples.forEach((s, i) => {
       const [x0, y0] = toScreen(s[1] - 2 * s[3], s[2] + 2 * s[4]);
       const [x1, y1] = toScreen(s[1] + 2 * s[3], s[2] - 2 * s[4]);
-      ctx.fillStyle = `hsla(${hue}, 60%, 45%, ${0.35 * (1 - i / n) + 0.05})`;
+      const fade = 1 - i / n;
+      ctx.fillStyle = `hsla(${hue}, 60%, 45%, ${0.12 * fade})`;
       ctx.fillRect(x0, y0, x1 - x0, y1 - y0);
+      ctx.strokeStyle = `hsla(${hue}, 60%, 35%, ${0.15 + 0.6 * fade})`;
+      ctx.strokeRect(x0, y0, x1 - x0, y1 - y0);
     });
     ctx.strokeStyle = `hsl(${hue}, 60%, 30%)`;
     ctx.beginPath();
@@ -122,15 +135,17 @@ canvas.onmousemove = e => {
 canvas.onwheel = e => { e.preventDefault(); view.scale *= e.deltaY < 0 ? 1.2 : 1 / 1.2; draw(); };
 window.onresize = () => { resize(); draw(); };
 resize();
-const events = new EventSource("events");
-events.onmessage = e => {
-  if (paused) return;
-  state = JSON.parse(e.data);
+function show(snapshot) {
+  state = snapshot;
   if (!fitted) fitAll();
   tables(); draw();
   document.body.dataset.version = state.version;
   document.body.dataset.obstacles = state.obstacles.length;
-};
+}
+const initial = /*SNAPSHOT*/null;  // the snapshot when the page was served: drawn at once
+if (initial && initial.version > 0) show(initial);
+const events = new EventSource("events");
+events.onmessage = e => { if (!paused) show(JSON.parse(e.data)); };
 </script>
 </body>
 </html>

@@ -14,7 +14,7 @@ import logging
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-from .page import PAGE
+from .page import render
 from .watch import Watcher
 
 log = logging.getLogger("tubecast.view")
@@ -41,7 +41,8 @@ class Handler(BaseHTTPRequestHandler):
         watcher = self.server.watcher
         path = self.path.split("?", 1)[0]
         if path == "/":
-            self._send(200, "text/html; charset=utf-8", PAGE.encode())
+            page = render({"version": watcher.version, **watcher.snapshot})
+            self._send(200, "text/html; charset=utf-8", page)
         elif path == "/state.json":
             body = json.dumps({"version": watcher.version, **watcher.snapshot}).encode()
             self._send(200, "application/json", body)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import socket
 import subprocess
 import urllib.request
@@ -11,6 +13,15 @@ from tests.conftest import free_port, stop, wait_for, wait_line
 from tests.integration.conftest import tubecast_exe
 from tubecast.client import Client
 from tubecast.schemas import IngestRequest, Observation
+
+HEADLESS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--timeout=5000",
+    "--window-size=1200,640",
+)
+"""Chromium without a display; ``--timeout`` ends the load (the event stream stays open)."""
 
 
 def get(url: str) -> tuple[str, bytes]:
@@ -65,6 +76,20 @@ def test_the_view_shows_what_the_replica_holds(service, tmp_path) -> None:
             assert abs(first[1] - obs[[o.obstacle for o in obs].index(name) + 9].position[0]) < 1
             assert first[3] > 0 and last[3] > first[3], "σ grows over the horizon"
         assert {p["pool"] for p in snap["pools"]} <= {"default", "ped"}
+        browser = shutil.which("chromium") or shutil.which("chromium-browser")
+        if browser is None:
+            print("chromium is not installed: the page is not drawn by a browser here")
+        else:  # the page as a browser runs it: its script draws the snapshot
+            dom = subprocess.run(  # the page draws the snapshot it is served with
+                [browser, *HEADLESS, "--timeout=20000", "--dump-dom", url],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            ).stdout
+            body = re.search(r"<body[^>]*>", dom)
+            assert body is not None and 'data-obstacles="4"' in body.group(0), body
+            rows = re.findall(r'<tr data-id="([\w.-]+)"', dom)  # not the script's template
+            assert sorted(rows) == sorted(truth)
         with urllib.request.urlopen(url + "events", timeout=5.0) as r:
             assert r.headers["Content-Type"] == "text/event-stream"
             line = r.readline().decode()
