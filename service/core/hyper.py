@@ -27,7 +27,7 @@ class AxisHyper:
 
 @dataclass(frozen=True)
 class Hyper:
-    """Hyperparameters of both axes; the paper's values (§V) by default."""
+    """Hyperparameters of both axes; the paper's values (its section V) by default."""
 
     x: AxisHyper = AxisHyper()
     y: AxisHyper = AxisHyper()
@@ -40,4 +40,4 @@ class Hyper:
 
 
 PAPER = Hyper()
-"""θ_f = 10, θ_v = 30, τ = 11 on both axes (paper §V)."""
+"""θ_f = 10, θ_v = 30, τ = 11 on both axes (the paper's section V)."""
