@@ -13,18 +13,21 @@ from pydantic import BaseModel
 from tubecast.schemas import CheckRequest, IngestRequest, TubecastError, codec
 from tubecast.schemas.errors import TransportError
 
+from ..settings import default
+
 M = TypeVar("M", bound=BaseModel)
 R = TypeVar("R")
 
 
-def _client(args: argparse.Namespace) -> Any:
+def client_from(args: argparse.Namespace) -> Any:
+    """A ``Client`` from a command's network options and ``--timeout``."""
     from tubecast.client import Client
 
     return Client(
         connect=args.connect,
         listen=args.listen,
-        mode=args.mode or "peer",
-        namespace=args.namespace or "tubecast",
+        mode=args.mode or default("mode"),
+        namespace=args.namespace or default("namespace"),
         timeout=args.timeout,
         config=args.config,
     )
@@ -73,7 +76,7 @@ def _send(
     if request is None:
         return 2
     try:
-        with _client(args) as client:
+        with client_from(args) as client:
             return call(client, request)
     except TubecastError as e:
         print(f"tubecast {command}: {_failure(e)}", file=sys.stderr)
@@ -179,7 +182,7 @@ def status(args: argparse.Namespace) -> int:
         print("tubecast status --self: no replica id file (TUBECAST_ZID_FILE)", file=sys.stderr)
         return 1
     try:
-        with _client(args) as client:
+        with client_from(args) as client:
             if args.wait:
                 import time
 

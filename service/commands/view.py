@@ -7,13 +7,12 @@ import logging
 import threading
 
 from . import signals
+from .queries import client_from
 
 log = logging.getLogger("tubecast.view")
 
 
 def run(args: argparse.Namespace) -> int:
-    from tubecast.client import Client
-
     from ..view.watch import Watcher
     from ..view.web import bind
 
@@ -24,14 +23,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"tubecast view: {args.host}:{args.port}: {e}") from None
     done = threading.Event()
     signals.on_stop_signals(done.set)
-    with Client(
-        connect=args.connect,
-        listen=args.listen,
-        mode=args.mode or "peer",
-        namespace=args.namespace or "tubecast",
-        timeout=args.timeout,
-        config=args.config,
-    ) as client:
+    with client_from(args) as client:
         watcher = Watcher(client, horizon=args.horizon, interval=args.interval)
         http.watcher = watcher
         watcher.start()
