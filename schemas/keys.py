@@ -86,6 +86,11 @@ class Keys:
         return f"{self.root}/status"
 
     @property
+    def checks(self) -> str:
+        """Where a replica publishes some of its checks, for ``tubecast view``."""
+        return f"{self.root}/checks"
+
+    @property
     def state(self) -> str:
         return f"{self.root}/state"
 

@@ -263,6 +263,17 @@ SETTINGS: tuple[Setting, ...] = (
         metavar="US",
     ),
     Setting(
+        "publish_checks",
+        0.0,
+        "publish up to N checks a second, with their results, for tubecast view (0: none)",
+        "publish up to this many checks a second, each request with its result, on "
+        "`ns/@v1/checks`, where `tubecast view` draws them ([cli.md](cli.md#view)); the rest "
+        "are not published, and 0 publishes none. The put follows the reply",
+        kind=float,
+        least=0.0,
+        metavar="N",
+    ),
+    Setting(
         "metrics_port",
         None,
         "serve Prometheus metrics at http://HOST:PORT/metrics (0: a free port)",

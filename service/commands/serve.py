@@ -205,12 +205,14 @@ def run(args: argparse.Namespace) -> int:
     sync_timeout = _number(args, "sync_timeout")
     sync_wait = _number(args, "sync_wait")
     max_wait = _number(args, "max_wait")
+    publish_checks = _number(args, "publish_checks")
     server_config = ServerConfig(
         namespace=args.namespace or os.environ.get(ENV["namespace"]) or default("namespace"),
         workers=ServerConfig.workers if workers is None else workers,
         sync_timeout=ServerConfig.sync_timeout if sync_timeout is None else sync_timeout,
         sync_wait=ServerConfig.sync_wait if sync_wait is None else sync_wait,
         max_wait=ServerConfig.max_wait if max_wait is None else (max_wait or None),
+        publish_checks=ServerConfig.publish_checks if publish_checks is None else publish_checks,
         history=store.window,
         # idle obstacles leave within ttl + ttl/10 (the sweep's period), not ttl + 5 s
         evict_every=min(5.0, max(0.05, store.ttl / 10)) if store.ttl else 5.0,

@@ -38,6 +38,8 @@ class ServerConfig:
     catch_up: tuple[float, ...] = (2.0, 6.0)
     """Seconds after start of extra syncs: writes the peers acknowledged while this
     replica's writers were still relinking to it reach it only through them."""
+    publish_checks: float = default("publish_checks")
+    """Checks a second published on ``ns/@v1/checks`` with their results (0: none)."""
     max_wait: float | None = default("max_wait")
     """A query that waited longer than this in its lane is answered ``overloaded`` without
     being computed (its caller, at the client's default timeout of 5 s, is gone), s; None:

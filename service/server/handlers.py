@@ -7,6 +7,7 @@ and any further ones; raising a ``TubecastError`` answers that coded error.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -45,6 +46,8 @@ class Handlers:
         self.sync = sync
         self.replica = sync.replica
         self.started = time.monotonic()
+        self.tap: Callable[[bytes, str, bytes, str], None] | None = None
+        """Told each answered check (request and result bytes, with their encodings)."""
 
     def ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         data, penc = payload(query), request_encoding(query)
@@ -106,7 +109,8 @@ class Handlers:
 
     def check(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         start = time.perf_counter()
-        req = codec.decode(CheckRequest, payload(query), request_encoding(query))
+        raw, penc = payload(query), request_encoding(query)
+        req = codec.decode(CheckRequest, raw, penc)
         decoded = time.perf_counter()
         if not self.sync.synced:
             # named obstacles too: what a peer acknowledged (an intention, later rows) may
@@ -135,6 +139,8 @@ class Handlers:
         # the store's size stands in for the default list (O(1); it counts unobserved ones too)
         width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
         self.metrics.inc("checks.pairs", len(req.trajectories) * width)
+        if self.tap is not None:
+            self.tap(raw, penc, data, enc)
         return data, []
 
     def unsupported(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:

@@ -26,6 +26,7 @@ from .lanes import Lanes
 from .puts import Puts
 from .routes import Route
 from .sync import StateSync
+from .tap import CheckTap
 
 log = logging.getLogger("tubecast.server")
 
@@ -67,6 +68,7 @@ class Server:
         """Queryables, each with the event its drop callback sets."""
         self._subscribers: list[Any] = []
         self._token: Any = None
+        self._tap: CheckTap | None = None
         self._life = threading.Lock()
         """Held while ``start`` declares its routes, so a ``stop`` meanwhile waits for them."""
         self._stopped = False
@@ -132,6 +134,9 @@ class Server:
 
     def _serve(self, serving: list[Route]) -> None:
         """Declare the check routes, the token and the background threads (``start``)."""
+        if self.config.publish_checks > 0:
+            self._tap = CheckTap(self.session, self.keys, self.zid, self.config.publish_checks)
+            self.handlers.tap = self._tap
         for route in serving:
             self._declare(route)
         liveliness = self.session.liveliness()
@@ -180,6 +185,8 @@ class Server:
         self.lanes.stop(deadline)
         for s in self._subscribers:
             s.undeclare()
+        if self._tap is not None:
+            self._tap.close()
         log.info("stopped replica %s", self.zid)
 
     def _declare(self, route: Route) -> None:

@@ -38,7 +38,11 @@ PAGE = """<!doctype html>
   <div><button id="pause">pause</button><button id="fit">fit all</button>
     <span id="summary">waiting for the replicas…</span></div>
   <p>Tubes: μ ± 2σ boxes over the next <span id="horizon">?</span> s, darker nearer now.
+    Checked candidates: green safe, grey colliding, red where they collide.
     Drag to pan, wheel to zoom, click a row to follow an obstacle.</p>
+  <h2>Recent checks</h2>
+  <table id="checks"><thead><tr><th>candidate</th><th>verdict</th><th>min d</th></tr></thead>
+    <tbody></tbody></table>
   <h2>Calibration pools</h2>
   <table id="pools"><thead><tr><th>pool</th><th>state</th><th>samples</th>
     <th>cov x @1 s</th><th>cov y @1 s</th></tr></thead><tbody></tbody></table>
@@ -98,6 +102,23 @@ function draw() {
     ctx.fillStyle = "#222";
     ctx.fillText(o.id, x + 4, y - 4);
   }
+  (state.checks || []).forEach((check, k, all) => {
+    const alpha = 0.25 + 0.75 * (k + 1) / all.length;  // the newest boldest
+    for (const c of check.candidates) {
+      const inside = t => c.intervals.some(([a, b]) => t >= a && t <= b);
+      for (let i = 1; i < c.points.length; i++) {
+        const [t0, x0, y0] = c.points[i - 1], [t1, x1, y1] = c.points[i];
+        const hit = inside(t0) || inside(t1);
+        const rgb = hit ? "200, 30, 30" : c.safe ? "20, 140, 60" : "90, 90, 90";
+        ctx.strokeStyle = `rgba(${rgb}, ${alpha})`;
+        ctx.lineWidth = hit ? 4 : 2;
+        ctx.beginPath();
+        ctx.moveTo(...toScreen(x0, y0)); ctx.lineTo(...toScreen(x1, y1));
+        ctx.stroke();
+      }
+      ctx.lineWidth = 1;
+    }
+  });
 }
 function tables() {
   document.getElementById("summary").textContent =
@@ -111,6 +132,12 @@ function tables() {
     `<tr><td>${p.pool}</td><td class="${p.calibrated ? "on" : "off"}">` +
     `${p.calibrated ? "calibrated" : "cold"}</td><td>${p.samples}</td>` +
     `<td>${cov(p, 0)}</td><td>${cov(p, 1)}</td></tr>`).join("");
+  const verdicts = (state.checks || []).slice().reverse().flatMap(check => check.candidates);
+  document.querySelector("#checks tbody").innerHTML = verdicts.slice(0, 20).map(c =>
+    `<tr data-check="${c.safe ? "safe" : "collides"}"><td>${c.trajectory}</td>` +
+    `<td class="${c.safe ? "on" : "off"}">` +
+    `${c.safe ? "safe" : "collides at " + c.first_collision.toFixed(2) + " s"}</td>` +
+    `<td>${c.min_distance.toFixed(2)}</td></tr>`).join("");
   const rows = state.obstacles.slice(0, 500).map(o =>
     `<tr data-id="${o.id}" class="${o.id === follow ? "followed" : ""}"><td>${o.id}</td>` +
     `<td>${o.category || "default"}</td><td>${o.as_of.toFixed(2)}</td></tr>`);
@@ -141,6 +168,7 @@ function show(snapshot) {
   tables(); draw();
   document.body.dataset.version = state.version;
   document.body.dataset.obstacles = state.obstacles.length;
+  document.body.dataset.checks = (state.checks || []).length;
 }
 const initial = /*SNAPSHOT*/null;  // the snapshot when the page was served: drawn at once
 if (initial && initial.version > 0) show(initial);

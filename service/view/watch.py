@@ -5,16 +5,58 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from typing import Any
 
+import msgpack
 import numpy as np
 
-from tubecast.schemas import Keys, Tube, TubecastError, codec
+from tubecast.schemas import CheckRequest, CheckResult, Keys, Tube, TubecastError, codec
 
 log = logging.getLogger("tubecast.view")
 
 SAMPLES = 9
 """Times a tube is sampled at over the horizon (its newest observation first)."""
+PATH_SAMPLES = 48
+"""Times a checked candidate is sampled at over its domain."""
+RECENT_CHECKS = 12
+"""Checks the view keeps (the newest)."""
+
+
+def horner(coef: np.ndarray, breakpoints: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """PPoly-layout ``coef`` (k + 1, pieces), highest power first, at times ``ts``."""
+    piece = np.clip(np.searchsorted(breakpoints, ts, side="right") - 1, 0, len(breakpoints) - 2)
+    local = ts - breakpoints[piece]
+    values = np.zeros_like(ts)
+    for row in coef:
+        values = values * local + row[piece]
+    return values
+
+
+def checked(request: CheckRequest, result: CheckResult, at: float) -> list[dict[str, Any]]:
+    """Each candidate of a published check: sampled ``[t, x, y]``, safe or not, and where
+    it collides (the union of its obstacles' intervals)."""
+    from ..core.trajectory import from_model
+
+    out = []
+    for j, (traj, res) in enumerate(zip(request.trajectories, result.results, strict=True)):
+        path = from_model(traj, j)
+        ts = np.linspace(path.t0, path.t1, PATH_SAMPLES)
+        x = horner(path.coef[0], path.breakpoints, ts)
+        y = horner(path.coef[1], path.breakpoints, ts)
+        intervals = sorted(tuple(i) for o in res.obstacles for i in o.intervals)
+        out.append(
+            {
+                "trajectory": res.trajectory,
+                "safe": res.safe,
+                "first_collision": res.first_collision,
+                "min_distance": res.min_distance,
+                "intervals": [list(i) for i in intervals],
+                "points": [[round(float(v), 4) for v in p] for p in zip(ts, x, y, strict=True)],
+                "at": at,
+            }
+        )
+    return out
 
 
 def sample(tube: Tube, horizon: float, n: int = SAMPLES) -> list[list[float]]:
@@ -22,14 +64,9 @@ def sample(tube: Tube, horizon: float, n: int = SAMPLES) -> list[list[float]]:
     horizon`` (clipped to its last breakpoint), from its exact pieces."""
     b = np.asarray(tube.breakpoints, dtype=float)
     ts = np.linspace(tube.as_of, min(tube.as_of + horizon, b[-1]), n)
-    piece = np.clip(np.searchsorted(b, ts, side="right") - 1, 0, len(b) - 2)
-    local = ts - b[piece]
     out = [ts]
     for name in ("mean_x", "mean_y", "var_x", "var_y"):
-        c = np.asarray(getattr(tube, name), dtype=float)  # (k + 1, pieces), highest first
-        values = np.zeros_like(ts)
-        for row in c:
-            values = values * local + row[piece]
+        values = horner(np.asarray(getattr(tube, name), dtype=float), b, ts)
         out.append(np.sqrt(np.maximum(values, 0.0)) if name.startswith("var") else values)
     return [[round(float(v), 4) for v in col] for col in np.array(out).T]
 
@@ -46,13 +83,30 @@ class Watcher:
         self.horizon = horizon
         self.interval = interval
         self.version = 0
-        self.snapshot: dict[str, Any] = {"obstacles": [], "pools": [], "replicas": 0}
+        self.snapshot: dict[str, Any] = {"obstacles": [], "pools": [], "replicas": 0, "checks": []}
+        self.checks: deque[dict[str, Any]] = deque(maxlen=RECENT_CHECKS)
+        self._checks_lock = threading.Lock()  # zenoh's thread appends, the poll copies
+        self._subscriber: Any = None
         self.changed = threading.Condition()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="tubecast-view", daemon=True)
 
     def start(self) -> None:
+        self._subscriber = self.client.session.declare_subscriber(self.keys.checks, self._on_check)
         self._thread.start()
+
+    def _on_check(self, sample: Any) -> None:
+        """A check a replica published (``serve --publish-checks``)."""
+        try:
+            data = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            request = codec.decode(CheckRequest, data["request"], data["request_encoding"])
+            result = codec.decode_reply(CheckResult, data["result"], data["result_encoding"])
+            entries = checked(request, result, float(data.get("at", time.time())))
+        except Exception as e:  # a malformed or foreign sample: the view goes on
+            log.warning("ignored a published check: %s", e)
+            return
+        with self._checks_lock:
+            self.checks.append({"replica": str(data.get("replica")), "candidates": entries})
 
     @property
     def stopped(self) -> bool:
@@ -60,6 +114,8 @@ class Watcher:
 
     def stop(self) -> None:
         self._stop.set()
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
         with self.changed:
             self.changed.notify_all()
         self._thread.join(5.0)
@@ -98,9 +154,14 @@ class Watcher:
             "obstacles": obstacles,
             "pools": list(pools.values()),
             "replicas": len(statuses),
+            "checks": self._recent(),
             "horizon": self.horizon,
             "at": time.time(),
         }
+
+    def _recent(self) -> list[dict[str, Any]]:
+        with self._checks_lock:
+            return list(self.checks)
 
     def _run(self) -> None:
         while not self._stop.is_set():

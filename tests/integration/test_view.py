@@ -12,7 +12,8 @@ import urllib.request
 from tests.conftest import free_port, stop, wait_for, wait_line
 from tests.integration.conftest import tubecast_exe
 from tubecast.client import Client
-from tubecast.schemas import IngestRequest, Observation
+from tubecast.client import trajectories as tr
+from tubecast.schemas import CheckRequest, IngestRequest, Observation
 
 HEADLESS = (
     "--headless",
@@ -29,7 +30,8 @@ def get(url: str) -> tuple[str, bytes]:
         return r.headers["Content-Type"], r.read()
 
 
-def test_the_view_shows_what_the_replica_holds(service, tmp_path) -> None:
+def test_the_view_shows_what_the_replica_holds(spawn, tmp_path) -> None:
+    service = spawn("--publish-checks", "100")
     obs = [
         Observation(obstacle=f"car-{i}", t=k / 10, position=(k, 4.0 * i), velocity=(10, 0))
         for i in range(3)
@@ -43,6 +45,13 @@ def test_the_view_shows_what_the_replica_holds(service, tmp_path) -> None:
     with Client(connect=[service.endpoint]) as c:
         c.ingest(IngestRequest(observations=obs))
         truth = {name: c.tube(name) for name in ("car-0", "car-1", "car-2", "walker")}
+        request = CheckRequest(
+            trajectories=[
+                tr.straight(1.0, 3.0, (40, 0), (0, 0), name="head-on"),
+                tr.straight(1.0, 3.0, (0, 300), (20, 300), name="aside"),
+            ],
+            safety_distance=2.0,
+        )
     port = free_port()
     view = subprocess.Popen(
         [
@@ -65,6 +74,10 @@ def test_the_view_shows_what_the_replica_holds(service, tmp_path) -> None:
             return json.loads(get(url + "state.json")[1])
 
         wait_for(lambda: len(snapshot()["obstacles"]) == 4, what="the four obstacles")
+        with Client(connect=[service.endpoint]) as c:  # checked once the view listens
+            result = c.check(request)
+        assert [r.safe for r in result.results] == [False, True]
+        wait_for(lambda: snapshot()["checks"], what="the published check")
         snap = snapshot()
         assert snap["replicas"] == 1 and snap["horizon"] == 2.0
         by_id = {o["id"]: o for o in snap["obstacles"]}
@@ -76,6 +89,15 @@ def test_the_view_shows_what_the_replica_holds(service, tmp_path) -> None:
             assert abs(first[1] - obs[[o.obstacle for o in obs].index(name) + 9].position[0]) < 1
             assert first[3] > 0 and last[3] > first[3], "σ grows over the horizon"
         assert {p["pool"] for p in snap["pools"]} <= {"default", "ped"}
+        (check,) = snap["checks"]
+        assert check["replica"] == service.zid
+        head_on, aside = check["candidates"]
+        assert (head_on["trajectory"], head_on["safe"]) == ("head-on", False)
+        assert head_on["first_collision"] == result.results[0].first_collision
+        hit = sorted(tuple(i) for o in result.results[0].obstacles for i in o.intervals)
+        assert [tuple(i) for i in head_on["intervals"]] == hit
+        assert head_on["points"][0] == [1.0, 40.0, 0.0] and head_on["points"][-1] == [3.0, 0, 0]
+        assert aside["safe"] and aside["intervals"] == []
         browser = shutil.which("chromium") or shutil.which("chromium-browser")
         if browser is None:
             print("chromium is not installed: the page is not drawn by a browser here")
@@ -90,6 +112,8 @@ def test_the_view_shows_what_the_replica_holds(service, tmp_path) -> None:
             assert body is not None and 'data-obstacles="4"' in body.group(0), body
             rows = re.findall(r'<tr data-id="([\w.-]+)"', dom)  # not the script's template
             assert sorted(rows) == sorted(truth)
+            assert 'data-checks="1"' in body.group(0)
+            assert re.findall(r'<tr data-check="(\w+)"', dom) == ["collides", "safe"]
         with urllib.request.urlopen(url + "events", timeout=5.0) as r:
             assert r.headers["Content-Type"] == "text/event-stream"
             line = r.readline().decode()
