@@ -1,6 +1,6 @@
 """The service's CPU per check against an empty queryable's CPU per query, same run.
 
-    python benchmarks/service_cpu.py [--queries 3000] [--rounds 3]
+    python benchmarks/service_cpu.py [--queries 3000] [--rounds 3] [--publish-checks N]
 
 Starts `tubecast serve` and an empty queryable (replies of a CheckResult's size at
 once) pinned to core 0, feeds 10 obstacles, and from core 1 sends sequential bare
@@ -10,7 +10,10 @@ replica, then the same payload to the empty queryable, alternating, for
 before and after, so the client's own work does not count. The same check in
 process (``Predictor.check_bytes``, warm, ``time.process_time``) is the engine's
 share. What is read: the service's CPU per check beyond the engine's, over the
-empty queryable's CPU per query (target ≤ 1.5).
+empty queryable's CPU per query (target ≤ 1.5). With ``--publish-checks N`` a second
+replica, in a namespace of its own, publishes up to N checks a second for
+``tubecast view``; its rounds alternate with the first's, and the ratio of their CPU
+per check is what publishing costs (target ≤ 1.05).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import time
 
 import numpy as np
 from service_latency import (
+    STOP_S,
     bench_config,
     endpoints,
     exit_on_sigterm,
@@ -31,6 +35,11 @@ from service_latency import (
     start_empty,
     wait_answer,
 )
+
+from tubecast.service.loadtest import free_endpoint, start_service, stop_service
+
+TAPPED = "tapped"
+"""The namespace of the replica that publishes its checks (``--publish-checks``)."""
 
 TICK = os.sysconf("SC_CLK_TCK")
 
@@ -81,10 +90,27 @@ def timed(session, key: str, payload: bytes, encoding, n: int, pid: int) -> floa
     return (cpu_s(pid) - before) / n
 
 
+def feed_tapped(ep: str) -> None:
+    """The benchmark's ten obstacles, to the replica in ``TAPPED``."""
+    from tubecast.client import Client
+    from tubecast.schemas import IngestRequest, Observation
+
+    obs = [
+        Observation(
+            obstacle=f"o{i}", t=t, position=(3 * i + 10 * t, 2.0 * i - 9), velocity=(10 / 3, 0)
+        )
+        for i in range(10)
+        for t in np.linspace(0, 1, 10)
+    ]
+    with Client(connect=[ep], namespace=TAPPED) as c:
+        c.ingest(IngestRequest(observations=obs))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--queries", type=int, default=3000)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--publish-checks", type=float, default=None, metavar="N")
     args = ap.parse_args()
     exit_on_sigterm()
     import zenoh
@@ -101,22 +127,42 @@ def main() -> None:
         serve = serve_in(stack, ep)
         size = feed(ep)
         empty = start_empty(stack, empty_ep, size)
+        tapped = tap_ep = None
+        if args.publish_checks is not None:
+            tap_ep = free_endpoint()
+            tapped = start_service(
+                tap_ep, "--namespace", TAPPED, "--publish-checks", str(args.publish_checks)
+            )
+            stack.callback(stop_service, tapped, STOP_S)
+            feed_tapped(tap_ep)
         os.sched_setaffinity(0, {cores[1]})
         payload = codec.encode(request())
         enc = zenoh.Encoding(codec.MSGPACK)
         with Client(connect=[ep]) as c:
             replica = c.replicas[0]
         key = Keys().replica_check(replica)
-        service, floor = [], []
-        with zenoh.open(bench_config(ep, empty_ep)) as s:
+        tap_key = None
+        if tap_ep is not None:
+            with Client(connect=[tap_ep], namespace=TAPPED) as c:
+                tap_key = Keys(TAPPED).replica_check(c.replicas[0])
+        service, floor, tapping = [], [], []
+        links = (ep, empty_ep) if tap_ep is None else (ep, empty_ep, tap_ep)
+        with zenoh.open(bench_config(*links)) as s:
             wait_answer(s, key, f"answer of {key}", payload=payload, encoding=enc)
             wait_answer(s, "bench/empty", "answer of the empty queryable")
-            for _ in range(300):  # warm both, and zenoh's buffers
+            if tap_key is not None:
+                wait_answer(s, tap_key, f"answer of {tap_key}", payload=payload, encoding=enc)
+            for _ in range(300):  # warm them, and zenoh's buffers
                 list(s.get(key, payload=payload, encoding=enc))
                 list(s.get("bench/empty", payload=payload, encoding=enc))
+                if tap_key is not None:
+                    list(s.get(tap_key, payload=payload, encoding=enc))
             for r in range(args.rounds):
                 service.append(timed(s, key, payload, enc, args.queries, serve.pid))
                 floor.append(timed(s, "bench/empty", payload, enc, args.queries, empty.pid))
+                if tapped is not None and tap_key is not None:
+                    tapping.append(timed(s, tap_key, payload, enc, args.queries, tapped.pid))
+                    print(f"  round {r + 1}: publishing {tapping[-1] * 1e6:6.1f} µs/check")
                 print(
                     f"  round {r + 1}: service {service[-1] * 1e6:6.1f} µs/check, "
                     f"empty queryable {floor[-1] * 1e6:6.1f} µs/query",
@@ -134,6 +180,12 @@ def main() -> None:
     print(f"  empty queryable per query   {empty_q * 1e6:7.1f} µs")
     ratio = (svc - engine) / empty_q
     print(f"  (service − in process) / empty = {ratio:.2f}  (target ≤ 1.5)")
+    if tapping:
+        on = float(np.median(tapping))
+        print(
+            f"  publishing up to {args.publish_checks:g} checks/s: {on * 1e6:7.1f} µs per check, "
+            f"× {on / svc:.3f} of the replica that does not (target ≤ 1.05)"
+        )
 
 
 if __name__ == "__main__":
