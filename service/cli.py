@@ -146,6 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="tubecast-demo", help="folder for the figures")
     p.add_argument("--json", action="store_true", help="print CheckResults as JSON")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="also serve tubecast view on the scenarios, until Ctrl-C",
+    )
+    p.add_argument(
+        "--view-port", type=_at_least(int, 0, 65535), default=8040, help="the view's port (8040)"
+    )
     p.set_defaults(run=_demo, needs_service=True)
 
     for name, model, reply in (

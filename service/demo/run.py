@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import socket
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -15,7 +19,7 @@ from tubecast.client import Client, zenoh_config
 from tubecast.schemas import CheckRequest, CheckResult
 
 from ..predictor import Predictor
-from ..server import Server
+from ..server import Server, ServerConfig
 from .scenarios import SCENARIOS, T_B, T_I, Scenario
 
 
@@ -75,23 +79,9 @@ def table(scenario: Scenario, result: CheckResult) -> str:
     return "\n".join(lines)
 
 
-def main(args: argparse.Namespace) -> int:
-    from ..predictor import warm_up
-
-    names = list(SCENARIOS) if args.scenario == "all" else [args.scenario]
-    if not args.json:
-        print("loading the compiled kernels (a first run compiles, ≈ 25–60 s) ...", file=sys.stderr)
-    warm_up()
-    endpoint = _free_endpoint()
-    results: dict[str, CheckResult] = {}
-    with (
-        zenoh.open(zenoh_config(mode="peer", listen=[endpoint])) as session,
-        Server(Predictor(calibration="off", prior_mean="zero"), session),  # the paper's model
-    ):
-        for name in names:
-            if not args.json:
-                print(f"running {name} over zenoh at {endpoint} ...", file=sys.stderr)
-            results[name] = run_scenario(SCENARIOS[name], endpoint)
+def report(results: dict[str, CheckResult], args: argparse.Namespace) -> bool:
+    """Print the verdicts (a table, or JSON) and draw the figures; whether every scenario
+    came out as the paper says."""
     ok = True
     for name, result in results.items():
         got = tuple(tr.safe for tr in result.results)
@@ -122,4 +112,65 @@ def main(args: argparse.Namespace) -> int:
             paths = [p for name, r in results.items() for p in draw(SCENARIOS[name], r, out)]
             if not args.json:
                 print(f"\nfigures in {out}/:", *(p.name for p in paths), file=sys.stderr)
+    return ok
+
+
+def main(args: argparse.Namespace) -> int:
+    from ..predictor import warm_up
+
+    names = list(SCENARIOS) if args.scenario == "all" else [args.scenario]
+    http = None
+    if args.view:  # bound first: a taken port fails before anything runs
+        from ..view.web import bind
+
+        try:
+            http = bind("127.0.0.1", args.view_port)
+        except OSError as e:
+            raise SystemExit(f"tubecast demo: --view-port {args.view_port}: {e}") from None
+    if not args.json:
+        print("loading the compiled kernels (a first run compiles, ≈ 25–60 s) ...", file=sys.stderr)
+    warm_up()
+    endpoint = _free_endpoint()
+    results: dict[str, CheckResult] = {}
+    # the paper's model; with the view, every check is published for it to draw
+    config = ServerConfig(publish_checks=100.0) if http is not None else None
+    with (
+        zenoh.open(zenoh_config(mode="peer", listen=[endpoint])) as session,
+        Server(Predictor(calibration="off", prior_mean="zero"), session, config),
+        contextlib.ExitStack() as stack,
+    ):
+        if http is not None:
+            stack.enter_context(_view(http, endpoint))
+        for name in names:
+            if not args.json:
+                print(f"running {name} over zenoh at {endpoint} ...", file=sys.stderr)
+            results[name] = run_scenario(SCENARIOS[name], endpoint)
+        ok = report(results, args)
+        if http is not None:
+            from ..commands import signals
+
+            done = threading.Event()
+            signals.on_stop_signals(done.set)
+            print("tubecast demo: the scenarios stay in the view until Ctrl-C", file=sys.stderr)
+            signals.wait(done)
     return 0 if ok else 1
+
+
+@contextlib.contextmanager
+def _view(http: Any, endpoint: str) -> Iterator[None]:
+    """``tubecast view`` on the demo's service, on ``http``, until the block ends."""
+    from ..view.watch import Watcher
+
+    with Client(connect=[endpoint]) as client:
+        watcher = Watcher(client, horizon=2.5, interval=0.2)
+        http.watcher = watcher
+        watcher.start()
+        threading.Thread(target=http.serve_forever, name="tubecast-view-http", daemon=True).start()
+        host, port = str(http.server_address[0]), int(http.server_address[1])
+        print(f"tubecast view: http://{host}:{port}/", flush=True)
+        try:
+            yield
+        finally:
+            http.shutdown()
+            http.server_close()
+            watcher.stop()

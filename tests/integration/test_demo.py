@@ -75,3 +75,37 @@ def test_demo_without_matplotlib_says_how_to_get_figures(tmp_path: Path) -> None
     assert done.returncode == 0, done.stderr
     assert "pip install 'tubecast[plot]'" in done.stderr
     assert "COLLIDES" in done.stdout
+
+
+def test_demo_view_draws_the_scenarios_until_ctrl_c(tmp_path: Path) -> None:
+    """``demo --view``: the view serves the demo's obstacles and both checked candidates,
+    the paper's verdicts among them, and Ctrl-C ends the demo with its own exit code."""
+    import signal
+    import urllib.request
+
+    from tests.conftest import free_port, stop, wait_for, wait_line
+
+    port = free_port()
+    demo = subprocess.Popen(
+        [*tubecast_exe(), "demo", "merging", "--no-plot", "--view", "--view-port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=(tmp_path / "demo.log").open("w"),
+        text=True,
+        cwd=tmp_path,
+    )
+    try:
+        url = wait_line(demo, r"tubecast view: (http://\S+)", 120.0).group(1)
+
+        def snapshot() -> dict:
+            with urllib.request.urlopen(url + "state.json", timeout=5.0) as r:
+                return json.loads(r.read())
+
+        wait_for(lambda: snapshot()["checks"], timeout=60.0, what="the demo's check")
+        snap = snapshot()
+        assert [o["id"] for o in snap["obstacles"]] == ["merging"]
+        (check,) = snap["checks"]
+        verdicts = {c["trajectory"]: c["safe"] for c in check["candidates"]}
+        assert verdicts == {"constant speed": False, "slow down": True}
+        assert demo.poll() is None, "the demo waits for Ctrl-C while the view serves"
+    finally:
+        assert stop(demo, signal.SIGINT) == 0, (tmp_path / "demo.log").read_text()
