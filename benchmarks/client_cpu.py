@@ -1,0 +1,87 @@
+"""The client's CPU per ``Client.check`` against a bare ``get`` plus the reply's decode.
+
+    python benchmarks/client_cpu.py [--queries 2000] [--rounds 3]
+
+Starts `tubecast serve` pinned to core 0 and feeds it 10 obstacles; on core 1, this
+process alternates rounds of ``Client.check`` of one 10-obstacle × 2-candidate
+request with rounds of what any client must do at least: a bare zenoh ``get`` of
+the same pre-encoded request on the replica's key and ``codec.decode_reply`` of
+the reply into a ``CheckResult``; and a bare ``get`` with ``msgpack.unpackb`` alone (no
+models). CPU is this process's (``time.process_time``, all
+its threads), so the service's does not count. What is read: the ratio to
+the bare ``get`` and unpack (target ≤ 1.25).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import time
+
+import msgpack
+import numpy as np
+from service_latency import bench_config, endpoints, exit_on_sigterm, feed, request, serve_in
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--queries", type=int, default=2000)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args()
+    exit_on_sigterm()
+    import zenoh
+
+    from tubecast.client import Client
+    from tubecast.schemas import CheckResult, Keys, codec
+
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        raise SystemExit("needs two cores: the service on one, the client on another")
+    os.sched_setaffinity(0, {cores[0]})
+    with contextlib.ExitStack() as stack:
+        ep, _ = endpoints()
+        serve_in(stack, ep)
+        feed(ep)
+        os.sched_setaffinity(0, {cores[1]})
+        req = request()
+        payload = codec.encode(req)
+        enc = zenoh.Encoding(codec.MSGPACK)
+        client_s, bare_s, raw_s = [], [], []
+        with Client(connect=[ep]) as c, zenoh.open(bench_config(ep)) as s:
+            key = Keys().replica_check(c.replicas[0])
+            for _ in range(300):
+                c.check(req)
+                list(s.get(key, payload=payload, encoding=enc))
+            for r in range(args.rounds):
+                t0 = time.process_time()
+                for _ in range(args.queries):
+                    c.check(req)
+                client_s.append((time.process_time() - t0) / args.queries)
+                t0 = time.process_time()
+                for _ in range(args.queries):
+                    (reply,) = list(s.get(key, payload=payload, encoding=enc))
+                    codec.decode_reply(CheckResult, reply.ok.payload.to_bytes())
+                bare_s.append((time.process_time() - t0) / args.queries)
+                t0 = time.process_time()
+                for _ in range(args.queries):
+                    (reply,) = list(s.get(key, payload=payload, encoding=enc))
+                    msgpack.unpackb(reply.ok.payload.to_bytes())
+                raw_s.append((time.process_time() - t0) / args.queries)
+                print(
+                    f"  round {r + 1}: Client.check {client_s[-1] * 1e6:6.1f} µs, "
+                    f"bare get + decode {bare_s[-1] * 1e6:6.1f} µs, "
+                    f"bare get + unpackb {raw_s[-1] * 1e6:6.1f} µs",
+                    flush=True,
+                )
+    a, b, u = (float(np.median(x)) for x in (client_s, bare_s, raw_s))
+    print(f"client CPU per check, median of {args.rounds} rounds of {args.queries}:")
+    print(f"  Client.check                     {a * 1e6:7.1f} µs")
+    print(f"  bare get + decode (CheckResult)  {b * 1e6:7.1f} µs   ratio {a / b:.2f}")
+    print(
+        f"  bare get + msgpack.unpackb       {u * 1e6:7.1f} µs   ratio {a / u:.2f}  (target ≤ 1.25)"
+    )
+
+
+if __name__ == "__main__":
+    main()
