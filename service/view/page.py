@@ -3,11 +3,14 @@
 import json
 from typing import Any
 
+LIMIT = 400
+"""Obstacles a stream or snapshot sends at most (the rest are counted in ``hidden``)."""
+
 
 def render(snapshot: dict[str, Any]) -> bytes:
     """The page with ``snapshot`` in it, so it draws before its first event arrives."""
     data = json.dumps(snapshot, separators=(",", ":")).replace("</", "<\\/")
-    return PAGE.replace("/*SNAPSHOT*/null", data).encode()
+    return PAGE.replace("/*SNAPSHOT*/null", data).replace("/*LIMIT*/400", str(LIMIT)).encode()
 
 
 PAGE = """<!doctype html>
@@ -53,7 +56,9 @@ PAGE = """<!doctype html>
 <script>
 const canvas = document.getElementById("map"), ctx = canvas.getContext("2d");
 let state = {obstacles: [], pools: [], replicas: 0}, paused = false, follow = null;
+let events = null, reopen = null;
 let view = {x: 0, y: 0, scale: 4}, fitted = false;
+const LIMIT = /*LIMIT*/400;
 const colours = {}, HUES = [210, 25, 130, 280, 0, 180, 55, 320];
 function colour(pool) {  // a distinct hue per pool, in the order pools appear
   if (!(pool in colours)) colours[pool] = HUES[Object.keys(colours).length % HUES.length];
@@ -121,8 +126,9 @@ function draw() {
   });
 }
 function tables() {
+  const hidden = state.hidden ? ` (+${state.hidden} off screen or past ${LIMIT})` : "";
   document.getElementById("summary").textContent =
-    `${state.obstacles.length} obstacles, ${state.replicas} replica(s)`;
+    `${state.obstacles.length} obstacles${hidden}, ${state.replicas} replica(s)`;
   document.getElementById("horizon").textContent = state.horizon;
   const cov = (p, axis) => {
     const c = p.coverage && p.coverage["1"];
@@ -150,21 +156,25 @@ document.querySelector("#obstacles").addEventListener("click", e => {
 document.getElementById("pause").onclick = e => {
   paused = !paused; e.target.textContent = paused ? "resume" : "pause";
 };
-document.getElementById("fit").onclick = () => { follow = null; fitAll(); draw(); };
+document.getElementById("fit").onclick = () => {
+  follow = null; fitted = false; listen(); fitAll(); draw();
+};
 let drag = null;
 canvas.onmousedown = e => { drag = [e.clientX, e.clientY]; };
 window.onmouseup = () => { drag = null; };
 canvas.onmousemove = e => {
   if (!drag) return;
   view.x -= (e.clientX - drag[0]) / view.scale; view.y += (e.clientY - drag[1]) / view.scale;
-  drag = [e.clientX, e.clientY]; follow = null; draw();
+  drag = [e.clientX, e.clientY]; follow = null; draw(); moved();
 };
-canvas.onwheel = e => { e.preventDefault(); view.scale *= e.deltaY < 0 ? 1.2 : 1 / 1.2; draw(); };
+canvas.onwheel = e => {
+  e.preventDefault(); view.scale *= e.deltaY < 0 ? 1.2 : 1 / 1.2; draw(); moved();
+};
 window.onresize = () => { resize(); draw(); };
 resize();
 function show(snapshot) {
   state = snapshot;
-  if (!fitted) fitAll();
+  if (!fitted) { fitAll(); moved(); }
   tables(); draw();
   document.body.dataset.version = state.version;
   document.body.dataset.obstacles = state.obstacles.length;
@@ -172,8 +182,17 @@ function show(snapshot) {
 }
 const initial = /*SNAPSHOT*/null;  // the snapshot when the page was served: drawn at once
 if (initial && initial.version > 0) show(initial);
-const events = new EventSource("events");
-events.onmessage = e => { if (!paused) show(JSON.parse(e.data)); };
+function bbox() {  // what is on screen, in metres, with a margin
+  const w = canvas.width / view.scale, h = canvas.height / view.scale;
+  return [view.x - w, view.y - h, view.x + w, view.y + h].map(v => v.toFixed(1)).join(",");
+}
+function listen() {  // the stream sends what this screen shows (a pan or zoom re-asks)
+  if (events) events.close();
+  events = new EventSource(fitted ? `events?bbox=${bbox()}` : "events");
+  events.onmessage = e => { if (!paused) show(JSON.parse(e.data)); };
+}
+function moved() { clearTimeout(reopen); reopen = setTimeout(listen, 300); }
+listen();
 </script>
 </body>
 </html>

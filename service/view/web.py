@@ -14,7 +14,7 @@ import logging
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-from .page import render
+from .page import LIMIT, render
 from .watch import Watcher
 
 log = logging.getLogger("tubecast.view")
@@ -39,15 +39,16 @@ class Handler(BaseHTTPRequestHandler):
 
     def do_GET(self) -> None:
         watcher = self.server.watcher
-        path = self.path.split("?", 1)[0]
+        path, _, query = self.path.partition("?")
+        bbox = parse_bbox(query)
         if path == "/":
-            page = render({"version": watcher.version, **watcher.snapshot})
+            page = render(visible({"version": watcher.version, **watcher.snapshot}, None))
             self._send(200, "text/html; charset=utf-8", page)
         elif path == "/state.json":
-            body = json.dumps({"version": watcher.version, **watcher.snapshot}).encode()
-            self._send(200, "application/json", body)
+            snap = visible({"version": watcher.version, **watcher.snapshot}, bbox)
+            self._send(200, "application/json", json.dumps(snap).encode())
         elif path == "/events":
-            self._stream()
+            self._stream(bbox)
         else:
             self._send(404, "text/plain; charset=utf-8", b"not found\n")
 
@@ -59,7 +60,7 @@ class Handler(BaseHTTPRequestHandler):
         self.end_headers()
         self.wfile.write(body)
 
-    def _stream(self) -> None:
+    def _stream(self, bbox: tuple[float, float, float, float] | None) -> None:
         self.send_response(200)
         self.send_header("Content-Type", "text/event-stream")
         self.send_header("Cache-Control", "no-store")
@@ -73,11 +74,52 @@ class Handler(BaseHTTPRequestHandler):
                     self.wfile.write(b": keepalive\n\n")
                 else:
                     seen = version
-                    data = json.dumps({"version": version, **snap}, separators=(",", ":"))
+                    shown = visible({"version": version, **snap}, bbox)
+                    data = json.dumps(shown, separators=(",", ":"))
                     self.wfile.write(f"data: {data}\n\n".encode())
                 self.wfile.flush()
         except (BrokenPipeError, ConnectionResetError):  # the viewer went away
             return
+
+
+def visible(
+    snapshot: dict[str, Any], bbox: tuple[float, float, float, float] | None, limit: int = LIMIT
+) -> dict[str, Any]:
+    """``snapshot`` with only the obstacles whose tube, over the horizon, reaches into
+    ``bbox`` (x0, y0, x1, y1; None: anywhere), at most ``limit`` of them; ``hidden``
+    counts the others. A viewer at 1,000 obstacles receives what it can see."""
+    shown: list[dict[str, Any]] = []
+    hidden = 0
+    for o in snapshot.get("obstacles", []):
+        if bbox is not None and not _reaches(o["samples"], bbox):
+            hidden += 1
+        elif len(shown) < limit:
+            shown.append(o)
+        else:
+            hidden += 1
+    return {**snapshot, "obstacles": shown, "hidden": hidden}
+
+
+def _reaches(samples: list[list[float]], bbox: tuple[float, float, float, float]) -> bool:
+    x0, y0, x1, y1 = bbox
+    return any(
+        x - 2 * sx <= x1 and x + 2 * sx >= x0 and y - 2 * sy <= y1 and y + 2 * sy >= y0
+        for _, x, y, sx, sy in samples
+    )
+
+
+def parse_bbox(query: str) -> tuple[float, float, float, float] | None:
+    """``bbox=x0,y0,x1,y1`` of a request's query string; None when absent or malformed."""
+    for part in query.split("&"):
+        name, _, value = part.partition("=")
+        if name == "bbox":
+            try:
+                x0, y0, x1, y1 = (float(v) for v in value.split(","))
+            except ValueError:
+                return None
+            if all(v == v and abs(v) != float("inf") for v in (x0, y0, x1, y1)):
+                return (min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))
+    return None
 
 
 def bind(host: str, port: int) -> ViewServer:
