@@ -90,22 +90,6 @@ def timed(session, key: str, payload: bytes, encoding, n: int, pid: int) -> floa
     return (cpu_s(pid) - before) / n
 
 
-def feed_tapped(ep: str) -> None:
-    """The benchmark's ten obstacles, to the replica in ``TAPPED``."""
-    from tubecast.client import Client
-    from tubecast.schemas import IngestRequest, Observation
-
-    obs = [
-        Observation(
-            obstacle=f"o{i}", t=t, position=(3 * i + 10 * t, 2.0 * i - 9), velocity=(10 / 3, 0)
-        )
-        for i in range(10)
-        for t in np.linspace(0, 1, 10)
-    ]
-    with Client(connect=[ep], namespace=TAPPED) as c:
-        c.ingest(IngestRequest(observations=obs))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--queries", type=int, default=3000)
@@ -134,7 +118,7 @@ def main() -> None:
                 tap_ep, "--namespace", TAPPED, "--publish-checks", str(args.publish_checks)
             )
             stack.callback(stop_service, tapped, STOP_S)
-            feed_tapped(tap_ep)
+            feed(tap_ep, TAPPED)
         os.sched_setaffinity(0, {cores[1]})
         payload = codec.encode(request())
         enc = zenoh.Encoding(codec.MSGPACK)

@@ -114,7 +114,8 @@ def request():
     )
 
 
-def feed(ep: str) -> int:
+def feed(ep: str, namespace: str = "tubecast") -> int:
+    """Ten obstacles to the replica on ``ep``; the byte size of the check's reply."""
     from tubecast.client import Client
     from tubecast.schemas import CheckRequest, IngestRequest, Observation, codec
 
@@ -125,7 +126,7 @@ def feed(ep: str) -> int:
         for i in range(10)
         for t in np.linspace(0, 1, 10)
     ]
-    with Client(connect=[ep]) as c:
+    with Client(connect=[ep], namespace=namespace) as c:
         wait_replica(c, ep)
         c.ingest(IngestRequest(observations=obs))
         result = c.check(request())

@@ -13,8 +13,7 @@ log = logging.getLogger("tubecast.view")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..view.watch import Watcher
-    from ..view.web import bind
+    from ..view.web import bind, serving
 
     logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
@@ -23,17 +22,6 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"tubecast view: {args.host}:{args.port}: {e}") from None
     done = threading.Event()
     signals.on_stop_signals(done.set)
-    with client_from(args) as client:
-        watcher = Watcher(client, horizon=args.horizon, interval=args.interval)
-        http.watcher = watcher
-        watcher.start()
-        threading.Thread(target=http.serve_forever, name="tubecast-view-http", daemon=True).start()
-        host, port = str(http.server_address[0]), int(http.server_address[1])
-        print(f"tubecast view: http://{host}:{port}/", flush=True)
-        try:
-            signals.wait(done)
-        finally:
-            http.shutdown()
-            http.server_close()
-            watcher.stop()
+    with client_from(args) as client, serving(http, client, args.horizon, args.interval):
+        signals.wait(done)
     return 0

@@ -159,18 +159,7 @@ def main(args: argparse.Namespace) -> int:
 @contextlib.contextmanager
 def _view(http: Any, endpoint: str) -> Iterator[None]:
     """``tubecast view`` on the demo's service, on ``http``, until the block ends."""
-    from ..view.watch import Watcher
+    from ..view.web import serving
 
-    with Client(connect=[endpoint]) as client:
-        watcher = Watcher(client, horizon=2.5, interval=0.2)
-        http.watcher = watcher
-        watcher.start()
-        threading.Thread(target=http.serve_forever, name="tubecast-view-http", daemon=True).start()
-        host, port = str(http.server_address[0]), int(http.server_address[1])
-        print(f"tubecast view: http://{host}:{port}/", flush=True)
-        try:
-            yield
-        finally:
-            http.shutdown()
-            http.server_close()
-            watcher.stop()
+    with Client(connect=[endpoint]) as client, serving(http, client, 2.5, 0.2):
+        yield

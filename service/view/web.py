@@ -9,8 +9,11 @@ themselves.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import threading
+from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
@@ -126,3 +129,22 @@ def bind(host: str, port: int) -> ViewServer:
     """The view's server bound on ``host:port``; set its ``watcher``, then
     ``serve_forever``."""
     return ViewServer((host, port), Handler)
+
+
+@contextlib.contextmanager
+def serving(http: ViewServer, client: Any, horizon: float, interval: float) -> Iterator[str]:
+    """Watch the replicas through ``client`` and serve the page on ``http`` until the block
+    ends; yields the page's URL, which it also prints (what scripts wait for)."""
+    watcher = Watcher(client, horizon=horizon, interval=interval)
+    http.watcher = watcher
+    watcher.start()
+    threading.Thread(target=http.serve_forever, name="tubecast-view-http", daemon=True).start()
+    host, port = str(http.server_address[0]), int(http.server_address[1])
+    url = f"http://{host}:{port}/"
+    print(f"tubecast view: {url}", flush=True)
+    try:
+        yield url
+    finally:
+        http.shutdown()
+        http.server_close()
+        watcher.stop()
