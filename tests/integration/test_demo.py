@@ -83,11 +83,12 @@ def test_demo_view_draws_the_scenarios_until_ctrl_c(tmp_path: Path) -> None:
     import signal
     import urllib.request
 
-    from tests.conftest import free_port, stop, wait_for, wait_line
+    from tests.conftest import free_port, stop, wait_for, wait_line, with_default_sigint
 
     port = free_port()
+    argv = [*tubecast_exe(), "demo", "merging", "--no-plot", "--view", "--view-port", str(port)]
     demo = subprocess.Popen(
-        [*tubecast_exe(), "demo", "merging", "--no-plot", "--view", "--view-port", str(port)],
+        with_default_sigint(argv),
         stdout=subprocess.PIPE,
         stderr=(tmp_path / "demo.log").open("w"),
         text=True,
