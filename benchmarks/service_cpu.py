@@ -27,6 +27,7 @@ import numpy as np
 from service_latency import (
     STOP_S,
     bench_config,
+    cpu_seconds,
     endpoints,
     exit_on_sigterm,
     feed,
@@ -40,15 +41,6 @@ from tubecast.service.loadtest import free_endpoint, start_service, stop_service
 
 TAPPED = "tapped"
 """The namespace of the replica that publishes its checks (``--publish-checks``)."""
-
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_s(pid: int) -> float:
-    """CPU seconds (user + system) of process ``pid`` and its threads so far."""
-    with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
 
 
 def in_process(n: int) -> float:
@@ -82,12 +74,12 @@ def in_process(n: int) -> float:
 
 def timed(session, key: str, payload: bytes, encoding, n: int, pid: int) -> float:
     """CPU seconds of process ``pid`` per ``get`` of ``payload`` on ``key``, ``n`` of them."""
-    before = cpu_s(pid)
+    before = cpu_seconds(pid)
     for _ in range(n):
         replies = list(session.get(key, payload=payload, encoding=encoding))
         if not replies or replies[0].ok is None:
             raise SystemExit(f"{key}: no reply, or an error")
-    return (cpu_s(pid) - before) / n
+    return (cpu_seconds(pid) - before) / n
 
 
 def main() -> None:
