@@ -13,7 +13,7 @@ from pydantic import BaseModel
 from tubecast.schemas import CheckRequest, IngestRequest, TubecastError, codec
 from tubecast.schemas.errors import TransportError
 
-from ..settings import default
+from ..settings import default, env
 
 M = TypeVar("M", bound=BaseModel)
 R = TypeVar("R")
@@ -107,7 +107,7 @@ def _self_network(args: argparse.Namespace) -> str | None:
     """For ``--self``: the replica id, and network options taken from the serve environment."""
     import os
 
-    path = os.environ.get("TUBECAST_ZID_FILE")
+    path = os.environ.get(env("zid_file"))
     if not path or not os.path.exists(path):
         return None
     if not args.connect and not args.config:
@@ -115,22 +115,22 @@ def _self_network(args: argparse.Namespace) -> str | None:
 
         from tubecast.client.config import file_endpoints
 
-        config = os.environ.get("TUBECAST_CONFIG") or None
+        config = os.environ.get(env("config")) or None
         sets = file_endpoints(config)
 
-        def env(name: str) -> list[str]:
-            return [e for e in os.environ.get(name, "").split(",") if e]
+        def endpoints(name: str) -> list[str]:
+            return [e for e in os.environ.get(env(name), "").split(",") if e]
 
         # the endpoints serve chose: a config file's own win over the environment's
-        connect = sets["connect"] if sets["connect"] is not None else env("TUBECAST_CONNECT")
-        listen = sets["listen"] if sets["listen"] is not None else env("TUBECAST_LISTEN")
+        connect = sets["connect"] if sets["connect"] is not None else endpoints("connect")
+        listen = sets["listen"] if sets["listen"] is not None else endpoints("listen")
         args.connect = connect or [_loopback(e) for e in listen] or ["tcp/127.0.0.1:7447"]
         if config:  # the replica's own credentials (TLS certificate, login), without its listener
             conf = zenoh.Config.from_file(config)
             conf.insert_json5("listen/endpoints", "[]")
             args.config = conf
         args.mode = args.mode or "client"
-    args.namespace = args.namespace or os.environ.get("TUBECAST_NAMESPACE") or None
+    args.namespace = args.namespace or os.environ.get(env("namespace")) or None
     args.wait = True
     return open(path, encoding="utf-8").read().strip()
 
@@ -179,7 +179,7 @@ def pools_table(st: Any) -> str:
 def status(args: argparse.Namespace) -> int:
     me = _self_network(args) if args.self_check else None
     if args.self_check and me is None:
-        print("tubecast status --self: no replica id file (TUBECAST_ZID_FILE)", file=sys.stderr)
+        print(f"tubecast status --self: no replica id file ({env('zid_file')})", file=sys.stderr)
         return 1
     try:
         with client_from(args) as client:

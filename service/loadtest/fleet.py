@@ -31,6 +31,9 @@ from typing import Any, NoReturn
 
 import numpy as np
 
+from .. import settings
+from ..settings import NETWORK, SETTINGS
+
 MAX_DURATION = 600.0
 """Upper bound on --duration, s."""
 MAX_CHECKS_PER_AGENT = 1_000_000
@@ -409,13 +412,8 @@ def wait_joined(joined: Any, agents: list[Child], feed: Child) -> None:
         time.sleep(0.05)
 
 
-NETWORK_ENV = (
-    "TUBECAST_CONFIG",
-    "TUBECAST_CONNECT",
-    "TUBECAST_LISTEN",
-    "TUBECAST_MODE",
-    "TUBECAST_NAMESPACE",
-    "TUBECAST_ZID_FILE",
+NETWORK_ENV = frozenset(
+    [s.variable for s in SETTINGS if s.group == NETWORK] + [settings.env("zid_file")]
 )
 """``tubecast serve`` settings a started service does not inherit: it is reached on its
 ``--listen`` endpoint, in the namespace its caller names (a shell's ``TUBECAST_NAMESPACE``
