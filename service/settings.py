@@ -34,6 +34,8 @@ class Setting:
     kind: type = str
     least: float | None = None
     """The least value ``serve`` takes, for a number."""
+    most: float | None = None
+    """The largest, for a number that has one."""
     choices: tuple[str, ...] | None = None
     metavar: str | None = None
     shown: str | None = None
@@ -282,6 +284,7 @@ SETTINGS: tuple[Setting, ...] = (
         "metrics endpoint ([reliability.md](reliability.md#metrics))",
         kind=int,
         least=0,
+        most=65535,
         metavar="PORT",
     ),
     Setting(

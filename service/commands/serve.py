@@ -86,8 +86,6 @@ def _exporter(args: argparse.Namespace) -> Any:
     if port is None:
         return None
     host = args.metrics_host or os.environ.get(ENV["metrics_host"]) or default("metrics_host")
-    if port > 65535:
-        raise SystemExit(f"tubecast serve: metrics port: expected at most 65535, got {port}")
     from ..server.exporter import Exporter
 
     try:
@@ -99,10 +97,10 @@ def _exporter(args: argparse.Namespace) -> Any:
 
 
 def _number(args: argparse.Namespace, name: str) -> Any:
-    """``--name`` or its environment variable as the setting's kind, at least its least;
+    """``--name`` or its environment variable as the setting's kind, within its bounds;
     None when neither is set. Anything else stops the service before it starts, naming
     the setting."""
-    kind, least = BY_NAME[name].kind, BY_NAME[name].least
+    kind, least, most = BY_NAME[name].kind, BY_NAME[name].least, BY_NAME[name].most
     raw: str | int | float | None = getattr(args, name)
     where = "--" + name.replace("_", "-")
     if raw is None:
@@ -117,6 +115,8 @@ def _number(args: argparse.Namespace, name: str) -> Any:
     if not value >= least:  # also refuses NaN
         hint = " (0: never)" if name == "ttl" else ""
         raise SystemExit(f"tubecast serve: {where}: expected at least {least}{hint}, got {raw!r}")
+    if most is not None and value > most:
+        raise SystemExit(f"tubecast serve: {where}: expected at most {most}, got {raw!r}")
     return value
 
 
