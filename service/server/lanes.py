@@ -17,6 +17,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from typing import get_args
 
 import zenoh
 
@@ -36,7 +37,7 @@ Item = tuple[zenoh.Query, Route, float] | None
 class Lanes:
     """The bounded queues of one replica and the workers that answer them."""
 
-    NAMES: tuple[LaneName, ...] = ("check", "data", "admin")
+    NAMES: tuple[LaneName, ...] = get_args(LaneName)
 
     def __init__(self, metrics: Metrics, replica: str, size: int, max_wait: float | None) -> None:
         self.metrics = metrics
