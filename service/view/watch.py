@@ -177,10 +177,15 @@ class Watcher:
                     self.changed.notify_all()
             self._stop.wait(self.interval)
 
-    def wait_newer(self, version: int, timeout: float) -> tuple[int, dict[str, Any]]:
-        """The snapshot once its version passes ``version`` (or after ``timeout``)."""
+    def current(self) -> dict[str, Any]:
+        """The latest snapshot with its ``version``, taken together."""
+        with self.changed:
+            return {"version": self.version, **self.snapshot}
+
+    def wait_newer(self, version: int, timeout: float) -> dict[str, Any]:
+        """``current()`` once its version passes ``version`` (or after ``timeout``)."""
         with self.changed:
             self.changed.wait_for(
                 lambda: self.version > version or self._stop.is_set(), timeout=timeout
             )
-            return self.version, self.snapshot
+            return self.current()  # the condition's lock is an RLock

@@ -45,10 +45,10 @@ class Handler(BaseHTTPRequestHandler):
         path, _, query = self.path.partition("?")
         bbox = parse_bbox(query)
         if path == "/":
-            page = render(visible({"version": watcher.version, **watcher.snapshot}, None))
+            page = render(visible(watcher.current(), None))
             self._send(200, "text/html; charset=utf-8", page)
         elif path == "/state.json":
-            snap = visible({"version": watcher.version, **watcher.snapshot}, bbox)
+            snap = visible(watcher.current(), bbox)
             self._send(200, "application/json", json.dumps(snap).encode())
         elif path == "/events":
             self._stream(bbox)
@@ -72,12 +72,12 @@ class Handler(BaseHTTPRequestHandler):
         seen = -1
         try:
             while not watcher.stopped:
-                version, snap = watcher.wait_newer(seen, KEEPALIVE_S)
-                if version == seen:
+                snap = watcher.wait_newer(seen, KEEPALIVE_S)
+                if snap["version"] == seen:
                     self.wfile.write(b": keepalive\n\n")
                 else:
-                    seen = version
-                    shown = visible({"version": version, **snap}, bbox)
+                    seen = snap["version"]
+                    shown = visible(snap, bbox)
                     data = json.dumps(shown, separators=(",", ":"))
                     self.wfile.write(f"data: {data}\n\n".encode())
                 self.wfile.flush()
