@@ -313,12 +313,23 @@ def test_a_catch_up_sync_fills_what_only_a_peer_stored(session_pair) -> None:
             assert mine.mean_x == theirs.mean_x and mine.version >= theirs.version
 
 
-def _fake_peer(session: zenoh.Session, state):
-    """A live replica token, and a ``state`` queryable answering ``state(query)``."""
+def _fake_peer(session: zenoh.Session, state, seen_by: zenoh.Session, name: str = "fakepeer"):
+    """A live replica token, and a ``state`` queryable answering ``state(query)``; returned
+    once ``seen_by`` (the session a replica under test starts on) sees both: a sync run
+    before they reached it would find no peer and count as complete."""
     from tubecast.schemas import Keys
 
-    token = session.liveliness().declare_token(Keys("tubecast").replica("fakepeer"))
+    key = Keys("tubecast").replica(name)
+    token = session.liveliness().declare_token(key)
     queryable = session.declare_queryable("tubecast/@v1/state", state)
+    wait_for(
+        lambda: any(r.ok is not None for r in seen_by.liveliness().get(key, timeout=1.0)),
+        what=f"{name}'s token",
+    )
+    wait_for(
+        lambda: bool(list(seen_by.get("tubecast/@v1/state", timeout=1.0))),
+        what=f"{name}'s state queryable",
+    )
     return token, queryable
 
 
@@ -331,7 +342,7 @@ def test_an_unsynced_peer_completes_no_sync(endpoint, open_session) -> None:
     """A replica serving unsynced answered ``state`` like any other, and a third replica
     took it as a complete sync: it then said "safe" without the failed peer's obstacles."""
     a, b, c = three_sessions(endpoint, open_session)
-    token, failing = _fake_peer(a, _failing)
+    token, failing = _fake_peer(a, _failing, seen_by=b)
     unsynced_state = {
         "replica": "unsyncedpeer", "synced": False, "part": 0, "parts": 1,
         "obstacles": observed().store.export(),
@@ -360,7 +371,7 @@ def test_replicas_all_unsynced_sync_from_each_other_once_the_one_they_waited_for
     waited for was wedged) waited for each other for ever once it was gone, and refused
     every check. Every live peer's whole state, none synced, is all there is."""
     a, b, c = three_sessions(endpoint, open_session)
-    token, failing = _fake_peer(a, _failing)
+    token, failing = _fake_peer(a, _failing, seen_by=b)
     bus = Predictor()
     for t in (0.0, 0.25, 0.5):
         bus.observe(Observation(obstacle="bus", t=t, position=(t, 0.0), velocity=(1.0, 0.0)))
@@ -377,10 +388,8 @@ def test_replicas_all_unsynced_sync_from_each_other_once_the_one_they_waited_for
 def test_a_state_with_parts_out_of_range_completes_no_sync(session_pair) -> None:
     """A peer's state counted as whole when as many parts arrived as it announced, whichever
     they were: parts 0 and 5 of 2 completed the sync, part 1 never came."""
-    from tubecast.schemas import Keys
 
     a, b = session_pair
-    token = a.liveliness().declare_token(Keys("tubecast").replica("oddpeer"))
     held = observed().store.export()
 
     def odd(query: zenoh.Query) -> None:
@@ -389,7 +398,7 @@ def test_a_state_with_parts_out_of_range_completes_no_sync(session_pair) -> None
                 data = {"replica": "oddpeer", "synced": True, "part": part, "parts": 2}
                 query.reply("tubecast/@v1/state", codec.dumps({**data, "obstacles": held}))
 
-    state = a.declare_queryable("tubecast/@v1/state", odd)
+    token, state = _fake_peer(a, odd, seen_by=b, name="oddpeer")
     try:
         config = ServerConfig(sync_timeout=0.5, sync_wait=0.5, catch_up=())
         with Server(Predictor(), b, config) as server:
@@ -411,7 +420,6 @@ def test_a_state_reply_with_malformed_parts_fails_that_peer_not_the_replica(
     from tubecast.schemas import Keys
 
     a, b = session_pair
-    token = a.liveliness().declare_token(Keys("tubecast").replica("badpeer"))
     held = observed().store.export()
 
     def reply(query: zenoh.Query) -> None:
@@ -419,7 +427,7 @@ def test_a_state_reply_with_malformed_parts_fails_that_peer_not_the_replica(
             data = {"replica": "badpeer", "synced": True, "part": 0, "parts": 1, **bad}
             query.reply("tubecast/@v1/state", codec.dumps({**data, "obstacles": held}))
 
-    state = a.declare_queryable("tubecast/@v1/state", reply)
+    token, state = _fake_peer(a, reply, seen_by=b, name="badpeer")
     try:
         config = ServerConfig(sync_timeout=0.5, sync_wait=0.5, catch_up=(0.1,))
         with Server(Predictor(), b, config) as server:
@@ -436,7 +444,7 @@ def test_a_replica_left_alone_syncs_and_serves_every_check(session_pair) -> None
     """Only a peer appearing woke the resync: once the peer it waited for was gone, an
     unsynced replica refused checks of every obstacle until it was restarted."""
     a, b = session_pair
-    token, failing = _fake_peer(a, _failing)
+    token, failing = _fake_peer(a, _failing, seen_by=b)
     config = ServerConfig(sync_timeout=0.3, sync_wait=0.5, catch_up=())
     with Server(observed(), b, config) as server:
         assert not server.synced
@@ -470,7 +478,7 @@ def test_stop_while_syncing_declares_nothing_more(session_pair) -> None:
     """``stop()`` during the first sync undeclared what existed, then ``start()`` went on to
     declare the check routes and the token: clients sent checks nobody would answer."""
     a, b = session_pair
-    token, failing = _fake_peer(a, _failing)
+    token, failing = _fake_peer(a, _failing, seen_by=b)
     try:
         server = Server(observed(), b, ServerConfig(sync_timeout=0.3, sync_wait=30.0))
         starting = threading.Thread(target=server.start)
