@@ -315,14 +315,30 @@ class Calibrator:
         for s in samples:
             r = s.rows
             p = r[:, 1 + axis] - prior_origin(r[0, 1:3], self.prior_mean)[axis]
-            out.append((r[:, 0] - r[0, 0], p, r[:, 3 + axis], r[:, 5 + axis], r[:, 7 + axis]))
+            s_ = r[:, 0] - r[0, 0]
+            if self.prior_mean == "window":
+                # the offsets of a shifted frame differ in their last bits, and a likelihood
+                # maximum on a flat ridge moves by far more than that: on a grid (1 % of the
+                # declared σ, 0.1 ms) both frames fit the same numbers, and the grid's error
+                # is 1e-5 of the declared variance
+                grid = 0.01 * math.sqrt(max(float(r[0, 5 + axis]), 1e-12))
+                p = np.round(p / grid) * grid
+                s_ = np.round(s_, 4)
+            out.append((s_, p, r[:, 3 + axis], r[:, 5 + axis], r[:, 7 + axis]))
         return out
 
     def _outliers(
-        self, samples: list[Sample], h: np.ndarray, z: np.ndarray, owner: np.ndarray
+        self,
+        samples: list[Sample],
+        h: np.ndarray,
+        z: np.ndarray,
+        owner: np.ndarray,
+        *,
+        tracks_only: bool = False,
     ) -> np.ndarray:
         """(len(samples),) True for the samples left out: a point past ``OUTLIER_Z`` robust
-        standard deviations of its horizon, or an obstacle mostly made of such samples."""
+        standard deviations of its horizon, or an obstacle mostly made of such samples;
+        with ``tracks_only``, only the latter (garbage, not a rare manoeuvre)."""
         bad = np.zeros(len(samples), dtype=bool)
         for lo, hi in BINS:
             inside = (h >= lo) & (h <= hi)
@@ -339,12 +355,16 @@ class Calibrator:
             for s, b in zip(samples, bad, strict=True):
                 by.setdefault(s.obstacle, []).append(bool(b))
             worst = {k for k, v in by.items() if sum(v) >= OUTLIER_TRACK_SHARE * len(v)}
-            bad |= np.array([s.obstacle in worst for s in samples])
+            whole = np.array([s.obstacle in worst for s in samples])
+            if tracks_only:
+                return whole
+            bad |= whole
         return bad
 
     def _fit(self, pool: Pool, samples: list[Sample]) -> PoolParams:
         """New parameters: θ and noise by likelihood on clean windows, then per-node factors
-        from the quantile of the standardised errors (so μ ± 2σ holds 95.45 %)."""
+        from the quantile of the standardised errors of the other samples (so μ ± 2σ holds
+        95.45 %)."""
         old = pool.params
         samples = samples[-self.config.score_samples :]
         h, z, owner = self._scores(samples, old, corrected=False)
@@ -370,8 +390,16 @@ class Calibrator:
         fitted = PoolParams(
             pool.name, old.version + 1, True, Hyper(axes[0], axes[1]), (noise[0], noise[1])
         )
-        h, z, owner = self._scores(clean, fitted, corrected=False)
-        keep = ~self._outliers(clean, h, z, owner)[owner]
+        # the width is set by split conformal: on samples the fit did not see (when the pool
+        # is large enough to spare them), and with single far points kept: a rare swerve is
+        # motion the tube must cover, and a quantile is robust to a few points of garbage;
+        # only obstacles mostly made of outliers (garbage tracks) are left out
+        fitted_on = {id(s) for s in chosen}
+        rest = [s for s in samples if id(s) not in fitted_on]
+        if len(rest) < len(samples) // 2:
+            rest = samples
+        h, z, owner = self._scores(rest, fitted, corrected=False)
+        keep = ~self._outliers(rest, h, z, owner, tracks_only=True)[owner]
         factors = np.ones((2, len(NODES)))
         have = np.zeros(len(NODES), dtype=bool)
         for j, (lo, hi) in enumerate(BINS):

@@ -63,14 +63,17 @@ def test_an_intention_tube_keeps_its_bridge_uncorrected() -> None:
     np.testing.assert_array_equal(fixed.var, plain.var)
 
 
-def _fleet(rng: np.random.Generator, tracks: int, seconds: float, *, t0: float = 0.0):
-    """Vehicles at 10 Hz: a random walk of velocity, observed with the declared noise."""
+def _fleet(
+    rng: np.random.Generator, tracks: int, seconds: float, *, t0: float = 0.0, swerves: float = 0
+):
+    """Vehicles at 10 Hz: a random walk of velocity, observed with the declared noise; a
+    ``swerves`` share of the steps also change the velocity by several m/s at once."""
     out = []
     for k in range(tracks):
         n = int(seconds * 10)
-        v = np.array([rng.uniform(4, 12), rng.uniform(-1, 1)]) + np.cumsum(
-            rng.normal(0, 0.15, (n, 2)), 0
-        )
+        steps = rng.normal(0, 0.15, (n, 2))
+        steps += (rng.random((n, 1)) < swerves) * rng.normal(0, 4.0, (n, 2))
+        v = np.array([rng.uniform(4, 12), rng.uniform(-1, 1)]) + np.cumsum(steps, 0)
         p = rng.uniform(-500, 500, 2) + np.cumsum(v * 0.1, 0)
         t = t0 + np.arange(n) * 0.1
         out.append((f"car{k}", t, p, v))
@@ -184,6 +187,22 @@ def test_held_out_coverage_is_near_nominal_and_outliers_do_not_move_it(horizon) 
     for axis in (0, 1):
         assert abs(a[axis] - NOMINAL) < 0.03, (a, b)
         assert abs(b[axis] - a[axis]) < 0.03, (a, b)
+
+
+@pytest.mark.parametrize("horizon", [1.0, 2.0])
+def test_a_heavy_tailed_fleet_keeps_its_tails_in_the_width(horizon) -> None:
+    """Obstacles that swerve now and then make errors far beyond the rest: they are motion,
+    not garbage, so the width keeps them and held-out tracks of the same fleet are covered
+    at the nominal rate (a width from the errors without them covers fewer)."""
+    train = _fleet(np.random.default_rng(16), 40, 40.0, swerves=0.01)
+    pred = Predictor()
+    _observe(pred, train, noise=0.09, rng=np.random.default_rng(17))
+    pred.calibrate()
+    test = _fleet(np.random.default_rng(18), 40, 40.0, swerves=0.01)
+    cover = _coverage(pred, test, horizon, 0.09)
+    assert abs(np.mean(cover) - NOMINAL) < 0.01, cover
+    for axis in (0, 1):
+        assert abs(cover[axis] - NOMINAL) < 0.02, cover
 
 
 @settings(max_examples=25, deadline=None)
