@@ -104,6 +104,45 @@ class Keys:
     def replica_check(self, zid: str) -> str:
         return f"{self.root}/replicas/{zid}/check"
 
+    # --- shards (docs/protocol.md#shards) ---------------------------------------------
+
+    def _shard(self, prefix: str) -> str:
+        # "q" + the quadkey: the whole square's prefix is empty, and a key chunk may not be
+        if not isinstance(prefix, str) or not re.fullmatch(r"[0-3]*", prefix):
+            raise ValueError(f"expected a quadkey prefix of digits 0-3, got {prefix!r}")
+        return f"{self.root}/shards/q{prefix}"
+
+    def shard_check(self, prefix: str) -> str:
+        """Where the replicas of shard ``prefix`` answer checks of the obstacles it owns."""
+        return f"{self._shard(prefix)}/check"
+
+    def shard_ingest(self, prefix: str) -> str:
+        """Where the replicas of shard ``prefix`` take acknowledged writes."""
+        return f"{self._shard(prefix)}/ingest"
+
+    def shard_token(self, prefix: str, zid: str, tiling: str, halo: float) -> str:
+        """The liveliness token of a replica of shard ``prefix``: it carries the tiling
+        (``X0,Y0,EXTENT,DEPTH``) and the halo, so a client needs no configuration."""
+        return f"{self._shard(prefix)}/replicas/{zid}/{tiling}/{halo!r}"
+
+    @property
+    def all_shard_tokens(self) -> str:
+        return f"{self.root}/shards/*/replicas/**"
+
+    def parse_shard_token(self, key: str) -> tuple[str, str, str, float]:
+        """``(prefix, zid, tiling, halo)`` of a shard token; ``ValueError`` for another key."""
+        prefix = f"{self.root}/shards/"
+        parts = key[len(prefix) :].split("/") if key.startswith(prefix) else []
+        if len(parts) != 5 or parts[1] != "replicas" or not re.fullmatch(r"q[0-3]*", parts[0]):
+            raise ValueError(
+                f"expected {prefix}q<prefix>/replicas/<zid>/<tiling>/<halo>, got {key!r}"
+            )
+        try:
+            halo = float(parts[4])
+        except ValueError:
+            raise ValueError(f"expected a halo in metres, got {parts[4]!r}") from None
+        return parts[0][1:], parts[2], parts[3], halo
+
     def parse_obstacle(self, key: str) -> tuple[str, str]:
         """Split ``ns/@v1/obstacles/{id}/{leaf}`` into ``(id, leaf)``.
 

@@ -468,6 +468,11 @@ class CheckResult(WireModel):
     """Fields of the request no message defines, which the service ignored (a misspelt
     optional one took its default: ``kapa`` checks at κ = 2), as paths such as
     ``trajectories.0.velocty``; at most 32."""
+    shard: str | None = None
+    """The quadkey prefix of the shard that answered, when a sharded replica answered on
+    its shard's key (docs/protocol.md#shards); a client's merged answer has none."""
+    elsewhere: list[EchoedId] | None = None
+    """On a shard's key: the named obstacles this shard does not own (another may)."""
 
 
 # --- service ------------------------------------------------------------------

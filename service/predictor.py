@@ -42,6 +42,7 @@ from .core.fit import warm_up as fit_warm_up
 from .core.hyper import Hyper
 from .core.tube import PriorMean, TubeModel, prior_origin
 from .settings import default
+from .shards import ShardRegion
 from .store import (
     IntentionRow,
     ObstacleStore,
@@ -131,6 +132,9 @@ class Predictor:
             wall=wall,
             pools=self.calibrator.params if self.calibrator else None,
         )
+        self.region: ShardRegion | None = None
+        """The tiles a sharded replica holds (``service/shards.py``): observations
+        elsewhere are refused (``OutsideShard``); None holds every observation."""
 
     # --- writes ---------------------------------------------------------------
 
@@ -157,6 +161,8 @@ class Predictor:
                 "obstacle it is observed as (a put's key)"
             )
         row = self.row(obs)
+        if self.region is not None:
+            self.region.admit(row[1], row[2])
         try:
             new = self.store.add(name, row, obs.category)
         except StaleObservation as e:

@@ -276,6 +276,36 @@ SETTINGS: tuple[Setting, ...] = (
         metavar="N",
     ),
     Setting(
+        "tiling",
+        None,
+        "the service-wide quadtree shards own parts of: X0,Y0,EXTENT,DEPTH (m)",
+        "the quadtree over the square `[X0, X0+EXTENT] × [Y0, Y0+EXTENT]` (m) with `DEPTH` "
+        "levels, the same for every replica of a sharded service "
+        "([protocol.md](protocol.md#shards)); unset: not sharded",
+        metavar="X0,Y0,EXTENT,DEPTH",
+    ),
+    Setting(
+        "shards",
+        None,
+        "the quadkey prefixes this replica owns (with --tiling; unset: all of it)",
+        "the quadkey prefixes of `--tiling` this replica owns, comma-separated (`0`, `1`, "
+        "`2`, `3` on four replicas cover the square once; a digit per level, 0 = low x / "
+        "high y, 1 = high x / high y, 2 = low x / low y, 3 = high x / low y); unset with "
+        "`--tiling`: the whole square",
+        metavar="PREFIX[,PREFIX…]",
+    ),
+    Setting(
+        "halo",
+        100.0,
+        "also hold obstacles this close (m) to the shards, so one crossing keeps its window",
+        "how far (m) beyond its shards a sharded replica also holds obstacles, unowned: one "
+        "that crosses into a shard then arrives with its whole window. At least the "
+        "fastest obstacle's speed times the window's duration",
+        kind=float,
+        least=0.0,
+        metavar="M",
+    ),
+    Setting(
         "metrics_port",
         None,
         "serve Prometheus metrics at http://HOST:PORT/metrics (0: a free port)",

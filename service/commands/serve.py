@@ -13,12 +13,14 @@ from typing import Any, Literal
 import zenoh
 
 from tubecast.client.config import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
+from tubecast.schemas.tiling import Tiling, parse_shards
 
 from ..core import numba_cache
 from ..core.tube import PRIOR_MEANS
 from ..predictor import Predictor, PredictorConfig
 from ..server import Server, ServerConfig
 from ..settings import BY_NAME, SETTINGS, default
+from ..shards import ShardRegion
 from ..store import StoreConfig
 from . import signals
 from .cpu_latency import check_latency, hold_cpu_latency
@@ -118,6 +120,25 @@ def _number(args: argparse.Namespace, name: str) -> Any:
     if most is not None and value > most:
         raise SystemExit(f"tubecast serve: {where}: expected at most {most}, got {raw!r}")
     return value
+
+
+def _region(args: argparse.Namespace) -> ShardRegion | None:
+    """``--tiling``, ``--shards`` and ``--halo`` (or their variables) as the replica's
+    region; None when not sharded. A bad one stops the service before it starts."""
+    halo = _number(args, "halo")  # checked whether sharded or not: a typo is not silent
+    tiling_text = args.tiling or os.environ.get(ENV["tiling"]) or None
+    shards_text = args.shards or os.environ.get(ENV["shards"]) or None
+    if tiling_text is None:
+        if shards_text is not None:
+            raise SystemExit("tubecast serve: --shards: expected --tiling X0,Y0,EXTENT,DEPTH too")
+        return None
+    try:
+        tiling = Tiling.parse(tiling_text)
+        prefixes = ("",) if shards_text is None else parse_shards(shards_text, tiling.depth)
+        return ShardRegion(tiling, prefixes, default("halo") if halo is None else halo)
+    except ValueError as e:
+        flag = "--tiling" if shards_text is None or "X0" in str(e) else "--shards"
+        raise SystemExit(f"tubecast serve: {flag}: {e}") from None
 
 
 def _env_list(name: str) -> list[str]:
@@ -229,6 +250,7 @@ def run(args: argparse.Namespace) -> int:
         predictor_config.calibration_settings.seed_noise = seed_noise
     if check_work is not None:
         predictor_config.max_check_work = check_work or None
+    region = _region(args)
     latency_us = _cpu_latency_us(args)  # before the kernels' warm-up: a bad value fails at once
     exporter = _exporter(args)
     from ..predictor import warm_up
@@ -261,7 +283,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("opening the zenoh session")
     with _cpu_latency(latency_us), _open(conf) as session:
         opened.set()
-        server = Server(Predictor(predictor_config), session, server_config)
+        predictor = Predictor(predictor_config)
+        predictor.region = region
+        server = Server(predictor, session, server_config)
         servers.append(server)
         if exporter is not None:  # a syncing replica is seen too
             exporter.attach(server)
@@ -282,7 +306,12 @@ def run(args: argparse.Namespace) -> int:
             )
             zid_file = _write_zid(server.zid)
             metrics = f" metrics={exporter.url}" if exporter is not None else ""
-            print(f"tubecast serve: ready replica={server.zid}{metrics}", flush=True)
+            shards = (
+                f" tiling={region.tiling} shards={','.join(region.prefixes) or '(all)'}"
+                if region is not None
+                else ""
+            )
+            print(f"tubecast serve: ready replica={server.zid}{metrics}{shards}", flush=True)
             try:
                 signals.wait(done)
                 log.info("shutting down")

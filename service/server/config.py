@@ -53,6 +53,7 @@ COUNTERS = (
     "observations.accepted",
     "observations.duplicate",
     "observations.rejected",
+    "observations.elsewhere",
     "intentions.accepted",
     "intentions.superseded",
     "intentions.rejected",

@@ -24,11 +24,13 @@ from tubecast.schemas import (
     UnsupportedVersion,
     codec,
 )
+from tubecast.schemas.tiling import Tiling, parse_shards
 
 from ..checks import check_width
 from ..confidence import axis_kappa
 from ..metrics import CHECK_STAGES, Metrics
 from ..predictor import Predictor
+from ..shards import ShardRegion, check_shard, mine
 from .config import STATE_ROWS, VERSION
 from .itemwise import ingest_itemwise
 from .routes import Extra
@@ -50,6 +52,8 @@ class Handlers:
         """Told each answered check (request and result bytes, with their encodings)."""
 
     def ingest(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        if str(query.key_expr) == self.keys.ingest:
+            self._partial("send acknowledged writes to")
         data, penc = payload(query), request_encoding(query)
         counts: dict[str, int] = {}
         try:
@@ -82,14 +86,33 @@ class Handlers:
             obstacle, _ = self.keys.parse_obstacle(key)
         except ValueError as e:
             raise InvalidRequest(f"key: {e}") from None
+        self._owner(obstacle)
         self.metrics.inc("tubes")
         return codec.encode(self.predictor.tube(obstacle, until, kappa), enc), []
+
+    def _owner(self, obstacle: str) -> None:
+        """On a sharded replica, ``UnknownObstacle`` for an obstacle it holds but does not
+        own: its owner answers (a halo's copy may hold a shorter window)."""
+        region = self.predictor.region
+        if region is None or region.everything or obstacle not in self.predictor.store:
+            return
+        if not mine(region, self.predictor.store, [obstacle]) and self.predictor.store.rows(
+            obstacle
+        ):
+            raise UnknownObstacle(
+                f"obstacle {obstacle!r} is not in this replica's shards: its owner answers",
+                details={"obstacles": [obstacle], "retry_elsewhere": True},
+            )
 
     def _tubes(self, key: str, until: float | None, kappa: float, enc: str) -> Extra:
         """A wildcard tube query: one reply per tracked obstacle it matches."""
         kx = zenoh.KeyExpr(key)
         # every tracked one: an intention alone is told it has no tube yet
         matched = [n for n in self.predictor.tracked if kx.intersects(self.keys.tube(n))]
+        region, store = self.predictor.region, self.predictor.store
+        if region is not None and not region.everything:  # the owners answer for the others
+            owned = set(mine(region, store, matched))
+            matched = [n for n in matched if n in owned or not store.rows(n)]
         # bounded: each tube costs the ingest lane time and memory
         check_width(len(matched), key, "narrow it, e.g. to obstacles/car-$*/tube")
         if not matched:
@@ -107,11 +130,19 @@ class Handlers:
         self.metrics.inc("tubes", sum(not isinstance(d, TubecastError) for _, d in out))
         return out
 
-    def check(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
-        start = time.perf_counter()
-        raw, penc = payload(query), request_encoding(query)
-        req = codec.decode(CheckRequest, raw, penc)
-        decoded = time.perf_counter()
+    def _partial(self, what: str) -> None:
+        """A sharded replica holds part of the obstacles: on a key meant for one holding
+        them all, its answer would pass for the whole service's."""
+        region = self.predictor.region
+        if region is not None and not region.everything:
+            raise InvalidRequest(
+                f"replica {self.replica} holds shards {', '.join(map(repr, region.prefixes))} "
+                f"of a sharded service only: {what} each shard on "
+                f"{self.keys.root}/shards/q<prefix>/... (the Python client does)",
+                details={"sharded": True, "shards": list(region.prefixes)},
+            )
+
+    def _unsynced(self) -> None:
         if not self.sync.synced:
             # named obstacles too: what a peer acknowledged (an intention, later rows) may
             # be missing here while an older copy is held, and that check would say "safe"
@@ -121,6 +152,40 @@ class Handlers:
                 "another replica",
                 details={"synced": False, "retry_elsewhere": True},
             )
+
+    def shard_check(self, prefix: str) -> Callable[[zenoh.Query, str], tuple[bytes, Extra]]:
+        """The handler of shard ``prefix``'s check key (``shards.check_shard``)."""
+
+        def answer(query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+            start = time.perf_counter()
+            raw, penc = payload(query), request_encoding(query)
+            req = codec.decode(CheckRequest, raw, penc)
+            decoded = time.perf_counter()
+            self._unsynced()
+            result = check_shard(self.predictor, prefix, req)
+            checked = time.perf_counter()
+            data = codec.dumps(result, enc)
+            end = time.perf_counter()
+            self.metrics.observe(
+                service=end - start, decode=decoded - start, check=checked - decoded,
+                encode=end - checked,
+            )  # fmt: skip
+            self.metrics.inc("checks")
+            pairs = sum(len(r["obstacles"]) for r in result["results"])
+            self.metrics.inc("checks.pairs", pairs)
+            if self.tap is not None:
+                self.tap(raw, penc, data, enc)
+            return data, []
+
+        return answer
+
+    def check(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        start = time.perf_counter()
+        raw, penc = payload(query), request_encoding(query)
+        req = codec.decode(CheckRequest, raw, penc)
+        decoded = time.perf_counter()
+        self._partial("ask")
+        self._unsynced()
         if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
             data = self.predictor.check_bytes(req)
             checked = end = time.perf_counter()
@@ -180,6 +245,9 @@ class Handlers:
         """The store's windows and intentions, in parts of about ``STATE_ROWS`` rows (one
         reply of a large store would pass every payload cap)."""
         items = list(self.predictor.store.export().items())
+        asking = _region_of(query.parameters)
+        if asking is not None:  # a peer of a shard: what its tiles and halo hold
+            items = [(k, v) for k, v in items if asking.keeps(v)]
         size = max(1, STATE_ROWS // max(1, self.predictor.store.config.window))
         chunks = [items[i : i + size] for i in range(0, len(items), size)] or [[]]
         calibrator = self.predictor.calibrator
@@ -199,3 +267,16 @@ class Handlers:
             for i, c in enumerate(chunks)
         ]
         return replies[0], [(str(query.key_expr), r) for r in replies[1:]]
+
+
+def _region_of(params: zenoh.Parameters) -> ShardRegion | None:
+    """The region a ``state`` query's ``tiling``, ``shards`` and ``halo`` name (a sharded
+    peer syncing), or None when it names none."""
+    tiling, shards, halo = (params.get(k) for k in ("tiling", "shards", "halo"))
+    if tiling is None and shards is None and halo is None:
+        return None
+    try:
+        t = Tiling.parse(tiling or "")
+        return ShardRegion(t, parse_shards(shards or "", t.depth), float(halo or "nan"))
+    except ValueError as e:
+        raise InvalidRequest(f"state: tiling, shards and halo: {e}") from None

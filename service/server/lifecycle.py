@@ -68,6 +68,7 @@ class Server:
         """Queryables, each with the event its drop callback sets."""
         self._subscribers: list[Any] = []
         self._token: Any = None
+        self._shard_tokens: list[Any] = []
         self._tap: CheckTap | None = None
         self._life = threading.Lock()
         """Held while ``start`` declares its routes, so a ``stop`` meanwhile waits for them."""
@@ -93,7 +94,13 @@ class Server:
         early = [
             Route("ingest", k.ingest, h.ingest, "data"),
             Route("status", k.status, h.status_reply, "admin", parameters=("encoding",)),
-            Route("state", k.state, h.state, "admin", parameters=("encoding",)),
+            Route(
+                "state",
+                k.state,
+                h.state,
+                "admin",
+                parameters=("encoding", "tiling", "shards", "halo"),
+            ),
         ]
         tube = ("until", "kappa", "confidence", "encoding")
         serving = [
@@ -101,6 +108,15 @@ class Server:
             Route("check", k.check, h.check, "check", complete=True, timed=True),
             Route("check", k.replica_check(self.zid), h.check, "check", timed=True),
         ]
+        region = self.predictor.region
+        for prefix in region.prefixes if region is not None else ():
+            early.append(Route("ingest", k.shard_ingest(prefix), h.ingest, "data"))
+            serving.append(
+                Route(
+                    "check", k.shard_check(prefix), h.shard_check(prefix), "check",
+                    complete=True, timed=True,
+                )
+            )  # fmt: skip
         for other in OTHER_VERSIONS:
             key = f"{self.config.namespace}/{other}/**"
             serving.append(Route("unsupported", key, h.unsupported, "data", parameters=None))
@@ -141,6 +157,13 @@ class Server:
             self._declare(route)
         liveliness = self.session.liveliness()
         self._token = liveliness.declare_token(self.keys.replica(self.zid))
+        region = self.predictor.region
+        self._shard_tokens = [
+            liveliness.declare_token(
+                self.keys.shard_token(p, self.zid, str(region.tiling), region.halo)
+            )
+            for p in (region.prefixes if region is not None else ())
+        ]
         # a peer that appears later (this replica restarted with nobody reachable to sync
         # from, or a partition healed) is synced from then: else checks here miss its data;
         # one that leaves may have been the one an unsynced replica waited for
@@ -175,6 +198,8 @@ class Server:
             self.request_stop()
         if self._token is not None:
             self._token.undeclare()
+        for token in self._shard_tokens:
+            token.undeclare()
         for q, _ in self._declared:
             q.undeclare()
         deadline = time.monotonic() + timeout

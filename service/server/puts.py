@@ -19,6 +19,7 @@ from tubecast.schemas.models import ignored_fields
 
 from ..metrics import Metrics, Throttle
 from ..predictor import Predictor
+from ..shards import OutsideShard
 from .config import CLOCK_AHEAD_S
 
 log = logging.getLogger("tubecast.server")
@@ -81,6 +82,8 @@ class Puts:
                 new = self.predictor.observe(obs, obstacle=obstacle)
                 self.metrics.inc("observations.accepted" if new else "observations.duplicate")
                 self._ignored("observation", sample, obs)
+            except OutsideShard:  # every shard hears every put: another one holds it
+                self.metrics.inc("observations.elsewhere")
             except (TubecastError, ValueError) as e:
                 bad, first = bad + 1, first or f"{i}: {e}"
         if bad:  # one line per sample, however many of its items were bad

@@ -136,6 +136,14 @@ class StateSync:
         for key, value in report.items():
             self.report[key] = self.report.get(key, 0) + value
 
+    def _ours(self, obstacles: Any) -> Any:
+        """A peer's obstacles this replica holds: on a sharded one, those its shards (and
+        their halo) admit; the peers of other shards answer the same query."""
+        region = self.predictor.region
+        if region is None or region.everything or not isinstance(obstacles, dict):
+            return obstacles
+        return {k: v for k, v in obstacles.items() if region.keeps(v)}
+
     def live_peers(self) -> set[str]:
         """The other replicas whose liveliness tokens are up."""
         found = set()
@@ -164,9 +172,16 @@ class StateSync:
         refusals = store.refusals
         try:
             expected = self.live_peers()
+            region = self.predictor.region
+            # a sharded replica asks only for what its tiles and halo hold
+            wanted = (
+                f"tiling={region.tiling};shards={','.join(region.prefixes)};halo={region.halo!r}"
+                if region is not None and not region.everything
+                else ""
+            )
             replies = list(
                 self.session.get(
-                    self.keys.state,
+                    f"{self.keys.state}?{wanted}" if wanted else self.keys.state,
                     timeout=self.config.sync_timeout,
                     consolidation=zenoh.ConsolidationMode.NONE,
                     allowed_destination=zenoh.Locality.REMOTE,  # not its own state
@@ -192,7 +207,7 @@ class StateSync:
                 part, count = data.get("part", 0), data.get("parts", 1)
                 if not (_index(part) and _index(count)):  # a list part would end the sync
                     raise ValueError(f"expected integer part and parts, got {part!r}, {count!r}")
-                got = store.absorb(data.get("obstacles", {}))
+                got = store.absorb(self._ours(data.get("obstacles", {})))
                 if self.predictor.calibrator is not None and "pools" in data:
                     self.predictor.calibrator.absorb(data["pools"])
             except Exception as e:

@@ -6,7 +6,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -316,6 +316,20 @@ class ObstacleStore(StateExchange):
                 elif track.intention is not None:
                     unseen.append(name)
         return seen, unseen
+
+    def newest_positions(self, names: Iterable[str]) -> tuple[list[str], list[tuple[float, float]]]:
+        """Those of ``names`` with an observation, and their newest positions (a sharded
+        replica's owner test)."""
+        held: list[str] = []
+        xy: list[tuple[float, float]] = []
+        with self._lock:
+            for name in names:
+                track = self._tracks.get(name)
+                if track is not None and track.window:
+                    row = track.window[-1]
+                    held.append(name)
+                    xy.append((row[1], row[2]))
+        return held, xy
 
     def window_rows(self, snap: Snapshot) -> list[Row]:
         """The rows of ``snap`` its tube (and a fit) uses: the window, bounded by ``max_age``."""

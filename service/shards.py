@@ -1,0 +1,147 @@
+"""The part of the tiling a sharded replica owns, and what it holds besides
+(docs/protocol.md#shards).
+
+A replica started with ``--tiling`` and ``--shards`` owns the obstacles whose newest
+observation lies in a tile under one of its prefixes, and also holds, unowned, those
+within ``halo`` metres of them: an obstacle that crosses into its tiles has then been
+here for its whole window. A shard's check answers for the obstacles that shard owns,
+and a client merges the shards' answers; every obstacle has exactly one owner, since
+the tiles partition the plane (positions outside the square belong to the nearest edge
+tile).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from tubecast.schemas.errors import InvalidRequest
+from tubecast.schemas.tiling import Tiling, check_prefix
+
+from . import checks
+from .store import ObstacleStore
+
+if TYPE_CHECKING:
+    from tubecast.schemas import CheckRequest
+
+    from .predictor import Predictor
+
+
+class OutsideShard(InvalidRequest):
+    """An observation too far from this replica's shards to be held here (a put every
+    shard receives: counted, not logged; an ingest routed here: rejected)."""
+
+
+@dataclass(frozen=True)
+class ShardRegion:
+    """``tiling``'s tiles under ``prefixes``, held with a ``halo`` (m) around them."""
+
+    tiling: Tiling
+    prefixes: tuple[str, ...] = ("",)
+    halo: float = 100.0
+
+    def __post_init__(self) -> None:
+        if not self.prefixes:
+            raise ValueError("expected at least one quadkey prefix, got none")
+        for p in self.prefixes:
+            check_prefix(p, self.tiling.depth)
+        if not self.halo >= 0:
+            raise ValueError(f"expected halo >= 0, got {self.halo}")
+
+    @property
+    def everything(self) -> bool:
+        """Whether this replica owns the whole square (a tiling, one shard)."""
+        return "" in self.prefixes
+
+    def admits(self, x: float, y: float) -> bool:
+        """Whether a position is in the tiles or within the halo of them: an observation
+        there is held here."""
+        if self.everything:
+            return True
+        point = (x, y, x, y)
+        return any(self.tiling.distance(p, point) <= self.halo for p in self.prefixes)
+
+    def admit(self, x: float, y: float) -> None:
+        """``OutsideShard`` unless ``admits(x, y)``."""
+        if not self.admits(x, y):
+            raise OutsideShard(
+                f"position ({x:g}, {y:g}) is more than the halo of {self.halo:g} m from this "
+                f"replica's shards {', '.join(repr(p) for p in self.prefixes)}: it belongs "
+                "to another shard"
+            )
+
+    def newest(self, store: ObstacleStore, names: Iterable[str]) -> tuple[list[str], np.ndarray]:
+        """The obstacles of ``names`` with an observation, and their newest positions (n, 2)."""
+        held, xy = store.newest_positions(names)
+        return held, np.asarray(xy, dtype=float).reshape(-1, 2)
+
+    def owned(self, store: ObstacleStore, prefix: str, names: Iterable[str]) -> list[str]:
+        """Those of ``names`` (in their order) whose newest observation is under ``prefix``."""
+        held, xy = self.newest(store, names)
+        if not held:
+            return []
+        keep = self.tiling.under(prefix, xy)
+        return [n for n, k in zip(held, keep, strict=True) if k]
+
+    def keeps(self, entry: Any) -> bool:
+        """Whether a peer's ``state`` entry belongs here: its newest row is admitted, or it
+        has no rows (an intention alone goes to every shard)."""
+        window = entry.get("window") if isinstance(entry, dict) else None
+        if not isinstance(window, list) or not window:
+            return True
+        last = window[-1]
+        try:
+            return self.admits(float(last[1]), float(last[2]))
+        except (TypeError, ValueError, IndexError):
+            return True  # the store's own validation refuses it
+
+
+def mine(region: ShardRegion, store: ObstacleStore, names: Iterable[str]) -> list[str]:
+    """Those of ``names`` this replica owns under any of its prefixes."""
+    held, xy = region.newest(store, names)
+    if not held:
+        return []
+    keep = np.zeros(len(held), dtype=bool)
+    for p in region.prefixes:
+        keep |= region.tiling.under(p, xy)
+    return [n for n, k in zip(held, keep, strict=True) if k]
+
+
+def check_shard(predictor: Predictor, prefix: str, request: CheckRequest) -> dict[str, Any]:
+    """A check's wire dict for the obstacles shard ``prefix`` owns: the named ones it owns
+    (the others in ``elsewhere``), or every one it owns; a client merges the shards'
+    answers into what one replica holding everything would say."""
+    region = predictor.region
+    if region is None or prefix not in region.prefixes:
+        raise InvalidRequest(f"this replica does not serve shard {prefix!r}")
+    store = predictor.store
+    store.sweep_if_due()
+    unseen: list[str] = []
+    if request.obstacles is None:
+        seen, unseen = store.partition()
+        names = region.owned(store, prefix, seen)
+        elsewhere = None
+    else:
+        named = list(dict.fromkeys(request.obstacles))
+        names = region.owned(store, prefix, named)
+        here = set(names)
+        elsewhere = [n for n in named if n not in here]
+    if names:
+        out = predictor.check_wire(request.model_copy(update={"obstacles": names}))
+    else:
+        checks.check_bounds(request)
+        out = {
+            "results": [
+                {"trajectory": t.name if t.name is not None else i, "safe": True, "obstacles": []}
+                for i, t in enumerate(request.trajectories)
+            ]
+        }
+        if request.include_tubes:
+            out["tubes"] = []
+    out["shard"] = prefix
+    out["elsewhere"] = elsewhere
+    out["unobserved"] = unseen or None
+    return out
