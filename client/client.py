@@ -14,11 +14,12 @@ the publishers (``publishers``).
 
 from __future__ import annotations
 
+import threading
 import warnings
 import weakref
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 from pydantic import BaseModel
@@ -31,6 +32,7 @@ from tubecast.schemas import (
     Intention,
     Keys,
     Observation,
+    Rejection,
     Status,
     Timeout,
     TransportError,
@@ -56,6 +58,9 @@ from .session import (
     release,
     whereabouts,
 )
+from .shards import Layout, ShardMap, merge_checks, route
+
+T = TypeVar("T")
 
 
 def _encode(model: BaseModel, encoding: str) -> bytes:
@@ -152,7 +157,8 @@ class Client:
         )
         budget = RetryBudget(self.timeout, self.retries, closing, guard.check, where)
         self._queries = Queries(self._hedger, budget, self._ready, guard.check)
-        self._liveliness = replicas.subscribe(session)
+        self._shards = ShardMap(self.keys)
+        self._liveliness = (replicas.subscribe(session), self._shards.subscribe(session))
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
         self._held = (closing, self._publishers, self._liveliness, owned)
@@ -190,14 +196,52 @@ class Client:
     # --- queries ----------------------------------------------------------------------
 
     def check(self, request: CheckRequest) -> CheckResult:
-        """Check candidate trajectories against the tubes (docs/collisions.md)."""
+        """Check candidate trajectories against the tubes (docs/collisions.md); of a sharded
+        service, every live shard is asked and the answers merged (docs/protocol.md#shards)."""
 
         def decide(replies: Replies) -> CheckResult | TubecastError | None:
             first = replies.first
             return decode_reply(CheckResult, first) if isinstance(first, zenoh.Sample) else first
 
         payload = _encode(request, self.encoding)
-        return self._queries.ask(Query(self._replicas.check_keys, decide, payload))
+        layout = self._layout()
+        if layout is None:
+            return self._queries.ask(Query(self._replicas.check_keys, decide, payload))
+        layout.require("check")
+        prefixes = sorted(layout.shards)
+        parts = self._each([Query(at(self.keys.shard_check(p)), decide, payload) for p in prefixes])
+        return merge_checks(request, parts)
+
+    def _layout(self) -> Layout | None:
+        """The sharded service's layout, once the tokens are in; None when not sharded."""
+        self._ready()
+        return self._shards.layout()
+
+    def _each(self, queries: Sequence[Query[T]]) -> list[T]:
+        """Ask ``queries`` at once (one thread each but the first); their answers in order,
+        or the first one's error."""
+        if len(queries) == 1:
+            return [self._queries.ask(queries[0])]
+        out: list[Any] = [None] * len(queries)
+
+        def one(i: int) -> None:
+            try:
+                out[i] = self._queries.ask(queries[i])
+            except BaseException as e:  # raised on the caller's thread below
+                out[i] = _Failed(e)
+
+        threads = [
+            threading.Thread(target=one, args=(i,), daemon=True) for i in range(1, len(queries))
+        ]
+        for t in threads:
+            t.start()
+        one(0)
+        for t in threads:
+            t.join()
+        for answer in out:
+            if isinstance(answer, _Failed):
+                raise answer.error
+        return out
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
         """The exact tube of one obstacle: the newest any replica holds (every replica is
@@ -230,6 +274,9 @@ class Client:
         it (``overloaded``) or stayed silent is asked again, and when it never
         acknowledges the write the error says which replicas have it.
         """
+        layout = self._layout()
+        if layout is not None:
+            return self._ingest_shards(request, layout)
         payload = _encode(request, self.encoding)
         total = len(request.observations) + len(request.intentions)
 
@@ -250,6 +297,69 @@ class Client:
 
         return self._queries.ask(
             Query(at(self.keys.ingest), acknowledged, payload, every=True, retryable=_not_final)
+        )
+
+    def _ingest_shards(self, request: IngestRequest, layout: Layout) -> IngestReply:
+        """``ingest`` of a sharded service: each item to the shards that hold it (one
+        request per shard, in the items' order), acknowledged by every live replica of
+        those shards. ``duplicates`` counts each shard's share of its own items: exact for
+        a fresh write and for a retried one."""
+        obs, intents = request.observations, request.intentions
+        sends = []
+        for prefix, (own, halo, own_i, halo_i) in route(layout, obs, intents).items():
+            o, i = sorted(own + halo), sorted(own_i + halo_i)
+            sends.append((prefix, len(own) + len(own_i), o, i))
+        queries = [
+            self._shard_write(
+                prefix,
+                layout.shards[prefix],
+                IngestRequest(observations=[obs[k] for k in o], intentions=[intents[k] for k in i]),
+            )
+            for prefix, _, o, i in sends
+        ]
+        replies = self._each(queries) if queries else []
+        rejected: dict[tuple[str, int], Rejection] = {}
+        duplicates = 0.0
+        for (_, owned, o, i), reply in zip(sends, replies, strict=True):
+            duplicates += reply.duplicates * owned / max(1, len(o) + len(i))
+            for r in reply.rejected:
+                index = (o if r.item == "observations" else i)[r.index]
+                rejected.setdefault((r.item, index), r.model_copy(update={"index": index}))
+        order = sorted(rejected, key=lambda k: (k[0] != "observations", k[1]))
+        return IngestReply(
+            accepted=len(obs) + len(intents) - len(rejected),
+            duplicates=round(duplicates),
+            rejected=[rejected[k] for k in order],
+            ignored=ignored_fields(request) or None,
+        )
+
+    def _shard_write(
+        self, prefix: str, replicas: Sequence[str], part: IngestRequest
+    ) -> Query[IngestReply]:
+        """The acknowledged write of ``part`` to shard ``prefix``: every one of its live
+        ``replicas`` must store it."""
+        total = len(part.observations) + len(part.intentions)
+
+        def acknowledged(replies: Replies) -> IngestReply | TubecastError | None:
+            stored = {zid: decode_reply(IngestReply, s) for zid, s in replies.good.items()}
+            seen = set(stored) | set(replies.bad)
+            silent = sorted(set(replicas) - seen) if replies.attributed() else []
+            refusal = first_refusal(replies.bad)
+            if refusal is not None:
+                return refusal[1]
+            if silent and stored:
+                return Timeout(
+                    f"write to shard {prefix!r} stored by replica {', '.join(sorted(stored))}, "
+                    f"not by {', '.join(silent)} (no answer)"
+                )
+            return merge_ingest_replies(list(stored.items()), total) if stored else None
+
+        return Query(
+            at(self.keys.shard_ingest(prefix)),
+            acknowledged,
+            _encode(part, self.encoding),
+            every=True,
+            retryable=_not_final,
         )
 
     def status(self) -> list[Status]:
@@ -314,6 +424,15 @@ class Client:
         except zenoh.ZError:
             self._guard.check()  # closed by another thread meanwhile: TransportError
             raise
+
+
+class _Failed:
+    """An error a query raised on another thread, to raise on the caller's."""
+
+    __slots__ = ("error",)
+
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
 
 
 def _readiness(guard: Guard, replicas: ReplicaSet, discovery_s: float) -> Callable[[], None]:

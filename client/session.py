@@ -124,7 +124,7 @@ class Guard:
 def release(
     closing: threading.Event,
     publishers: PublisherPool,
-    liveliness: Any,
+    liveliness: Sequence[Any],
     session: zenoh.Session | None,
     quiet: bool = False,
 ) -> None:
@@ -137,7 +137,8 @@ def release(
     publishers.release()
     try:
         try:
-            liveliness.undeclare()
+            for subscriber in liveliness:
+                subscriber.undeclare()
         finally:
             if session is not None:  # it releases whatever is left declared on it
                 session.close()
