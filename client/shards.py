@@ -9,6 +9,7 @@ replica makes a check fail with ``NoReplica``, never "safe" from partial data.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -148,14 +149,20 @@ def route(
 
 
 def merge_checks(request: CheckRequest, parts: Sequence[CheckResult]) -> CheckResult:
-    """The shards' answers as one replica holding every obstacle would give it: each
-    obstacle once (named: in the request's order; else by id), ``safe`` the AND, the
-    earliest collision and the least distance over all."""
+    """The shards' answers as one replica holding every obstacle would give it. Each
+    obstacle once, from its freshest copy (newest observation, then the owner's over a
+    halo's, then the higher version): a put reaches the shards at slightly different
+    times. Named obstacles in the request's order, else by id; ``safe``, the first
+    collision and the least distance from the obstacles taken."""
     named = None if request.obstacles is None else list(dict.fromkeys(request.obstacles))
-    found: dict[str, int] = {}
+    best: dict[str, tuple[tuple[float, bool, int], int]] = {}
     for k, part in enumerate(parts):
+        halo = set(part.halo or ())
         for o in part.results[0].obstacles if part.results else []:
-            found.setdefault(o.obstacle, k)
+            rank = (-math.inf if o.as_of is None else o.as_of, o.obstacle not in halo, o.version)
+            if o.obstacle not in best or rank > best[o.obstacle][0]:
+                best[o.obstacle] = (rank, k)
+    found = {name: k for name, (_, k) in best.items()}
     if named is not None:
         unknown = [n for n in named if n not in found]
         if unknown:
@@ -170,7 +177,7 @@ def merge_checks(request: CheckRequest, parts: Sequence[CheckResult]) -> CheckRe
                 "evicted by the TTL): a check against every observed obstacle would check "
                 "nothing, and that is never 'safe'"
             )
-    rank = {n: i for i, n in enumerate(order)}
+    rank_of = {n: i for i, n in enumerate(order)}
     results = []
     for j, first in enumerate(parts[0].results):
         obstacles = sorted(
@@ -180,25 +187,30 @@ def merge_checks(request: CheckRequest, parts: Sequence[CheckResult]) -> CheckRe
                 for o in p.results[j].obstacles
                 if found[o.obstacle] == k
             ),
-            key=lambda o: rank[o.obstacle],
+            key=lambda o: rank_of[o.obstacle],
         )
-        starts = [c for p in parts if (c := p.results[j].first_collision) is not None]
+        starts = [o.intervals[0][0] for o in obstacles if o.intervals]
         # the first obstacle (in the merged order) at the least distance, as one replica
-        best = min(obstacles, key=lambda o: o.min_distance, default=None)
+        least = min(obstacles, key=lambda o: o.min_distance, default=None)
         results.append(
             first.model_copy(
                 update={
-                    "safe": all(p.results[j].safe for p in parts),
+                    "safe": not starts,
                     "first_collision": min(starts) if starts else None,
-                    "min_distance": None if best is None else best.min_distance,
-                    "min_distance_time": None if best is None else best.min_distance_time,
+                    "min_distance": None if least is None else least.min_distance,
+                    "min_distance_time": None if least is None else least.min_distance_time,
                     "obstacles": obstacles,
                 }
             )
         )
     tubes = None
     if request.include_tubes:
-        by_name = {t.obstacle: t for part in parts for t in part.tubes or []}
+        by_name = {
+            t.obstacle: t
+            for k, p in enumerate(parts)
+            for t in p.tubes or []
+            if found.get(t.obstacle) == k
+        }
         tubes = [by_name[n] for n in order if n in by_name]
     unobserved = sorted({n for p in parts for n in p.unobserved or []} - set(found))
     return CheckResult(

@@ -471,8 +471,11 @@ class CheckResult(WireModel):
     shard: str | None = None
     """The quadkey prefix of the shard that answered, when a sharded replica answered on
     its shard's key (docs/protocol.md#shards); a client's merged answer has none."""
+    halo: list[EchoedId] | None = None
+    """On a shard's key: the obstacles answered that this shard holds in its halo only
+    (their owner's copy, when as fresh, is the one to take)."""
     elsewhere: list[EchoedId] | None = None
-    """On a shard's key: the named obstacles this shard does not own (another may)."""
+    """On a shard's key: the named obstacles this shard does not answer for."""
 
 
 # --- service ------------------------------------------------------------------

@@ -78,14 +78,6 @@ class ShardRegion:
         held, xy = store.newest_positions(names)
         return held, np.asarray(xy, dtype=float).reshape(-1, 2)
 
-    def owned(self, store: ObstacleStore, prefix: str, names: Iterable[str]) -> list[str]:
-        """Those of ``names`` (in their order) whose newest observation is under ``prefix``."""
-        held, xy = self.newest(store, names)
-        if not held:
-            return []
-        keep = self.tiling.under(prefix, xy)
-        return [n for n, k in zip(held, keep, strict=True) if k]
-
     def keeps(self, entry: Any) -> bool:
         """Whether a peer's ``state`` entry belongs here: its newest row is admitted, or it
         has no rows (an intention alone goes to every shard)."""
@@ -110,10 +102,37 @@ def mine(region: ShardRegion, store: ObstacleStore, names: Iterable[str]) -> lis
     return [n for n, k in zip(held, keep, strict=True) if k]
 
 
+def answered_by(
+    region: ShardRegion, store: ObstacleStore, prefix: str, names: Iterable[str]
+) -> tuple[list[str], list[str]]:
+    """Those of ``names`` this replica holds that its shard ``prefix`` answers for (each
+    held obstacle is answered on one of the replica's prefixes: the one it lies under, or
+    the nearest), and which of them are in the halo only."""
+    held, xy = region.newest(store, names)
+    if not held:
+        return [], []
+    if len(region.prefixes) == 1:
+        under = region.tiling.under(prefix, xy)
+        return held, [n for n, u in zip(held, under, strict=True) if not u]
+    owner = np.full(len(held), -1)
+    for k, p in enumerate(region.prefixes):
+        owner[(owner < 0) & region.tiling.under(p, xy)] = k
+    for i in np.flatnonzero(owner < 0):  # in the halo: the nearest prefix answers
+        x, y = float(xy[i, 0]), float(xy[i, 1])
+        dist = [region.tiling.distance(p, (x, y, x, y)) for p in region.prefixes]
+        owner[i] = len(region.prefixes) + int(np.argmin(dist))
+    k = region.prefixes.index(prefix)
+    mine_ = [n for n, o in zip(held, owner, strict=True) if o % len(region.prefixes) == k]
+    halo = [n for n, o in zip(held, owner, strict=True) if o == k + len(region.prefixes)]
+    return mine_, halo
+
+
 def check_shard(predictor: Predictor, prefix: str, request: CheckRequest) -> dict[str, Any]:
-    """A check's wire dict for the obstacles shard ``prefix`` owns: the named ones it owns
-    (the others in ``elsewhere``), or every one it owns; a client merges the shards'
-    answers into what one replica holding everything would say."""
+    """A check's wire dict for the obstacles shard ``prefix`` answers for: every one it
+    holds (owned, or in its halo: listed in ``halo``), or the named ones among them (the
+    others in ``elsewhere``). Shards' copies of one obstacle can differ while a put is
+    on its way to some of them, so a client takes each obstacle's freshest copy, the
+    owner's among equals, and never misses one that any shard holds."""
     region = predictor.region
     if region is None or prefix not in region.prefixes:
         raise InvalidRequest(f"this replica does not serve shard {prefix!r}")
@@ -122,11 +141,11 @@ def check_shard(predictor: Predictor, prefix: str, request: CheckRequest) -> dic
     unseen: list[str] = []
     if request.obstacles is None:
         seen, unseen = store.partition()
-        names = region.owned(store, prefix, seen)
+        names, halo = answered_by(region, store, prefix, seen)
         elsewhere = None
     else:
         named = list(dict.fromkeys(request.obstacles))
-        names = region.owned(store, prefix, named)
+        names, halo = answered_by(region, store, prefix, named)
         here = set(names)
         elsewhere = [n for n in named if n not in here]
     if names:
@@ -142,6 +161,7 @@ def check_shard(predictor: Predictor, prefix: str, request: CheckRequest) -> dic
         if request.include_tubes:
             out["tubes"] = []
     out["shard"] = prefix
+    out["halo"] = halo or None
     out["elsewhere"] = elsewhere
     out["unobserved"] = unseen or None
     return out

@@ -85,6 +85,14 @@ def _same(remote: CheckResult, local: CheckResult) -> None:
     assert {t.obstacle: t for t in remote.tubes or []} == {t.obstacle: t for t in local.tubes or []}
 
 
+def _has(c: Client, name: str) -> bool:
+    try:
+        c.tube(name)
+    except Exception:
+        return False
+    return True
+
+
 @pytest.fixture
 def quarters(spawn):
     first = spawn("--tiling", TILING, "--shards", "0", "--calibration", "off")
@@ -130,6 +138,16 @@ def test_four_shards_answer_as_one_replica_holding_everything(quarters, spawn) -
             assert c.tube(name, until=3.0) == Tube.model_validate(
                 local.tube(name, until=3.0).model_dump()
             )
+        # a put reaches every replica: the owner keeps it, the far shards count it
+        put = Observation(obstacle="putter", t=0.5, position=(120.0, 130.0), velocity=(1.0, 0.0))
+        c.observe(put)
+        local.observe(put)
+        wait_for(lambda: _has(c, "putter"), what="the put's obstacle at its owner")
+        assert c.tube("putter", until=2.0) == Tube.model_validate(
+            local.tube("putter", until=2.0).model_dump()
+        )
+        counted = {s.replica: s.counters["observations.elsewhere"] for s in c.status()}
+        assert counted[quarters[1].zid] >= 1 and counted[quarters[2].zid] == 0  # owner: 2
         with pytest.raises(Exception, match="not tracked") as e:
             c.check(CheckRequest(trajectories=checks[0].trajectories, safety_distance=1.0,
                                  obstacles=["o001", "nobody"]))  # fmt: skip

@@ -116,3 +116,31 @@ def test_a_named_obstacle_no_shard_owns_is_unknown() -> None:
     parts = [CheckResult.model_validate(check_shard(p, q, req)) for q, p in shards.items()]
     with pytest.raises(UnknownObstacle, match="ghost"):
         merge_checks(req, parts)
+
+
+def test_a_put_on_its_way_to_one_shard_neither_hides_the_obstacle_nor_goes_stale() -> None:
+    """An obstacle crossing from quarter 0 into quarter 1; the newest observation (in 1)
+    has reached shard 0's replica but not yet shard 1's. By owners alone neither would
+    answer for it (each sees its newest position under the other): each answers for what
+    it holds, and the freshest copy is what one replica holding everything says."""
+    obs = [
+        Observation(obstacle="x", t=0.1 * i, position=(455.0 + 5.0 * i, 700.0), velocity=(50, 0))
+        for i in range(10)
+    ]  # x = 455 … 500: the last one is the first in quarter 1
+    whole = Predictor(calibration="off")
+    whole.observe(obs)
+    shards = {}
+    for q, seen in (("0", obs), ("1", obs[:-1])):
+        p = Predictor(calibration="off")
+        p.region = ShardRegion(TILING, (q,), halo=100.0)
+        p.observe(seen)
+        shards[q] = p
+    req = CheckRequest(
+        trajectories=[WaypointsTrajectory(t=[1.0, 2.0], position=[[540, 700], [560, 700]])],
+        safety_distance=3.0,
+    )
+    for named in (None, ["x"]):
+        ask = req.model_copy(update={"obstacles": named})
+        parts = [CheckResult.model_validate(check_shard(p, q, ask)) for q, p in shards.items()]
+        assert parts[0].halo == ["x"]  # shard 0 holds it in its halo only
+        assert merge_checks(ask, parts) == whole.check(ask)
