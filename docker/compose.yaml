@@ -1,5 +1,8 @@
 # A zenoh router, two tubecast replicas in client mode behind it, and an
 # optional load generator:  docker compose -f docker/compose.yaml up -d
+# The "sharded" profile adds a sharded service in a namespace of its own: four
+# shards (the quarters of a 20 km square) of two replicas each, behind the same
+# router:  docker compose -f docker/compose.yaml --profile sharded up -d
 # Fleets connect to the router: tcp/<host>:7447. Nothing here authenticates: the
 # router has no login and no ACL (see docs/containers.md).
 name: tubecast
@@ -30,6 +33,32 @@ services:
       replicas: 2
     restart: unless-stopped
     stop_grace_period: 10s
+
+  shard-0: &shard
+    image: tubecast:local
+    environment: &shard-env
+      TUBECAST_MODE: client
+      TUBECAST_CONNECT: tcp/router:7447
+      TUBECAST_LISTEN: ""
+      TUBECAST_NAMESPACE: sharded
+      TUBECAST_TILING: "-10000,-10000,20000,8"
+      TUBECAST_SHARDS: "0"
+    depends_on:
+      - router
+    deploy:
+      replicas: 2
+    profiles: ["sharded"]
+    restart: unless-stopped
+    stop_grace_period: 10s
+  shard-1:
+    <<: *shard
+    environment: {<<: *shard-env, TUBECAST_SHARDS: "1"}
+  shard-2:
+    <<: *shard
+    environment: {<<: *shard-env, TUBECAST_SHARDS: "2"}
+  shard-3:
+    <<: *shard
+    environment: {<<: *shard-env, TUBECAST_SHARDS: "3"}
 
   loadgen:
     image: tubecast:local
