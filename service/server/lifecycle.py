@@ -158,12 +158,13 @@ class Server:
         liveliness = self.session.liveliness()
         self._token = liveliness.declare_token(self.keys.replica(self.zid))
         region = self.predictor.region
-        self._shard_tokens = [
-            liveliness.declare_token(
-                self.keys.shard_token(p, self.zid, str(region.tiling), region.halo)
-            )
-            for p in (region.prefixes if region is not None else ())
-        ]
+        if region is not None:  # one token per prefix, carrying the layout
+            self._shard_tokens = [
+                liveliness.declare_token(
+                    self.keys.shard_token(p, self.zid, str(region.tiling), region.halo)
+                )
+                for p in region.prefixes
+            ]
         # a peer that appears later (this replica restarted with nobody reachable to sync
         # from, or a partition healed) is synced from then: else checks here miss its data;
         # one that leaves may have been the one an unsynced replica waited for
