@@ -210,12 +210,15 @@ def test_a_service_hung_before_the_client_connects_costs_the_timeout_not_10_s(
 
     conf = tmp_path / "client.json5"
     conf.write_text('{mode: "peer"}')
-    svc = spawn()
+    # a namespace of its own: a peer of another test that reaches this client (a port it
+    # retries, reused here) must not answer, or hang, in its place
+    ns = f"hung{tmp_path.name[-8:].replace('-', '')}{os.getpid()}"
+    svc = spawn("--namespace", ns)
     svc.process.send_signal(signal.SIGSTOP)
     try:
         start = time.monotonic()
         kw = {"config": conf} if with_config else {}
-        c = Client(connect=[svc.endpoint], timeout=1.0, retries=0, **kw)
+        c = Client(connect=[svc.endpoint], timeout=1.0, retries=0, namespace=ns, **kw)
         with pytest.raises(NoReplica):
             c.check(CheckRequest(trajectories=candidates(), safety_distance=2.0))
         c.close()
