@@ -128,7 +128,20 @@ def main() -> None:
                     print(f"\rchecked {j + 1:,} / {args.checks:,}", end="", flush=True)
             print()
             held = [s.obstacles for s in sorted(c.status(), key=lambda s: s.replica)]
-        rss = [rss_mb(p.pid) for p in procs]
+            rss = [rss_mb(p.pid) for p in procs]
+            # a second replica of shard 1: from its start to its ready line (loading the
+            # compiled kernels, then syncing the shard's part from its peers)
+            t0 = time.perf_counter()
+            procs.append(
+                start_service(
+                    free_endpoint(), "--tiling", str(tiling), "--shards", "1",
+                    "--calibration", "off", "--max-obstacles", str(2 * args.obstacles),
+                    "--connect", endpoints[0],
+                )
+            )  # fmt: skip
+            ready = time.perf_counter() - t0
+            twin = min(c.status(), key=lambda s: s.uptime_s)  # the newest replica
+            synced = (twin.obstacles, twin.counters.get("sync.observations", 0))
     finally:
         for p in procs:
             stop_service(p)
@@ -145,6 +158,10 @@ def main() -> None:
             f"{p50(one) * 1e3:.2f} / {p50(two) * 1e3:.2f} ms ({p50(two) / p50(one):.2f}×) |"
         )
     print(f"| RSS per replica | {', '.join(f'{r:.0f}' for r in rss)} MB |")
+    print(
+        f"| a second replica of shard 1, start to ready | {ready:.1f} s, holding "
+        f"{synced[0]:,} obstacles ({synced[1]:,} observations synced) |"
+    )
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import threading
 import warnings
 import weakref
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -158,6 +159,9 @@ class Client:
         budget = RetryBudget(self.timeout, self.retries, closing, guard.check, where)
         self._queries = Queries(self._hedger, budget, self._ready, guard.check)
         self._shards = ShardMap(self.keys)
+        self._pool: ThreadPoolExecutor | None = None
+        """Threads asking the shards of a sharded service at once (made when first needed)."""
+        self._pool_lock = threading.Lock()
         self._liveliness = (replicas.subscribe(session), self._shards.subscribe(session))
         # and a session left open at exit (an uncaught exception, say) is closed then
         owned = session if self._owns_session else None
@@ -177,6 +181,8 @@ class Client:
         """Undeclare publishers and close the session (when this client opened it)."""
         if not self._publishers.begin_close():  # closed, or released at exit
             return
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         self._hedger.join(1.0)
         if self._finalizer.detach() is not None:  # not released at exit meanwhile
             release(*self._held)
@@ -218,29 +224,24 @@ class Client:
         return self._shards.layout()
 
     def _each(self, queries: Sequence[Query[T]]) -> list[T]:
-        """Ask ``queries`` at once (one thread each but the first); their answers in order,
-        or the first one's error."""
+        """Ask ``queries`` at once (the first on this thread, the others on the client's
+        pool); their answers in order, or the first one's error."""
         if len(queries) == 1:
             return [self._queries.ask(queries[0])]
-        out: list[Any] = [None] * len(queries)
-
-        def one(i: int) -> None:
-            try:
-                out[i] = self._queries.ask(queries[i])
-            except BaseException as e:  # raised on the caller's thread below
-                out[i] = _Failed(e)
-
-        threads = [
-            threading.Thread(target=one, args=(i,), daemon=True) for i in range(1, len(queries))
-        ]
-        for t in threads:
-            t.start()
-        one(0)
-        for t in threads:
-            t.join()
-        for answer in out:
-            if isinstance(answer, _Failed):
-                raise answer.error
+        with self._pool_lock:
+            if self._pool is None:  # threads kept: a thread started per check costs more
+                self._pool = ThreadPoolExecutor(8, thread_name_prefix="tubecast-shards")
+            pool = self._pool
+        rest = [pool.submit(self._queries.ask, q) for q in queries[1:]]
+        first: list[Any] = []
+        error: BaseException | None = None
+        try:
+            first.append(self._queries.ask(queries[0]))
+        except BaseException as e:  # the others finish first: none left running
+            error = e
+        out = first + [f.result() if error is None else f.exception() for f in rest]
+        if error is not None:
+            raise error
         return out
 
     def tube(self, obstacle: str, until: float | None = None, kappa: float = 2.0) -> Tube:
@@ -424,15 +425,6 @@ class Client:
         except zenoh.ZError:
             self._guard.check()  # closed by another thread meanwhile: TransportError
             raise
-
-
-class _Failed:
-    """An error a query raised on another thread, to raise on the caller's."""
-
-    __slots__ = ("error",)
-
-    def __init__(self, error: BaseException) -> None:
-        self.error = error
 
 
 def _readiness(guard: Guard, replicas: ReplicaSet, discovery_s: float) -> Callable[[], None]:
