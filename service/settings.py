@@ -179,9 +179,10 @@ SETTINGS: tuple[Setting, ...] = (
     Setting(
         "sync_timeout",
         2.0,
-        "how long one state sync round waits for the peers' replies, s",
-        "how long one sync round waits for the peers' `state` (raise it on a slow link: "
-        "10,000 obstacles are about 9 MB)",
+        "how long a state sync waits for a peer's next part before it gives up, s",
+        "how long a sync round waits for the next part of the peers' `state` (sent in "
+        "parts of about 4,000 rows): a large state syncs as long as its parts keep coming "
+        "(up to 120 s), a silent peer costs this much",
         kind=float,
         least=0.01,
         metavar="S",

@@ -29,7 +29,7 @@ class ServerConfig:
     evict_every: float = 5.0
     """Seconds between TTL sweeps of the store."""
     sync_timeout: float = default("sync_timeout")
-    """How long one sync round waits for the peers' ``state``, s."""
+    """How long a sync round waits for the next part of the peers' ``state``, s."""
     sync_wait: float = default("sync_wait")
     """How long a starting replica retries a sync that no live peer completed before it
     serves anyway, refusing every check until a later sync succeeds (its data may lack
@@ -74,5 +74,7 @@ RETRY_S = (2.0, 30.0)
 CLOCK_AHEAD_S = 1.0
 """An intention put stamped further than this ahead of the replica's clock is dropped
 (counted and logged); a smaller lead counts as now."""
+SYNC_CAP_S = 120.0
+"""Longest one sync round waits for its peers' states, however steadily the parts come."""
 STATE_ROWS = 4000
 """Window rows per ``state`` reply (about 350 kB in msgpack)."""

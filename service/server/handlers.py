@@ -7,7 +7,8 @@ and any further ones; raising a ``TubecastError`` answers that coded error.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import zenoh
 
@@ -241,32 +242,31 @@ class Handlers:
     def status_reply(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         return codec.encode(self.status(), enc), []
 
-    def state(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+    def state(
+        self, query: zenoh.Query, enc: str
+    ) -> tuple[bytes, Iterator[tuple[str, bytes | TubecastError]]]:
         """The store's windows and intentions, in parts of about ``STATE_ROWS`` rows (one
         reply of a large store would pass every payload cap)."""
-        items = list(self.predictor.store.export().items())
-        asking = _region_of(query.parameters)
-        if asking is not None:  # a peer of a shard: what its tiles and halo hold
-            items = [(k, v) for k, v in items if asking.keeps(v)]
         size = max(1, STATE_ROWS // max(1, self.predictor.store.config.window))
-        chunks = [items[i : i + size] for i in range(0, len(items), size)] or [[]]
+        count, chunks = self.predictor.store.export_parts(size)
+        asking = _region_of(query.parameters)
         calibrator = self.predictor.calibrator
         pools = calibrator.export() if calibrator is not None else []
-        replies = [
-            codec.dumps(
-                {
-                    "replica": self.replica,
-                    "synced": self.sync.synced,
-                    "part": i,
-                    "parts": len(chunks),
-                    "obstacles": dict(c),
-                    **({"pools": pools} if i == 0 and pools else {}),
-                },
-                enc,
-            )
-            for i, c in enumerate(chunks)
-        ]
-        return replies[0], [(str(query.key_expr), r) for r in replies[1:]]
+        key, synced = str(query.key_expr), self.sync.synced
+
+        def part(i: int, obstacles: dict[str, Any]) -> bytes:
+            if asking is not None:  # a peer of a shard: what its tiles and halo hold
+                obstacles = {k: v for k, v in obstacles.items() if asking.keeps(v)}
+            body = {
+                "replica": self.replica, "synced": synced, "part": i, "parts": count,
+                "obstacles": obstacles, **({"pools": pools} if i == 0 and pools else {}),
+            }  # fmt: skip
+            return codec.dumps(body, enc)
+
+        # each part made as it goes out: a peer syncing hears from this one at once, and
+        # waits on each part for the silence it allows, not for the whole state at once
+        parts = enumerate(chunks)
+        return part(*next(parts)), ((key, part(i, c)) for i, c in parts)
 
 
 def _region_of(params: zenoh.Parameters) -> ShardRegion | None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -12,8 +12,11 @@ from tubecast.schemas import TubecastError
 
 Extra = list[tuple[str, bytes | TubecastError]]
 """A handler's further replies: on a key, or an error (one obstacle of a wildcard tube)."""
-Handler = Callable[[zenoh.Query, str], tuple[bytes | None, Extra]]
-"""Answers one query in the reply encoding given: its main reply (or None) and the rest."""
+Handler = Callable[
+    [zenoh.Query, str], tuple[bytes | None, Iterable[tuple[str, bytes | TubecastError]]]
+]
+"""Answers one query in the reply encoding given: its main reply (or None) and the rest
+(an iterable: a long answer is made part by part while the first parts go out)."""
 LaneName = Literal["check", "data", "admin"]
 
 

@@ -21,7 +21,7 @@ from tubecast.schemas import Keys, codec
 
 from ..metrics import Metrics
 from ..predictor import Predictor
-from .config import RETRY_S, ServerConfig
+from .config import RETRY_S, SYNC_CAP_S, ServerConfig
 
 log = logging.getLogger("tubecast.server")
 
@@ -144,6 +144,40 @@ class StateSync:
             return obstacles
         return {k: v for k, v in obstacles.items() if region.keeps(v)}
 
+    def _collect(self, selector: str) -> list[zenoh.Reply]:
+        """Every peer's reply to a ``state`` query. A peer streams its state in parts, so
+        this waits while parts keep coming, until ``sync_timeout`` passes with none (a
+        hung peer) or every peer is done, and at most ``SYNC_CAP_S`` in all: a large
+        state takes as long as it takes, a silent peer costs ``sync_timeout``."""
+        got: list[zenoh.Reply] = []
+        ended = threading.Event()
+        news = threading.Condition()
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            with news:
+                got.append(reply)
+                news.notify()
+
+        def on_end() -> None:
+            with news:
+                ended.set()
+                news.notify()
+
+        self.session.get(
+            selector,
+            zenoh.handlers.Callback(on_reply, on_end),
+            timeout=SYNC_CAP_S,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            allowed_destination=zenoh.Locality.REMOTE,  # not its own state
+        )
+        with news:
+            while not ended.is_set():
+                seen = len(got)
+                news.wait(self.config.sync_timeout)
+                if len(got) == seen and not ended.is_set():
+                    break  # silence: what came is what there is
+            return list(got)
+
     def live_peers(self) -> set[str]:
         """The other replicas whose liveliness tokens are up."""
         found = set()
@@ -179,14 +213,7 @@ class StateSync:
                 if region is not None and not region.everything
                 else ""
             )
-            replies = list(
-                self.session.get(
-                    f"{self.keys.state}?{wanted}" if wanted else self.keys.state,
-                    timeout=self.config.sync_timeout,
-                    consolidation=zenoh.ConsolidationMode.NONE,
-                    allowed_destination=zenoh.Locality.REMOTE,  # not its own state
-                )
-            )
+            replies = self._collect(f"{self.keys.state}?{wanted}" if wanted else self.keys.state)
         except Exception as e:  # sync is best effort; serving without it is still correct
             log.warning("state sync failed: %s", e)
             report["failed"] += 1

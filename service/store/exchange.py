@@ -11,7 +11,7 @@ import bisect
 import math
 import threading
 from collections import OrderedDict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from tubecast.schemas.errors import Overloaded
@@ -206,6 +206,16 @@ class StateExchange:
     def export(self) -> dict[str, Any]:
         """Windows and intentions of every obstacle, as plain data (for state sync), with
         how long each has been idle (so a synced copy leaves when the TTL says)."""
+        _, parts = self.export_parts(max(1, len(self._tracks)))
+        out: dict[str, Any] = {}
+        for part in parts:
+            out.update(part)
+        return out
+
+    def export_parts(self, size: int) -> tuple[int, Iterator[dict[str, Any]]]:
+        """``export`` in parts of ``size`` obstacles: how many parts, and the parts, each
+        built as it is taken (a peer syncing gets the first at once, not after the whole
+        store has been turned into plain data)."""
         now = self._clock()
         with self._lock:  # a copy of immutable rows only: the plain data is built after it
             # (building it under the lock would stall every write and check of a large store)
@@ -221,14 +231,19 @@ class StateExchange:
                 )
                 for name, t in self._tracks.items()
             ]
-        return {
-            name: {
-                "window": [list(r) for r in window],
-                "intention": intention,
-                "intention_at": at if at > -math.inf else None,
-                "version": version,
-                "idle_s": now - seen,
-                **({"category": category} if category is not None else {}),
+        chunks = [held[i : i + size] for i in range(0, len(held), size)] or [[]]
+
+        def plain(chunk: list[Any]) -> dict[str, Any]:
+            return {
+                name: {
+                    "window": [list(r) for r in window],
+                    "intention": intention,
+                    "intention_at": at if at > -math.inf else None,
+                    "version": version,
+                    "idle_s": now - seen,
+                    **({"category": category} if category is not None else {}),
+                }
+                for name, window, intention, at, version, seen, category in chunk
             }
-            for name, window, intention, at, version, seen, category in held
-        }
+
+        return len(chunks), (plain(c) for c in chunks)
