@@ -35,7 +35,6 @@ from tubecast.schemas import (
     Observation,
     Rejection,
     Status,
-    Timeout,
     TransportError,
     Tube,
     TubecastError,
@@ -48,7 +47,7 @@ from .hedging import Hedger
 from .publishers import PublisherLimits, PublisherPool
 from .queries import Queries, Query, at
 from .replicas import DISCOVERY_S, ReplicaSet
-from .replies import Replies, decode_reply, first_refusal, is_final, merge_ingest_replies
+from .replies import Replies, acknowledgement, decode_reply, first_refusal, is_final
 from .retry import RetryBudget
 from .session import (
     Guard,
@@ -281,21 +280,7 @@ class Client:
         payload = _encode(request, self.encoding)
         total = len(request.observations) + len(request.intentions)
 
-        def acknowledged(replies: Replies) -> IngestReply | TubecastError | None:
-            stored = {zid: decode_reply(IngestReply, s) for zid, s in replies.good.items()}
-            seen = set(stored) | set(replies.bad)
-            missing = sorted(set(self.replicas) - seen) if replies.attributed() else []
-            refusal = first_refusal(replies.bad)
-            if (refusal or missing) and stored:
-                where = f"stored by replica {', '.join(sorted(stored))}, not by "
-                if refusal is not None:
-                    zid, e = refusal
-                    return type(e)(f"{e.message} ({where}{zid})", details=e.details)
-                return Timeout(f"write {where}{', '.join(missing)} (no answer)")
-            if refusal is not None:
-                return refusal[1]
-            return merge_ingest_replies(list(stored.items()), total) if stored else None
-
+        acknowledged = acknowledgement(total, lambda: self.replicas)
         return self._queries.ask(
             Query(at(self.keys.ingest), acknowledged, payload, every=True, retryable=_not_final)
         )
@@ -340,21 +325,7 @@ class Client:
         """The acknowledged write of ``part`` to shard ``prefix``: every one of its live
         ``replicas`` must store it."""
         total = len(part.observations) + len(part.intentions)
-
-        def acknowledged(replies: Replies) -> IngestReply | TubecastError | None:
-            stored = {zid: decode_reply(IngestReply, s) for zid, s in replies.good.items()}
-            seen = set(stored) | set(replies.bad)
-            silent = sorted(set(replicas) - seen) if replies.attributed() else []
-            refusal = first_refusal(replies.bad)
-            if refusal is not None:
-                return refusal[1]
-            if silent and stored:
-                return Timeout(
-                    f"write to shard {prefix!r} stored by replica {', '.join(sorted(stored))}, "
-                    f"not by {', '.join(silent)} (no answer)"
-                )
-            return merge_ingest_replies(list(stored.items()), total) if stored else None
-
+        acknowledged = acknowledgement(total, lambda: replicas, f"write to shard {prefix!r}")
         return Query(
             at(self.keys.shard_ingest(prefix)),
             acknowledged,

@@ -7,12 +7,13 @@ answer settles it or from every replica that answers.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from typing import TypeVar
 
 import zenoh
 from pydantic import BaseModel
 
-from tubecast.schemas import Error, IngestReply, Rejection, TubecastError, codec, errors
+from tubecast.schemas import Error, IngestReply, Rejection, Timeout, TubecastError, codec, errors
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -96,6 +97,31 @@ def merge_ingest_replies(replies: list[tuple[str, IngestReply]], total: int) -> 
         rejected=[rejected[k] for k in order],
         ignored=first.ignored,  # the request's fields: the same for every replica
     )
+
+
+def acknowledgement(
+    total: int, expected: Callable[[], Iterable[str]], what: str = "write"
+) -> Callable[[Replies], IngestReply | TubecastError | None]:
+    """``Query.decide`` of an acknowledged write of ``total`` items that every replica of
+    ``expected()`` must store: the merged reply, or an error that says which replicas
+    stored it and which refused or stayed silent."""
+
+    def acknowledged(replies: Replies) -> IngestReply | TubecastError | None:
+        stored = {zid: decode_reply(IngestReply, s) for zid, s in replies.good.items()}
+        seen = set(stored) | set(replies.bad)
+        missing = sorted(set(expected()) - seen) if replies.attributed() else []
+        refusal = first_refusal(replies.bad)
+        if (refusal or missing) and stored:
+            where = f"stored by replica {', '.join(sorted(stored))}, not by "
+            if refusal is not None:
+                zid, e = refusal
+                return type(e)(f"{e.message} ({where}{zid})", details=e.details)
+            return Timeout(f"{what} {where}{', '.join(missing)} (no answer)")
+        if refusal is not None:
+            return refusal[1]
+        return merge_ingest_replies(list(stored.items()), total) if stored else None
+
+    return acknowledged
 
 
 class Replies:

@@ -2,8 +2,8 @@
 replicas' shard tokens), where each write goes, and one answer from the shards' own
 (docs/protocol.md#shards).
 
-A check is asked of every live shard and merged: ``safe`` is the AND, minima are minima,
-each obstacle appears once (its owner's answer). A part of the square with no live
+A check is asked of every live shard and merged: each obstacle appears once (its
+freshest copy), and ``safe`` and the minima come from the copies taken. A part of the square with no live
 replica makes a check fail with ``NoReplica``, never "safe" from partial data.
 """
 
@@ -95,11 +95,6 @@ class ShardMap:
             zenoh.handlers.Callback(on_token, indirect=False),
             history=True,
         )
-
-    def seen(self, key: str) -> None:
-        """A token by key (what the subscriber does; a seam for tests)."""
-        with self._lock:
-            self._tokens[key] = self.keys.parse_shard_token(key)
 
     def layout(self) -> Layout | None:
         """The service's layout now; None when no replica is sharded. Replicas that name
