@@ -17,9 +17,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import zenoh
 
 from tubecast.schemas.errors import InvalidRequest
-from tubecast.schemas.tiling import Tiling, check_prefix
+from tubecast.schemas.tiling import Tiling, check_prefix, parse_shards
 
 from . import checks
 from .store import ObstacleStore
@@ -78,6 +79,23 @@ class ShardRegion:
         held, xy = store.newest_positions(names)
         return held, np.asarray(xy, dtype=float).reshape(-1, 2)
 
+    @property
+    def parameters(self) -> str:
+        """The selector parameters a syncing replica asks its peers' ``state`` with."""
+        return f"tiling={self.tiling};shards={','.join(self.prefixes)};halo={self.halo!r}"
+
+    @classmethod
+    def from_parameters(cls, params: zenoh.Parameters) -> ShardRegion | None:
+        """The region a ``state`` query's ``parameters`` name; None when they name none."""
+        tiling, shards, halo = (params.get(k) for k in ("tiling", "shards", "halo"))
+        if tiling is None and shards is None and halo is None:
+            return None
+        try:
+            t = Tiling.parse(tiling or "")
+            return cls(t, parse_shards(shards or "", t.depth), float(halo or "nan"))
+        except ValueError as e:
+            raise InvalidRequest(f"state: tiling, shards and halo: {e}") from None
+
     def keeps(self, entry: Any) -> bool:
         """Whether a peer's ``state`` entry belongs here: its newest row is admitted, or it
         has no rows (an intention alone goes to every shard)."""
@@ -91,15 +109,18 @@ class ShardRegion:
             return True  # the store's own validation refuses it
 
 
-def mine(region: ShardRegion, store: ObstacleStore, names: Iterable[str]) -> list[str]:
-    """Those of ``names`` this replica owns under any of its prefixes."""
+def unowned(region: ShardRegion, store: ObstacleStore, names: Iterable[str]) -> set[str]:
+    """Those of ``names`` this replica holds observations of (in its halo) but owns under
+    none of its prefixes: their owner answers for them."""
+    if region.everything:
+        return set()
     held, xy = region.newest(store, names)
     if not held:
-        return []
+        return set()
     keep = np.zeros(len(held), dtype=bool)
     for p in region.prefixes:
         keep |= region.tiling.under(p, xy)
-    return [n for n, k in zip(held, keep, strict=True) if k]
+    return {n for n, k in zip(held, keep, strict=True) if not k}
 
 
 def answered_by(

@@ -25,13 +25,12 @@ from tubecast.schemas import (
     UnsupportedVersion,
     codec,
 )
-from tubecast.schemas.tiling import Tiling, parse_shards
 
 from ..checks import check_width
 from ..confidence import axis_kappa
 from ..metrics import CHECK_STAGES, Metrics
 from ..predictor import Predictor
-from ..shards import ShardRegion, check_shard, mine
+from ..shards import ShardRegion, check_shard, unowned
 from .config import STATE_ROWS, VERSION
 from .itemwise import ingest_itemwise
 from .routes import Extra
@@ -95,11 +94,7 @@ class Handlers:
         """On a sharded replica, ``UnknownObstacle`` for an obstacle it holds but does not
         own: its owner answers (a halo's copy may hold a shorter window)."""
         region = self.predictor.region
-        if region is None or region.everything or obstacle not in self.predictor.store:
-            return
-        if not mine(region, self.predictor.store, [obstacle]) and self.predictor.store.rows(
-            obstacle
-        ):
+        if region is not None and unowned(region, self.predictor.store, [obstacle]):
             raise UnknownObstacle(
                 f"obstacle {obstacle!r} is not in this replica's shards: its owner answers",
                 details={"obstacles": [obstacle], "retry_elsewhere": True},
@@ -110,10 +105,10 @@ class Handlers:
         kx = zenoh.KeyExpr(key)
         # every tracked one: an intention alone is told it has no tube yet
         matched = [n for n in self.predictor.tracked if kx.intersects(self.keys.tube(n))]
-        region, store = self.predictor.region, self.predictor.store
-        if region is not None and not region.everything:  # the owners answer for the others
-            owned = set(mine(region, store, matched))
-            matched = [n for n in matched if n in owned or not store.rows(n)]
+        region = self.predictor.region
+        if region is not None:  # the owners answer for the others
+            others = unowned(region, self.predictor.store, matched)
+            matched = [n for n in matched if n not in others]
         # bounded: each tube costs the ingest lane time and memory
         check_width(len(matched), key, "narrow it, e.g. to obstacles/car-$*/tube")
         if not matched:
@@ -157,54 +152,58 @@ class Handlers:
     def shard_check(self, prefix: str) -> Callable[[zenoh.Query, str], tuple[bytes, Extra]]:
         """The handler of shard ``prefix``'s check key (``shards.check_shard``)."""
 
-        def answer(query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
-            start = time.perf_counter()
-            raw, penc = payload(query), request_encoding(query)
-            req = codec.decode(CheckRequest, raw, penc)
-            decoded = time.perf_counter()
-            self._unsynced()
+        def solve(req: CheckRequest, enc: str) -> tuple[bytes, float, int]:
             result = check_shard(self.predictor, prefix, req)
             checked = time.perf_counter()
-            data = codec.dumps(result, enc)
-            end = time.perf_counter()
-            self.metrics.observe(
-                service=end - start, decode=decoded - start, check=checked - decoded,
-                encode=end - checked,
-            )  # fmt: skip
-            self.metrics.inc("checks")
             pairs = sum(len(r["obstacles"]) for r in result["results"])
-            self.metrics.inc("checks.pairs", pairs)
-            if self.tap is not None:
-                self.tap(raw, penc, data, enc)
-            return data, []
+            return codec.dumps(result, enc), checked, pairs
+
+        def answer(query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+            return self._check(query, enc, solve, shared=False)
 
         return answer
 
     def check(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
+        return self._check(query, enc, self._solve, shared=True)
+
+    def _solve(self, req: CheckRequest, enc: str) -> tuple[bytes, float, int]:
+        """A check of the whole store's obstacles (``check``'s ``solve``)."""
+        # the store's size stands in for the default list (O(1); it counts unobserved ones too)
+        width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
+        pairs = len(req.trajectories) * width
+        if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
+            data = self.predictor.check_bytes(req)
+            return data, time.perf_counter(), pairs
+        result = self.predictor.check_wire(req)
+        checked = time.perf_counter()
+        return codec.dumps(result, enc), checked, pairs
+
+    def _check(
+        self,
+        query: zenoh.Query,
+        enc: str,
+        solve: Callable[[CheckRequest, str], tuple[bytes, float, int]],
+        *,
+        shared: bool,
+    ) -> tuple[bytes, Extra]:
+        """A check query: decoded, refused where this replica may not answer it, solved by
+        ``solve`` (the reply's bytes, when the check was done, the pairs checked), timed
+        by stage and told to the tap. ``shared``: on a key meant for the whole service."""
         start = time.perf_counter()
         raw, penc = payload(query), request_encoding(query)
         req = codec.decode(CheckRequest, raw, penc)
         decoded = time.perf_counter()
-        self._partial("ask")
+        if shared:
+            self._partial("ask")
         self._unsynced()
-        if enc == codec.MSGPACK:  # the check writes the reply's bytes itself
-            data = self.predictor.check_bytes(req)
-            checked = end = time.perf_counter()
-        else:
-            result = self.predictor.check_wire(req)
-            checked = time.perf_counter()
-            data = codec.dumps(result, enc)
-            end = time.perf_counter()
+        data, checked, pairs = solve(req, enc)
+        end = time.perf_counter()
         self.metrics.observe(
-            service=end - start,
-            decode=decoded - start,
-            check=checked - decoded,
+            service=end - start, decode=decoded - start, check=checked - decoded,
             encode=end - checked,
-        )
+        )  # fmt: skip
         self.metrics.inc("checks")
-        # the store's size stands in for the default list (O(1); it counts unobserved ones too)
-        width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
-        self.metrics.inc("checks.pairs", len(req.trajectories) * width)
+        self.metrics.inc("checks.pairs", pairs)
         if self.tap is not None:
             self.tap(raw, penc, data, enc)
         return data, []
@@ -249,7 +248,7 @@ class Handlers:
         reply of a large store would pass every payload cap)."""
         size = max(1, STATE_ROWS // max(1, self.predictor.store.config.window))
         count, chunks = self.predictor.store.export_parts(size)
-        asking = _region_of(query.parameters)
+        asking = ShardRegion.from_parameters(query.parameters)
         calibrator = self.predictor.calibrator
         pools = calibrator.export() if calibrator is not None else []
         key, synced = str(query.key_expr), self.sync.synced
@@ -267,16 +266,3 @@ class Handlers:
         # waits on each part for the silence it allows, not for the whole state at once
         parts = enumerate(chunks)
         return part(*next(parts)), ((key, part(i, c)) for i, c in parts)
-
-
-def _region_of(params: zenoh.Parameters) -> ShardRegion | None:
-    """The region a ``state`` query's ``tiling``, ``shards`` and ``halo`` name (a sharded
-    peer syncing), or None when it names none."""
-    tiling, shards, halo = (params.get(k) for k in ("tiling", "shards", "halo"))
-    if tiling is None and shards is None and halo is None:
-        return None
-    try:
-        t = Tiling.parse(tiling or "")
-        return ShardRegion(t, parse_shards(shards or "", t.depth), float(halo or "nan"))
-    except ValueError as e:
-        raise InvalidRequest(f"state: tiling, shards and halo: {e}") from None

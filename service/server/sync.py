@@ -208,11 +208,7 @@ class StateSync:
             expected = self.live_peers()
             region = self.predictor.region
             # a sharded replica asks only for what its tiles and halo hold
-            wanted = (
-                f"tiling={region.tiling};shards={','.join(region.prefixes)};halo={region.halo!r}"
-                if region is not None and not region.everything
-                else ""
-            )
+            wanted = region.parameters if region is not None and not region.everything else ""
             replies = self._collect(f"{self.keys.state}?{wanted}" if wanted else self.keys.state)
         except Exception as e:  # sync is best effort; serving without it is still correct
             log.warning("state sync failed: %s", e)
