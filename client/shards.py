@@ -3,8 +3,9 @@ replicas' shard tokens), where each write goes, and one answer from the shards' 
 (docs/protocol.md#shards).
 
 A check is asked of every live shard and merged: each obstacle appears once (its
-freshest copy), and ``safe`` and the minima come from the copies taken. A part of the square with no live
-replica makes a check fail with ``NoReplica``, never "safe" from partial data.
+freshest copy), and ``safe`` and the minima come from the copies taken. A part of the
+square with no live replica makes a check fail with ``NoReplica``, never "safe" from
+partial data.
 """
 
 from __future__ import annotations
