@@ -13,9 +13,18 @@ from typing import TypeVar
 import zenoh
 from pydantic import BaseModel
 
-from tubecast.schemas import Error, IngestReply, Rejection, Timeout, TubecastError, codec, errors
+from tubecast.schemas import (
+    Error,
+    IngestReply,
+    Rejection,
+    Result,
+    Timeout,
+    TubecastError,
+    codec,
+    errors,
+)
 
-M = TypeVar("M", bound=BaseModel)
+M = TypeVar("M", bound=BaseModel | Result)
 
 Answer = zenoh.Sample | TubecastError
 """A replica's answer to a query, or its coded error."""

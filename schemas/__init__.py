@@ -1,6 +1,7 @@
-"""tubecast wire contract: models, codec, key expressions and error codes (docs/protocol.md)."""
+"""tubecast wire contract: models, results, codec, key expressions and error codes
+(docs/protocol.md)."""
 
-from . import codec, errors, keys
+from . import codec, errors, keys, models, results
 from .errors import (
     ERROR_CODES,
     InsufficientData,
@@ -18,28 +19,31 @@ from .errors import (
 from .keys import Keys
 from .models import (
     MESSAGES,
-    AxisIntervals,
     BernsteinTrajectory,
     CheckRequest,
-    CheckResult,
     Error,
     IngestReply,
     IngestRequest,
     Intention,
     Observation,
-    ObstacleResult,
     PoolStatus,
     PPolyTrajectory,
     Rejection,
     RequestModel,
     Status,
     Trajectory,
-    TrajectoryResult,
-    Tube,
-    TubeCalibration,
     WaypointsTrajectory,
     WireModel,
     ignored_fields,
+)
+from .results import (
+    AxisIntervals,
+    CheckResult,
+    ObstacleResult,
+    Result,
+    TrajectoryResult,
+    Tube,
+    TubeCalibration,
 )
 
 __all__ = [
@@ -65,6 +69,7 @@ __all__ = [
     "PoolStatus",
     "Rejection",
     "RequestModel",
+    "Result",
     "Status",
     "Timeout",
     "TooLarge",
@@ -82,4 +87,6 @@ __all__ = [
     "errors",
     "ignored_fields",
     "keys",
+    "models",
+    "results",
 ]

@@ -12,6 +12,7 @@ from pydantic import BaseModel, ValidationError
 
 from .errors import InvalidRequest, TooLarge
 from .models import RequestModel
+from .results import Result
 
 MSGPACK: Final = "application/msgpack"
 JSON: Final = "application/json"
@@ -19,6 +20,7 @@ MAX_PAYLOAD_BYTES: Final = 4 * 1024 * 1024
 """Largest payload the service decodes; bigger ones are ``too_large``."""
 
 M = TypeVar("M", bound=BaseModel)
+D = TypeVar("D", bound=BaseModel | Result)
 
 
 def media_type(encoding: object | None) -> str:
@@ -115,13 +117,15 @@ def loads(
         raise InvalidRequest("payload is nested too deeply") from None
 
 
-def encode(model: BaseModel, encoding: str = MSGPACK) -> bytes:
-    """Serialise a wire model (``None`` fields are dropped).
+def encode(model: BaseModel | Result, encoding: str = MSGPACK) -> bytes:
+    """Serialise a wire model or a result (``None`` fields are dropped).
 
-    JSON goes straight through pydantic's serializer (no intermediate dicts). A request
-    that cannot be written (a field it does not define, nested hundreds deep: such fields
-    are kept and sent) is ``InvalidRequest``.
+    JSON goes straight through pydantic's serializer (no intermediate dicts), a result
+    through msgspec's. A request that cannot be written (a field it does not define,
+    nested hundreds deep: such fields are kept and sent) is ``InvalidRequest``.
     """
+    if isinstance(model, Result):
+        return msgspec.json.encode(model) if encoding == JSON else msgspec.msgpack.encode(model)
     try:
         if encoding == JSON:
             return model.model_dump_json(exclude_none=True).encode()
@@ -141,18 +145,23 @@ def validate(model: type[M], data: Any) -> M:
 
 
 def decode(
-    model: type[M],
+    model: type[D],
     payload: bytes,
     encoding: str = MSGPACK,
     cap: int | None = MAX_PAYLOAD_BYTES,
     *,
     strict_keys: bool = True,
-) -> M:
+) -> D:
     """Parse and validate ``payload`` as ``model`` (``cap`` and ``strict_keys`` as in
     ``loads``).
 
-    JSON is parsed by pydantic itself (one pass, no intermediate objects).
+    JSON is parsed by pydantic itself (one pass, no intermediate objects); a result type
+    (``results.Result``) by msgspec into it, with every key a field name, so a string.
     """
+    if issubclass(model, Result):
+        if cap is not None:
+            check_size(len(payload), cap)
+        return _decode_result(model, payload, encoding)  # type: ignore[return-value]
     if encoding != JSON:
         return validate(model, loads(payload, encoding, cap, strict_keys=strict_keys))
     if cap is not None and len(payload) > cap:
@@ -165,15 +174,35 @@ def decode(
         raise InvalidRequest(describe(e, model.__name__), details={"errors": _errors(e)}) from None
 
 
-def decode_reply(model: type[M], payload: bytes, encoding: str = MSGPACK) -> M:
+def decode_reply(model: type[D], payload: bytes, encoding: str = MSGPACK) -> D:
     """``decode`` of a service's reply: no size cap (64 candidates against 4,096 obstacles
     answer in tens of MB), parsed by msgspec.
 
-    One difference from ``decode``: msgspec reads map keys that are not strings, which
-    msgpack refuses, and leaves them to pydantic, which refuses one where it types the
-    keys (``Error.details``) and ignores one where it would ignore an unknown field.
-    Requests keep ``strict_keys``: their keys are the caller's, refused when not strings."""
+    One difference from ``decode`` of a pydantic model: msgspec reads map keys that are
+    not strings, which msgpack refuses, and leaves them to pydantic, which refuses one
+    where it types the keys (``Error.details``) and ignores one where it would ignore an
+    unknown field. Requests keep ``strict_keys``: their keys are the caller's, refused
+    when not strings. A result type refuses such a key either way."""
     return decode(model, payload, encoding, cap=None, strict_keys=False)
+
+
+_RESULT_DECODERS: dict[tuple[type[Result], bool], Any] = {}
+"""msgspec's typed decoders, one per result type and format, made when first used."""
+
+
+def _decode_result(model: type[Result], payload: bytes, encoding: str) -> Result:
+    json = encoding == JSON
+    decoder = _RESULT_DECODERS.get((model, json))
+    if decoder is None:
+        decoder = (msgspec.json if json else msgspec.msgpack).Decoder(model)
+        _RESULT_DECODERS[(model, json)] = decoder
+    try:
+        return decoder.decode(payload)
+    except msgspec.ValidationError as e:  # a subclass of DecodeError: first
+        raise InvalidRequest(f"invalid {model.__name__}: {e}") from None
+    except msgspec.DecodeError as e:
+        kind = "JSON" if json else "msgpack"
+        raise InvalidRequest(f"payload is not valid {kind}: {e}") from None
 
 
 def describe(error: ValidationError, title: str) -> str:

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import msgspec
 import numpy as np
 
 from tubecast.schemas import (
@@ -413,7 +414,7 @@ class Predictor:
 
     def check(self, request: CheckRequest) -> CheckResult:
         """docs/collisions.md for every candidate against every requested obstacle."""
-        return CheckResult.model_validate(self.check_wire(request))
+        return msgspec.convert(self.check_wire(request), CheckResult)
 
     def check_wire(self, request: CheckRequest) -> dict[str, Any]:
         """``check`` as plain wire data: what ``codec.encode`` of its ``CheckResult`` holds.

@@ -171,7 +171,7 @@ class TubeModel:
         from tubecast.schemas import Tube, TubeCalibration
 
         bp, m = self.pieces_until(until)
-        return Tube.model_construct(
+        return Tube(
             obstacle=self.obstacle,
             version=self.version,
             as_of=self.as_of,
@@ -185,7 +185,7 @@ class TubeModel:
             var_y=self.var[1][:, :m].tolist(),
             calibration=None
             if self.calibration is None
-            else TubeCalibration.model_construct(
+            else TubeCalibration(
                 pool=self.calibration[0],
                 version=self.calibration[1],
                 calibrated=self.calibration[2],

@@ -34,6 +34,7 @@ from tubecast.schemas import (
     WaypointsTrajectory,
     codec,
     errors,
+    models,
 )
 from tubecast.schemas.jsonschema import render, schemas
 
@@ -186,7 +187,7 @@ def test_bad_bytes_and_big_payloads_are_coded() -> None:
 
 
 def test_a_reply_decodes_as_the_request_path_does_and_refuses_the_same_bytes() -> None:
-    """``decode_reply`` (msgspec's parser, no cap) gives the models ``decode`` gives, and
+    """``decode_reply`` (msgspec's parser, no cap) gives the results ``decode`` gives, and
     refuses what msgpack refuses: a bad byte, trailing bytes, a truncated payload."""
     result = CheckResult(
         results=[
@@ -218,24 +219,34 @@ def test_a_reply_decodes_as_the_request_path_does_and_refuses_the_same_bytes() -
     for enc in (codec.MSGPACK, codec.JSON):
         data = codec.encode(result, enc)
         assert codec.decode_reply(CheckResult, data, enc) == result
-        assert codec.decode_reply(CheckResult, data, enc) == codec.decode(CheckResult, data, enc)
+        assert codec.decode(CheckResult, data, enc) == result
+        # the pydantic model reads the same bytes as the same fields
+        assert models.CheckResult.model_validate(codec.loads(data, enc)).model_dump(
+            mode="json", exclude_none=True
+        ) == result.model_dump(mode="json", exclude_none=True)
     data = codec.encode(result)
     for bad in (b"\xc1", data + b"\x00", data[:-3]):
         with pytest.raises(InvalidRequest, match="not valid msgpack"):
             codec.decode_reply(CheckResult, bad)
         with pytest.raises(InvalidRequest, match="not valid msgpack"):
-            codec.decode(CheckResult, bad)
+            codec.decode(models.CheckResult, bad)
     with pytest.raises(InvalidRequest, match="nested too deeply"):
+        codec.decode_reply(models.CheckResult, b"\x91" * 100_000 + b"\x90")
+    with pytest.raises(InvalidRequest, match="invalid CheckResult"):
         codec.decode_reply(CheckResult, b"\x91" * 100_000 + b"\x90")
-    with pytest.raises(InvalidRequest, match=r"results\.0\.safe"):
+    with pytest.raises(InvalidRequest, match=r"results\[0\]\.safe"):
         codec.decode_reply(CheckResult, codec.dumps({"results": [{"trajectory": 0, "safe": 2}]}))
-    # the one difference: a key that is not a string is pydantic's to judge
+    with pytest.raises(TooLarge):
+        codec.decode(CheckResult, data, cap=len(data) - 1)
+    # a key that is not a string: a result refuses it, a pydantic model judges it
     import msgpack
 
     odd = msgpack.packb({"results": [], 1: 2})
+    with pytest.raises(InvalidRequest, match="key"):
+        codec.decode_reply(CheckResult, odd)
     with pytest.raises(InvalidRequest, match="map key"):
-        codec.decode(CheckResult, odd)
-    assert codec.decode_reply(CheckResult, odd) == CheckResult(results=[])  # as if unknown
+        codec.decode(models.CheckResult, odd)
+    assert codec.decode_reply(models.CheckResult, odd) == models.CheckResult(results=[])
     typed = msgpack.packb({"code": "internal", "message": "m", "details": {1: 2}})
     with pytest.raises(InvalidRequest, match=r"details\.1"):
         codec.decode_reply(Error, typed)
