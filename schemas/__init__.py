@@ -1,7 +1,7 @@
 """tubecast wire contract: models, results, codec, key expressions and error codes
 (docs/protocol.md)."""
 
-from . import codec, errors, keys, models, results
+from . import codec, errors, keys, models, results, strict
 from .errors import (
     ERROR_CODES,
     InsufficientData,
@@ -89,4 +89,5 @@ __all__ = [
     "keys",
     "models",
     "results",
+    "strict",
 ]

@@ -69,11 +69,14 @@ MAX_IGNORED: Final = 32
 """Ignored fields a reply lists at most."""
 
 
-def ignored_fields(request: BaseModel) -> list[str]:
+def ignored_fields(request: object) -> list[str]:
     """Paths of the fields of ``request`` (and of the items of its lists of messages) that
     no model defines, such as ``kapa`` or ``trajectories.0.velocty``; at most
-    ``MAX_IGNORED``."""
-    out = [str(k) for k in request.__pydantic_extra__ or ()]
+    ``MAX_IGNORED``. A strict mirror (``schemas.strict``) holds none."""
+    extra = getattr(request, "__pydantic_extra__", None)
+    if extra is None and not isinstance(request, BaseModel):
+        return []
+    out = [str(k) for k in extra or ()]
     for name in _ITEMS.get(type(request).__name__, ()):  # every check asks: no field scan
         for i, item in enumerate(getattr(request, name)):
             extra = item.__pydantic_extra__

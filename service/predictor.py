@@ -19,9 +19,7 @@ from tubecast.schemas import (
     CheckRequest,
     CheckResult,
     IngestReply,
-    IngestRequest,
     InsufficientData,
-    Intention,
     InvalidRequest,
     Observation,
     Rejection,
@@ -33,6 +31,7 @@ from tubecast.schemas import (
 )
 from tubecast.schemas.keys import check_obstacle_id
 from tubecast.schemas.limits import MAX_KAPPA, MAX_TIME
+from tubecast.schemas.strict import AnyIngestRequest, AnyIntention, AnyObservation
 
 from . import check_reply, checks
 from .calibration import CalibrationConfig, Calibrator
@@ -139,7 +138,7 @@ class Predictor:
 
     # --- writes ---------------------------------------------------------------
 
-    def row(self, obs: Observation) -> Row:
+    def row(self, obs: AnyObservation) -> Row:
         """The stored row of an observation: (t, p, v, σ²_p, σ²_v), defaults filled in."""
         pv = obs.position_variance or self.config.position_variance
         vv = obs.velocity_variance or self.config.velocity_variance
@@ -151,7 +150,7 @@ class Predictor:
             *map(float, vv),
         )  # type: ignore[return-value]
 
-    def _observe_one(self, obs: Observation, obstacle: str | None = None) -> bool:
+    def _observe_one(self, obs: AnyObservation, obstacle: str | None = None) -> bool:
         name = obstacle or obs.obstacle
         if name is None:
             raise InvalidRequest("observation.obstacle: an observation must name its obstacle")
@@ -173,7 +172,7 @@ class Predictor:
         return new
 
     def observe(
-        self, observation: Observation | Sequence[Observation], *, obstacle: str | None = None
+        self, observation: AnyObservation | Sequence[AnyObservation], *, obstacle: str | None = None
     ) -> int:
         """Add one observation or several; returns how many were new.
 
@@ -181,7 +180,8 @@ class Predictor:
         is then raised, saying how many were accepted.
         """
         self.store.sweep_if_due()
-        items = [observation] if isinstance(observation, Observation) else list(observation)
+        # a sequence of observations, or one (a model, or a strict mirror from the server)
+        items = list(observation) if isinstance(observation, Sequence) else [observation]
         accepted = 0
         failure: TubecastError | None = None
         for i, obs in enumerate(items):
@@ -216,7 +216,7 @@ class Predictor:
         return [] if self.calibrator is None else self.calibrator.status()
 
     def ingest(
-        self, request: IngestRequest, *, counts: dict[str, int] | None = None
+        self, request: AnyIngestRequest, *, counts: dict[str, int] | None = None
     ) -> IngestReply:
         """Acknowledged write: every item is stored or rejected with its reason.
 
@@ -254,7 +254,7 @@ class Predictor:
         )
 
     def set_intention(
-        self, intention: Intention, *, obstacle: str | None = None, at: float | None = None
+        self, intention: AnyIntention, *, obstacle: str | None = None, at: float | None = None
     ) -> bool:
         """Set (or replace) an obstacle's intention; the tube version increases.
 
@@ -282,7 +282,7 @@ class Predictor:
         except StaleObservation as e:
             raise InvalidRequest(f"intention.t: {e}") from None
 
-    def _intend_one(self, intention: Intention) -> None:
+    def _intend_one(self, intention: AnyIntention) -> None:
         """An ingest's intention: acknowledged only if it is the one now held."""
         if not self.set_intention(intention):
             raise InvalidRequest(

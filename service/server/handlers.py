@@ -24,6 +24,7 @@ from tubecast.schemas import (
     UnknownObstacle,
     UnsupportedVersion,
     codec,
+    strict,
 )
 
 from ..checks import check_width
@@ -57,7 +58,7 @@ class Handlers:
         data, penc = payload(query), request_encoding(query)
         counts: dict[str, int] = {}
         try:
-            reply = self.predictor.ingest(codec.decode(IngestRequest, data, penc), counts=counts)
+            reply = self.predictor.ingest(strict.decode(IngestRequest, data, penc), counts=counts)
         except InvalidRequest as whole:  # some items are bad: store the others
             reply = ingest_itemwise(self.predictor, codec.loads(data, penc), whole, counts)
         for r in reply.rejected:

@@ -13,7 +13,7 @@ from typing import Any
 import zenoh
 from zenoh import ext as zext
 
-from tubecast.schemas import Intention, Keys, Observation, TubecastError, WireModel, codec
+from tubecast.schemas import Intention, Keys, Observation, TubecastError, codec, strict
 from tubecast.schemas.limits import MAX_INGEST_ITEMS
 from tubecast.schemas.models import ignored_fields
 
@@ -78,7 +78,7 @@ class Puts:
         bad, first = 0, ""
         for i, item in enumerate(items):  # a bad item drops itself, not its neighbours
             try:
-                obs = codec.validate(Observation, item)
+                obs = strict.validate(Observation, item)
                 new = self.predictor.observe(obs, obstacle=obstacle)
                 self.metrics.inc("observations.accepted" if new else "observations.duplicate")
                 self._ignored("observation", sample, obs)
@@ -119,7 +119,7 @@ class Puts:
                 self.predictor.clear_intention(obstacle, at=at)
             else:
                 data = codec.loads(sample.payload.to_bytes(), codec.media_type(sample.encoding))
-                intention = codec.validate(Intention, data)
+                intention = strict.validate(Intention, data)
                 applied = self.predictor.set_intention(intention, obstacle=obstacle, at=at)
                 self._ignored("intention", sample, intention)
             self.metrics.inc("intentions.accepted" if applied else "intentions.superseded")
@@ -133,7 +133,7 @@ class Puts:
         if suffix is not None:
             log.warning(message + "%s", *args, suffix)
 
-    def _ignored(self, kind: str, sample: zenoh.Sample, item: WireModel) -> None:
+    def _ignored(self, kind: str, sample: zenoh.Sample, item: object) -> None:
         """A put's fields no message defines: counted, and logged at most every 10 s (a put
         has no reply to list them in, and a misspelt optional field took its default)."""
         names = ignored_fields(item)
