@@ -110,9 +110,10 @@ class TubeModel:
     def t_a(self) -> float:
         return float(self.knots[0])
 
-    @cached_property
+    @property
     def ascending(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and variance as ascending power coefficients, each (n, 2, 8), for the search."""
+        """Mean and variance as ascending power coefficients, each (n, 2, 8), for the search
+        (not kept: ``packed`` holds them)."""
         return poly.ascending_pieces(self.mean), poly.ascending_pieces(self.var)
 
     @cached_property

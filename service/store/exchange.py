@@ -10,7 +10,7 @@ from __future__ import annotations
 import bisect
 import math
 import threading
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -19,6 +19,7 @@ from tubecast.schemas.keys import is_obstacle_id
 from tubecast.schemas.models import Intention, Observation
 
 from .rows import MIN_SPACING_S, IntentionRow, Row, StoreConfig, Track
+from .window import Window
 
 
 def _synced_row(raw: Any) -> Row | None:
@@ -194,7 +195,7 @@ class StateExchange:
         else:  # renewed no more than the peer's idle time says (rows from a dead obstacle)
             self._tracks.move_to_end(name)
             track.last_seen = max(track.last_seen, self._clock() - idle)
-        track.window = deque(merged, maxlen=maxlen)
+        track.window = Window(merged, maxlen=maxlen)
         track.added += taken
         track.intention = wanted
         if take_intention or take_clear:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +26,7 @@ from .rows import (
     StoreConfig,
     Track,
 )
+from .window import Window
 
 if TYPE_CHECKING:
     from ..calibration import PoolParams
@@ -100,7 +101,7 @@ class ObstacleStore(StateExchange):
                     ),
                     details={"obstacle": obstacle, "cap": cap},
                 )
-            track = Track(window=deque(maxlen=self.config.window), version=self._floor)
+            track = Track(window=Window(maxlen=self.config.window), version=self._floor)
             self._tracks[obstacle] = track
             self._refused.pop(obstacle, None)
         else:

@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..core.hyper import Hyper
 from ..core.tube import PriorMean, TubeModel
 from ..settings import default
+
+if TYPE_CHECKING:
+    from .window import Window
 
 FAR_FROM_ORIGIN = 1e4
 """Positions farther than this (m) from the origin, under the zero prior mean, are pulled
@@ -44,11 +46,11 @@ class StaleObservation(ValueError):
     or less than ``MIN_SPACING_S`` after it."""
 
 
-@dataclass
+@dataclass(slots=True)
 class Track:
     """One obstacle's state. Mutated only under the store's lock."""
 
-    window: deque[Row]
+    window: Window
     intention: IntentionRow | None = None
     intention_at: float = -math.inf
     """When the current intention, or its clearing (a tombstone), was sent (wall-clock
