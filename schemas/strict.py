@@ -1,11 +1,13 @@
-"""Strict decoding of the write requests: msgspec mirrors first, the models for the rest.
+"""Strict decoding of requests: msgspec mirrors first, the models for the rest.
 
-A replica spends most of an acknowledged write validating its observations with
-pydantic (docs/performance.md#hot-paths). The mirrors here read an
-``IngestRequest``, ``Observation`` or ``Intention`` in one msgspec pass, and
-accept only requests the pydantic models accept as they are, with the same
-values: every bound of ``limits`` (``NaN`` and infinities fail them), the id
-pattern, the list caps, and no field the models do not define. Anything else
+A replica spends most of an acknowledged write, and a good part of a check's
+overhead, validating the request with pydantic (docs/performance.md#hot-paths).
+The mirrors here read an ``IngestRequest``, ``Observation``, ``Intention`` or
+``CheckRequest`` in one msgspec pass, and accept only requests the pydantic
+models accept as they are, with the same values: every bound of ``limits``
+(``NaN`` and infinities fail them), the id pattern, the list caps, the models'
+own rules (increasing times, shapes, ``kappa`` or ``confidence``), and no field
+the models do not define. Anything else
 (an unknown field to list as ignored, a value pydantic would coerce, any
 error) is decoded again by the models, which say what is wrong exactly as
 before. ``tests/unit/test_strict.py`` holds the two paths to the same results.
@@ -13,20 +15,55 @@ before. ``tests/unit/test_strict.py`` holds the two paths to the same results.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Final, TypeVar, overload
+import re
+import sys
+from typing import Annotated, Any, ClassVar, Final, TypeVar, overload
 
 import msgspec
 
 from . import codec, models
 from .keys import OBSTACLE_ID_PATTERN
-from .limits import MAX_COORDINATE, MAX_INGEST_ITEMS, MAX_SPEED, MAX_TIME, MAX_VARIANCE
+from .limits import (
+    MAX_COORDINATE,
+    MAX_DEGREE,
+    MAX_INGEST_ITEMS,
+    MAX_KAPPA,
+    MAX_OBSTACLES_PER_CHECK,
+    MAX_PIECES,
+    MAX_SPEED,
+    MAX_TIME,
+    MAX_TRAJECTORIES,
+    MAX_VARIANCE,
+)
 
-Id = Annotated[str, msgspec.Meta(pattern=OBSTACLE_ID_PATTERN)]
+Id = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+"""An id, held to ``OBSTACLE_ID_PATTERN`` by ``_ids`` (msgspec's pattern runs Python's
+``re`` per string: 0.5 µs an id, more than the rest of an observation)."""
+_ID: Final = OBSTACLE_ID_PATTERN.removeprefix("^").removesuffix("$")
+_IDS: Final = re.compile(f"(?:{_ID}\\n)*{_ID}")
+"""``OBSTACLE_ID_PATTERN`` over ids joined by newlines, which no id holds."""
+
+
+class Refused(ValueError):
+    """A model's own rule fails: the model decodes the request again and says why."""
+
+
+def _ids(ids: list[str]) -> None:
+    """``Refused`` unless every one of ``ids`` matches ``OBSTACLE_ID_PATTERN``."""
+    if ids and _IDS.fullmatch("\n".join(ids)) is None:
+        raise Refused
+
+
 Time = Annotated[float, msgspec.Meta(ge=-MAX_TIME, le=MAX_TIME)]
 Coordinate = Annotated[float, msgspec.Meta(ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
 Speed = Annotated[float, msgspec.Meta(ge=-MAX_SPEED, le=MAX_SPEED)]
 Var = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_VARIANCE)]
 PositiveVar = Annotated[float, msgspec.Meta(gt=0.0, le=MAX_VARIANCE)]
+Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
+Point = tuple[Coordinate, Coordinate]
+Name = Annotated[str, msgspec.Meta(max_length=128)]
+Times = Annotated[list[Time], msgspec.Meta(min_length=2, max_length=MAX_PIECES + 1)]
+Rows = Annotated[list[list[Finite]], msgspec.Meta(min_length=1, max_length=MAX_DEGREE + 1)]
 
 
 class Mirror(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -34,7 +71,8 @@ class Mirror(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=Tr
 
 
 class Observation(Mirror, frozen=True, kw_only=True):
-    """``models.Observation``, strictly."""
+    """``models.Observation``, strictly; its ids are checked by ``decode`` and ``validate``
+    (``_item_ids``), or by the request holding it."""
 
     obstacle: Id | None = None
     t: Time
@@ -46,7 +84,7 @@ class Observation(Mirror, frozen=True, kw_only=True):
 
 
 class Intention(Mirror, frozen=True, kw_only=True):
-    """``models.Intention``, strictly."""
+    """``models.Intention``, strictly (its ids as ``Observation``'s)."""
 
     obstacle: Id | None = None
     t: Time
@@ -63,11 +101,104 @@ class IngestRequest(Mirror, frozen=True, kw_only=True):
     observations: Annotated[list[Observation], msgspec.Meta(max_length=MAX_INGEST_ITEMS)] = []
     intentions: Annotated[list[Intention], msgspec.Meta(max_length=MAX_INGEST_ITEMS)] = []
 
+    def __post_init__(self) -> None:
+        for items in (self.observations, self.intentions):
+            _ids([o.obstacle for o in items if o.obstacle is not None])
+            _ids([o.category for o in items if o.category is not None])
+
+
+def _item_ids(item: Observation | Intention) -> None:
+    _ids([x for x in (item.obstacle, item.category) if x is not None])
+
+
+def _increasing(values: list[float]) -> None:
+    for i in range(1, len(values)):
+        if not values[i] > values[i - 1]:
+            raise Refused
+
+
+class PPolyTrajectory(Mirror, frozen=True, kw_only=True, tag_field="kind", tag="ppoly"):
+    """``models.PPolyTrajectory``, strictly."""
+
+    kind: ClassVar[str] = "ppoly"
+    name: Name | None = None
+    breakpoints: Times
+    x: Rows
+    y: Rows
+
+    def __post_init__(self) -> None:
+        _increasing(self.breakpoints)
+        m = len(self.breakpoints) - 1
+        if any(len(row) != m for row in self.x) or any(len(row) != m for row in self.y):
+            raise Refused
+
+
+class BernsteinTrajectory(Mirror, frozen=True, kw_only=True, tag_field="kind", tag="bernstein"):
+    """``models.BernsteinTrajectory``, strictly."""
+
+    kind: ClassVar[str] = "bernstein"
+    name: Name | None = None
+    t0: Time
+    t1: Time
+    control_points: Annotated[list[Point], msgspec.Meta(min_length=1, max_length=MAX_DEGREE + 1)]
+
+    def __post_init__(self) -> None:
+        if not self.t1 > self.t0:
+            raise Refused
+
+
+class WaypointsTrajectory(Mirror, frozen=True, kw_only=True, tag_field="kind", tag="waypoints"):
+    """``models.WaypointsTrajectory``, strictly."""
+
+    kind: ClassVar[str] = "waypoints"
+    name: Name | None = None
+    t: Times
+    position: Annotated[list[Point], msgspec.Meta(min_length=2, max_length=MAX_PIECES + 1)]
+    velocity: (
+        Annotated[list[tuple[Speed, Speed]], msgspec.Meta(max_length=MAX_PIECES + 1)] | None
+    ) = None
+
+    def __post_init__(self) -> None:
+        _increasing(self.t)
+        if len(self.position) != len(self.t):
+            raise Refused
+        if self.velocity is not None and len(self.velocity) != len(self.t):
+            raise Refused
+
+
+class CheckRequest(Mirror, frozen=True, kw_only=True):
+    """``models.CheckRequest``, strictly."""
+
+    trajectories: Annotated[
+        list[PPolyTrajectory | BernsteinTrajectory | WaypointsTrajectory],
+        msgspec.Meta(min_length=1, max_length=MAX_TRAJECTORIES),
+    ]
+    safety_distance: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_COORDINATE)]
+    kappa: Annotated[float, msgspec.Meta(gt=0.0, le=MAX_KAPPA)] | None = None
+    confidence: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] | None = None
+    obstacles: (
+        Annotated[list[Id], msgspec.Meta(min_length=1, max_length=MAX_OBSTACLES_PER_CHECK)] | None
+    ) = None
+    horizon: tuple[Time, Time] | None = None
+    include_tubes: bool = False
+
+    def __post_init__(self) -> None:
+        if self.obstacles is not None:
+            _ids(self.obstacles)
+        if self.kappa is not None and self.confidence is not None:
+            raise Refused
+        if self.horizon is not None and not self.horizon[1] > self.horizon[0]:
+            raise Refused
+
 
 MIRRORS: Final[dict[type[models.RequestModel], type[Mirror]]] = {
     models.Observation: Observation,
     models.Intention: Intention,
     models.IngestRequest: IngestRequest,
+    models.PPolyTrajectory: PPolyTrajectory,
+    models.BernsteinTrajectory: BernsteinTrajectory,
+    models.WaypointsTrajectory: WaypointsTrajectory,
+    models.CheckRequest: CheckRequest,
 }
 """Each model and its mirror."""
 
@@ -83,12 +214,25 @@ _DECODERS: Final = {
 AnyObservation = models.Observation | Observation
 AnyIntention = models.Intention | Intention
 AnyIngestRequest = models.IngestRequest | IngestRequest
+AnyCheckRequest = models.CheckRequest | CheckRequest
+
+
+def replace(request: AnyCheckRequest, **changes: Any) -> AnyCheckRequest:
+    """``request`` with ``changes`` (unvalidated, as ``model_copy(update=...)``), a model or
+    a mirror alike."""
+    if isinstance(request, Mirror):
+        return msgspec.structs.replace(request, **changes)
+    return request.model_copy(update=changes)
 
 
 @overload
 def decode(
     model: type[models.IngestRequest], payload: bytes, encoding: str = ...
 ) -> AnyIngestRequest: ...
+@overload
+def decode(
+    model: type[models.CheckRequest], payload: bytes, encoding: str = ...
+) -> AnyCheckRequest: ...
 @overload
 def decode(model: type[M], payload: bytes, encoding: str = ...) -> M | Mirror: ...
 def decode(model: type[M], payload: bytes, encoding: str = codec.MSGPACK) -> M | Mirror:
@@ -97,8 +241,11 @@ def decode(model: type[M], payload: bytes, encoding: str = codec.MSGPACK) -> M |
     fields and values; only a model has ``__pydantic_extra__``."""
     codec.check_size(len(payload))
     try:
-        return _DECODERS[(model, encoding == codec.JSON)].decode(payload)
-    except msgspec.DecodeError:  # ValidationError too: the model says what is wrong
+        out = _DECODERS[(model, encoding == codec.JSON)].decode(payload)
+        if isinstance(out, (Observation, Intention)):
+            _item_ids(out)
+        return out
+    except (msgspec.DecodeError, Refused):  # ValidationError too: the model says what is wrong
         return codec.decode(model, payload, encoding)
 
 
@@ -111,6 +258,9 @@ def validate(model: type[M], data: Any) -> M | Mirror: ...
 def validate(model: type[M], data: Any) -> M | Mirror:
     """``codec.validate(model, data)`` for plain data already parsed, mirror first."""
     try:
-        return msgspec.convert(data, MIRRORS[model])
-    except msgspec.ValidationError:
+        out = msgspec.convert(data, MIRRORS[model])
+        if isinstance(out, (Observation, Intention)):
+            _item_ids(out)
+        return out
+    except (msgspec.ValidationError, Refused):
         return codec.validate(model, data)

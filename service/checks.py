@@ -10,10 +10,10 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import msgspec
 import numpy as np
 
 from tubecast.schemas import (
-    CheckRequest,
     InsufficientData,
     Internal,
     InvalidRequest,
@@ -23,6 +23,7 @@ from tubecast.schemas import (
 )
 from tubecast.schemas.limits import MAX_COORDINATE, MAX_KAPPA, MAX_OBSTACLES_PER_CHECK
 from tubecast.schemas.models import ignored_fields
+from tubecast.schemas.strict import AnyCheckRequest
 
 from .confidence import kappa_for
 from .core.collision import SearchBudget, Solution, search
@@ -64,7 +65,7 @@ class Inputs:
     """Fields of the request no model defines (``ignored_fields``)."""
 
 
-def check_bounds(request: CheckRequest) -> None:
+def check_bounds(request: AnyCheckRequest) -> None:
     """The schema's bounds on a check's numbers, again: a caller may have assigned to the
     model since it was built (pydantic checks construction only), and the engine would take
     a negative Δ or a confidence of 1.5 as they come."""
@@ -79,7 +80,7 @@ def check_bounds(request: CheckRequest) -> None:
         raise InvalidRequest(f"confidence: expected a value in (0, 1), got {c!r}")
 
 
-def gather(predictor: Predictor, request: CheckRequest) -> Inputs:
+def gather(predictor: Predictor, request: AnyCheckRequest) -> Inputs:
     """The tubes (request order, each once), paths and κ of a check; unknown obstacles,
     bad trajectories, a check past ``max_check_work`` and a check of nothing raise."""
     check_bounds(request)
@@ -151,7 +152,7 @@ def gather(predictor: Predictor, request: CheckRequest) -> Inputs:
     return Inputs(tubes, paths, kappa, unobserved, ignored_fields(request))
 
 
-def search_all(inputs: Inputs, request: CheckRequest) -> tuple[Any, ...]:
+def search_all(inputs: Inputs, request: AnyCheckRequest) -> tuple[Any, ...]:
     """The compiled pass over a check's inputs (``collision.search``'s arrays)."""
     try:
         raw = search(
@@ -166,7 +167,7 @@ def search_all(inputs: Inputs, request: CheckRequest) -> tuple[Any, ...]:
 
 
 def assemble(
-    request: CheckRequest, inputs: Inputs, sol: Solution, predictor: Predictor
+    request: AnyCheckRequest, inputs: Inputs, sol: Solution, predictor: Predictor
 ) -> dict[str, Any]:
     """The wire dicts of a solved check (or the error of a span left empty)."""
     tubes, paths, kappa = inputs.tubes, inputs.paths, inputs.kappa
@@ -217,9 +218,7 @@ def assemble(
     if request.include_tubes:
         end = max((hi for lo, hi in zip(span_lo, span_hi, strict=True) if hi >= lo), default=None)
         wire["tubes"] = [
-            t.to_wire(max(end or 0.0, predictor.default_until(t)), kappa).model_dump(
-                mode="json", exclude_none=True
-            )
+            msgspec.to_builtins(t.to_wire(max(end or 0.0, predictor.default_until(t)), kappa))
             for t in tubes
         ]
     if inputs.unobserved:

@@ -31,7 +31,12 @@ from tubecast.schemas import (
 )
 from tubecast.schemas.keys import check_obstacle_id
 from tubecast.schemas.limits import MAX_KAPPA, MAX_TIME
-from tubecast.schemas.strict import AnyIngestRequest, AnyIntention, AnyObservation
+from tubecast.schemas.strict import (
+    AnyCheckRequest,
+    AnyIngestRequest,
+    AnyIntention,
+    AnyObservation,
+)
 
 from . import check_reply, checks
 from .calibration import CalibrationConfig, Calibrator
@@ -412,11 +417,11 @@ class Predictor:
             )
         return model.to_wire(end, kappa)
 
-    def check(self, request: CheckRequest) -> CheckResult:
+    def check(self, request: AnyCheckRequest) -> CheckResult:
         """docs/collisions.md for every candidate against every requested obstacle."""
         return msgspec.convert(self.check_wire(request), CheckResult)
 
-    def check_wire(self, request: CheckRequest) -> dict[str, Any]:
+    def check_wire(self, request: AnyCheckRequest) -> dict[str, Any]:
         """``check`` as plain wire data: what ``codec.encode`` of its ``CheckResult`` holds.
 
         The service encodes this directly; building ~2 models per pair would
@@ -426,7 +431,7 @@ class Predictor:
         raw = checks.search_all(inputs, request)
         return checks.assemble(request, inputs, solution(*raw), self)
 
-    def check_bytes(self, request: CheckRequest) -> bytes:
+    def check_bytes(self, request: AnyCheckRequest) -> bytes:
         """``codec.dumps(self.check_wire(request))``, msgpack, without building the dicts.
 
         The service's reply to a msgpack check, skipping the dicts and their packing

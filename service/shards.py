@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zenoh
 
+from tubecast.schemas import strict
 from tubecast.schemas.errors import InvalidRequest
 from tubecast.schemas.tiling import Tiling, check_prefix, parse_shards
 
@@ -26,7 +27,7 @@ from . import checks
 from .store import ObstacleStore
 
 if TYPE_CHECKING:
-    from tubecast.schemas import CheckRequest
+    from tubecast.schemas.strict import AnyCheckRequest
 
     from .predictor import Predictor
 
@@ -148,7 +149,7 @@ def answered_by(
     return mine_, halo
 
 
-def check_shard(predictor: Predictor, prefix: str, request: CheckRequest) -> dict[str, Any]:
+def check_shard(predictor: Predictor, prefix: str, request: AnyCheckRequest) -> dict[str, Any]:
     """A check's wire dict for the obstacles shard ``prefix`` answers for: every one it
     holds (owned, or in its halo: listed in ``halo``), or the named ones among them (the
     others in ``elsewhere``). Shards' copies of one obstacle can differ while a put is
@@ -170,7 +171,7 @@ def check_shard(predictor: Predictor, prefix: str, request: CheckRequest) -> dic
         here = set(names)
         elsewhere = [n for n in named if n not in here]
     if names:
-        out = predictor.check_wire(request.model_copy(update={"obstacles": names}))
+        out = predictor.check_wire(strict.replace(request, obstacles=names))
     else:
         checks.check_bounds(request)
         out = {

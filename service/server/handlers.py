@@ -26,6 +26,7 @@ from tubecast.schemas import (
     codec,
     strict,
 )
+from tubecast.schemas.strict import AnyCheckRequest
 
 from ..checks import check_width
 from ..confidence import axis_kappa
@@ -153,7 +154,7 @@ class Handlers:
     def shard_check(self, prefix: str) -> Callable[[zenoh.Query, str], tuple[bytes, Extra]]:
         """The handler of shard ``prefix``'s check key (``shards.check_shard``)."""
 
-        def solve(req: CheckRequest, enc: str) -> tuple[bytes, float, int]:
+        def solve(req: AnyCheckRequest, enc: str) -> tuple[bytes, float, int]:
             result = check_shard(self.predictor, prefix, req)
             checked = time.perf_counter()
             pairs = sum(len(r["obstacles"]) for r in result["results"])
@@ -167,7 +168,7 @@ class Handlers:
     def check(self, query: zenoh.Query, enc: str) -> tuple[bytes, Extra]:
         return self._check(query, enc, self._solve, shared=True)
 
-    def _solve(self, req: CheckRequest, enc: str) -> tuple[bytes, float, int]:
+    def _solve(self, req: AnyCheckRequest, enc: str) -> tuple[bytes, float, int]:
         """A check of the whole store's obstacles (``check``'s ``solve``)."""
         # the store's size stands in for the default list (O(1); it counts unobserved ones too)
         width = len(self.predictor.store if req.obstacles is None else set(req.obstacles))
@@ -183,7 +184,7 @@ class Handlers:
         self,
         query: zenoh.Query,
         enc: str,
-        solve: Callable[[CheckRequest, str], tuple[bytes, float, int]],
+        solve: Callable[[AnyCheckRequest, str], tuple[bytes, float, int]],
         *,
         shared: bool,
     ) -> tuple[bytes, Extra]:
@@ -192,7 +193,7 @@ class Handlers:
         by stage and told to the tap. ``shared``: on a key meant for the whole service."""
         start = time.perf_counter()
         raw, penc = payload(query), request_encoding(query)
-        req = codec.decode(CheckRequest, raw, penc)
+        req = strict.decode(CheckRequest, raw, penc)
         decoded = time.perf_counter()
         if shared:
             self._partial("ask")

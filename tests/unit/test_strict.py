@@ -3,6 +3,7 @@ own answer."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any
 
@@ -13,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tubecast.schemas import (
+    CheckRequest,
     IngestRequest,
     Intention,
     InvalidRequest,
@@ -28,7 +30,10 @@ from tubecast.schemas.limits import MAX_COORDINATE, MAX_INGEST_ITEMS, MAX_TIME
 def test_each_mirror_has_its_models_fields(model: type[Any]) -> None:
     mirror = strict.MIRRORS[model]
     assert mirror.__name__ == model.__name__
-    assert set(mirror.__struct_fields__) == set(model.model_fields)
+    tag = mirror.__struct_config__.tag_field  # a trajectory's kind: its tag, not a field
+    assert set(mirror.__struct_fields__) | ({tag} if tag else set()) == set(model.model_fields)
+    if tag:
+        assert mirror.__struct_config__.tag == model.model_fields[tag].default == mirror.kind
     for field in msgspec.structs.fields(mirror):
         assert field.required == model.model_fields[field.name].is_required(), field.name
 
@@ -159,3 +164,135 @@ def test_caps_hold_on_the_strict_path() -> None:
     for bad in (b"\xc1", codec.dumps({"observations": [OBS]})[:-2], msgpack.packb([1, 2])):
         fast, model = both(IngestRequest, bad)
         assert fast == model and fast[0] == "InvalidRequest"
+
+
+times = st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=6, unique=True).map(sorted)
+
+
+@st.composite
+def trajectory(draw: st.DrawFn) -> dict[str, Any]:
+    kind = draw(st.sampled_from(["waypoints", "ppoly", "bernstein"]))
+    name = draw(st.none() | st.text(max_size=8))
+    out: dict[str, Any] = {"kind": kind} if name is None else {"kind": kind, "name": name}
+    if kind == "waypoints":
+        t = draw(times)
+        out |= {"t": t, "position": [draw(pair) for _ in t]}
+        if draw(st.booleans()):
+            out["velocity"] = [draw(pair) for _ in t]
+    elif kind == "ppoly":
+        bp = draw(times)
+        rows = draw(st.integers(1, 8))
+        out |= {
+            "breakpoints": bp,
+            "x": [[draw(finite) for _ in bp[1:]] for _ in range(rows)],
+            "y": [[draw(finite) for _ in bp[1:]] for _ in range(rows)],
+        }
+    else:
+        t0, t1 = draw(times.filter(lambda t: len(t) == 2))
+        out |= {"t0": t0, "t1": t1, "control_points": draw(st.lists(pair, min_size=1, max_size=8))}
+    return out
+
+
+@st.composite
+def check_request(draw: st.DrawFn) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "trajectories": draw(st.lists(trajectory(), min_size=1, max_size=3)),
+        "safety_distance": draw(st.floats(1e-3, 1e3)),
+    }
+    choice = draw(st.sampled_from(["kappa", "confidence", None]))
+    if choice == "kappa":
+        out["kappa"] = draw(st.floats(1e-3, 1e3))
+    elif choice == "confidence":
+        out["confidence"] = draw(st.floats(1e-3, 0.999))
+    if draw(st.booleans()):
+        out["obstacles"] = draw(st.lists(ids, min_size=1, max_size=5))
+    if draw(st.booleans()):
+        out["horizon"] = draw(times.filter(lambda t: len(t) == 2))
+    if draw(st.booleans()):
+        out["include_tubes"] = draw(st.booleans())
+    return out
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=check_request(), encoding=st.sampled_from([codec.MSGPACK, codec.JSON]))
+def test_valid_checks_read_the_same_either_way(data: dict[str, Any], encoding: str) -> None:
+    payload = codec.dumps(data, encoding)
+    fast = strict.decode(CheckRequest, payload, encoding)
+    assert isinstance(fast, strict.CheckRequest)
+    model = codec.decode(CheckRequest, payload, encoding)
+    assert plain(fast) == plain(model)  # a mirror's tag is its kind: written as the model's
+    assert [t.kind for t in fast.trajectories] == [t.kind for t in model.trajectories]
+
+
+WAY = {"kind": "waypoints", "t": [1.0, 2.0], "position": [[0.0, 0.0], [1.0, 0.0]]}
+
+
+def req(**change: Any) -> dict[str, Any]:
+    return {"trajectories": [WAY], "safety_distance": 2.0, **change}
+
+
+def way(**change: Any) -> dict[str, Any]:
+    return req(trajectories=[{**WAY, **change}])
+
+
+PP = {"kind": "ppoly", "breakpoints": [0.0, 1.0], "x": [[1.0], [0.0]], "y": [[0.0], [0.0]]}
+CHECK_CASES = [
+    way(t=[2.0, 1.0]),
+    way(t=[1.0, 1.0]),
+    way(position=[[0.0, 0.0]]),
+    way(velocity=[[0.0, 0.0]]),
+    way(velocity=[[0.0, 0.0], [math.nan, 0.0]]),
+    way(kind="spline"),
+    {"trajectories": [{k: v for k, v in WAY.items() if k != "kind"}], "safety_distance": 2.0},
+    way(name="n" * 129),
+    way(speed=3),
+    req(trajectories=[{**PP, "x": [[1.0, 2.0], [0.0]]}]),
+    req(trajectories=[{**PP, "breakpoints": [1.0, 0.0]}]),
+    req(trajectories=[{**PP, "x": [[math.inf], [0.0]]}]),
+    req(trajectories=[{**PP, "x": [[0.0]] * 9}]),
+    req(trajectories=[{"kind": "bernstein", "t0": 2.0, "t1": 2.0, "control_points": [[0, 0]]}]),
+    req(trajectories=[{"kind": "bernstein", "t0": 1.0, "t1": 2.0, "control_points": []}]),
+    req(trajectories=[]),
+    req(trajectories=[WAY] * 65),
+    req(safety_distance=0.0),
+    req(safety_distance=-1.0),
+    req(kappa=2.0, confidence=0.9),
+    req(kappa=0.0),
+    req(confidence=1.0),
+    req(horizon=[3.0, 1.0]),
+    req(horizon=[1.0, 1.0]),
+    req(include_tubes="yes"),
+    req(include_tubes=1),
+    req(obstacles=[]),
+    req(obstacles=["ok", "a/b"]),
+    req(obstacles=["ok", "car\n"]),
+    req(obstacles=["x" * 65]),
+    req(kapa=2.0),
+    req(safety_distance="2"),
+]
+
+
+@pytest.mark.parametrize("data", CHECK_CASES, ids=lambda c: str(c)[:70])
+def test_what_the_check_mirror_refuses_the_model_decides(data: dict[str, Any]) -> None:
+    encodings = (
+        [codec.MSGPACK]
+        if "nan" in str(data) or "inf" in str(data)
+        else [
+            codec.MSGPACK,
+            codec.JSON,  # which cannot carry NaN or infinities
+        ]
+    )
+    for encoding in encodings:
+        fast, model = both(CheckRequest, data, encoding)
+        assert fast == model
+        payload = codec.dumps(data, encoding)
+        with contextlib.suppress(InvalidRequest):  # every case is the model's to decide
+            assert not isinstance(strict.decode(CheckRequest, payload, encoding), strict.Mirror)
+
+
+def test_replace_changes_a_mirror_or_a_model_alike() -> None:
+    payload = codec.dumps(req(obstacles=["a", "b"]))
+    for request in (strict.decode(CheckRequest, payload), codec.decode(CheckRequest, payload)):
+        changed = strict.replace(request, obstacles=["b"])
+        assert changed.obstacles == ["b"] and request.obstacles == ["a", "b"]
+        assert type(changed) is type(request)
