@@ -81,12 +81,15 @@ def latency(c, s, req, payload: bytes, enc, n: int) -> tuple[float, float]:
     return float(np.median(a)), float(np.median(b))
 
 
-def bytes_per_obstacle(n: int) -> float:
+def bytes_per_obstacle(n: int) -> tuple[float, float]:
     """Traced bytes per obstacle of a ``Predictor`` holding ``n`` obstacles of 10
-    observations each, every tube built and cached (the import and compile costs are paid
-    by a warm-up fleet before tracing starts)."""
+    observations each: with every tube built and cached, and with each tube's rows for the
+    search (``TubeModel.packed``, made and kept by its first check) too. The import and
+    compile costs are paid by a warm-up fleet before tracing starts."""
     from tubecast.schemas import IngestRequest, Observation
     from tubecast.service import Predictor
+    from tubecast.service.predictor import PredictorConfig
+    from tubecast.service.store import StoreConfig
 
     def obstacles(names: range, prefix: str) -> list[Observation]:
         return [
@@ -100,7 +103,8 @@ def bytes_per_obstacle(n: int) -> float:
             for t in np.linspace(0, 1, 10)
         ]
 
-    p = Predictor(calibration="off")
+    store = StoreConfig(max_obstacles=n + 50, ttl=None)  # every one held, however long it takes
+    p = Predictor(PredictorConfig(store=store), calibration="off")
     p.ingest(IngestRequest(observations=obstacles(range(50), "w")))
     for i in range(50):
         p.tube(f"w{i}")
@@ -114,8 +118,12 @@ def bytes_per_obstacle(n: int) -> float:
             p.tube(f"o{i}")
     gc.collect()
     held = tracemalloc.get_traced_memory()[0] - base
+    for i in range(n):
+        p.model(f"o{i}").packed  # noqa: B018  (made and cached: what a check leaves)
+    gc.collect()
+    checked = tracemalloc.get_traced_memory()[0] - base
     tracemalloc.stop()
-    return held / n
+    return held / n, checked / n
 
 
 def main() -> None:
@@ -230,9 +238,10 @@ def main() -> None:
     ))  # fmt: skip
     for n in (int(x) for x in args.memory.split(",") if x):
         print(f"  memory at {n:,} obstacles ...", flush=True)
+        built, checked = bytes_per_obstacle(n)
         rows.append((
             f"memory per obstacle with its tube, {n:,}",
-            f"{bytes_per_obstacle(n) / 1e3:.2f} kB",
+            f"{built / 1e3:.2f} kB ({checked / 1e3:.2f} kB with its search rows)",
             "",
             "≤ 3 kB",
         ))  # fmt: skip
