@@ -14,6 +14,7 @@ from typing import Final
 from .rows import Row
 
 _ROW: Final = struct.Struct("9d")
+_PACK: Final = _ROW.pack
 ROW_BYTES: Final = _ROW.size
 """Bytes a row takes: nine float64."""
 
@@ -25,21 +26,26 @@ class Window:
     Mutated only under the store's lock, like the track that holds it.
     """
 
-    __slots__ = ("_buf", "maxlen")
+    __slots__ = ("_buf", "_cap", "_newest", "maxlen")
 
     def __init__(self, rows: Iterable[Row] = (), maxlen: int = 10) -> None:
         if maxlen < 1:
             raise ValueError(f"expected maxlen ≥ 1, got {maxlen}")
         self.maxlen = maxlen
+        self._cap = maxlen * ROW_BYTES
         self._buf = bytearray()
+        self._newest: Row | None = None
+        """The newest row as given (every write compares with it): no unpacking."""
         for row in rows:
             self.append(row)
 
     def append(self, row: Row) -> None:
         """Add ``row`` as the newest (the oldest leaves when the window is full)."""
-        self._buf += _ROW.pack(*row)
-        if len(self._buf) > self.maxlen * ROW_BYTES:
-            del self._buf[:ROW_BYTES]  # CPython moves the buffer's start: no copy
+        buf = self._buf
+        buf += _PACK(*row)
+        if len(buf) > self._cap:
+            del buf[:ROW_BYTES]  # CPython moves the buffer's start: no copy
+        self._newest = row
 
     def __len__(self) -> int:
         return len(self._buf) // ROW_BYTES
@@ -48,6 +54,8 @@ class Window:
         return bool(self._buf)
 
     def __getitem__(self, i: int) -> Row:
+        if i == -1 and self._newest is not None:
+            return self._newest
         n = len(self)
         if not -n <= i < n:
             raise IndexError("window index out of range")
