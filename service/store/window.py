@@ -2,7 +2,7 @@
 
 A window of ten rows held as Python tuples costs ≈ 3.3 kB (a tuple and nine float
 objects a row, and a deque block); packed it is 72 bytes a row and one buffer
-(docs/performance.md#memory). Rows go in and come out as ``Row`` tuples.
+(docs/performance.md#hot-paths). Rows go in and come out as ``Row`` tuples.
 """
 
 from __future__ import annotations
