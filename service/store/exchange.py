@@ -19,7 +19,7 @@ from tubecast.schemas.keys import is_obstacle_id
 from tubecast.schemas.models import Intention, Observation
 
 from .rows import MIN_SPACING_S, IntentionRow, Row, StoreConfig, Track
-from .window import Window
+from .window import Window, rows_of
 
 
 def _synced_row(raw: Any) -> Row | None:
@@ -218,12 +218,12 @@ class StateExchange:
         built as it is taken (a peer syncing gets the first at once, not after the whole
         store has been turned into plain data)."""
         now = self._clock()
-        with self._lock:  # a copy of immutable rows only: the plain data is built after it
+        with self._lock:  # a copy of the packed rows only: the plain data is built after it
             # (building it under the lock would stall every write and check of a large store)
             held = [
                 (
                     name,
-                    tuple(t.window),
+                    t.window.packed(),
                     t.intention,
                     t.intention_at,
                     t.version,
@@ -237,7 +237,7 @@ class StateExchange:
         def plain(chunk: list[Any]) -> dict[str, Any]:
             return {
                 name: {
-                    "window": [list(r) for r in window],
+                    "window": [list(r) for r in rows_of(window)],
                     "intention": intention,
                     "intention_at": at if at > -math.inf else None,
                     "version": version,

@@ -19,6 +19,11 @@ ROW_BYTES: Final = _ROW.size
 """Bytes a row takes: nine float64."""
 
 
+def rows_of(packed: bytes) -> Iterator[Row]:
+    """The rows of ``Window.packed``, oldest first."""
+    return _ROW.iter_unpack(packed)  # type: ignore[return-value]
+
+
 class Window:
     """The newest ``maxlen`` rows of one obstacle, oldest first, as a ``deque`` of rows
     with a ``maxlen`` would hold them: appending past ``maxlen`` drops the oldest.
@@ -46,6 +51,11 @@ class Window:
         if len(buf) > self._cap:
             del buf[:ROW_BYTES]  # CPython moves the buffer's start: no copy
         self._newest = row
+
+    def packed(self) -> bytes:
+        """The rows as they are held (``rows_of`` reads them): a copy made in one step, so
+        a store's lock is held for a memory copy, not for unpacking."""
+        return bytes(self._buf)
 
     def __len__(self) -> int:
         return len(self._buf) // ROW_BYTES

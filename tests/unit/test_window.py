@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tubecast.service.store.window import ROW_BYTES, Window
+from tubecast.service.store.window import ROW_BYTES, Window, rows_of
 
 value = st.floats(allow_nan=False, allow_infinity=False, width=64)
 row = st.tuples(*[value] * 9)
@@ -41,3 +41,10 @@ def test_indexing_and_membership_follow_a_deque() -> None:
     with pytest.raises(ValueError, match="maxlen"):
         Window(maxlen=0)
     assert not Window(maxlen=2) and Window(maxlen=2) != Window(maxlen=3)
+
+
+def test_packed_rows_read_back_as_the_window() -> None:
+    window = Window([(float(i),) * 9 for i in range(4)], maxlen=3)
+    packed = window.packed()
+    window.append((9.0,) * 9)  # the copy is the window of the moment it was made
+    assert list(rows_of(packed)) == [(float(i),) * 9 for i in (1, 2, 3)]
