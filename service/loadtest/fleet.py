@@ -195,6 +195,7 @@ def _checks(
     errors: Counter[str] = Counter()
     examples: dict[str, str] = {}
     started = time.time()
+    cpu0 = time.process_time()  # this agent's CPU, all its threads (zenoh's too)
     p0 = time.perf_counter()
     end = p0 + (end_at - started)
     period = 1.0 / rate if rate > 0 else 0.0
@@ -242,6 +243,7 @@ def _checks(
         "missed": missed,
         "started": started,
         "finished": time.time(),
+        "cpu_s": time.process_time() - cpu0,
     }
 
 

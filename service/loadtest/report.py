@@ -42,6 +42,25 @@ def _accepted(before: list[Any], after: list[Any], window: float) -> dict[str, f
     return out
 
 
+def _cpu_per_check(before: list[Any], after: list[Any], agents: list[dict[str, Any]]) -> dict:
+    """CPU ms per check answered during the run: the replicas' (``process.cpu_ms`` and
+    ``checks`` of each that answered both before and after; the feed's writes included),
+    and the agents' own (all their threads). None where it is unknown."""
+    earlier = {s.replica: s.counters for s in before}
+    cpu = checks = 0
+    for s in after:
+        b = earlier.get(s.replica)
+        if b is not None and "process.cpu_ms" in b and "process.cpu_ms" in s.counters:
+            cpu += s.counters["process.cpu_ms"] - b["process.cpu_ms"]
+            checks += s.counters.get("checks", 0) - b.get("checks", 0)
+    ok = sum(len(r["latencies"]) for r in agents)
+    spent = [r["cpu_s"] for r in agents if "cpu_s" in r]
+    return {
+        "service": cpu / checks if checks > 0 else None,
+        "agents": sum(spent) * 1e3 / ok if ok and len(spent) == len(agents) else None,
+    }
+
+
 def _served(status: Any) -> int:
     c = status.counters
     return int(c.get("checks", 0)) + sum(int(v) for k, v in c.items() if k.startswith("errors."))
@@ -140,6 +159,7 @@ def summary(
         ),
         "observations_accepted_per_s_by_replica": accepted,
         "replicas": [s.replica for s in after],
+        "cpu_per_check_ms": _cpu_per_check(before, after, collected),
         # each replica's own timing of its last checks (Status keeps the last 4,096):
         # window_this_run says whether every one of them was served during this load
         "service": service,
@@ -197,6 +217,11 @@ def print_report(r: dict[str, Any]) -> None:
             else f"the service's last {n} checks, which may include earlier runs"
         )
         print(f"  in the service p50 ms: {parts}  (replica {svc['replica'][:8]}, {which})")
+    cpu = r["cpu_per_check_ms"]
+    print(
+        f"  CPU per check service {_ms(cpu['service'])} ms (all replicas, the feed's writes "
+        f"included), agents {_ms(cpu['agents'])} ms"
+    )
     print(f"  errors        {r['errors'] or 'none'}")
     for code, text in r["error_examples"].items():
         print(f"    {code}: {text}")

@@ -226,6 +226,8 @@ class Handlers:
         # a copy made under the GIL: the first sync adds its keys while status is answered
         for key, value in list(self.sync.report.items()):
             counters[f"sync.{key}"] = value
+        # the whole process's CPU: a load test's CPU per check, for a replica anywhere
+        counters["process.cpu_ms"] = round(time.process_time() * 1e3)
         return Status(
             version=VERSION,
             replica=self.replica,

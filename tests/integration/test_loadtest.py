@@ -173,6 +173,8 @@ def test_small_load_has_no_errors(tmp_path, capsys: pytest.CaptureFixture[str]) 
     assert 0 < svc["stages_ms"]["check"]["n"] <= 4096
     # an embedded service served this run's checks only
     assert svc["window_checks"] == svc["stages_ms"]["wait"]["n"] and svc["window_this_run"]
+    cpu = report["cpu_per_check_ms"]  # each side's CPU, a check costing 0.1 ms to a few
+    assert 0.05 < cpu["service"] < 20 and 0.05 < cpu["agents"] < 50, cpu
 
 
 def ingest_and_check(endpoints: list[str], replicas: int, n: int) -> None:
@@ -258,6 +260,27 @@ def test_observations_accepted_per_replica() -> None:
     assert _accepted(before, [status("a", 300), status("c", 5)], 10.0) == {"a": 20}
     assert _accepted(before, [], 10.0) == {}
     assert _accepted([status("a", 300)], [status("a", 5)], 10.0) == {}  # counter went back
+
+
+def test_cpu_per_check_is_over_the_checks_of_replicas_seen_twice() -> None:
+    from tubecast.service.loadtest.report import _cpu_per_check
+
+    def status(replica: str, cpu_ms: int, checks: int) -> Status:
+        counters = {"process.cpu_ms": cpu_ms, "checks": checks}
+        return Status(version="0", replica=replica, obstacles=0, uptime_s=1.0, counters=counters)
+
+    agents = [
+        {"latencies": [0.001] * 100, "cpu_s": 0.05},
+        {"latencies": [0.001] * 100, "cpu_s": 0.03},
+    ]
+    before = [status("a", 1000, 10), status("b", 500, 0)]
+    after = [status("a", 1400, 210), status("b", 700, 200), status("c", 9000, 5)]
+    assert _cpu_per_check(before, after, agents) == {"service": 1.5, "agents": 0.4}
+    # an agent that did not say its CPU leaves the agents' figure unknown, not low
+    assert _cpu_per_check([], after, [*agents, {"latencies": [1.0]}]) == {
+        "service": None,
+        "agents": None,
+    }
 
 
 @linux_only
