@@ -21,7 +21,7 @@ ROW_BYTES: Final = _ROW.size
 
 def rows_of(packed: bytes) -> Iterator[Row]:
     """The rows of ``Window.packed``, oldest first."""
-    return _ROW.iter_unpack(packed)  # type: ignore[return-value]
+    return _ROW.iter_unpack(packed)
 
 
 class Window:
@@ -69,10 +69,10 @@ class Window:
         n = len(self)
         if not -n <= i < n:
             raise IndexError("window index out of range")
-        return _ROW.unpack_from(self._buf, (i % n) * ROW_BYTES)  # type: ignore[return-value]
+        return _ROW.unpack_from(self._buf, (i % n) * ROW_BYTES)
 
     def __iter__(self) -> Iterator[Row]:
-        return _ROW.iter_unpack(self._buf)  # type: ignore[return-value]
+        return _ROW.iter_unpack(self._buf)
 
     def __contains__(self, row: object) -> bool:
         return any(r == row for r in self)
