@@ -31,7 +31,7 @@ class Window:
     Mutated only under the store's lock, like the track that holds it.
     """
 
-    __slots__ = ("_buf", "_cap", "_newest", "maxlen")
+    __slots__ = ("_buf", "_cap", "maxlen")
 
     def __init__(self, rows: Iterable[Row] = (), maxlen: int = 10) -> None:
         if maxlen < 1:
@@ -39,8 +39,6 @@ class Window:
         self.maxlen = maxlen
         self._cap = maxlen * ROW_BYTES
         self._buf = bytearray()
-        self._newest: Row | None = None
-        """The newest row as given (every write compares with it): no unpacking."""
         for row in rows:
             self.append(row)
 
@@ -50,7 +48,6 @@ class Window:
         buf += _PACK(*row)
         if len(buf) > self._cap:
             del buf[:ROW_BYTES]  # CPython moves the buffer's start: no copy
-        self._newest = row
 
     def packed(self) -> bytes:
         """The rows as they are held (``rows_of`` reads them): a copy made in one step, so
@@ -64,8 +61,9 @@ class Window:
         return bool(self._buf)
 
     def __getitem__(self, i: int) -> Row:
-        if i == -1 and self._newest is not None:
-            return self._newest
+        buf = self._buf
+        if i == -1 and buf:  # every write compares with the newest row
+            return _ROW.unpack_from(buf, len(buf) - ROW_BYTES)
         n = len(self)
         if not -n <= i < n:
             raise IndexError("window index out of range")
