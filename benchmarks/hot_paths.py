@@ -13,8 +13,9 @@ should be read against printed beside it:
 - one agent's check latency p50 over an empty round trip's, queries interleaved;
 - the 10 × 2 check in process (``Predictor.check_bytes``, warm);
 - the exact engine at 100 obstacles × 8 candidates (``collision.solve``), pairs/s;
-- service CPU per observation: puts one at a time, and ``ingest`` of 1,000 a request
-  (``calibration_cost.feed``, a fresh replica each, calibration on as by default);
+- service CPU per observation: puts one at a time (beside an empty subscriber's CPU per
+  put), and ``ingest`` of 1,000 a request (``calibration_cost.feed``, a fresh replica
+  each, calibration on as by default);
 - traced memory per obstacle with its cached tube, in process (``tracemalloc``).
 
 The ways take turns in blocks of 50 calls (``client_cpu.interleaved``), so the
@@ -66,6 +67,26 @@ def service_side(s, key: str, payload: bytes, enc, pids: tuple[int, int], n: int
             spent[i] += cpu_seconds(pid) - before
     calls = max(1, n // BLOCK) * BLOCK
     return [x / calls for x in spent]
+
+
+def put_floor(s, pid: int, payload: bytes, n: int) -> float:
+    """CPU seconds of the empty process ``pid`` per put it received on ``bench/put`` (an
+    empty subscriber), of ``n`` sent one at a time: the floor of a replica's put."""
+
+    def received() -> int:
+        (reply,) = list(s.get("bench/count"))
+        return int(reply.ok.payload.to_bytes())
+
+    start, before = received(), cpu_seconds(pid)
+    with s.declare_publisher("bench/put") as pub:
+        for _ in range(n):
+            pub.put(payload)
+    got, still = received() - start, 0
+    while still < 5:  # until the count stops rising
+        time.sleep(0.2)
+        now = received() - start
+        still, got = (still + 1 if now == got else 0), now
+    return (cpu_seconds(pid) - before) / max(1, got)
 
 
 def latency(c, s, req, payload: bytes, enc, n: int) -> tuple[float, float]:
@@ -161,6 +182,8 @@ def main() -> None:
                 c.check(req)
                 list(s.get(key, payload=payload, encoding=enc))
                 list(s.get("bench/empty", payload=payload, encoding=enc))
+            one_obs = codec.encode(fleet(1, 1.0)[0])
+            floor_put = put_floor(s, empty.pid, one_obs, 20_000)
             svc, empty_q, client, bare, lat, rtt = [], [], [], [], [], []
             for r in range(args.rounds):
                 a, b = service_side(s, key, payload, enc, (serve.pid, empty.pid), args.queries)
@@ -226,8 +249,9 @@ def main() -> None:
     batch = ingest_feed("online", warm, timed, 1000)
     rows.append((
         "service CPU per observation, one put",
-        f"{put['us']:.1f} µs ({put['taken']:.0%} taken)",
-        f"empty queryable {med['empty'] * 1e6:.0f} µs/query",
+        f"{put['us']:.1f} µs = {put['us'] / (floor_put * 1e6):.2f} × empty "
+        f"({put['taken']:.0%} taken)",
+        f"empty subscriber {floor_put * 1e6:.1f} µs/put",
         "≤ 10 µs",
     ))  # fmt: skip
     rows.append((

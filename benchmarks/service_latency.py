@@ -63,11 +63,18 @@ def orphaned():  # stdin is the benchmark's pipe: EOF when it ends, however it e
 
 threading.Thread(target=orphaned, daemon=True).start()
 reply = b"x" * size
+puts = [0]  # an empty subscriber too: the floor of a put (bench/count says how many came)
 with zenoh.open(conf) as s:
     def answer(q):
         with q:
             q.reply("bench/empty", reply)
-    with s.declare_queryable("bench/empty", answer):
+    def put(sample):
+        puts[0] += 1
+    def count(q):
+        with q:
+            q.reply("bench/count", str(puts[0]).encode())
+    with s.declare_queryable("bench/empty", answer), s.declare_subscriber("bench/put", put), \
+            s.declare_queryable("bench/count", count):
         print("ready", flush=True)
         signals.wait(done)
 """
