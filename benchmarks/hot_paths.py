@@ -70,17 +70,34 @@ def service_side(s, key: str, payload: bytes, enc, pids: tuple[int, int], n: int
 
 
 def put_floor(s, pid: int, payload: bytes, n: int) -> float:
-    """CPU seconds of the empty process ``pid`` per put it received on ``bench/put`` (an
-    empty subscriber), of ``n`` sent one at a time: the floor of a replica's put."""
+    from zenoh import ext as zext
+
+    """CPU seconds of the empty process ``pid`` per put it received on ``bench/put/*`` (an
+    empty advanced subscriber, as a replica's), of ``n`` sent one at a time by 100
+    advanced publishers in turn, one key each (as a client's for 100 obstacles): the
+    floor of a replica's put."""
 
     def received() -> int:
         (reply,) = list(s.get("bench/count"))
         return int(reply.ok.payload.to_bytes())
 
     start, before = received(), cpu_seconds(pid)
-    with s.declare_publisher("bench/put") as pub:
-        for _ in range(n):
-            pub.put(payload)
+    pubs = [
+        zext.declare_advanced_publisher(
+            s,
+            f"bench/put/o{i}",
+            cache=zext.CacheConfig(10),
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5, sporadic_heartbeat=None),
+            publisher_detection=True,
+        )
+        for i in range(100)
+    ]
+    try:
+        for k in range(n):
+            pubs[k % 100].put(payload)
+    finally:
+        for pub in pubs:
+            pub.undeclare()
     got, still = received() - start, 0
     while still < 5:  # until the count stops rising
         time.sleep(0.2)

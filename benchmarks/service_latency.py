@@ -46,6 +46,7 @@ others of any (multicast scouting is off in ``zenoh_config``)."""
 
 EMPTY = r"""
 import os, sys, threading, zenoh
+from zenoh import ext as zext
 from tubecast.client import zenoh_config
 from tubecast.service.commands import signals
 size = int(sys.argv[2])
@@ -63,7 +64,8 @@ def orphaned():  # stdin is the benchmark's pipe: EOF when it ends, however it e
 
 threading.Thread(target=orphaned, daemon=True).start()
 reply = b"x" * size
-puts = [0]  # an empty subscriber too: the floor of a put (bench/count says how many came)
+puts = [0]  # an empty subscriber too, as a replica declares its own: a put's floor
+# (bench/count says how many came)
 with zenoh.open(conf) as s:
     def answer(q):
         with q:
@@ -73,8 +75,12 @@ with zenoh.open(conf) as s:
     def count(q):
         with q:
             q.reply("bench/count", str(puts[0]).encode())
-    with s.declare_queryable("bench/empty", answer), s.declare_subscriber("bench/put", put), \
-            s.declare_queryable("bench/count", count):
+    history = zext.HistoryConfig(detect_late_publishers=True, max_samples=10)
+    sub = zext.declare_advanced_subscriber(
+        s, "bench/put/*", put, history=history, subscriber_detection=True,
+        recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+    )
+    with s.declare_queryable("bench/empty", answer), s.declare_queryable("bench/count", count):
         print("ready", flush=True)
         signals.wait(done)
 """
