@@ -21,7 +21,15 @@ import time
 
 import msgpack
 import numpy as np
-from service_latency import bench_config, endpoints, exit_on_sigterm, feed, request, serve_in
+from service_latency import (
+    bench_config,
+    endpoints,
+    exit_on_sigterm,
+    feed,
+    request,
+    serve_in,
+    two_cores,
+)
 
 BLOCK = 50
 """Calls of one way in a row: the ways take turns in blocks this long, so a drift in the
@@ -52,10 +60,7 @@ def main() -> None:
     from tubecast.client import Client
     from tubecast.schemas import CheckResult, Keys, codec
 
-    cores = sorted(os.sched_getaffinity(0))
-    if len(cores) < 2:
-        raise SystemExit("needs two cores: the service on one, the client on another")
-    os.sched_setaffinity(0, {cores[0]})
+    cores = two_cores()  # the service and the empty queryable inherit the first
     with contextlib.ExitStack() as stack:
         ep, _ = endpoints()
         serve_in(stack, ep)

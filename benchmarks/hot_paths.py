@@ -47,6 +47,7 @@ from service_latency import (
     request,
     serve_in,
     start_empty,
+    two_cores,
     wait_answer,
 )
 
@@ -177,10 +178,7 @@ def main() -> None:
     from tubecast.client import Client
     from tubecast.schemas import Keys, codec
 
-    cores = sorted(os.sched_getaffinity(0))
-    if len(cores) < 2:
-        raise SystemExit("needs two cores: the processes measured on one, this one on another")
-    os.sched_setaffinity(0, {cores[0]})  # the replica and the empty queryable inherit it
+    cores = two_cores()  # the service and the empty queryable inherit the first
     rows: list[tuple[str, str, str, str]] = []
     with contextlib.ExitStack() as stack:
         ep, empty_ep = endpoints()

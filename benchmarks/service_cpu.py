@@ -34,6 +34,7 @@ from service_latency import (
     request,
     serve_in,
     start_empty,
+    two_cores,
     wait_answer,
 )
 
@@ -94,10 +95,7 @@ def main() -> None:
     from tubecast.client import Client
     from tubecast.schemas import Keys, codec
 
-    cores = sorted(os.sched_getaffinity(0))
-    if len(cores) < 2:
-        raise SystemExit("needs two cores: the processes measured on one, the client on another")
-    os.sched_setaffinity(0, {cores[0]})  # the service and the empty queryable inherit it
+    cores = two_cores()  # the service and the empty queryable inherit the first
     with contextlib.ExitStack() as stack:
         ep, empty_ep = endpoints()
         serve = serve_in(stack, ep)

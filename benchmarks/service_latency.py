@@ -397,6 +397,16 @@ def start_empty(stack: contextlib.ExitStack, ep: str, size: int) -> subprocess.P
     return empty
 
 
+def two_cores() -> list[int]:
+    """This process's first two cores (the processes measured on the first, the benchmark
+    on the second), pinned now to the first so the processes it starts inherit it."""
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        raise SystemExit("needs two cores: the processes measured on one, the benchmark on another")
+    os.sched_setaffinity(0, {cores[0]})
+    return cores[:2]
+
+
 def exit_on_sigterm() -> None:
     """SIGTERM ends the run as Ctrl-C does, through every ``finally``: what it started stops."""
 
