@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import threading
 import time
 
@@ -24,13 +23,8 @@ import numpy as np
 from service_latency import (
     bench_config,
     cpu_seconds,
-    endpoints,
     exit_on_sigterm,
-    feed,
-    request,
-    serve_in,
-    start_empty,
-    two_cores,
+    replica_and_empty,
     wait_answer,
 )
 
@@ -81,22 +75,12 @@ def main() -> None:
     exit_on_sigterm()
     import zenoh
 
-    from tubecast.client import Client
-    from tubecast.schemas import Keys, codec
-
-    cores = two_cores()  # the service and the empty queryable inherit the first
     with contextlib.ExitStack() as stack:
-        ep, empty_ep = endpoints()
-        serve = serve_in(stack, ep)
-        size = feed(ep)
-        empty = start_empty(stack, empty_ep, size)
-        os.sched_setaffinity(0, {cores[1]})
-        payload = codec.encode(request())
-        enc = zenoh.Encoding(codec.MSGPACK)
-        with Client(connect=[ep]) as c:
-            key = Keys().replica_check(c.replicas[0])
+        bench = replica_and_empty(stack)
+        serve, empty, size = bench.serve, bench.empty, bench.size
+        key, payload, enc = bench.key, bench.payload, bench.encoding
         service, floor = [], []
-        with zenoh.open(bench_config(ep, empty_ep)) as s:
+        with zenoh.open(bench_config(bench.ep, bench.empty_ep)) as s:
             wait_answer(s, key, f"answer of {key}", payload=payload, encoding=enc)
             wait_answer(s, "bench/empty", "answer of the empty queryable")
             for r in range(args.rounds):

@@ -16,19 +16,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import time
 
 import msgpack
 import numpy as np
 from service_latency import (
     bench_config,
-    endpoints,
     exit_on_sigterm,
-    feed,
+    replica_and_empty,
     request,
-    serve_in,
-    two_cores,
 )
 
 BLOCK = 50
@@ -58,20 +54,14 @@ def main() -> None:
     import zenoh
 
     from tubecast.client import Client
-    from tubecast.schemas import CheckResult, Keys, codec
+    from tubecast.schemas import CheckResult, codec
 
-    cores = two_cores()  # the service and the empty queryable inherit the first
     with contextlib.ExitStack() as stack:
-        ep, _ = endpoints()
-        serve_in(stack, ep)
-        feed(ep)
-        os.sched_setaffinity(0, {cores[1]})
+        bench = replica_and_empty(stack)
+        ep, key, payload, enc = bench.ep, bench.key, bench.payload, bench.encoding
         req = request()
-        payload = codec.encode(req)
-        enc = zenoh.Encoding(codec.MSGPACK)
         client_s, bare_s, raw_s = [], [], []
         with Client(connect=[ep]) as c, zenoh.open(bench_config(ep)) as s:
-            key = Keys().replica_check(c.replicas[0])
             for _ in range(300):
                 c.check(req)
                 list(s.get(key, payload=payload, encoding=enc))

@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import os
 import time
 import tracemalloc
 
@@ -41,13 +40,9 @@ from service_cpu import in_process
 from service_latency import (
     bench_config,
     cpu_seconds,
-    endpoints,
     exit_on_sigterm,
-    feed,
+    replica_and_empty,
     request,
-    serve_in,
-    start_empty,
-    two_cores,
     wait_answer,
 )
 
@@ -176,21 +171,18 @@ def main() -> None:
     import zenoh
 
     from tubecast.client import Client
-    from tubecast.schemas import Keys, codec
+    from tubecast.schemas import codec
 
-    cores = two_cores()  # the service and the empty queryable inherit the first
     rows: list[tuple[str, str, str, str]] = []
     with contextlib.ExitStack() as stack:
-        ep, empty_ep = endpoints()
-        serve = serve_in(stack, ep)
-        size = feed(ep)
-        empty = start_empty(stack, empty_ep, size)
-        os.sched_setaffinity(0, {cores[1]})
+        bench = replica_and_empty(stack)
+        serve, empty, size = bench.serve, bench.empty, bench.size
+        key, payload, enc = bench.key, bench.payload, bench.encoding
         req = request()
-        payload = codec.encode(req)
-        enc = zenoh.Encoding(codec.MSGPACK)
-        with Client(connect=[ep]) as c, zenoh.open(bench_config(ep, empty_ep)) as s:
-            key = Keys().replica_check(c.replicas[0])
+        with (
+            Client(connect=[bench.ep]) as c,
+            zenoh.open(bench_config(bench.ep, bench.empty_ep)) as s,
+        ):
             wait_answer(s, key, f"answer of {key}", payload=payload, encoding=enc)
             wait_answer(s, "bench/empty", "answer of the empty queryable")
             for _ in range(300):

@@ -20,21 +20,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import time
+from typing import Any
 
 import numpy as np
 from service_latency import (
     STOP_S,
     bench_config,
     cpu_seconds,
-    endpoints,
     exit_on_sigterm,
     feed,
+    replica_and_empty,
     request,
-    serve_in,
-    start_empty,
-    two_cores,
     wait_answer,
 )
 
@@ -93,28 +90,25 @@ def main() -> None:
     import zenoh
 
     from tubecast.client import Client
-    from tubecast.schemas import Keys, codec
+    from tubecast.schemas import Keys
 
-    cores = two_cores()  # the service and the empty queryable inherit the first
     with contextlib.ExitStack() as stack:
-        ep, empty_ep = endpoints()
-        serve = serve_in(stack, ep)
-        size = feed(ep)
-        empty = start_empty(stack, empty_ep, size)
-        tapped = tap_ep = None
-        if args.publish_checks is not None:
+        tap: list[Any] = []  # the publishing replica and its endpoint, when asked for
+
+        def tapped_replica() -> None:
             tap_ep = free_endpoint()
-            tapped = start_service(
+            proc = start_service(
                 tap_ep, "--namespace", TAPPED, "--publish-checks", str(args.publish_checks)
             )
-            stack.callback(stop_service, tapped, STOP_S)
+            stack.callback(stop_service, proc, STOP_S)
             feed(tap_ep, TAPPED)
-        os.sched_setaffinity(0, {cores[1]})
-        payload = codec.encode(request())
-        enc = zenoh.Encoding(codec.MSGPACK)
-        with Client(connect=[ep]) as c:
-            replica = c.replicas[0]
-        key = Keys().replica_check(replica)
+            tap.extend((proc, tap_ep))
+
+        bench = replica_and_empty(stack, tapped_replica if args.publish_checks else None)
+        serve, empty, size, cores = bench.serve, bench.empty, bench.size, bench.cores
+        ep, empty_ep, key = bench.ep, bench.empty_ep, bench.key
+        payload, enc = bench.payload, bench.encoding
+        tapped, tap_ep = tap if tap else (None, None)
         tap_key = None
         if tap_ep is not None:
             with Client(connect=[tap_ep], namespace=TAPPED) as c:

@@ -25,6 +25,8 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -405,6 +407,49 @@ def two_cores() -> list[int]:
         raise SystemExit("needs two cores: the processes measured on one, the benchmark on another")
     os.sched_setaffinity(0, {cores[0]})
     return cores[:2]
+
+
+@dataclass
+class Bench:
+    """A replica fed 10 obstacles and an empty queryable replying as many bytes as its
+    check does, both pinned to the first core; the benchmark on the second."""
+
+    serve: subprocess.Popen[str]
+    empty: subprocess.Popen[bytes]
+    ep: str
+    empty_ep: str
+    size: int
+    """Bytes of the check's reply (the empty queryable replies as many)."""
+    key: str
+    """The replica's own check key."""
+    payload: bytes
+    """``request()``, encoded once."""
+    encoding: Any
+    cores: list[int]
+
+
+def replica_and_empty(stack: contextlib.ExitStack, also: Callable[[], None] | None = None) -> Bench:
+    """The benchmarks' set-up (stopped when ``stack`` closes); ``also`` starts what else
+    runs on the first core, before this process moves to the second."""
+    import zenoh
+
+    from tubecast.client import Client
+    from tubecast.schemas import Keys, codec
+
+    cores = two_cores()  # the processes started now inherit the first
+    ep, empty_ep = endpoints()
+    serve = serve_in(stack, ep)
+    size = feed(ep)
+    empty = start_empty(stack, empty_ep, size)
+    if also is not None:
+        also()
+    os.sched_setaffinity(0, {cores[1]})
+    with Client(connect=[ep]) as c:
+        key = Keys().replica_check(c.replicas[0])
+    payload = codec.encode(request())
+    return Bench(
+        serve, empty, ep, empty_ep, size, key, payload, zenoh.Encoding(codec.MSGPACK), cores
+    )
 
 
 def exit_on_sigterm() -> None:
