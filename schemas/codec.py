@@ -197,12 +197,16 @@ def _decode_result(model: type[Result], payload: bytes, encoding: str) -> Result
         decoder = (msgspec.json if json else msgspec.msgpack).Decoder(model)
         _RESULT_DECODERS[(model, json)] = decoder
     try:
-        return decoder.decode(payload)
+        out: Result = decoder.decode(payload)
+        out.check_ids()  # a ValueError, as msgspec's ValidationError is
     except msgspec.ValidationError as e:  # a subclass of DecodeError: first
         raise InvalidRequest(f"invalid {model.__name__}: {e}") from None
     except msgspec.DecodeError as e:
         kind = "JSON" if json else "msgpack"
         raise InvalidRequest(f"payload is not valid {kind}: {e}") from None
+    except ValueError as e:
+        raise InvalidRequest(f"invalid {model.__name__}: {e}") from None
+    return out
 
 
 def describe(error: ValidationError, title: str) -> str:

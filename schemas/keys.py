@@ -22,6 +22,18 @@ def is_obstacle_id(value: str) -> bool:
     return _OBSTACLE_ID.fullmatch(value) is not None
 
 
+_ID: Final = OBSTACLE_ID_PATTERN.removeprefix("^").removesuffix("$")
+_JOINED_IDS: Final = re.compile(f"(?:{_ID}\n)*{_ID}")
+"""``OBSTACLE_ID_PATTERN`` over ids joined by newlines, which no id holds."""
+
+
+def all_obstacle_ids(values: list[str]) -> bool:
+    """True when every one of ``values`` (strings) is an obstacle id: one match over them
+    joined, where msgspec's ``pattern`` runs Python's ``re`` per string (≈ 0.5 µs an id,
+    more than the rest of an observation's decode)."""
+    return not values or _JOINED_IDS.fullmatch("\n".join(values)) is not None
+
+
 def check_obstacle_id(value: object) -> str:
     """``value`` when it is an obstacle id; else ``ValueError`` saying what one is."""
     if not isinstance(value, str) or not is_obstacle_id(value):

@@ -73,10 +73,9 @@ def ignored_fields(request: object) -> list[str]:
     """Paths of the fields of ``request`` (and of the items of its lists of messages) that
     no model defines, such as ``kapa`` or ``trajectories.0.velocty``; at most
     ``MAX_IGNORED``. A strict mirror (``schemas.strict``) holds none."""
-    extra = getattr(request, "__pydantic_extra__", None)
-    if extra is None and not isinstance(request, BaseModel):
+    if not isinstance(request, BaseModel):
         return []
-    out = [str(k) for k in extra or ()]
+    out = [str(k) for k in request.__pydantic_extra__ or ()]
     for name in _ITEMS.get(type(request).__name__, ()):  # every check asks: no field scan
         for i, item in enumerate(getattr(request, name)):
             extra = item.__pydantic_extra__
@@ -213,6 +212,10 @@ class TubeCalibration(WireModel):
     noise scale and no per-horizon correction."""
 
 
+TUBE_ROWS: Final = (("mean_x", 4), ("mean_y", 4), ("var_x", 7), ("var_y", 7))
+"""A tube's coefficient fields and their rows (cubic means, sextic variances)."""
+
+
 class Tube(WireModel):
     """The predicted tube of one obstacle as exact piecewise polynomials.
 
@@ -253,7 +256,7 @@ class Tube(WireModel):
         if m < 1:
             raise ValueError("expected at least 2 breakpoints")
         _check_increasing(self.breakpoints, "breakpoints")
-        for name, rows in (("mean_x", 4), ("mean_y", 4), ("var_x", 7), ("var_y", 7)):
+        for name, rows in TUBE_ROWS:
             c = getattr(self, name)
             if len(c) != rows or any(len(r) != m for r in c):
                 raise ValueError(f"expected {name} of shape ({rows}, {m})")
@@ -263,13 +266,22 @@ class Tube(WireModel):
 # --- trajectories -------------------------------------------------------------
 
 
-def _check_increasing(values: list[float], name: str) -> None:
+def first_not_increasing(values: list[float]) -> int | None:
+    """The first index ``i`` with ``values[i]`` not above ``values[i - 1]`` (NaN fails), or
+    None when ``values`` increase strictly."""
     for i in range(1, len(values)):
         if not values[i] > values[i - 1]:
-            raise ValueError(
-                f"expected strictly increasing {name}, got {values[i - 1]!r} then {values[i]!r} "
-                f"at index {i}"
-            )
+            return i
+    return None
+
+
+def _check_increasing(values: list[float], name: str) -> None:
+    i = first_not_increasing(values)
+    if i is not None:
+        raise ValueError(
+            f"expected strictly increasing {name}, got {values[i - 1]!r} then {values[i]!r} "
+            f"at index {i}"
+        )
 
 
 def _kind_required(schema: dict[str, Any]) -> None:

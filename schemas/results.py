@@ -22,13 +22,18 @@ import msgspec
 from pydantic import BaseModel
 
 from . import models
-from .keys import OBSTACLE_ID_PATTERN
+from .keys import all_obstacle_ids
 
 R = TypeVar("R", bound="Result")
 
 Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
 """A float that is not NaN or infinite (the bounds refuse both)."""
-Id = Annotated[str, msgspec.Meta(pattern=OBSTACLE_ID_PATTERN)]
+Id = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+"""An obstacle id, held to ``OBSTACLE_ID_PATTERN`` when decoded by ``Result.check_ids``:
+one match over all of a result's ids (``keys.all_obstacle_ids``), where msgspec's
+``pattern`` took a third of a reply's decode."""
+
+
 Interval = tuple[Finite, Finite]
 """Closed time interval ``[t_start, t_end]``, absolute seconds."""
 
@@ -75,6 +80,16 @@ class Result(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
         """A copy with the fields in ``update`` replaced (not validated, as in pydantic)."""
         return msgspec.structs.replace(self, **(update or {}))
 
+    def ids(self) -> list[str]:
+        """Every obstacle id this result holds, its parts' included."""
+        return []
+
+    def check_ids(self) -> None:
+        """``ValueError`` unless every one of ``ids()`` matches ``OBSTACLE_ID_PATTERN`` (what
+        decoding runs after msgspec's pass, as the pydantic models check each id)."""
+        if not all_obstacle_ids(self.ids()):
+            raise ValueError("expected obstacle ids matching the id pattern")
+
 
 def _plain(value: Any, json: bool, exclude_none: bool) -> Any:
     if isinstance(value, Result):
@@ -101,9 +116,6 @@ class TubeCalibration(Result, frozen=True, kw_only=True):
     calibrated: bool
 
 
-_TUBE_ROWS: Final = (("mean_x", 4), ("mean_y", 4), ("var_x", 7), ("var_y", 7))
-
-
 class Tube(Result, frozen=True, kw_only=True):
     """The predicted tube of one obstacle as exact piecewise polynomials
     (``models.Tube`` says field by field)."""
@@ -122,16 +134,19 @@ class Tube(Result, frozen=True, kw_only=True):
     var_y: list[list[Finite]]
     calibration: TubeCalibration | None = None
 
+    def ids(self) -> list[str]:
+        return [self.obstacle]
+
     def __post_init__(self) -> None:
         # the rules of models.Tube: decoding runs this too, so a bad reply is refused
         bp = self.breakpoints
         m = len(bp) - 1
         if m < 1:
             raise ValueError("expected at least 2 breakpoints")
-        for i in range(1, len(bp)):
-            if not bp[i] > bp[i - 1]:
-                raise ValueError(f"expected strictly increasing breakpoints, at index {i}")
-        for name, rows in _TUBE_ROWS:
+        i = models.first_not_increasing(bp)
+        if i is not None:
+            raise ValueError(f"expected strictly increasing breakpoints, at index {i}")
+        for name, rows in models.TUBE_ROWS:
             c = getattr(self, name)
             if len(c) != rows or any(len(r) != m for r in c):
                 raise ValueError(f"expected {name} of shape ({rows}, {m})")
@@ -146,7 +161,8 @@ class AxisIntervals(Result, frozen=True, kw_only=True):
 
 
 class ObstacleResult(Result, frozen=True, kw_only=True):
-    """One candidate against one obstacle (``models.ObstacleResult`` says field by field)."""
+    """One candidate against one obstacle (``models.ObstacleResult`` says field by field);
+    its id is checked by ``check_ids``."""
 
     model = models.ObstacleResult
     obstacle: Id
@@ -161,6 +177,9 @@ class ObstacleResult(Result, frozen=True, kw_only=True):
     min_distance_time: Finite
     span: Interval | None = None
 
+    def ids(self) -> list[str]:
+        return [self.obstacle]
+
 
 class TrajectoryResult(Result, frozen=True, kw_only=True):
     """One candidate against every obstacle checked."""
@@ -172,6 +191,9 @@ class TrajectoryResult(Result, frozen=True, kw_only=True):
     min_distance: Finite | None = None
     min_distance_time: Finite | None = None
     obstacles: list[ObstacleResult]
+
+    def ids(self) -> list[str]:
+        return [o.obstacle for o in self.obstacles]
 
 
 class CheckResult(Result, frozen=True, kw_only=True):
@@ -185,6 +207,12 @@ class CheckResult(Result, frozen=True, kw_only=True):
     shard: str | None = None
     halo: list[Id] | None = None
     elsewhere: list[Id] | None = None
+
+    def ids(self) -> list[str]:
+        named = [n for r in self.results for n in r.ids()]
+        for extra in (self.unobserved, self.halo, self.elsewhere):
+            named.extend(extra or ())
+        return named + [t.obstacle for t in self.tubes or ()]
 
 
 RESULTS: Final[tuple[type[Result], ...]] = (

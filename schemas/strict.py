@@ -15,14 +15,12 @@ before. ``tests/unit/test_strict.py`` holds the two paths to the same results.
 
 from __future__ import annotations
 
-import re
-import sys
 from typing import Annotated, Any, ClassVar, Final, TypeVar, overload
 
 import msgspec
 
 from . import codec, models
-from .keys import OBSTACLE_ID_PATTERN
+from .keys import all_obstacle_ids
 from .limits import (
     MAX_COORDINATE,
     MAX_DEGREE,
@@ -35,13 +33,10 @@ from .limits import (
     MAX_TRAJECTORIES,
     MAX_VARIANCE,
 )
+from .results import Finite
 
 Id = Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
-"""An id, held to ``OBSTACLE_ID_PATTERN`` by ``_ids`` (msgspec's pattern runs Python's
-``re`` per string: 0.5 µs an id, more than the rest of an observation)."""
-_ID: Final = OBSTACLE_ID_PATTERN.removeprefix("^").removesuffix("$")
-_IDS: Final = re.compile(f"(?:{_ID}\\n)*{_ID}")
-"""``OBSTACLE_ID_PATTERN`` over ids joined by newlines, which no id holds."""
+"""An id, held to ``OBSTACLE_ID_PATTERN`` by ``_ids`` (``keys.all_obstacle_ids``)."""
 
 
 class Refused(ValueError):
@@ -50,7 +45,7 @@ class Refused(ValueError):
 
 def _ids(ids: list[str]) -> None:
     """``Refused`` unless every one of ``ids`` matches ``OBSTACLE_ID_PATTERN``."""
-    if ids and _IDS.fullmatch("\n".join(ids)) is None:
+    if not all_obstacle_ids(ids):
         raise Refused
 
 
@@ -59,7 +54,6 @@ Coordinate = Annotated[float, msgspec.Meta(ge=-MAX_COORDINATE, le=MAX_COORDINATE
 Speed = Annotated[float, msgspec.Meta(ge=-MAX_SPEED, le=MAX_SPEED)]
 Var = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_VARIANCE)]
 PositiveVar = Annotated[float, msgspec.Meta(gt=0.0, le=MAX_VARIANCE)]
-Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
 Point = tuple[Coordinate, Coordinate]
 Name = Annotated[str, msgspec.Meta(max_length=128)]
 Times = Annotated[list[Time], msgspec.Meta(min_length=2, max_length=MAX_PIECES + 1)]
@@ -76,7 +70,7 @@ class Observation(Mirror, frozen=True, kw_only=True):
 
     obstacle: Id | None = None
     t: Time
-    position: tuple[Coordinate, Coordinate]
+    position: Point
     velocity: tuple[Speed, Speed]
     position_variance: tuple[Var, Var] | None = None
     velocity_variance: tuple[Var, Var] | None = None
@@ -88,7 +82,7 @@ class Intention(Mirror, frozen=True, kw_only=True):
 
     obstacle: Id | None = None
     t: Time
-    position: tuple[Coordinate, Coordinate]
+    position: Point
     velocity: tuple[Speed, Speed]
     position_variance: tuple[PositiveVar, PositiveVar]
     velocity_variance: tuple[PositiveVar, PositiveVar]
@@ -112,9 +106,8 @@ def _item_ids(item: Observation | Intention) -> None:
 
 
 def _increasing(values: list[float]) -> None:
-    for i in range(1, len(values)):
-        if not values[i] > values[i - 1]:
-            raise Refused
+    if models.first_not_increasing(values) is not None:
+        raise Refused
 
 
 class PPolyTrajectory(Mirror, frozen=True, kw_only=True, tag_field="kind", tag="ppoly"):

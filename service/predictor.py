@@ -419,7 +419,9 @@ class Predictor:
 
     def check(self, request: AnyCheckRequest) -> CheckResult:
         """docs/collisions.md for every candidate against every requested obstacle."""
-        return msgspec.convert(self.check_wire(request), CheckResult)
+        result = msgspec.convert(self.check_wire(request), CheckResult)
+        result.check_ids()
+        return result
 
     def check_wire(self, request: AnyCheckRequest) -> dict[str, Any]:
         """``check`` as plain wire data: what ``codec.encode`` of its ``CheckResult`` holds.

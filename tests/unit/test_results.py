@@ -169,3 +169,15 @@ def test_results_are_no_laxer_than_the_models() -> None:
         assert codec.decode_reply(models.CheckResult, wire)
         with pytest.raises(InvalidRequest, match="invalid CheckResult"):
             codec.decode_reply(CheckResult, wire)
+
+
+def test_a_part_decoded_on_its_own_has_its_ids_checked_too() -> None:
+    """Ids are matched once per decode, over every id the result holds: a tube or an
+    obstacle's result read alone is held to the pattern as inside a ``CheckResult``."""
+    data = predictor().check_wire(check(include_tubes=True))
+    one, tube = data["results"][0]["obstacles"][0], data["tubes"][0]
+    for model, good in ((results.ObstacleResult, one), (Tube, tube)):
+        assert codec.decode_reply(model, msgpack_packb(good)).obstacle == good["obstacle"]
+        for bad in ("a/b", "car\n", "-x"):
+            with pytest.raises(InvalidRequest, match=f"invalid {model.__name__}"):
+                codec.decode_reply(model, msgpack_packb({**good, "obstacle": bad}))
