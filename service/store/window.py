@@ -19,7 +19,7 @@ ROW_BYTES: Final = _ROW.size
 """Bytes a row takes: nine float64."""
 
 
-def rows_of(packed: bytes) -> Iterator[Row]:
+def rows_of(packed: bytes | bytearray) -> Iterator[Row]:
     """The rows of ``Window.packed``, oldest first."""
     return _ROW.iter_unpack(packed)
 
@@ -70,7 +70,7 @@ class Window:
         return _ROW.unpack_from(self._buf, (i % n) * ROW_BYTES)
 
     def __iter__(self) -> Iterator[Row]:
-        return _ROW.iter_unpack(self._buf)
+        return rows_of(self._buf)
 
     def __contains__(self, row: object) -> bool:
         return any(r == row for r in self)
